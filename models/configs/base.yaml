@@ -1,0 +1,41 @@
+# The paper's shapes: DINO ViT-S/16 (timm) + CLIP ViT-B/16 (open_clip), frozen.
+# Here it is built with random init (no weights are reachable); pass --pretrained to load real ones.
+name: sea-base
+seed: 0
+image_size: 224
+freeze_backbones: true
+pretrained: {dino: "", clip: ""}   # e.g. dino: vit_small_patch16_224.dino, clip: laion2b_s34b_b88k (or file paths)
+preprocess:
+  resize: bilinear
+  mean: [0.485, 0.456, 0.406]
+  std: [0.229, 0.224, 0.225]
+text:
+  tokenizer: clip              # CLIP's BPE (49,408 ids) from open_clip's bundled vocabulary
+  context_length: 77
+  vocab_size: 49408
+model:
+  dino: {timm_name: vit_small_patch16_224, patch_size: 16, width: 384, layers: 12, heads: 6}
+  clip:
+    open_clip_name: ViT-B-16
+    patch_size: 16
+    mean: [0.48145466, 0.4578275, 0.40821073]
+    std: [0.26862954, 0.26130258, 0.27577711]
+  fusion_dim: 384
+  fusion_heads: 6
+  fusion_layers: 1
+loss:
+  alpha: 0.2
+  con_eps: 1.0e-6
+  con_temperature: 0.07
+  weights: {action: 1.0, object: 1.0, cos: 1.0, con: 1.0, map: 0.0}
+train:
+  split: Seen
+  epochs: 20
+  batch_size: 16
+  exo_per_ego: 1
+  optimizer: sgd               # the paper: SGD, lr 1e-3, weight decay 5e-4, batch 16, 20 epochs
+  lr: 1.0e-3
+  weight_decay: 5.0e-4
+  warmup_steps: 0
+  threads: 2
+beta: 0.5

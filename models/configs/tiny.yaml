@@ -1,0 +1,47 @@
+# sea-tiny: small ViTs trained from scratch on the synthetic AGD20K-layout data.
+# Shipped in the repo as the server's default model (fp32, well under 25 MB).
+name: sea-tiny
+seed: 0
+image_size: 128
+freeze_backbones: false        # random-init backbones must learn; see `base` for the paper's frozen setup
+pretrained: {dino: "", clip: ""}
+preprocess:
+  resize: bilinear             # whole image to image_size x image_size, aspect not kept (AGD20K protocol)
+  mean: [0.485, 0.456, 0.406]
+  std: [0.229, 0.224, 0.225]
+text:
+  tokenizer: words             # a small word-level vocabulary built from the captions
+  context_length: 16
+  vocab_size: 0                # filled in from the built tokenizer
+model:
+  dino: {timm_name: vit_small_patch16_224, patch_size: 16, width: 96, layers: 4, heads: 3}
+  clip:
+    vision_width: 96
+    vision_layers: 4
+    vision_heads: 3
+    patch_size: 16
+    embed_dim: 64
+    text_width: 64
+    text_layers: 2
+    text_heads: 2
+    mean: [0.48145466, 0.4578275, 0.40821073]
+    std: [0.26862954, 0.26130258, 0.27577711]
+  fusion_dim: 96
+  fusion_heads: 3
+  fusion_layers: 1
+loss:
+  alpha: 0.2                   # L_cos margin
+  con_eps: 1.0e-6              # L_con epsilon
+  con_temperature: 0.07
+  weights: {action: 1.0, object: 1.0, cos: 0.5, con: 0.2, map: 1.0}
+train:
+  split: Seen
+  epochs: 14
+  batch_size: 32
+  exo_per_ego: 1
+  optimizer: adamw             # from scratch; the paper's SGD 1e-3 is for frozen pretrained backbones
+  lr: 1.0e-3
+  weight_decay: 0.05
+  warmup_steps: 100
+  threads: 2
+beta: 0.5

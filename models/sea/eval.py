@@ -1,0 +1,108 @@
+"""Evaluates a bundle on an AGD20K-layout test split, through ONNX Runtime (what the server runs).
+
+    python -m sea.eval --bundle models/sea-tiny --data models/data/synth-agd20k --split Seen [--json out.json]
+
+Reports KLD / SIM / NSS of the map of the model's own top-1 (action, object) prediction
+(SEA's protocol) and of the ground-truth pair's map (LOCATE's protocol), T_a@1/5 and T_o@1/5
+(rankings of the action and object heads), and a centre-Gaussian baseline map's scores.
+Maps are compared before the β threshold (continuous maps, as the field scores them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from . import metrics, predict
+from .bundle import Bundle
+from .dataset import load_gt, load_image, load_split, normalise
+
+
+def evaluate(bundle: Bundle, data: Path, split: str, batch: int = 32, limit: int | None = None) -> dict:
+    sp = load_split(data, split)
+    test = [s for s in sp.test if s.gt is not None][:limit]
+    if not test:
+        raise SystemExit(f"{data}/{split}/testset: no images with GT heatmaps")
+    m = bundle.manifest
+    size = (m["preprocess"]["height"], m["preprocess"]["width"])
+    actions = [a["label"] for a in m["actions"]]
+    objects = [o["label"] for o in m["objects"]]
+    centre = metrics.centre_gaussian()
+    rows = []
+    for start in range(0, len(test), batch):
+        chunk = test[start:start + batch]
+        x = normalise(np.stack([load_image(s.path, size[0]) for s in chunk]), m["preprocess"]["mean"], m["preprocess"]["std"])
+        la, lo, patches = bundle.run_vision(x)
+        for i, s in enumerate(chunk):
+            scores = predict.pair_scores(la[i], lo[i], bundle.pair_index)
+            best = predict.top_k(scores, 1)[0]
+            gt = load_gt(s.gt, metrics.SIZE)
+            pred = metrics.to_eval_map(predict.cosine_grid(patches[i], bundle.text_embeds[best], bundle.grid))
+            row = {"image": str(s.path), "action": s.action, "object": s.obj,
+                   "pred_action": bundle.pairs[best][0], "pred_object": bundle.pairs[best][1],
+                   **{f"top1_{k}": v for k, v in metrics.heatmap_metrics(pred, gt).items()},
+                   **{f"centre_{k}": v for k, v in metrics.heatmap_metrics(centre, gt).items()}}
+            if (s.action, s.obj) in bundle.pair_lookup:
+                gi = bundle.pair_lookup[(s.action, s.obj)]
+                gmap = metrics.to_eval_map(predict.cosine_grid(patches[i], bundle.text_embeds[gi], bundle.grid))
+                row.update({f"gt_{k}": v for k, v in metrics.heatmap_metrics(gmap, gt).items()})
+            ra = [actions[j] for j in np.argsort(-la[i], kind="stable")]
+            ro = [objects[j] for j in np.argsort(-lo[i], kind="stable")]
+            for k in (1, 5):
+                row[f"T_a@{k}"] = metrics.topk_hit(ra, s.action, k)
+                row[f"T_o@{k}"] = metrics.topk_hit(ro, s.obj, k)
+            rows.append(row)
+    return summarise(rows, split, str(data))
+
+
+def _mean(rows, key):
+    vals = [r[key] for r in rows if key in r]
+    return float(np.mean(vals)) if vals else None
+
+
+KEYS = ["top1_KLD", "top1_SIM", "top1_NSS", "gt_KLD", "gt_SIM", "gt_NSS", "centre_KLD", "centre_SIM", "centre_NSS",
+        "T_a@1", "T_a@5", "T_o@1", "T_o@5"]
+
+
+def summarise(rows: list[dict], split: str, data: str) -> dict:
+    per_action = defaultdict(list)
+    for r in rows:
+        per_action[r["action"]].append(r)
+    return {"split": split, "data": data, "images": len(rows),
+            "overall": {k: _mean(rows, k) for k in KEYS},
+            "per_action": {a: {"images": len(rs), **{k: _mean(rs, k) for k in KEYS}} for a, rs in sorted(per_action.items())},
+            "rows": rows}
+
+
+def format_table(res: dict) -> str:
+    o = res["overall"]
+    lines = [f"{res['split']}: {res['images']} images ({res['data']})",
+             f"{'map':<22}{'KLD↓':>8}{'SIM↑':>8}{'NSS↑':>8}"]
+    for name, p in (("top-1 prediction", "top1"), ("ground-truth pair", "gt"), ("centre Gaussian", "centre")):
+        if o[f"{p}_KLD"] is not None:
+            lines.append(f"{name:<22}{o[p + '_KLD']:>8.3f}{o[p + '_SIM']:>8.3f}{o[p + '_NSS']:>8.3f}")
+    lines.append(f"T_a@1 {100 * o['T_a@1']:.1f}  T_a@5 {100 * o['T_a@5']:.1f}  T_o@1 {100 * o['T_o@1']:.1f}  T_o@5 {100 * o['T_o@5']:.1f}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bundle", type=Path, default=Path("models/sea-tiny"))
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--split", choices=["Seen", "Unseen"], default="Seen")
+    p.add_argument("--vision", default=None, help="another vision file of the bundle (e.g. vision.int8.onnx)")
+    p.add_argument("--limit", type=int)
+    p.add_argument("--json", type=Path, help="write the full result (with per-image rows) here")
+    a = p.parse_args(argv)
+    res = evaluate(Bundle(a.bundle, vision_file=a.vision), a.data, a.split, limit=a.limit)
+    print(format_table(res))
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

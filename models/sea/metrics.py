@@ -1,0 +1,58 @@
+"""Heatmap and caption metrics, exactly as `shared/agd20k/README.md` defines them.
+
+Maps are compared at 224x224. A constant prediction (std 0) has no defined NSS: we score it
+0 (its z-scores are taken as 0), and KLD/SIM see it as a uniform map.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+EPS = 1e-12
+SIZE = 224
+
+
+def to_eval_map(grid: np.ndarray, size: int = SIZE) -> np.ndarray:
+    """[g,g] patch map → bilinear (half-pixel) to size x size → min-max (1e-10)."""
+    t = torch.from_numpy(np.ascontiguousarray(grid, np.float32))[None, None]
+    m = F.interpolate(t, size=(size, size), mode="bilinear", align_corners=False)[0, 0].double().numpy()
+    return (m - m.min()) / (m.max() - m.min() + 1e-10)
+
+
+def kld(pred: np.ndarray, gt: np.ndarray) -> float:
+    p = pred / (pred.sum() + EPS)
+    g = gt / (gt.sum() + EPS)
+    return float((g * np.log(g / (p + EPS) + EPS)).sum())
+
+
+def sim(pred: np.ndarray, gt: np.ndarray) -> float:
+    p = pred / (pred.sum() + EPS)
+    g = gt / (gt.sum() + EPS)
+    return float(np.minimum(p, g).sum())
+
+
+def nss(pred: np.ndarray, gt: np.ndarray) -> float:
+    std = pred.std()
+    s = (pred - pred.mean()) / std if std > 0 else np.zeros_like(pred)
+    f = (gt - gt.min()) / (gt.max() - gt.min() + EPS)
+    fix = (f > 0.1).astype(np.float64)
+    return float((s * fix).sum() / (fix + EPS).sum())
+
+
+def heatmap_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    pred = pred.astype(np.float64)
+    gt = gt.astype(np.float64)
+    return {"KLD": kld(pred, gt), "SIM": sim(pred, gt), "NSS": nss(pred, gt)}
+
+
+def centre_gaussian(size: int = SIZE, sigma_frac: float = 0.25) -> np.ndarray:
+    """The centre-bias baseline map: an isotropic Gaussian at the centre, σ = sigma_frac · size."""
+    c = (np.arange(size) + 0.5) - size / 2
+    g = np.exp(-(c[None, :] ** 2 + c[:, None] ** 2) / (2 * (sigma_frac * size) ** 2))
+    return (g - g.min()) / (g.max() - g.min() + 1e-10)
+
+
+def topk_hit(ranked: list, truth, k: int) -> float:
+    return float(truth in ranked[:k])

@@ -1,0 +1,224 @@
+"""Synthetic AGD20K-layout dataset: procedurally rendered objects with parts.
+
+    python -m sea.synth --out models/data/synth-agd20k [--seed 0] [--train-per-pair 100]
+
+Writes exactly AGD20K's layout (`<Seen|Unseen>/trainset/{egocentric,exocentric}/<action>/<object>/*.jpg`,
+`<Seen|Unseen>/testset/{egocentric,GT}/...`) plus `<split>/captions.json` (SEA captions) and,
+as an extension real AGD20K does not have, `trainset/GT/` masks for egocentric training images.
+
+Egocentric images show the object alone with the action's scene prop; exocentric images add a
+hand and arm touching the action's part. Ground truth is the touched part's mask, blurred.
+Output is a pure function of the seed and the counts (tested).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import zlib
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFilter
+
+from . import world
+
+SIZES = [(320, 240), (288, 288), (240, 320), (352, 264)]
+TOOLS = {"knife", "scissors", "axe", "hammer", "tennis_racket", "baseball_bat", "toothbrush"}
+SKIN = [(224, 172, 140), (198, 134, 66), (141, 85, 36), (255, 205, 170), (170, 110, 80)]
+
+
+def _rng(seed: int, *keys) -> np.random.Generator:
+    """A generator keyed by (seed, keys): every image is independent of generation order."""
+    words = [seed] + [zlib.crc32(str(k).encode()) for k in keys]
+    return np.random.default_rng(words)
+
+
+def _ellipse_pts(cx, cy, rx, ry, n=32):
+    return [(cx + rx * math.cos(t), cy + ry * math.sin(t)) for t in np.linspace(0, 2 * math.pi, n, endpoint=False)]
+
+
+class _Pose:
+    """Object-local → image coordinates (scale, rotation, translation)."""
+
+    def __init__(self, cx, cy, scale, angle):
+        self.cx, self.cy, self.s = cx, cy, scale
+        self.c, self.sn = math.cos(angle), math.sin(angle)
+
+    def __call__(self, pts):
+        return [(self.cx + self.s * (x * self.c - y * self.sn), self.cy + self.s * (x * self.sn + y * self.c)) for x, y in pts]
+
+
+def _draw_primitive(draw: ImageDraw.ImageDraw, prim, pose: _Pose, fill, outline=None):
+    kind = prim[0]
+    if kind == "poly":
+        draw.polygon(pose(prim[1]), fill=fill, outline=outline)
+    elif kind == "ellipse":
+        draw.polygon(pose(_ellipse_pts(*prim[1:5])), fill=fill, outline=outline)
+    elif kind == "ring":
+        cx, cy, rx, ry, w = prim[1:6]
+        pts = pose(_ellipse_pts(cx, cy, rx, ry))
+        draw.line(pts + pts[:1], fill=fill, width=max(2, int(w * pose.s)), joint="curve")
+    elif kind == "grid":
+        x0, y0, x1, y1, nx, ny = prim[1:7]
+        dx, dy = (x1 - x0) / nx, (y1 - y0) / ny
+        for i in range(nx):
+            for j in range(ny):
+                ax, ay = x0 + i * dx + 0.12 * dx, y0 + j * dy + 0.12 * dy
+                bx, by = ax + 0.76 * dx, ay + 0.76 * dy
+                draw.polygon(pose([(ax, ay), (bx, ay), (bx, by), (ax, by)]), fill=fill)
+    else:
+        raise ValueError(f"unknown primitive {kind}")
+
+
+def _colour(rng, lo=30, hi=235):
+    return tuple(int(v) for v in rng.integers(lo, hi, 3))
+
+
+def _background(rng, w, h) -> Image.Image:
+    small = rng.integers(40, 220, (4, 4, 3)).astype(np.uint8)
+    img = Image.fromarray(small).resize((w, h), Image.BICUBIC)
+    noise = rng.normal(0, 6, (h, w, 3))
+    return Image.fromarray(np.clip(np.asarray(img, np.float32) + noise, 0, 255).astype(np.uint8))
+
+
+def _clutter(draw, rng, w, h):
+    for _ in range(int(rng.integers(2, 6))):
+        g = int(rng.integers(60, 200))
+        col = tuple(int(np.clip(g + rng.integers(-25, 25), 0, 255)) for _ in range(3))  # desaturated
+        r = rng.uniform(0.04, 0.09) * min(w, h)
+        x, y = rng.uniform(0, w), rng.uniform(0, h)
+        if rng.random() < 0.5:
+            draw.ellipse([x - r, y - r * 0.7, x + r, y + r * 0.7], fill=col)
+        else:
+            draw.rectangle([x - r, y - r * 0.5, x + r, y + r * 0.5], fill=col)
+
+
+def _prop(draw, rng, action, w, h):
+    shape, col = world.CONTEXT_PROPS[action]
+    col = tuple(int(np.clip(c + rng.integers(-15, 15), 0, 255)) for c in col)
+    r = rng.uniform(0.07, 0.1) * min(w, h)
+    corner = int(rng.integers(4))
+    x = (0.14 if corner % 2 == 0 else 0.86) * w + rng.uniform(-0.04, 0.04) * w
+    y = (0.15 if corner < 2 else 0.85) * h + rng.uniform(-0.04, 0.04) * h
+    pose = _Pose(x, y, r, rng.uniform(-0.4, 0.4))
+    if shape == "star":
+        pts = [(math.cos(t) * (1 if k % 2 == 0 else 0.45), math.sin(t) * (1 if k % 2 == 0 else 0.45))
+               for k, t in enumerate(np.linspace(-math.pi / 2, 1.5 * math.pi, 10, endpoint=False))]
+        draw.polygon(pose(pts), fill=col)
+    elif shape == "drop":
+        draw.polygon(pose(_ellipse_pts(0, 0.3, 0.7, 0.7) ), fill=col)
+        draw.polygon(pose([(-0.6, 0.1), (0, -1.0), (0.6, 0.1)]), fill=col)
+    elif shape == "board":
+        draw.polygon(pose([(-1, -0.6), (1, -0.6), (1, 0.6), (-1, 0.6)]), fill=col)
+    elif shape == "arrow":
+        draw.polygon(pose([(-1, -0.25), (0.2, -0.25), (0.2, -0.6), (1, 0), (0.2, 0.6), (0.2, 0.25), (-1, 0.25)]), fill=col)
+    elif shape == "plate":
+        draw.polygon(pose(_ellipse_pts(0, 0, 1, 1)), fill=col)
+        draw.line(pose(_ellipse_pts(0, 0, 0.65, 0.65)) + pose([(0.65, 0)]), fill=(120, 120, 120), width=2)
+    elif shape == "ring":
+        pts = pose(_ellipse_pts(0, 0, 0.8, 0.8))
+        draw.line(pts + pts[:1], fill=col, width=max(2, int(0.3 * r)))
+    elif shape == "cross":
+        draw.polygon(pose([(-1, -0.25), (1, -0.25), (1, 0.25), (-1, 0.25)]), fill=col)
+        draw.polygon(pose([(-0.25, -1), (0.25, -1), (0.25, 1), (-0.25, 1)]), fill=col)
+
+
+def render(rng: np.random.Generator, action: str, obj: str, exo: bool) -> tuple[Image.Image, np.ndarray]:
+    """One scene of `action` on `obj`: (RGB image, float mask in [0,1] of the touched part)."""
+    w, h = SIZES[int(rng.integers(len(SIZES)))]
+    img = _background(rng, w, h)
+    draw = ImageDraw.Draw(img)
+    _clutter(draw, rng, w, h)
+    _prop(draw, rng, action, w, h)
+
+    scale = rng.uniform(0.26, 0.36) * min(w, h)
+    angle = rng.uniform(-math.pi, math.pi) if obj in TOOLS else rng.uniform(-0.45, 0.45)
+    pose = _Pose(rng.uniform(0.4, 0.6) * w, rng.uniform(0.4, 0.6) * h, scale, angle)
+    parts = world.OBJECTS[obj]
+    target = world.PAIRS[(action, obj)]
+    masks = {}
+    for part, prims in parts.items():
+        col = _colour(rng)
+        m = Image.new("L", (w, h), 0)
+        md = ImageDraw.Draw(m)
+        for prim in prims:
+            _draw_primitive(draw, prim, pose, col)
+            _draw_primitive(md, prim, pose, 255)
+        for other in masks.values():  # later parts occlude earlier ones
+            np.minimum(other, 255 - np.asarray(m), out=other)
+        masks[part] = np.asarray(m).copy()
+    part_mask = masks[target]
+
+    if exo:  # a hand and arm touching the part
+        ys, xs = np.nonzero(part_mask > 128)
+        k = int(rng.integers(len(xs)))
+        hx, hy = float(xs[k]), float(ys[k])
+        edge = int(rng.integers(4))
+        ex, ey = [(rng.uniform(0, w), h + 10), (rng.uniform(0, w), -10), (-10, rng.uniform(0, h)), (w + 10, rng.uniform(0, h))][edge]
+        skin = SKIN[int(rng.integers(len(SKIN)))]
+        aw = max(4, int(0.07 * min(w, h)))
+        draw.line([(ex, ey), (hx, hy)], fill=skin, width=aw)
+        hr = 0.06 * min(w, h)
+        draw.ellipse([hx - hr, hy - hr, hx + hr, hy + hr], fill=skin)
+
+    soft = Image.fromarray(part_mask).filter(ImageFilter.GaussianBlur(0.03 * min(w, h)))
+    gt = np.asarray(soft, np.float32)
+    gt /= max(gt.max(), 1e-6)
+    return img, gt
+
+
+def captions_for(action: str, obj: str, rng: np.random.Generator) -> list[str]:
+    """Two SEA captions in different styles for one image."""
+    part = world.phrase(world.PAIRS[(action, obj)])
+    styles = rng.choice(len(world.CAPTION_STYLES), 2, replace=False)
+    fill = dict(action=world.phrase(action), object=world.phrase(obj), part=part)
+    return [world.CAPTION_STYLES[int(s)].format(**fill) for s in styles]
+
+
+def generate(out: Path, seed: int, train_per_pair: int, exo_per_pair: int, test_per_pair: int) -> None:
+    """Writes both splits under `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    for split in ("Seen", "Unseen"):
+        captions = []
+        counter: dict[str, int] = {}
+        for subset, views in (("trainset", (("egocentric", train_per_pair), ("exocentric", exo_per_pair))),
+                              ("testset", (("egocentric", test_per_pair),))):
+            for action, obj in world.split_pairs(split, subset):
+                for view, count in views:
+                    folder = out / split / subset / view / action / obj
+                    folder.mkdir(parents=True, exist_ok=True)
+                    for i in range(count):
+                        rng = _rng(seed, split, subset, view, action, obj, i)
+                        img, gt = render(rng, action, obj, exo=view == "exocentric")
+                        counter[obj] = counter.get(obj, 0) + 1
+                        stem = f"{obj}_{counter[obj]:06d}"
+                        img.save(folder / f"{stem}.jpg", quality=90)
+                        if view == "egocentric":
+                            gt_dir = out / split / subset / "GT" / action / obj
+                            gt_dir.mkdir(parents=True, exist_ok=True)
+                            Image.fromarray((gt * 255).round().astype(np.uint8)).save(gt_dir / f"{stem}.png")
+                            rel = f"{subset}/{view}/{action}/{obj}/{stem}.jpg"
+                            captions.append({"image": rel, "action": action, "object": obj,
+                                             "captions": captions_for(action, obj, rng)})
+        (out / split / "captions.json").write_text(json.dumps({"format": "sea-captions/1", "images": captions}, indent=1))
+    (out / "README.txt").write_text(
+        "Synthetic AGD20K-layout data generated by `python -m sea.synth` (sea-serve). Not real images.\n"
+        f"seed={seed} train_per_pair={train_per_pair} exo_per_pair={exo_per_pair} test_per_pair={test_per_pair}\n")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-per-pair", type=int, default=100)
+    p.add_argument("--exo-per-pair", type=int, default=50)
+    p.add_argument("--test-per-pair", type=int, default=24)
+    a = p.parse_args(argv)
+    generate(a.out, a.seed, a.train_per_pair, a.exo_per_pair, a.test_per_pair)
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
