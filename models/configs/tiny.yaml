@@ -26,6 +26,7 @@ model:
     text_heads: 2
     mean: [0.48145466, 0.4578275, 0.40821073]
     std: [0.26862954, 0.26130258, 0.27577711]
+  conv_stem: true               # early-convolution patch embedding (trains from scratch far faster)
   fusion_dim: 96
   fusion_heads: 3
   fusion_layers: 1

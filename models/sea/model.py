@@ -55,6 +55,18 @@ def _build_clip(cfg: Config) -> nn.Module:
     return model
 
 
+def conv_stem(width: int, patch: int) -> nn.Sequential:
+    """Stride-2 3x3 convolutions down to the patch grid: the "early convolutions" patch
+    embedding (Xiao et al., 2021) that lets small ViTs train from scratch on little data.
+    Used by `tiny` only (`model.conv_stem`); pretrained backbones keep their linear patchify."""
+    layers, c, stride = [], 3, 1
+    while stride < patch:
+        out = max(16, width // (patch // stride // 2)) if stride * 2 < patch else width
+        layers += [nn.Conv2d(c, out, 3, 2, 1), nn.BatchNorm2d(out), nn.GELU()] if stride * 2 < patch else [nn.Conv2d(c, out, 3, 2, 1)]
+        c, stride = out, stride * 2
+    return nn.Sequential(*layers)
+
+
 class Block(nn.Module):
     """Pre-norm transformer block: attention (self or cross) then MLP, both residual."""
 
@@ -126,6 +138,9 @@ class SEA(nn.Module):
         self.cfg = cfg
         self.dino = _build_dino(cfg)
         self.clip = _build_clip(cfg)
+        if getattr(cfg.model, "conv_stem", False):
+            self.dino.patch_embed.proj = conv_stem(self.dino.embed_dim, cfg.model.dino["patch_size"])
+            self.clip.visual.conv1 = conv_stem(self.clip.visual.conv1.out_channels, cfg.model.clip["patch_size"])
         dino_dim = self.dino.embed_dim
         clip_width = self.clip.visual.proj.shape[0]
         embed_dim = self.clip.visual.proj.shape[1]

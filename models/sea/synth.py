@@ -72,12 +72,18 @@ def _draw_primitive(draw: ImageDraw.ImageDraw, prim, pose: _Pose, fill, outline=
         raise ValueError(f"unknown primitive {kind}")
 
 
-def _colour(rng, lo=30, hi=235):
-    return tuple(int(v) for v in rng.integers(lo, hi, 3))
+def _part_colour(rng, obj: str, part: str):
+    """The part's typical colour (fixed per object class and part, as real objects have
+    typical colours) with per-image jitter."""
+    base = np.frombuffer(zlib.crc32(f"{obj}/{part}".encode()).to_bytes(4, "little"), np.uint8)[:3].astype(int)
+    base = 40 + base * 175 // 255
+    return tuple(int(v) for v in np.clip(base + rng.integers(-22, 23, 3), 0, 255))
 
 
 def _background(rng, w, h) -> Image.Image:
-    small = rng.integers(40, 220, (4, 4, 3)).astype(np.uint8)
+    """Low-saturation blotches (floors, tables, walls) so objects and props stand out."""
+    grey = rng.integers(70, 200, (4, 4, 1))
+    small = np.clip(grey + rng.integers(-18, 19, (4, 4, 3)), 0, 255).astype(np.uint8)
     img = Image.fromarray(small).resize((w, h), Image.BICUBIC)
     noise = rng.normal(0, 6, (h, w, 3))
     return Image.fromarray(np.clip(np.asarray(img, np.float32) + noise, 0, 255).astype(np.uint8))
@@ -140,7 +146,7 @@ def render(rng: np.random.Generator, action: str, obj: str, exo: bool) -> tuple[
     target = world.PAIRS[(action, obj)]
     masks = {}
     for part, prims in parts.items():
-        col = _colour(rng)
+        col = _part_colour(rng, obj, part)
         m = Image.new("L", (w, h), 0)
         md = ImageDraw.Draw(m)
         for prim in prims:
