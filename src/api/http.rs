@@ -1,0 +1,287 @@
+//! The HTTP edge (axum): `POST /v1/affordance`, `GET /v1/model`, `/healthz`, `/readyz`,
+//! `/metrics`. Error responses are `{"error": {"code", "message"}}` with the status from
+//! [`status_of`], the single HTTP mapping of [`SeaError`].
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::body::Body;
+use axum::extract::{FromRequest, Multipart, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use base64::Engine as _;
+use base64::engine::general_purpose::STANDARD as B64;
+use bytes::Bytes;
+use serde::Serialize;
+use serde_json::json;
+
+use super::options::ParsedOptions;
+use super::state::AppState;
+use crate::engine::{HeatmapEncoding, Prediction, PredictRequest, Timing};
+use crate::error::SeaError;
+
+/// Header carrying a per-request deadline in milliseconds.
+pub const DEADLINE_HEADER: &str = "x-sea-deadline-ms";
+
+/// The HTTP status of each error.
+pub fn status_of(e: &SeaError) -> StatusCode {
+    match e {
+        SeaError::BadImage(_) | SeaError::BadRequest(_) => StatusCode::BAD_REQUEST,
+        SeaError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+        SeaError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        SeaError::BadOptions(_) => StatusCode::UNPROCESSABLE_ENTITY,
+        SeaError::Overloaded { .. } | SeaError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
+        SeaError::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
+        SeaError::NotFound(_) => StatusCode::NOT_FOUND,
+        SeaError::Bundle(_) | SeaError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
+impl IntoResponse for SeaError {
+    fn into_response(self) -> Response {
+        let status = status_of(&self);
+        let body = Json(json!({"error": {"code": self.code(), "message": self.to_string()}}));
+        let mut resp = (status, body).into_response();
+        let retry = match &self {
+            SeaError::Overloaded { retry_after_s } => Some(*retry_after_s),
+            SeaError::NotReady(_) => Some(1),
+            _ => None,
+        };
+        if let Some(s) = retry {
+            resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(s));
+        }
+        resp
+    }
+}
+
+/// The router over shared state.
+pub fn router(state: Arc<AppState>) -> Router {
+    Router::new()
+        .route("/v1/affordance", post(affordance))
+        .route("/v1/model", get(model_info))
+        .route("/healthz", get(|| async { Json(json!({"status": "alive"})) }))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .with_state(state)
+}
+
+async fn readyz(State(state): State<Arc<AppState>>) -> Response {
+    if state.is_ready() {
+        Json(json!({"status": "ready"})).into_response()
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, Json(json!({"status": "not_ready"}))).into_response()
+    }
+}
+
+async fn metrics(State(state): State<Arc<AppState>>) -> Response {
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.metrics.render()).into_response()
+}
+
+async fn model_info(State(state): State<Arc<AppState>>) -> Result<Json<serde_json::Value>, SeaError> {
+    let engine = state.current_engine().ok_or_else(|| SeaError::NotReady("model is still loading".into()))?;
+    let m = &engine.spec.manifest;
+    let pairs: Vec<_> = engine
+        .spec
+        .pairs
+        .iter()
+        .map(|p| json!({"action": m.actions[p.action].label, "object": m.objects[p.object].label, "caption": p.caption}))
+        .collect();
+    Ok(Json(json!({
+        "name": m.name, "version": m.version, "description": m.description,
+        "actions": m.actions, "objects": m.objects, "pairs": pairs,
+        "preprocess": m.preprocess, "grid": m.grid, "heatmap": m.heatmap,
+        "provenance": m.provenance,
+    })))
+}
+
+const ROUTE: &str = "/v1/affordance";
+
+async fn affordance(State(state): State<Arc<AppState>>, req: Request) -> Response {
+    let started = Instant::now();
+    let resp = match predict(&state, req).await {
+        Ok(p) => Json(AffordanceResponse::from(p)).into_response(),
+        Err(e) => e.into_response(),
+    };
+    let m = &state.metrics;
+    m.requests.with_label_values(&[ROUTE, resp.status().as_str()]).inc();
+    m.request_seconds.with_label_values(&[ROUTE]).observe(started.elapsed().as_secs_f64());
+    resp
+}
+
+async fn predict(state: &AppState, req: Request) -> Result<Prediction, SeaError> {
+    let engine = state.engine()?;
+    let (image, parsed) = parse(state, req).await?;
+    let deadline_ms = parsed.deadline_ms.map(Duration::from_millis).or(state.default_deadline);
+    let deadline = deadline_ms.map(|d| Instant::now() + d);
+    engine.predict(PredictRequest { image, options: parsed.options, deadline }).await
+}
+
+/// Image bytes and options from any of the three body forms.
+async fn parse(state: &AppState, req: Request) -> Result<(Bytes, ParsedOptions), SeaError> {
+    let mut opts = ParsedOptions::default();
+    if let Some(q) = req.uri().query() {
+        for (k, v) in form_urlencoded::parse(q.as_bytes()) {
+            opts.set(&k, &v)?;
+        }
+    }
+    if let Some(v) = req.headers().get(DEADLINE_HEADER) {
+        let v = v.to_str().unwrap_or_default();
+        opts.set("deadline_ms", v)?;
+    }
+    let ctype = content_type(req.headers());
+    let limit = state.max_body_bytes;
+    let (parts, body) = req.into_parts();
+    let bytes = axum::body::to_bytes(body, limit)
+        .await
+        .map_err(|_| SeaError::TooLarge(format!("request body exceeds {limit} bytes")))?;
+    let image = if ctype.starts_with("image/") || ctype == "application/octet-stream" {
+        bytes
+    } else if ctype == "application/json" {
+        json_body(&bytes, &mut opts)?
+    } else if ctype == "multipart/form-data" {
+        let req = Request::from_parts(parts, Body::from(bytes));
+        multipart_body(req, &mut opts).await?
+    } else {
+        return Err(SeaError::UnsupportedMediaType(format!(
+            "content type {ctype:?} is not accepted: send image/*, multipart/form-data with an `image` field, or application/json"
+        )));
+    };
+    Ok((image, opts))
+}
+
+fn content_type(h: &HeaderMap) -> String {
+    h.get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .map(|v| v.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
+        .unwrap_or_default()
+}
+
+fn json_body(bytes: &[u8], opts: &mut ParsedOptions) -> Result<Bytes, SeaError> {
+    let value: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| SeaError::BadRequest(format!("invalid JSON body: {e}")))?;
+    let serde_json::Value::Object(map) = value else {
+        return Err(SeaError::BadRequest("JSON body must be an object with an \"image\" member".into()));
+    };
+    let mut image = None;
+    for (k, v) in &map {
+        if k == "image" {
+            let s = v.as_str().ok_or_else(|| SeaError::BadRequest("\"image\" must be a base64 string".into()))?;
+            let s = s.split_once("base64,").map(|(_, d)| d).unwrap_or(s);
+            image = Some(B64.decode(s.trim()).map_err(|e| SeaError::BadRequest(format!("\"image\" is not valid base64: {e}")))?);
+        } else {
+            opts.set_json(k, v)?;
+        }
+    }
+    image.map(Bytes::from).ok_or_else(|| SeaError::BadRequest("JSON body has no \"image\" member".into()))
+}
+
+async fn multipart_body(req: Request, opts: &mut ParsedOptions) -> Result<Bytes, SeaError> {
+    let mut mp = Multipart::from_request(req, &())
+        .await
+        .map_err(|e| SeaError::BadRequest(format!("invalid multipart body: {e}")))?;
+    let mut image = None;
+    while let Some(field) = mp.next_field().await.map_err(|e| SeaError::BadRequest(format!("invalid multipart body: {e}")))? {
+        let name = field.name().unwrap_or_default().to_string();
+        let data = field.bytes().await.map_err(|e| SeaError::BadRequest(format!("invalid multipart field {name:?}: {e}")))?;
+        if name == "image" {
+            image = Some(data);
+        } else {
+            opts.set(&name, std::str::from_utf8(&data).unwrap_or_default().trim())?;
+        }
+    }
+    image.ok_or_else(|| SeaError::BadRequest("multipart body has no `image` field".into()))
+}
+
+/// JSON body of a successful `POST /v1/affordance`.
+#[derive(Debug, Serialize)]
+pub struct AffordanceResponse {
+    pub model: ModelRef,
+    pub image: Size,
+    pub predictions: Vec<PredictionJson>,
+    pub batch_size: usize,
+    pub timing_ms: Timing,
+}
+
+/// Model name and version.
+#[derive(Debug, Serialize)]
+pub struct ModelRef {
+    pub name: String,
+    pub version: String,
+}
+
+/// Image size after EXIF orientation.
+#[derive(Debug, Serialize)]
+pub struct Size {
+    pub width: u32,
+    pub height: u32,
+}
+
+/// One ranked intention.
+#[derive(Debug, Serialize)]
+pub struct PredictionJson {
+    pub rank: usize,
+    pub action: String,
+    pub object: String,
+    pub caption: String,
+    pub score: f64,
+    pub action_score: f64,
+    pub object_score: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heatmap: Option<HeatmapJson>,
+}
+
+/// A heatmap, its data base64-encoded.
+#[derive(Debug, Serialize)]
+pub struct HeatmapJson {
+    pub width: u32,
+    pub height: u32,
+    pub threshold: f32,
+    pub encoding: HeatmapEncoding,
+    pub data: String,
+    pub peak: Point,
+    pub bbox: Option<[u32; 4]>,
+    pub coverage: f32,
+}
+
+/// A pixel position.
+#[derive(Debug, Serialize)]
+pub struct Point {
+    pub x: u32,
+    pub y: u32,
+}
+
+impl From<Prediction> for AffordanceResponse {
+    fn from(p: Prediction) -> Self {
+        AffordanceResponse {
+            model: ModelRef { name: p.model_name, version: p.model_version },
+            image: Size { width: p.width, height: p.height },
+            batch_size: p.batch_size,
+            timing_ms: p.timing,
+            predictions: p
+                .predictions
+                .into_iter()
+                .map(|q| PredictionJson {
+                    rank: q.rank,
+                    action: q.action,
+                    object: q.object,
+                    caption: q.caption,
+                    score: q.score,
+                    action_score: q.action_score,
+                    object_score: q.object_score,
+                    heatmap: q.heatmap.map(|h| HeatmapJson {
+                        width: h.width,
+                        height: h.height,
+                        threshold: h.threshold,
+                        encoding: h.encoding,
+                        data: B64.encode(&h.data),
+                        peak: Point { x: h.peak.0, y: h.peak.1 },
+                        bbox: h.bbox,
+                        coverage: h.coverage,
+                    }),
+                })
+                .collect(),
+        }
+    }
+}

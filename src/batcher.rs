@@ -1,0 +1,213 @@
+//! The dynamic batcher: a bounded queue in front of the model instances, with Triton's
+//! semantics. A batch closes when it holds `max_batch_size` images or `max_queue_delay`
+//! after its first image was enqueued, whichever comes first.
+//!
+//! Each model instance runs on its own OS thread (never on the async workers). The threads
+//! share the queue's receiver behind a mutex: while one instance computes, another forms
+//! the next batch. Before compute, requests whose caller has gone (reply channel closed)
+//! are dropped and requests past their deadline are answered with `DeadlineExceeded`.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use tokio::sync::oneshot;
+
+use crate::error::{Result, SeaError};
+use crate::model::session::VisionSession;
+use crate::telemetry::Metrics;
+
+/// Raw model outputs for one image.
+#[derive(Debug)]
+pub struct ImageOutput {
+    pub action_logits: Vec<f32>,
+    pub object_logits: Vec<f32>,
+    pub patch_embeds: Vec<f32>,
+}
+
+/// What a request gets back from the batcher.
+#[derive(Debug)]
+pub struct Inference {
+    pub output: ImageOutput,
+    pub queue: Duration,
+    pub compute: Duration,
+    pub batch_size: usize,
+}
+
+/// One queued image.
+pub struct Job {
+    pub input: Vec<f32>,
+    pub enqueued: Instant,
+    pub deadline: Option<Instant>,
+    pub reply: oneshot::Sender<Result<Inference>>,
+    pub span: tracing::Span,
+}
+
+/// Batching knobs.
+#[derive(Debug, Clone, Copy)]
+pub struct BatcherConfig {
+    pub max_batch_size: usize,
+    pub max_queue_delay: Duration,
+    pub max_queue_size: usize,
+}
+
+/// Handle to the queue; dropping it lets the instance threads finish the queue and exit.
+pub struct Batcher {
+    tx: SyncSender<Job>,
+    depth: Arc<AtomicUsize>,
+    workers: Vec<JoinHandle<()>>,
+    metrics: Arc<Metrics>,
+    max_queue_delay: Duration,
+}
+
+impl Batcher {
+    /// Starts one thread per session.
+    pub fn start(sessions: Vec<VisionSession>, cfg: BatcherConfig, metrics: Arc<Metrics>) -> Batcher {
+        let (tx, rx) = std::sync::mpsc::sync_channel(cfg.max_queue_size.max(1));
+        let rx = Arc::new(Mutex::new(rx));
+        let depth = Arc::new(AtomicUsize::new(0));
+        let workers = sessions
+            .into_iter()
+            .enumerate()
+            .map(|(i, session)| {
+                let worker = Worker { rx: rx.clone(), depth: depth.clone(), metrics: metrics.clone(), cfg, session };
+                std::thread::Builder::new()
+                    .name(format!("sea-model-{i}"))
+                    .spawn(move || worker.run())
+                    .expect("spawn model thread")
+            })
+            .collect();
+        Batcher { tx, depth, workers, metrics, max_queue_delay: cfg.max_queue_delay }
+    }
+
+    /// Enqueues a job, or rejects it at once when the queue is full.
+    pub fn submit(&self, job: Job) -> Result<()> {
+        self.depth.fetch_add(1, Ordering::SeqCst);
+        match self.tx.try_send(job) {
+            Ok(()) => {
+                self.metrics.queue_depth.set(self.depth.load(Ordering::SeqCst) as i64);
+                Ok(())
+            }
+            Err(TrySendError::Full(_)) => {
+                self.depth.fetch_sub(1, Ordering::SeqCst);
+                self.metrics.rejected.with_label_values(&["overloaded"]).inc();
+                let retry_after_s = (self.max_queue_delay.as_secs_f64().ceil() as u32).max(1);
+                Err(SeaError::Overloaded { retry_after_s })
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                self.depth.fetch_sub(1, Ordering::SeqCst);
+                Err(SeaError::NotReady("the model is shutting down".into()))
+            }
+        }
+    }
+
+    /// Images waiting now.
+    pub fn depth(&self) -> usize {
+        self.depth.load(Ordering::SeqCst)
+    }
+
+    /// Closes the queue and waits until every queued job is answered.
+    pub fn shutdown(self) {
+        drop(self.tx);
+        for w in self.workers {
+            let _ = w.join();
+        }
+    }
+}
+
+struct Worker {
+    rx: Arc<Mutex<Receiver<Job>>>,
+    depth: Arc<AtomicUsize>,
+    metrics: Arc<Metrics>,
+    cfg: BatcherConfig,
+    session: VisionSession,
+}
+
+impl Worker {
+    fn run(mut self) {
+        let mut buffer = Vec::new();
+        while let Some(batch) = self.next_batch() {
+            self.execute(batch, &mut buffer);
+        }
+    }
+
+    /// Blocks for a first job, then gathers until the batch is full or its delay is over.
+    /// `None` when the queue is closed and empty.
+    fn next_batch(&self) -> Option<Vec<Job>> {
+        let rx = self.rx.lock().unwrap_or_else(|p| p.into_inner());
+        let mut batch = Vec::with_capacity(self.cfg.max_batch_size);
+        let mut close_at: Option<Instant> = None;
+        while batch.len() < self.cfg.max_batch_size {
+            let job = match close_at {
+                None => rx.recv().ok()?,
+                Some(t) => match rx.recv_timeout(t.saturating_duration_since(Instant::now())) {
+                    Ok(job) => job,
+                    Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
+                },
+            };
+            self.depth.fetch_sub(1, Ordering::SeqCst);
+            if let Some(job) = self.admit(job) {
+                close_at.get_or_insert(job.enqueued + self.cfg.max_queue_delay);
+                batch.push(job);
+            }
+        }
+        self.metrics.queue_depth.set(self.depth.load(Ordering::SeqCst) as i64);
+        Some(batch)
+    }
+
+    /// Drops jobs whose caller left and answers those past their deadline.
+    fn admit(&self, job: Job) -> Option<Job> {
+        if job.reply.is_closed() {
+            self.metrics.rejected.with_label_values(&["cancelled"]).inc();
+            return None;
+        }
+        let now = Instant::now();
+        if job.deadline.is_some_and(|d| d <= now) {
+            self.metrics.rejected.with_label_values(&["deadline"]).inc();
+            let waited_ms = now.duration_since(job.enqueued).as_millis() as u64;
+            let _ = job.reply.send(Err(SeaError::DeadlineExceeded { waited_ms }));
+            return None;
+        }
+        Some(job)
+    }
+
+    fn execute(&mut self, batch: Vec<Job>, buffer: &mut Vec<f32>) {
+        if batch.is_empty() {
+            return;
+        }
+        let n = batch.len();
+        buffer.clear();
+        for job in &batch {
+            buffer.extend_from_slice(&job.input);
+        }
+        let started = Instant::now();
+        let result = self.session.run(buffer, n);
+        let compute = started.elapsed();
+        self.metrics.inference_seconds.observe(compute.as_secs_f64());
+        self.metrics.batch_size.observe(n as f64);
+        match result {
+            Ok(out) => {
+                let (a, o, p) = (out.action_logits.len() / n, out.object_logits.len() / n, out.patch_embeds.len() / n);
+                for (i, job) in batch.into_iter().enumerate() {
+                    let queue = started.duration_since(job.enqueued);
+                    self.metrics.queue_seconds.observe(queue.as_secs_f64());
+                    let output = ImageOutput {
+                        action_logits: out.action_logits[i * a..(i + 1) * a].to_vec(),
+                        object_logits: out.object_logits[i * o..(i + 1) * o].to_vec(),
+                        patch_embeds: out.patch_embeds[i * p..(i + 1) * p].to_vec(),
+                    };
+                    job.span.in_scope(|| tracing::debug!(batch = n, queue_ms = queue.as_secs_f64() * 1e3, "computed"));
+                    let _ = job.reply.send(Ok(Inference { output, queue, compute, batch_size: n }));
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, batch = n, "inference failed");
+                for job in batch {
+                    let _ = job.reply.send(Err(e.clone()));
+                }
+            }
+        }
+    }
+}

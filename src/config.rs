@@ -1,0 +1,126 @@
+//! Command line and environment configuration: every setting is a `--flag` and a `SEA_*`
+//! variable; the doc comments are the `--help` text.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+/// sea-serve: Self-Explainable Affordance inference server.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// What to run.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serve the model over HTTP (and gRPC).
+    Serve(ServeArgs),
+    /// Predict intentions and heatmaps for image files, through the same engine.
+    Predict(PredictArgs),
+}
+
+/// Settings of the model runtime, shared by every command.
+#[derive(Debug, Clone, Args)]
+pub struct ModelArgs {
+    /// Model bundle directory (see docs/model-bundle.md).
+    #[arg(long, env = "SEA_MODEL", default_value = "models/sea-tiny")]
+    pub model: PathBuf,
+    /// Vision file key in the manifest's `files` (e.g. `vision_int8`).
+    #[arg(long, env = "SEA_VISION_FILE", default_value = "vision")]
+    pub vision_file: String,
+    /// Path to libonnxruntime.so (otherwise ./.ort, then next to the executable).
+    #[arg(long, env = "SEA_ORT_LIB")]
+    pub ort_lib: Option<PathBuf>,
+    /// Model instances (ONNX Runtime sessions), each running one batch at a time.
+    #[arg(long, env = "SEA_INSTANCES", default_value_t = 1)]
+    pub instances: usize,
+    /// ONNX Runtime intra-op threads per instance (0: cores / instances).
+    #[arg(long, env = "SEA_INTRA_THREADS", default_value_t = 0)]
+    pub intra_threads: usize,
+    /// Largest batch the batcher forms.
+    #[arg(long, env = "SEA_MAX_BATCH_SIZE", default_value_t = 8)]
+    pub max_batch_size: usize,
+    /// Longest wait, in microseconds from a batch's first image, before the batch closes.
+    #[arg(long, env = "SEA_MAX_QUEUE_DELAY_US", default_value_t = 2000)]
+    pub max_queue_delay_us: u64,
+    /// Images that may wait in the queue; beyond it requests are rejected at once (503).
+    #[arg(long, env = "SEA_MAX_QUEUE_SIZE", default_value_t = 64)]
+    pub max_queue_size: usize,
+    /// Largest accepted image, in decoded pixels (width × height), checked before decoding.
+    #[arg(long, env = "SEA_MAX_PIXELS", default_value_t = 40_000_000)]
+    pub max_pixels: u64,
+    /// Largest accepted image side, in pixels.
+    #[arg(long, env = "SEA_MAX_DIMENSION", default_value_t = 16_384)]
+    pub max_dimension: u32,
+    /// Largest top_k a request may ask for.
+    #[arg(long, env = "SEA_MAX_TOP_K", default_value_t = 50)]
+    pub max_top_k: usize,
+    /// Default number of predictions returned.
+    #[arg(long, env = "SEA_DEFAULT_TOP_K", default_value_t = 5)]
+    pub default_top_k: usize,
+}
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Human,
+    /// One JSON object per line.
+    Json,
+}
+
+/// `sea-serve serve`.
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// HTTP listen address.
+    #[arg(long, env = "SEA_HTTP_ADDR", default_value = "0.0.0.0:8080")]
+    pub http_addr: SocketAddr,
+    /// Largest request body in bytes (HTTP).
+    #[arg(long, env = "SEA_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Deadline applied to requests that bring none, in milliseconds (0: none).
+    #[arg(long, env = "SEA_DEFAULT_DEADLINE_MS", default_value_t = 0)]
+    pub default_deadline_ms: u64,
+    /// Seconds to finish in-flight requests after SIGTERM/SIGINT before exiting.
+    #[arg(long, env = "SEA_DRAIN_TIMEOUT_S", default_value_t = 30)]
+    pub drain_timeout_s: u64,
+    /// Log format.
+    #[arg(long, env = "SEA_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
+    pub log_format: LogFormat,
+}
+
+/// `sea-serve predict`.
+#[derive(Debug, Clone, Args)]
+pub struct PredictArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Image files.
+    #[arg(required = true)]
+    pub images: Vec<PathBuf>,
+    /// Predictions per image.
+    #[arg(long, default_value_t = 5)]
+    pub top_k: usize,
+    /// Write `<stem>.overlay.png` (heatmap of the top prediction over the image) here.
+    #[arg(long)]
+    pub overlay: Option<PathBuf>,
+    /// Print JSON (the HTTP response body) instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl ModelArgs {
+    /// Intra-op threads per instance after resolving 0 to an even share of the cores.
+    pub fn resolved_intra_threads(&self) -> usize {
+        if self.intra_threads > 0 {
+            self.intra_threads
+        } else {
+            (num_cpus::get() / self.instances.max(1)).max(1)
+        }
+    }
+}

@@ -1,0 +1,67 @@
+//! The one error type of sea-serve. Each transport maps it once: HTTP in `api::http::error`,
+//! gRPC in `api::grpc` (when built). Messages are written for the person reading them.
+
+/// Everything that can go wrong between a request arriving and its answer leaving.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum SeaError {
+    /// The bytes are not a decodable image (empty, truncated, not an image, zero-sized).
+    #[error("{0}")]
+    BadImage(String),
+    /// The request is malformed (bad JSON, missing multipart field, bad base64).
+    #[error("{0}")]
+    BadRequest(String),
+    /// Body or image larger than the configured limits.
+    #[error("{0}")]
+    TooLarge(String),
+    /// The request's content type is not one the endpoint accepts.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+    /// Options out of range (top_k, threshold, encodings).
+    #[error("{0}")]
+    BadOptions(String),
+    /// The queue is full; retry after the given number of seconds.
+    #[error("server overloaded: the request queue is full; retry after {retry_after_s}s")]
+    Overloaded { retry_after_s: u32 },
+    /// The model is not loaded and warm yet, or the server is draining.
+    #[error("{0}")]
+    NotReady(String),
+    /// The request's deadline passed before it could be computed.
+    #[error("deadline exceeded after {waited_ms} ms (queued, not computed)")]
+    DeadlineExceeded { waited_ms: u64 },
+    /// A named model that is not the one served.
+    #[error("{0}")]
+    NotFound(String),
+    /// The model bundle is unusable; the message names the file and the problem.
+    #[error("{0}")]
+    Bundle(String),
+    /// A bug or a runtime failure inside the server.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl SeaError {
+    /// Stable machine-readable code, shared by every transport.
+    pub fn code(&self) -> &'static str {
+        match self {
+            SeaError::BadImage(_) => "undecodable_image",
+            SeaError::BadRequest(_) => "bad_request",
+            SeaError::TooLarge(_) => "too_large",
+            SeaError::UnsupportedMediaType(_) => "unsupported_media_type",
+            SeaError::BadOptions(_) => "invalid_options",
+            SeaError::Overloaded { .. } => "overloaded",
+            SeaError::NotReady(_) => "not_ready",
+            SeaError::DeadlineExceeded { .. } => "deadline_exceeded",
+            SeaError::NotFound(_) => "not_found",
+            SeaError::Bundle(_) => "bad_bundle",
+            SeaError::Internal(_) => "internal",
+        }
+    }
+
+    /// Wraps an ONNX Runtime (or other library) failure as an internal error.
+    pub fn internal(e: impl std::fmt::Display) -> Self {
+        SeaError::Internal(e.to_string())
+    }
+}
+
+/// Result with [`SeaError`].
+pub type Result<T, E = SeaError> = std::result::Result<T, E>;

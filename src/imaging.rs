@@ -1,0 +1,103 @@
+//! Image bytes → the model's input tensor: decode (size-checked before any pixel is
+//! decoded), EXIF orientation, RGB, SIMD bilinear resize (`fast_image_resize`, the same
+//! antialiased filter as PIL's BILINEAR used in training), normalisation to NCHW floats.
+
+use std::io::Cursor;
+
+use fast_image_resize::images::Image as FirImage;
+use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
+use image::{DynamicImage, ImageDecoder, ImageReader};
+
+use crate::error::{Result, SeaError};
+use crate::model::manifest::Preprocess;
+
+/// Limits checked on the declared image header, before decoding.
+#[derive(Debug, Clone, Copy)]
+pub struct ImageLimits {
+    pub max_pixels: u64,
+    pub max_dimension: u32,
+}
+
+/// Decodes `bytes` into an upright 8-bit RGB image (EXIF orientation applied).
+pub fn decode(bytes: &[u8], limits: ImageLimits) -> Result<DynamicImage> {
+    if bytes.is_empty() {
+        return Err(SeaError::BadImage("empty image: the request carried no image bytes".into()));
+    }
+    let reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| SeaError::BadImage(format!("cannot read image: {e}")))?;
+    if reader.format().is_none() {
+        return Err(SeaError::BadImage(
+            "not an image: expected JPEG, PNG, WebP, BMP, TIFF or GIF bytes".into(),
+        ));
+    }
+    let mut decoder = reader.into_decoder().map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?;
+    let (w, h) = decoder.dimensions();
+    if w == 0 || h == 0 {
+        return Err(SeaError::BadImage(format!("image has zero size ({w}x{h})")));
+    }
+    if w > limits.max_dimension || h > limits.max_dimension || u64::from(w) * u64::from(h) > limits.max_pixels {
+        return Err(SeaError::TooLarge(format!(
+            "image is {w}x{h}; the limits are {} pixels and {} per side",
+            limits.max_pixels, limits.max_dimension
+        )));
+    }
+    let mut lim = image::Limits::default();
+    lim.max_image_width = Some(limits.max_dimension);
+    lim.max_image_height = Some(limits.max_dimension);
+    // Decoded bytes: up to 16-bit RGBA per pixel, plus decoder working memory.
+    lim.max_alloc = Some(limits.max_pixels.saturating_mul(8).saturating_add(64 << 20));
+    decoder.set_limits(lim).map_err(|e| SeaError::TooLarge(format!("image exceeds limits: {e}")))?;
+    let orientation = decoder.orientation().unwrap_or(image::metadata::Orientation::NoTransforms);
+    let mut img = DynamicImage::from_decoder(decoder).map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?;
+    img.apply_orientation(orientation);
+    Ok(DynamicImage::ImageRgb8(img.into_rgb8()))
+}
+
+/// Resizes with the manifest's filter and writes normalised NCHW floats into `out`
+/// (3·H·W long, reused by the caller to avoid per-request allocation where it can).
+pub fn to_tensor(img: &DynamicImage, spec: &Preprocess, resizer: &mut Resizer, out: &mut Vec<f32>) -> Result<()> {
+    let (tw, th) = (spec.width, spec.height);
+    let converted;
+    let src = match img {
+        DynamicImage::ImageRgb8(_) => img,
+        other => {
+            converted = DynamicImage::ImageRgb8(other.to_rgb8());
+            &converted
+        }
+    };
+    let mut dst = FirImage::new(tw, th, PixelType::U8x3);
+    let opts = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
+    resizer.resize(src, &mut dst, &opts).map_err(SeaError::internal)?;
+    let plane = (tw * th) as usize;
+    out.clear();
+    out.resize(3 * plane, 0.0);
+    let mut lut = [[0f32; 256]; 3];
+    for (c, table) in lut.iter_mut().enumerate() {
+        for (v, slot) in table.iter_mut().enumerate() {
+            *slot = (v as f32 * spec.scale - spec.mean[c]) / spec.std[c];
+        }
+    }
+    for (i, px) in dst.buffer().chunks_exact(3).enumerate() {
+        out[i] = lut[0][px[0] as usize];
+        out[plane + i] = lut[1][px[1] as usize];
+        out[2 * plane + i] = lut[2][px[2] as usize];
+    }
+    Ok(())
+}
+
+/// A decoded, preprocessed image: the model input and the displayed size.
+#[derive(Debug)]
+pub struct Preprocessed {
+    pub tensor: Vec<f32>,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// decode + to_tensor.
+pub fn preprocess(bytes: &[u8], limits: ImageLimits, spec: &Preprocess) -> Result<(Preprocessed, DynamicImage)> {
+    let img = decode(bytes, limits)?;
+    let mut tensor = Vec::new();
+    to_tensor(&img, spec, &mut Resizer::new(), &mut tensor)?;
+    Ok((Preprocessed { tensor, width: img.width(), height: img.height() }, img))
+}

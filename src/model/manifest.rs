@@ -1,0 +1,199 @@
+//! The bundle manifest (`manifest.json`, format `sea-bundle` v1, docs/model-bundle.md) and
+//! the checks that need no ONNX session.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, SeaError};
+
+/// The manifest, as written by `python -m sea.export`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub format_version: u32,
+    pub name: String,
+    pub version: String,
+    #[serde(default)]
+    pub description: String,
+    pub provenance: serde_json::Value,
+    pub preprocess: Preprocess,
+    pub grid: Grid,
+    pub actions: Vec<Label>,
+    pub objects: Vec<Label>,
+    pub pairs: Vec<(String, String)>,
+    pub captions: Captions,
+    pub heatmap: HeatmapSpec,
+    pub text: TextSpec,
+    pub files: BTreeMap<String, FileSpec>,
+}
+
+/// How an image becomes the model's input tensor.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Preprocess {
+    pub width: u32,
+    pub height: u32,
+    pub resize: String,
+    #[serde(default)]
+    pub keep_aspect: bool,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub channel_order: String,
+    pub layout: String,
+    pub scale: f32,
+}
+
+/// Patch grid of `patch_embeds`.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct Grid {
+    pub height: usize,
+    pub width: usize,
+}
+
+/// A vocabulary entry: AGD20K label and its display phrase.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Label {
+    pub label: String,
+    pub phrase: String,
+}
+
+/// Caption templates (`{action}`, `{object}` are display phrases).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Captions {
+    pub template: String,
+    #[serde(default)]
+    pub alternates: Vec<String>,
+}
+
+/// Heatmap defaults.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HeatmapSpec {
+    pub beta: f32,
+    pub upsample: String,
+}
+
+/// Text encoder settings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TextSpec {
+    pub tokenizer: String,
+    pub context_length: usize,
+}
+
+/// One ONNX file and its declared signature.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FileSpec {
+    pub path: String,
+    #[serde(default)]
+    pub sha256: Option<String>,
+    pub inputs: Vec<TensorSpec>,
+    pub outputs: Vec<TensorSpec>,
+}
+
+/// A named tensor with dtype and shape (symbolic dimensions are strings).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TensorSpec {
+    pub name: String,
+    pub dtype: String,
+    pub shape: Vec<Dim>,
+}
+
+/// A dimension: fixed size or a symbolic name such as "batch".
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum Dim {
+    Fixed(i64),
+    Symbolic(String),
+}
+
+impl TensorSpec {
+    /// The fixed size of dimension `i`, if it is fixed.
+    pub fn fixed(&self, i: usize) -> Option<i64> {
+        match self.shape.get(i) {
+            Some(Dim::Fixed(n)) => Some(*n),
+            _ => None,
+        }
+    }
+}
+
+impl FileSpec {
+    /// The declared tensor `name` (input or output).
+    pub fn tensor(&self, name: &str) -> Option<&TensorSpec> {
+        self.inputs.iter().chain(&self.outputs).find(|t| t.name == name)
+    }
+}
+
+fn bad(problem: impl Into<String>) -> SeaError {
+    SeaError::Bundle(format!("manifest.json: {}", problem.into()))
+}
+
+impl Manifest {
+    /// Reads and checks `dir/manifest.json` (ONNX signatures are checked by the runtime).
+    pub fn load(dir: &Path) -> Result<Manifest> {
+        let path = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| SeaError::Bundle(format!("{}: cannot read: {e}", path.display())))?;
+        let m: Manifest = serde_json::from_str(&text)
+            .map_err(|e| SeaError::Bundle(format!("{}: invalid manifest: {e}", path.display())))?;
+        m.check()?;
+        Ok(m)
+    }
+
+    /// Consistency checks on the manifest alone.
+    pub fn check(&self) -> Result<()> {
+        if self.format != "sea-bundle" || self.format_version != 1 {
+            return Err(bad(format!(
+                "format {:?} version {} is not sea-bundle version 1",
+                self.format, self.format_version
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.heatmap.beta) {
+            return Err(bad(format!("heatmap.beta {} is outside [0, 1]", self.heatmap.beta)));
+        }
+        let p = &self.preprocess;
+        if p.resize != "bilinear" || p.keep_aspect || p.channel_order != "RGB" || p.layout != "NCHW" {
+            return Err(bad("preprocess: only bilinear, keep_aspect=false, RGB, NCHW are supported"));
+        }
+        if p.width == 0 || p.height == 0 || p.std.iter().any(|s| *s <= 0.0) || p.scale <= 0.0 {
+            return Err(bad("preprocess: sizes, std and scale must be positive"));
+        }
+        if self.heatmap.upsample != "bilinear_half_pixel" {
+            return Err(bad(format!("heatmap.upsample {:?} is not supported", self.heatmap.upsample)));
+        }
+        if self.actions.is_empty() || self.objects.is_empty() || self.pairs.is_empty() {
+            return Err(bad("actions, objects and pairs must not be empty"));
+        }
+        for (i, (a, o)) in self.pairs.iter().enumerate() {
+            if self.action_index(a).is_none() || self.object_index(o).is_none() {
+                return Err(bad(format!("pairs[{i}]: ({a}, {o}) is not in the action/object vocabularies")));
+            }
+        }
+        if !self.captions.template.contains("{action}") || !self.captions.template.contains("{object}") {
+            return Err(bad("captions.template must contain {action} and {object}"));
+        }
+        for key in ["vision", "text"] {
+            if !self.files.contains_key(key) {
+                return Err(bad(format!("files.{key} is missing")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Index of an action label.
+    pub fn action_index(&self, label: &str) -> Option<usize> {
+        self.actions.iter().position(|a| a.label == label)
+    }
+
+    /// Index of an object label.
+    pub fn object_index(&self, label: &str) -> Option<usize> {
+        self.objects.iter().position(|o| o.label == label)
+    }
+
+    /// The caption of a pair from the main template.
+    pub fn caption(&self, action: usize, object: usize) -> String {
+        self.captions
+            .template
+            .replace("{action}", &self.actions[action].phrase)
+            .replace("{object}", &self.objects[object].phrase)
+    }
+}

@@ -1,0 +1,59 @@
+//! `sea-serve predict IMAGE...`: captions (and optional overlays) through the same engine
+//! the server uses.
+
+use std::sync::Arc;
+
+use anyhow::Context;
+use image::{Rgb, RgbImage};
+
+use crate::api::http::AffordanceResponse;
+use crate::config::PredictArgs;
+use crate::engine::{Engine, HeatmapEncoding, PredictOptions, PredictRequest};
+use crate::telemetry::Metrics;
+
+/// Runs the command.
+pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
+    crate::server::init_logging(crate::config::LogFormat::Human);
+    let engine = crate::server::load_engine(&args.model, Arc::new(Metrics::new())).await?;
+    if let Some(dir) = &args.overlay {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    for path in &args.images {
+        let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let options = PredictOptions { top_k: Some(args.top_k), heatmap: HeatmapEncoding::Raw, ..Default::default() };
+        let req = PredictRequest { image: bytes.clone().into(), options, deadline: None };
+        let pred = engine.predict(req).await.with_context(|| format!("{}", path.display()))?;
+        if let (Some(dir), Some(map)) = (&args.overlay, pred.predictions.first().and_then(|p| p.heatmap.as_ref())) {
+            let img = crate::imaging::decode(&bytes, engine_limits(&engine))?.to_rgb8();
+            let out = dir.join(format!("{}.overlay.png", path.file_stem().unwrap_or_default().to_string_lossy()));
+            overlay(&img, &map.data).save(&out).with_context(|| format!("cannot write {}", out.display()))?;
+        }
+        if args.json {
+            println!("{}", serde_json::to_string(&AffordanceResponse::from(pred))?);
+            continue;
+        }
+        println!("{}  ({}x{})", path.display(), pred.width, pred.height);
+        for p in &pred.predictions {
+            let peak = p.heatmap.as_ref().map(|h| format!("  peak ({}, {})", h.peak.0, h.peak.1)).unwrap_or_default();
+            println!("  {}. {:<40} {:.3}{peak}", p.rank, p.caption, p.score);
+        }
+    }
+    engine.shutdown();
+    Ok(())
+}
+
+fn engine_limits(_e: &Engine) -> crate::imaging::ImageLimits {
+    crate::imaging::ImageLimits { max_pixels: u64::MAX, max_dimension: u32::MAX }
+}
+
+/// Red heatmap blended over the image (alpha = heat · 0.6).
+fn overlay(img: &RgbImage, raw_f32: &[u8]) -> RgbImage {
+    let mut out = img.clone();
+    for (px, v) in out.pixels_mut().zip(raw_f32.chunks_exact(4)) {
+        let a = f32::from_le_bytes([v[0], v[1], v[2], v[3]]).clamp(0.0, 1.0) * 0.6;
+        let Rgb([r, g, b]) = *px;
+        let mix = |c: u8, t: f32| ((1.0 - a) * c as f32 + a * t).round() as u8;
+        *px = Rgb([mix(r, 255.0), mix(g, 0.0), mix(b, 0.0)]);
+    }
+    out
+}

@@ -1,0 +1,164 @@
+//! Process wiring for `sea-serve serve`: logging, state, listeners, model loading in the
+//! background, and graceful shutdown (readiness off → finish in-flight → exit 0).
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+use crate::api::{http, state::AppState};
+use crate::batcher::BatcherConfig;
+use crate::config::{LogFormat, ModelArgs, ServeArgs};
+use crate::engine::{Engine, EngineConfig};
+use crate::imaging::ImageLimits;
+use crate::model::LoadOptions;
+use crate::telemetry::Metrics;
+
+/// Starts `tracing` output in the chosen format (RUST_LOG filters; default `info`).
+pub fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,ort=warn".into());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Json => builder.json().try_init(),
+        LogFormat::Human => builder.try_init(),
+    };
+}
+
+/// Engine and load settings from the model flags.
+pub fn engine_settings(m: &ModelArgs) -> (LoadOptions, EngineConfig) {
+    let load = LoadOptions {
+        instances: m.instances.max(1),
+        intra_threads: m.resolved_intra_threads(),
+        vision_file: m.vision_file.clone(),
+    };
+    let cfg = EngineConfig {
+        limits: ImageLimits { max_pixels: m.max_pixels, max_dimension: m.max_dimension },
+        batcher: BatcherConfig {
+            max_batch_size: m.max_batch_size.max(1),
+            max_queue_delay: Duration::from_micros(m.max_queue_delay_us),
+            max_queue_size: m.max_queue_size.max(1),
+        },
+        default_top_k: m.default_top_k,
+        max_top_k: m.max_top_k,
+    };
+    (load, cfg)
+}
+
+/// Loads the engine on the blocking pool (ORT library first, so its errors come first).
+pub async fn load_engine(m: &ModelArgs, metrics: Arc<Metrics>) -> anyhow::Result<Engine> {
+    crate::ort_env::environment(m.ort_lib.as_deref())?;
+    let (load, cfg) = engine_settings(m);
+    let dir = m.model.clone();
+    let engine = tokio::task::spawn_blocking(move || Engine::load(&dir, &load, cfg, metrics))
+        .await?
+        .with_context(|| format!("cannot load model bundle {}", m.model.display()))?;
+    Ok(engine)
+}
+
+/// A running server (used by `serve` and by the integration tests).
+pub struct Server {
+    pub http_addr: SocketAddr,
+    pub state: Arc<AppState>,
+    stop: CancellationToken,
+    http: JoinHandle<std::io::Result<()>>,
+    loader: JoinHandle<anyhow::Result<()>>,
+}
+
+impl Server {
+    /// Binds the listeners, starts serving at once (probes and metrics answer while the
+    /// model loads) and loads the model in the background.
+    pub async fn start(args: &ServeArgs) -> anyhow::Result<Server> {
+        let metrics = Arc::new(Metrics::new());
+        let deadline = (args.default_deadline_ms > 0).then(|| Duration::from_millis(args.default_deadline_ms));
+        let state = Arc::new(AppState::new(metrics.clone(), deadline, args.max_body_bytes));
+        let listener = tokio::net::TcpListener::bind(args.http_addr)
+            .await
+            .with_context(|| format!("cannot bind HTTP on {}", args.http_addr))?;
+        let http_addr = listener.local_addr()?;
+        let stop = CancellationToken::new();
+        let app = http::router(state.clone());
+        let token = stop.clone();
+        let http = tokio::spawn(async move {
+            axum::serve(listener, app.into_make_service()).with_graceful_shutdown(token.cancelled_owned()).await
+        });
+        let model = args.model.clone();
+        let st = state.clone();
+        let loader = tokio::spawn(async move {
+            let engine = load_engine(&model, metrics).await?;
+            let m = &engine.spec.manifest;
+            tracing::info!(model = %m.name, version = %m.version, pairs = engine.spec.pairs.len(), "model warm, ready");
+            st.set_engine(Arc::new(engine));
+            Ok(())
+        });
+        tracing::info!(%http_addr, "listening (HTTP)");
+        Ok(Server { http_addr, state, stop, http, loader })
+    }
+
+    /// Waits for the model load to finish (Err when the bundle is unusable).
+    pub async fn wait_loaded(&mut self) -> anyhow::Result<()> {
+        (&mut self.loader).await?
+    }
+
+    /// Drains: readiness off, no new predictions, in-flight requests finish, listeners
+    /// close, queued work completes; bounded by `drain`.
+    pub async fn shutdown(self, drain: Duration) -> anyhow::Result<()> {
+        self.state.start_draining();
+        self.stop.cancel();
+        self.loader.abort();
+        let finished = tokio::time::timeout(drain, self.http).await;
+        if let Some(engine) = self.state.take_engine() {
+            if let Ok(engine) = Arc::try_unwrap(engine) {
+                tokio::task::spawn_blocking(move || engine.shutdown()).await?;
+            }
+        }
+        match finished {
+            Ok(r) => Ok(r??),
+            Err(_) => anyhow::bail!("drain timeout of {drain:?} passed with requests still in flight"),
+        }
+    }
+}
+
+/// `sea-serve serve`: runs until SIGTERM / SIGINT, then drains and returns.
+pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
+    init_logging(args.log_format);
+    let mut server = Server::start(&args).await?;
+    tokio::select! {
+        r = server.wait_loaded() => {
+            if let Err(e) = r {
+                server.shutdown(Duration::from_secs(1)).await.ok();
+                return Err(e);
+            }
+        }
+        _ = shutdown_signal() => {
+            return server.shutdown(Duration::from_secs(args.drain_timeout_s)).await;
+        }
+    }
+    shutdown_signal().await;
+    tracing::info!("shutdown signal: draining");
+    server.shutdown(Duration::from_secs(args.drain_timeout_s)).await?;
+    tracing::info!("drained, exiting");
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(s) => s,
+            Err(_) => {
+                let _ = ctrl_c.await;
+                return;
+            }
+        };
+        tokio::select! {
+            _ = ctrl_c => {},
+            _ = term.recv() => {},
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}

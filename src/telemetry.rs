@@ -1,0 +1,115 @@
+//! Prometheus metrics, all names in one place. Every family is registered (and the common
+//! label sets created) at start-up, so scrapers see them before the first request.
+
+use prometheus::{Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry};
+
+/// The server's metrics.
+pub struct Metrics {
+    pub registry: Registry,
+    /// `sea_requests_total{route,status}`.
+    pub requests: IntCounterVec,
+    /// `sea_request_duration_seconds{route}`: whole request, as the edge sees it.
+    pub request_seconds: HistogramVec,
+    /// `sea_queue_duration_seconds`: enqueue → batch start.
+    pub queue_seconds: Histogram,
+    /// `sea_preprocess_duration_seconds`: decode + resize + normalise.
+    pub preprocess_seconds: Histogram,
+    /// `sea_inference_duration_seconds`: one batch in ONNX Runtime.
+    pub inference_seconds: Histogram,
+    /// `sea_postprocess_duration_seconds`: scores, captions, heatmaps.
+    pub postprocess_seconds: Histogram,
+    /// `sea_batch_size`: images per executed batch.
+    pub batch_size: Histogram,
+    /// `sea_queue_depth`: images waiting now.
+    pub queue_depth: IntGauge,
+    /// `sea_rejected_total{reason}`: overloaded, deadline, cancelled.
+    pub rejected: IntCounterVec,
+    /// `sea_model_info{name,version}` = 1 for the model being served.
+    pub model_info: IntGaugeVec,
+    /// `sea_ready`: 1 when the model is warm and the server is not draining.
+    pub ready: IntGauge,
+}
+
+const LATENCY_BUCKETS: [f64; 16] =
+    [0.0005, 0.001, 0.002, 0.004, 0.008, 0.015, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5, 10.0];
+
+fn histogram(name: &str, help: &str) -> Histogram {
+    Histogram::with_opts(HistogramOpts::new(name, help).buckets(LATENCY_BUCKETS.to_vec())).expect("valid histogram")
+}
+
+/// Routes pre-created in the request counters.
+pub const ROUTES: [&str; 2] = ["/v1/affordance", "grpc:Predict"];
+
+impl Metrics {
+    /// Creates and registers every metric.
+    pub fn new() -> Self {
+        let registry = Registry::new();
+        let requests = IntCounterVec::new(Opts::new("sea_requests_total", "Requests by route and status"), &["route", "status"])
+            .expect("valid counter");
+        let request_seconds = HistogramVec::new(
+            HistogramOpts::new("sea_request_duration_seconds", "Request latency by route").buckets(LATENCY_BUCKETS.to_vec()),
+            &["route"],
+        )
+        .expect("valid histogram");
+        let batch_size = Histogram::with_opts(
+            HistogramOpts::new("sea_batch_size", "Images per executed batch")
+                .buckets(vec![1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0]),
+        )
+        .expect("valid histogram");
+        let rejected =
+            IntCounterVec::new(Opts::new("sea_rejected_total", "Requests not computed, by reason"), &["reason"]).expect("valid counter");
+        let model_info =
+            IntGaugeVec::new(Opts::new("sea_model_info", "The model being served"), &["name", "version"]).expect("valid gauge");
+        let m = Metrics {
+            requests,
+            request_seconds,
+            queue_seconds: histogram("sea_queue_duration_seconds", "Time from enqueue to batch start"),
+            preprocess_seconds: histogram("sea_preprocess_duration_seconds", "Decode, resize and normalise"),
+            inference_seconds: histogram("sea_inference_duration_seconds", "ONNX Runtime time per batch"),
+            postprocess_seconds: histogram("sea_postprocess_duration_seconds", "Scores, captions and heatmaps"),
+            batch_size,
+            queue_depth: IntGauge::new("sea_queue_depth", "Images waiting in the batcher queue").expect("valid gauge"),
+            rejected,
+            model_info,
+            ready: IntGauge::new("sea_ready", "1 when ready to serve").expect("valid gauge"),
+            registry,
+        };
+        let collectors: Vec<Box<dyn prometheus::core::Collector>> = vec![
+            Box::new(m.requests.clone()),
+            Box::new(m.request_seconds.clone()),
+            Box::new(m.queue_seconds.clone()),
+            Box::new(m.preprocess_seconds.clone()),
+            Box::new(m.inference_seconds.clone()),
+            Box::new(m.postprocess_seconds.clone()),
+            Box::new(m.batch_size.clone()),
+            Box::new(m.queue_depth.clone()),
+            Box::new(m.rejected.clone()),
+            Box::new(m.model_info.clone()),
+            Box::new(m.ready.clone()),
+        ];
+        for c in collectors {
+            m.registry.register(c).expect("unique metric names");
+        }
+        for route in ROUTES {
+            m.requests.with_label_values(&[route, "200"]);
+            m.request_seconds.with_label_values(&[route]);
+        }
+        for reason in ["overloaded", "deadline", "cancelled"] {
+            m.rejected.with_label_values(&[reason]);
+        }
+        m
+    }
+
+    /// Prometheus text exposition.
+    pub fn render(&self) -> String {
+        let mut buf = Vec::new();
+        let _ = prometheus::TextEncoder::new().encode(&self.registry.gather(), &mut buf);
+        String::from_utf8(buf).unwrap_or_default()
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
