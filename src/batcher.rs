@@ -64,7 +64,11 @@ pub struct Batcher {
 
 impl Batcher {
     /// Starts one thread per session.
-    pub fn start(sessions: Vec<VisionSession>, cfg: BatcherConfig, metrics: Arc<Metrics>) -> Batcher {
+    pub fn start(
+        sessions: Vec<VisionSession>,
+        cfg: BatcherConfig,
+        metrics: Arc<Metrics>,
+    ) -> Batcher {
         let (tx, rx) = std::sync::mpsc::sync_channel(cfg.max_queue_size.max(1));
         let rx = Arc::new(Mutex::new(rx));
         let depth = Arc::new(AtomicUsize::new(0));
@@ -72,14 +76,26 @@ impl Batcher {
             .into_iter()
             .enumerate()
             .map(|(i, session)| {
-                let worker = Worker { rx: rx.clone(), depth: depth.clone(), metrics: metrics.clone(), cfg, session };
+                let worker = Worker {
+                    rx: rx.clone(),
+                    depth: depth.clone(),
+                    metrics: metrics.clone(),
+                    cfg,
+                    session,
+                };
                 std::thread::Builder::new()
                     .name(format!("sea-model-{i}"))
                     .spawn(move || worker.run())
                     .expect("spawn model thread")
             })
             .collect();
-        Batcher { tx, depth, workers, metrics, max_queue_delay: cfg.max_queue_delay }
+        Batcher {
+            tx,
+            depth,
+            workers,
+            metrics,
+            max_queue_delay: cfg.max_queue_delay,
+        }
     }
 
     /// Enqueues a job, or rejects it at once when the queue is full.
@@ -87,12 +103,17 @@ impl Batcher {
         self.depth.fetch_add(1, Ordering::SeqCst);
         match self.tx.try_send(job) {
             Ok(()) => {
-                self.metrics.queue_depth.set(self.depth.load(Ordering::SeqCst) as i64);
+                self.metrics
+                    .queue_depth
+                    .set(self.depth.load(Ordering::SeqCst) as i64);
                 Ok(())
             }
             Err(TrySendError::Full(_)) => {
                 self.depth.fetch_sub(1, Ordering::SeqCst);
-                self.metrics.rejected.with_label_values(&["overloaded"]).inc();
+                self.metrics
+                    .rejected
+                    .with_label_values(&["overloaded"])
+                    .inc();
                 let retry_after_s = (self.max_queue_delay.as_secs_f64().ceil() as u32).max(1);
                 Err(SeaError::Overloaded { retry_after_s })
             }
@@ -153,27 +174,36 @@ impl Worker {
                 batch.push(job);
             }
         }
-        self.metrics.queue_depth.set(self.depth.load(Ordering::SeqCst) as i64);
+        self.metrics
+            .queue_depth
+            .set(self.depth.load(Ordering::SeqCst) as i64);
         Some(batch)
     }
 
     /// Drops jobs whose caller left and answers those past their deadline.
     fn admit(&self, job: Job) -> Option<Job> {
         if job.reply.is_closed() {
-            self.metrics.rejected.with_label_values(&["cancelled"]).inc();
+            self.metrics
+                .rejected
+                .with_label_values(&["cancelled"])
+                .inc();
             return None;
         }
         let now = Instant::now();
         if job.deadline.is_some_and(|d| d <= now) {
             self.metrics.rejected.with_label_values(&["deadline"]).inc();
             let waited_ms = now.duration_since(job.enqueued).as_millis() as u64;
-            let _ = job.reply.send(Err(SeaError::DeadlineExceeded { waited_ms }));
+            let _ = job
+                .reply
+                .send(Err(SeaError::DeadlineExceeded { waited_ms }));
             return None;
         }
         Some(job)
     }
 
     fn execute(&mut self, batch: Vec<Job>, buffer: &mut Vec<f32>) {
+        // Callers may have left, or deadlines passed, while the batch was forming.
+        let batch: Vec<Job> = batch.into_iter().filter_map(|j| self.admit(j)).collect();
         if batch.is_empty() {
             return;
         }
@@ -185,11 +215,17 @@ impl Worker {
         let started = Instant::now();
         let result = self.session.run(buffer, n);
         let compute = started.elapsed();
-        self.metrics.inference_seconds.observe(compute.as_secs_f64());
+        self.metrics
+            .inference_seconds
+            .observe(compute.as_secs_f64());
         self.metrics.batch_size.observe(n as f64);
         match result {
             Ok(out) => {
-                let (a, o, p) = (out.action_logits.len() / n, out.object_logits.len() / n, out.patch_embeds.len() / n);
+                let (a, o, p) = (
+                    out.action_logits.len() / n,
+                    out.object_logits.len() / n,
+                    out.patch_embeds.len() / n,
+                );
                 for (i, job) in batch.into_iter().enumerate() {
                     let queue = started.duration_since(job.enqueued);
                     self.metrics.queue_seconds.observe(queue.as_secs_f64());
@@ -198,8 +234,15 @@ impl Worker {
                         object_logits: out.object_logits[i * o..(i + 1) * o].to_vec(),
                         patch_embeds: out.patch_embeds[i * p..(i + 1) * p].to_vec(),
                     };
-                    job.span.in_scope(|| tracing::debug!(batch = n, queue_ms = queue.as_secs_f64() * 1e3, "computed"));
-                    let _ = job.reply.send(Ok(Inference { output, queue, compute, batch_size: n }));
+                    job.span.in_scope(|| {
+                        tracing::debug!(batch = n, queue_ms = queue.as_secs_f64() * 1e3, "computed")
+                    });
+                    let _ = job.reply.send(Ok(Inference {
+                        output,
+                        queue,
+                        compute,
+                        batch_size: n,
+                    }));
                 }
             }
             Err(e) => {

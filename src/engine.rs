@@ -128,12 +128,25 @@ fn ms(d: Duration) -> f64 {
 impl Engine {
     /// Loads, validates and warms the bundle, then starts the batcher (blocking: call it
     /// from a blocking context).
-    pub fn load(dir: &std::path::Path, opts: &LoadOptions, cfg: EngineConfig, metrics: Arc<Metrics>) -> Result<Engine> {
+    pub fn load(
+        dir: &std::path::Path,
+        opts: &LoadOptions,
+        cfg: EngineConfig,
+        metrics: Arc<Metrics>,
+    ) -> Result<Engine> {
         let (spec, sessions) = model::load(dir, opts)?;
         let m = &spec.manifest;
-        metrics.model_info.with_label_values(&[m.name.as_str(), m.version.as_str()]).set(1);
+        metrics
+            .model_info
+            .with_label_values(&[m.name.as_str(), m.version.as_str()])
+            .set(1);
         let batcher = Batcher::start(sessions, cfg.batcher, metrics.clone());
-        Ok(Engine { spec: Arc::new(spec), batcher, metrics, cfg })
+        Ok(Engine {
+            spec: Arc::new(spec),
+            batcher,
+            metrics,
+            cfg,
+        })
     }
 
     /// Images waiting in the queue.
@@ -145,11 +158,16 @@ impl Engine {
     fn resolve(&self, o: &PredictOptions) -> Result<(usize, f32)> {
         let k = o.top_k.unwrap_or(self.cfg.default_top_k);
         if k == 0 || k > self.cfg.max_top_k {
-            return Err(SeaError::BadOptions(format!("top_k must be in 1..={}, got {k}", self.cfg.max_top_k)));
+            return Err(SeaError::BadOptions(format!(
+                "top_k must be in 1..={}, got {k}",
+                self.cfg.max_top_k
+            )));
         }
         let beta = o.threshold.unwrap_or(self.spec.manifest.heatmap.beta);
         if !(0.0..=1.0).contains(&beta) {
-            return Err(SeaError::BadOptions(format!("threshold must be in [0, 1], got {beta}")));
+            return Err(SeaError::BadOptions(format!(
+                "threshold must be in [0, 1], got {beta}"
+            )));
         }
         Ok((k.min(self.spec.pairs.len()), beta))
     }
@@ -161,21 +179,33 @@ impl Engine {
         let limits = self.cfg.limits;
         let image = req.image;
         let t0 = Instant::now();
-        let (pre, _) = tokio::task::spawn_blocking(move || imaging::preprocess(&image, limits, &spec.manifest.preprocess))
-            .await
-            .map_err(SeaError::internal)??;
+        let (pre, _) = tokio::task::spawn_blocking(move || {
+            imaging::preprocess(&image, limits, &spec.manifest.preprocess)
+        })
+        .await
+        .map_err(SeaError::internal)??;
         let preprocess = t0.elapsed();
-        self.metrics.preprocess_seconds.observe(preprocess.as_secs_f64());
+        self.metrics
+            .preprocess_seconds
+            .observe(preprocess.as_secs_f64());
 
         let (tx, rx) = oneshot::channel();
         let (width, height) = (pre.width, pre.height);
-        let job = Job { input: pre.tensor, enqueued: Instant::now(), deadline: req.deadline, reply: tx, span: tracing::Span::current() };
+        let job = Job {
+            input: pre.tensor,
+            enqueued: Instant::now(),
+            deadline: req.deadline,
+            reply: tx,
+            span: tracing::Span::current(),
+        };
         let enqueued = job.enqueued;
         self.batcher.submit(job)?;
         let inference = match req.deadline {
             Some(d) => tokio::time::timeout_at(d.into(), rx).await.map_err(|_| {
                 self.metrics.rejected.with_label_values(&["deadline"]).inc();
-                SeaError::DeadlineExceeded { waited_ms: enqueued.elapsed().as_millis() as u64 }
+                SeaError::DeadlineExceeded {
+                    waited_ms: enqueued.elapsed().as_millis() as u64,
+                }
             })?,
             None => rx.await,
         }
@@ -184,9 +214,11 @@ impl Engine {
         let spec = self.spec.clone();
         let options = req.options;
         let t1 = Instant::now();
-        let mut prediction = tokio::task::spawn_blocking(move || answer(&spec, &inference, width, height, k, beta, &options))
-            .await
-            .map_err(SeaError::internal)?;
+        let mut prediction = tokio::task::spawn_blocking(move || {
+            answer(&spec, &inference, width, height, k, beta, &options)
+        })
+        .await
+        .map_err(SeaError::internal)?;
         let post = t1.elapsed();
         self.metrics.postprocess_seconds.observe(post.as_secs_f64());
         prediction.timing.preprocess = ms(preprocess);
@@ -220,8 +252,19 @@ pub fn answer(
         .enumerate()
         .map(|(rank, i)| {
             let pair = &spec.pairs[i];
-            let wants_map = options.heatmap != HeatmapEncoding::None && (rank == 0 || options.heatmaps == HeatmapScope::All);
-            let heatmap = wants_map.then(|| heatmap(spec, &out.patch_embeds, &pair.text_embed, width, height, beta, options.heatmap));
+            let wants_map = options.heatmap != HeatmapEncoding::None
+                && (rank == 0 || options.heatmaps == HeatmapScope::All);
+            let heatmap = wants_map.then(|| {
+                heatmap(
+                    spec,
+                    &out.patch_embeds,
+                    &pair.text_embed,
+                    width,
+                    height,
+                    beta,
+                    options.heatmap,
+                )
+            });
             PairPrediction {
                 rank: rank + 1,
                 action: m.actions[pair.action].label.clone(),
@@ -241,12 +284,23 @@ pub fn answer(
         height,
         predictions,
         batch_size: inf.batch_size,
-        timing: Timing { queue: ms(inf.queue), inference: ms(inf.compute), ..Timing::default() },
+        timing: Timing {
+            queue: ms(inf.queue),
+            inference: ms(inf.compute),
+            ..Timing::default()
+        },
     }
 }
 
 /// The served heatmap of one pair at the displayed image size.
-pub fn heatmap_values(spec: &ModelSpec, patches: &[f32], text: &[f32], width: u32, height: u32, beta: f32) -> Vec<f32> {
+pub fn heatmap_values(
+    spec: &ModelSpec,
+    patches: &[f32],
+    text: &[f32],
+    width: u32,
+    height: u32,
+    beta: f32,
+) -> Vec<f32> {
     let g = spec.manifest.grid;
     let grid = pp::cosine_map(patches, spec.embed_dim, text);
     let mut map = pp::upsample(&grid, g.width, g.height, width as usize, height as usize);
@@ -254,7 +308,15 @@ pub fn heatmap_values(spec: &ModelSpec, patches: &[f32], text: &[f32], width: u3
     map
 }
 
-fn heatmap(spec: &ModelSpec, patches: &[f32], text: &[f32], width: u32, height: u32, beta: f32, enc: HeatmapEncoding) -> Heatmap {
+fn heatmap(
+    spec: &ModelSpec,
+    patches: &[f32],
+    text: &[f32],
+    width: u32,
+    height: u32,
+    beta: f32,
+    enc: HeatmapEncoding,
+) -> Heatmap {
     let map = heatmap_values(spec, patches, text, width, height, beta);
     let s = pp::stats(&map, width as usize);
     let data = match enc {
@@ -262,5 +324,14 @@ fn heatmap(spec: &ModelSpec, patches: &[f32], text: &[f32], width: u32, height: 
         HeatmapEncoding::Raw => pp::raw_f32(&map),
         HeatmapEncoding::None => Vec::new(),
     };
-    Heatmap { width, height, threshold: beta, encoding: enc, data, peak: s.peak, bbox: s.bbox, coverage: s.coverage }
+    Heatmap {
+        width,
+        height,
+        threshold: beta,
+        encoding: enc,
+        data,
+        peak: s.peak,
+        bbox: s.bbox,
+        coverage: s.coverage,
+    }
 }

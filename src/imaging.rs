@@ -21,22 +21,39 @@ pub struct ImageLimits {
 /// Decodes `bytes` into an upright 8-bit RGB image (EXIF orientation applied).
 pub fn decode(bytes: &[u8], limits: ImageLimits) -> Result<DynamicImage> {
     if bytes.is_empty() {
-        return Err(SeaError::BadImage("empty image: the request carried no image bytes".into()));
+        return Err(SeaError::BadImage(
+            "empty image: the request carried no image bytes".into(),
+        ));
     }
     let reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| SeaError::BadImage(format!("cannot read image: {e}")))?;
-    if reader.format().is_none() {
-        return Err(SeaError::BadImage(
-            "not an image: expected JPEG, PNG, WebP, BMP, TIFF or GIF bytes".into(),
-        ));
+    match reader.format() {
+        None => {
+            return Err(SeaError::BadImage(
+                "not an image: expected JPEG, PNG, WebP, BMP, TIFF or GIF bytes".into(),
+            ));
+        }
+        // The JPEG decoder pads a cut-off stream with grey instead of failing; an end-of-image
+        // marker (which cannot occur inside byte-stuffed entropy data) near the end tells.
+        Some(image::ImageFormat::Jpeg) if !has_jpeg_eoi(bytes) => {
+            return Err(SeaError::BadImage(
+                "truncated JPEG: no end-of-image marker".into(),
+            ));
+        }
+        _ => {}
     }
-    let mut decoder = reader.into_decoder().map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?;
+    let mut decoder = reader
+        .into_decoder()
+        .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?;
     let (w, h) = decoder.dimensions();
     if w == 0 || h == 0 {
         return Err(SeaError::BadImage(format!("image has zero size ({w}x{h})")));
     }
-    if w > limits.max_dimension || h > limits.max_dimension || u64::from(w) * u64::from(h) > limits.max_pixels {
+    if w > limits.max_dimension
+        || h > limits.max_dimension
+        || u64::from(w) * u64::from(h) > limits.max_pixels
+    {
         return Err(SeaError::TooLarge(format!(
             "image is {w}x{h}; the limits are {} pixels and {} per side",
             limits.max_pixels, limits.max_dimension
@@ -47,16 +64,31 @@ pub fn decode(bytes: &[u8], limits: ImageLimits) -> Result<DynamicImage> {
     lim.max_image_height = Some(limits.max_dimension);
     // Decoded bytes: up to 16-bit RGBA per pixel, plus decoder working memory.
     lim.max_alloc = Some(limits.max_pixels.saturating_mul(8).saturating_add(64 << 20));
-    decoder.set_limits(lim).map_err(|e| SeaError::TooLarge(format!("image exceeds limits: {e}")))?;
-    let orientation = decoder.orientation().unwrap_or(image::metadata::Orientation::NoTransforms);
-    let mut img = DynamicImage::from_decoder(decoder).map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?;
+    decoder
+        .set_limits(lim)
+        .map_err(|e| SeaError::TooLarge(format!("image exceeds limits: {e}")))?;
+    let orientation = decoder
+        .orientation()
+        .unwrap_or(image::metadata::Orientation::NoTransforms);
+    let mut img = DynamicImage::from_decoder(decoder)
+        .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?;
     img.apply_orientation(orientation);
     Ok(DynamicImage::ImageRgb8(img.into_rgb8()))
 }
 
+fn has_jpeg_eoi(bytes: &[u8]) -> bool {
+    let tail = &bytes[bytes.len().saturating_sub(4096)..];
+    tail.windows(2).any(|w| w == [0xFF, 0xD9])
+}
+
 /// Resizes with the manifest's filter and writes normalised NCHW floats into `out`
 /// (3·H·W long, reused by the caller to avoid per-request allocation where it can).
-pub fn to_tensor(img: &DynamicImage, spec: &Preprocess, resizer: &mut Resizer, out: &mut Vec<f32>) -> Result<()> {
+pub fn to_tensor(
+    img: &DynamicImage,
+    spec: &Preprocess,
+    resizer: &mut Resizer,
+    out: &mut Vec<f32>,
+) -> Result<()> {
     let (tw, th) = (spec.width, spec.height);
     let converted;
     let src = match img {
@@ -68,7 +100,9 @@ pub fn to_tensor(img: &DynamicImage, spec: &Preprocess, resizer: &mut Resizer, o
     };
     let mut dst = FirImage::new(tw, th, PixelType::U8x3);
     let opts = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(FilterType::Bilinear));
-    resizer.resize(src, &mut dst, &opts).map_err(SeaError::internal)?;
+    resizer
+        .resize(src, &mut dst, &opts)
+        .map_err(SeaError::internal)?;
     let plane = (tw * th) as usize;
     out.clear();
     out.resize(3 * plane, 0.0);
@@ -95,9 +129,20 @@ pub struct Preprocessed {
 }
 
 /// decode + to_tensor.
-pub fn preprocess(bytes: &[u8], limits: ImageLimits, spec: &Preprocess) -> Result<(Preprocessed, DynamicImage)> {
+pub fn preprocess(
+    bytes: &[u8],
+    limits: ImageLimits,
+    spec: &Preprocess,
+) -> Result<(Preprocessed, DynamicImage)> {
     let img = decode(bytes, limits)?;
     let mut tensor = Vec::new();
     to_tensor(&img, spec, &mut Resizer::new(), &mut tensor)?;
-    Ok((Preprocessed { tensor, width: img.width(), height: img.height() }, img))
+    Ok((
+        Preprocessed {
+            tensor,
+            width: img.width(),
+            height: img.height(),
+        },
+        img,
+    ))
 }

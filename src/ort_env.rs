@@ -24,7 +24,9 @@ pub fn candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
         return out;
     }
     let mut dirs = vec![PathBuf::from(".ort")];
-    let exe_dir = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf));
+    let exe_dir = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf));
     if let Some(dir) = &exe_dir {
         dirs.extend(dir.ancestors().map(|a| a.join(".ort")));
         dirs.push(dir.clone());
@@ -52,11 +54,14 @@ pub fn environment(explicit: Option<&Path>) -> Result<Environment> {
             list.join("\n")
         ))
     })?;
-    let builder = ort::init_from(lib)
-        .map_err(|e| SeaError::Bundle(format!("{}: cannot load ONNX Runtime: {e}", lib.display())))?;
-    let env = builder
-        .with_name("sea-serve")
-        .build()
-        .map_err(|e| SeaError::Bundle(format!("{}: cannot create ONNX Runtime environment: {e}", lib.display())))?;
+    let builder = ort::init_from(lib).map_err(|e| {
+        SeaError::Bundle(format!("{}: cannot load ONNX Runtime: {e}", lib.display()))
+    })?;
+    let env = builder.with_name("sea-serve").build().map_err(|e| {
+        SeaError::Bundle(format!(
+            "{}: cannot create ONNX Runtime environment: {e}",
+            lib.display()
+        ))
+    })?;
     Ok(ENV.get_or_init(|| env).clone())
 }

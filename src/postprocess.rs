@@ -24,9 +24,14 @@ pub fn softmax(logits: &[f32]) -> Vec<f64> {
 
 /// p(action)·p(object) for every valid pair, renormalised to sum to 1.
 pub fn pair_scores(action_probs: &[f64], object_probs: &[f64], pairs: &[Pair]) -> Vec<f64> {
-    let raw: Vec<f64> = pairs.iter().map(|p| action_probs[p.action] * object_probs[p.object]).collect();
+    let raw: Vec<f64> = pairs
+        .iter()
+        .map(|p| action_probs[p.action] * object_probs[p.object])
+        .collect();
     let total: f64 = raw.iter().sum();
-    raw.into_iter().map(|s| if total > 0.0 { s / total } else { 0.0 }).collect()
+    raw.into_iter()
+        .map(|s| if total > 0.0 { s / total } else { 0.0 })
+        .collect()
 }
 
 /// Indices of the `k` highest scores, ties broken by the lower index.
@@ -81,7 +86,11 @@ pub fn upsample(grid: &[f32], gw: usize, gh: usize, w: usize, h: usize) -> Vec<f
 
 /// Min-max normalisation (epsilon 1e-10), then values below `beta` set to 0.
 pub fn normalise_threshold(map: &mut [f32], beta: f32) {
-    let (lo, hi) = map.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let (lo, hi) = map
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
     let span = hi - lo + 1e-10;
     for v in map.iter_mut() {
         let n = (*v - lo) / span;
@@ -115,17 +124,24 @@ pub fn stats(map: &[f32], w: usize) -> MapStats {
             n += 1;
         }
     }
-    let bbox = (n > 0).then(|| [x0 as u32, y0 as u32, x1 as u32, y1 as u32]);
+    let bbox = (n > 0).then_some([x0 as u32, y0 as u32, x1 as u32, y1 as u32]);
     MapStats {
         peak: ((peak.0 % w) as u32, (peak.0 / w) as u32),
         bbox,
-        coverage: if map.is_empty() { 0.0 } else { n as f32 / map.len() as f32 },
+        coverage: if map.is_empty() {
+            0.0
+        } else {
+            n as f32 / map.len() as f32
+        },
     }
 }
 
 /// 8-bit grayscale PNG of a [0,1] map (value · 255, rounded).
 pub fn png_gray(map: &[f32], w: u32, h: u32) -> Vec<u8> {
-    let px: Vec<u8> = map.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+    let px: Vec<u8> = map
+        .iter()
+        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
     let mut out = Cursor::new(Vec::new());
     // Encoding an in-memory buffer of the right length cannot fail.
     let _ = PngEncoder::new(&mut out).write_image(&px, w, h, ExtendedColorType::L8);
@@ -165,7 +181,12 @@ mod tests {
     fn pair_scores_renormalise_and_rank() {
         let pairs: Vec<Pair> = [(0, 0), (1, 0)]
             .iter()
-            .map(|&(action, object)| Pair { action, object, caption: String::new(), text_embed: vec![] })
+            .map(|&(action, object)| Pair {
+                action,
+                object,
+                caption: String::new(),
+                text_embed: vec![],
+            })
             .collect();
         let s = pair_scores(&[0.2, 0.6, 0.2], &[0.5, 0.5], &pairs);
         assert!((s[0] - 0.25).abs() < 1e-12 && (s[1] - 0.75).abs() < 1e-12);

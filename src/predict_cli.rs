@@ -19,22 +19,49 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     for path in &args.images {
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let options = PredictOptions { top_k: Some(args.top_k), heatmap: HeatmapEncoding::Raw, ..Default::default() };
-        let req = PredictRequest { image: bytes.clone().into(), options, deadline: None };
-        let pred = engine.predict(req).await.with_context(|| format!("{}", path.display()))?;
-        if let (Some(dir), Some(map)) = (&args.overlay, pred.predictions.first().and_then(|p| p.heatmap.as_ref())) {
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let options = PredictOptions {
+            top_k: Some(args.top_k),
+            heatmap: HeatmapEncoding::Raw,
+            ..Default::default()
+        };
+        let req = PredictRequest {
+            image: bytes.clone().into(),
+            options,
+            deadline: None,
+        };
+        let pred = engine
+            .predict(req)
+            .await
+            .with_context(|| format!("{}", path.display()))?;
+        if let (Some(dir), Some(map)) = (
+            &args.overlay,
+            pred.predictions.first().and_then(|p| p.heatmap.as_ref()),
+        ) {
             let img = crate::imaging::decode(&bytes, engine_limits(&engine))?.to_rgb8();
-            let out = dir.join(format!("{}.overlay.png", path.file_stem().unwrap_or_default().to_string_lossy()));
-            overlay(&img, &map.data).save(&out).with_context(|| format!("cannot write {}", out.display()))?;
+            let out = dir.join(format!(
+                "{}.overlay.png",
+                path.file_stem().unwrap_or_default().to_string_lossy()
+            ));
+            overlay(&img, &map.data)
+                .save(&out)
+                .with_context(|| format!("cannot write {}", out.display()))?;
         }
         if args.json {
-            println!("{}", serde_json::to_string(&AffordanceResponse::from(pred))?);
+            println!(
+                "{}",
+                serde_json::to_string(&AffordanceResponse::from(pred))?
+            );
             continue;
         }
         println!("{}  ({}x{})", path.display(), pred.width, pred.height);
         for p in &pred.predictions {
-            let peak = p.heatmap.as_ref().map(|h| format!("  peak ({}, {})", h.peak.0, h.peak.1)).unwrap_or_default();
+            let peak = p
+                .heatmap
+                .as_ref()
+                .map(|h| format!("  peak ({}, {})", h.peak.0, h.peak.1))
+                .unwrap_or_default();
             println!("  {}. {:<40} {:.3}{peak}", p.rank, p.caption, p.score);
         }
     }
@@ -43,7 +70,10 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
 }
 
 fn engine_limits(_e: &Engine) -> crate::imaging::ImageLimits {
-    crate::imaging::ImageLimits { max_pixels: u64::MAX, max_dimension: u32::MAX }
+    crate::imaging::ImageLimits {
+        max_pixels: u64::MAX,
+        max_dimension: u32::MAX,
+    }
 }
 
 /// Red heatmap blended over the image (alpha = heat · 0.6).

@@ -19,8 +19,11 @@ use crate::telemetry::Metrics;
 
 /// Starts `tracing` output in the chosen format (RUST_LOG filters; default `info`).
 pub fn init_logging(format: LogFormat) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,ort=warn".into());
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| "info,ort=warn".into());
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
     let _ = match format {
         LogFormat::Json => builder.json().try_init(),
         LogFormat::Human => builder.try_init(),
@@ -35,7 +38,10 @@ pub fn engine_settings(m: &ModelArgs) -> (LoadOptions, EngineConfig) {
         vision_file: m.vision_file.clone(),
     };
     let cfg = EngineConfig {
-        limits: ImageLimits { max_pixels: m.max_pixels, max_dimension: m.max_dimension },
+        limits: ImageLimits {
+            max_pixels: m.max_pixels,
+            max_dimension: m.max_dimension,
+        },
         batcher: BatcherConfig {
             max_batch_size: m.max_batch_size.max(1),
             max_queue_delay: Duration::from_micros(m.max_queue_delay_us),
@@ -72,8 +78,13 @@ impl Server {
     /// model loads) and loads the model in the background.
     pub async fn start(args: &ServeArgs) -> anyhow::Result<Server> {
         let metrics = Arc::new(Metrics::new());
-        let deadline = (args.default_deadline_ms > 0).then(|| Duration::from_millis(args.default_deadline_ms));
-        let state = Arc::new(AppState::new(metrics.clone(), deadline, args.max_body_bytes));
+        let deadline =
+            (args.default_deadline_ms > 0).then(|| Duration::from_millis(args.default_deadline_ms));
+        let state = Arc::new(AppState::new(
+            metrics.clone(),
+            deadline,
+            args.max_body_bytes,
+        ));
         let listener = tokio::net::TcpListener::bind(args.http_addr)
             .await
             .with_context(|| format!("cannot bind HTTP on {}", args.http_addr))?;
@@ -82,7 +93,9 @@ impl Server {
         let app = http::router(state.clone());
         let token = stop.clone();
         let http = tokio::spawn(async move {
-            axum::serve(listener, app.into_make_service()).with_graceful_shutdown(token.cancelled_owned()).await
+            axum::serve(listener, app.into_make_service())
+                .with_graceful_shutdown(token.cancelled_owned())
+                .await
         });
         let model = args.model.clone();
         let st = state.clone();
@@ -94,7 +107,13 @@ impl Server {
             Ok(())
         });
         tracing::info!(%http_addr, "listening (HTTP)");
-        Ok(Server { http_addr, state, stop, http, loader })
+        Ok(Server {
+            http_addr,
+            state,
+            stop,
+            http,
+            loader,
+        })
     }
 
     /// Waits for the model load to finish (Err when the bundle is unusable).
@@ -109,14 +128,15 @@ impl Server {
         self.stop.cancel();
         self.loader.abort();
         let finished = tokio::time::timeout(drain, self.http).await;
-        if let Some(engine) = self.state.take_engine() {
-            if let Ok(engine) = Arc::try_unwrap(engine) {
-                tokio::task::spawn_blocking(move || engine.shutdown()).await?;
-            }
+        // After the HTTP drain no request holds the engine; queued work completes here.
+        if let Some(Ok(engine)) = self.state.take_engine().map(Arc::try_unwrap) {
+            tokio::task::spawn_blocking(move || engine.shutdown()).await?;
         }
         match finished {
             Ok(r) => Ok(r??),
-            Err(_) => anyhow::bail!("drain timeout of {drain:?} passed with requests still in flight"),
+            Err(_) => {
+                anyhow::bail!("drain timeout of {drain:?} passed with requests still in flight")
+            }
         }
     }
 }
@@ -138,7 +158,9 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     shutdown_signal().await;
     tracing::info!("shutdown signal: draining");
-    server.shutdown(Duration::from_secs(args.drain_timeout_s)).await?;
+    server
+        .shutdown(Duration::from_secs(args.drain_timeout_s))
+        .await?;
     tracing::info!("drained, exiting");
     Ok(())
 }
@@ -147,13 +169,14 @@ async fn shutdown_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     {
-        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(s) => s,
-            Err(_) => {
-                let _ = ctrl_c.await;
-                return;
-            }
-        };
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = ctrl_c.await;
+                    return;
+                }
+            };
         tokio::select! {
             _ = ctrl_c => {},
             _ = term.recv() => {},

@@ -1,7 +1,10 @@
 //! Prometheus metrics, all names in one place. Every family is registered (and the common
 //! label sets created) at start-up, so scrapers see them before the first request.
 
-use prometheus::{Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry};
+use prometheus::{
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts,
+    Registry,
+};
 
 /// The server's metrics.
 pub struct Metrics {
@@ -30,11 +33,14 @@ pub struct Metrics {
     pub ready: IntGauge,
 }
 
-const LATENCY_BUCKETS: [f64; 16] =
-    [0.0005, 0.001, 0.002, 0.004, 0.008, 0.015, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5, 10.0];
+const LATENCY_BUCKETS: [f64; 16] = [
+    0.0005, 0.001, 0.002, 0.004, 0.008, 0.015, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5,
+    10.0,
+];
 
 fn histogram(name: &str, help: &str) -> Histogram {
-    Histogram::with_opts(HistogramOpts::new(name, help).buckets(LATENCY_BUCKETS.to_vec())).expect("valid histogram")
+    Histogram::with_opts(HistogramOpts::new(name, help).buckets(LATENCY_BUCKETS.to_vec()))
+        .expect("valid histogram")
 }
 
 /// Routes pre-created in the request counters.
@@ -44,31 +50,55 @@ impl Metrics {
     /// Creates and registers every metric.
     pub fn new() -> Self {
         let registry = Registry::new();
-        let requests = IntCounterVec::new(Opts::new("sea_requests_total", "Requests by route and status"), &["route", "status"])
-            .expect("valid counter");
+        let requests = IntCounterVec::new(
+            Opts::new("sea_requests_total", "Requests by route and status"),
+            &["route", "status"],
+        )
+        .expect("valid counter");
         let request_seconds = HistogramVec::new(
-            HistogramOpts::new("sea_request_duration_seconds", "Request latency by route").buckets(LATENCY_BUCKETS.to_vec()),
+            HistogramOpts::new("sea_request_duration_seconds", "Request latency by route")
+                .buckets(LATENCY_BUCKETS.to_vec()),
             &["route"],
         )
         .expect("valid histogram");
         let batch_size = Histogram::with_opts(
-            HistogramOpts::new("sea_batch_size", "Images per executed batch")
-                .buckets(vec![1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0]),
+            HistogramOpts::new("sea_batch_size", "Images per executed batch").buckets(vec![
+                1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0,
+            ]),
         )
         .expect("valid histogram");
-        let rejected =
-            IntCounterVec::new(Opts::new("sea_rejected_total", "Requests not computed, by reason"), &["reason"]).expect("valid counter");
-        let model_info =
-            IntGaugeVec::new(Opts::new("sea_model_info", "The model being served"), &["name", "version"]).expect("valid gauge");
+        let rejected = IntCounterVec::new(
+            Opts::new("sea_rejected_total", "Requests not computed, by reason"),
+            &["reason"],
+        )
+        .expect("valid counter");
+        let model_info = IntGaugeVec::new(
+            Opts::new("sea_model_info", "The model being served"),
+            &["name", "version"],
+        )
+        .expect("valid gauge");
         let m = Metrics {
             requests,
             request_seconds,
-            queue_seconds: histogram("sea_queue_duration_seconds", "Time from enqueue to batch start"),
-            preprocess_seconds: histogram("sea_preprocess_duration_seconds", "Decode, resize and normalise"),
-            inference_seconds: histogram("sea_inference_duration_seconds", "ONNX Runtime time per batch"),
-            postprocess_seconds: histogram("sea_postprocess_duration_seconds", "Scores, captions and heatmaps"),
+            queue_seconds: histogram(
+                "sea_queue_duration_seconds",
+                "Time from enqueue to batch start",
+            ),
+            preprocess_seconds: histogram(
+                "sea_preprocess_duration_seconds",
+                "Decode, resize and normalise",
+            ),
+            inference_seconds: histogram(
+                "sea_inference_duration_seconds",
+                "ONNX Runtime time per batch",
+            ),
+            postprocess_seconds: histogram(
+                "sea_postprocess_duration_seconds",
+                "Scores, captions and heatmaps",
+            ),
             batch_size,
-            queue_depth: IntGauge::new("sea_queue_depth", "Images waiting in the batcher queue").expect("valid gauge"),
+            queue_depth: IntGauge::new("sea_queue_depth", "Images waiting in the batcher queue")
+                .expect("valid gauge"),
             rejected,
             model_info,
             ready: IntGauge::new("sea_ready", "1 when ready to serve").expect("valid gauge"),

@@ -50,11 +50,14 @@ def export_onnx(model: SEA, out: Path, batch_example: int = 2) -> None:
                                         "object_logits": {0: "batch"}, "patch_embeds": {0: "batch"}})
         ids = torch.zeros(3, cfg.text.context_length, dtype=torch.long)
         ids[:, 0], ids[:, 1] = 1, cfg.text.vocab_size - 1
-        torch.onnx.export(TextEncoder(model), (ids,), str(out / "text.onnx"), dynamo=False, opset_version=OPSET,
+        # The wrapper must be in eval mode too: the exporter restores the wrapper's mode
+        # recursively afterwards, which would leave the model's BatchNorms training.
+        torch.onnx.export(TextEncoder(model).eval(), (ids,), str(out / "text.onnx"), dynamo=False, opset_version=OPSET,
                           input_names=["input_ids"], output_names=["text_embeds"],
                           dynamic_axes={"input_ids": {0: "n"}, "text_embeds": {0: "n"}})
     finally:
         torch.backends.mha.set_fastpath_enabled(True)
+        model.eval()
 
 
 def quantize_int8(out: Path) -> None:

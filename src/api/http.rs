@@ -19,7 +19,7 @@ use serde_json::json;
 
 use super::options::ParsedOptions;
 use super::state::AppState;
-use crate::engine::{HeatmapEncoding, Prediction, PredictRequest, Timing};
+use crate::engine::{HeatmapEncoding, PredictRequest, Prediction, Timing};
 use crate::error::SeaError;
 
 /// Header carrying a per-request deadline in milliseconds.
@@ -50,7 +50,8 @@ impl IntoResponse for SeaError {
             _ => None,
         };
         if let Some(s) = retry {
-            resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(s));
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(s));
         }
         resp
     }
@@ -61,7 +62,10 @@ pub fn router(state: Arc<AppState>) -> Router {
     Router::new()
         .route("/v1/affordance", post(affordance))
         .route("/v1/model", get(model_info))
-        .route("/healthz", get(|| async { Json(json!({"status": "alive"})) }))
+        .route(
+            "/healthz",
+            get(|| async { Json(json!({"status": "alive"})) }),
+        )
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .with_state(state)
@@ -71,16 +75,28 @@ async fn readyz(State(state): State<Arc<AppState>>) -> Response {
     if state.is_ready() {
         Json(json!({"status": "ready"})).into_response()
     } else {
-        (StatusCode::SERVICE_UNAVAILABLE, Json(json!({"status": "not_ready"}))).into_response()
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(json!({"status": "not_ready"})),
+        )
+            .into_response()
     }
 }
 
 async fn metrics(State(state): State<Arc<AppState>>) -> Response {
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.metrics.render()).into_response()
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        state.metrics.render(),
+    )
+        .into_response()
 }
 
-async fn model_info(State(state): State<Arc<AppState>>) -> Result<Json<serde_json::Value>, SeaError> {
-    let engine = state.current_engine().ok_or_else(|| SeaError::NotReady("model is still loading".into()))?;
+async fn model_info(
+    State(state): State<Arc<AppState>>,
+) -> Result<Json<serde_json::Value>, SeaError> {
+    let engine = state
+        .current_engine()
+        .ok_or_else(|| SeaError::NotReady("model is still loading".into()))?;
     let m = &engine.spec.manifest;
     let pairs: Vec<_> = engine
         .spec
@@ -105,17 +121,30 @@ async fn affordance(State(state): State<Arc<AppState>>, req: Request) -> Respons
         Err(e) => e.into_response(),
     };
     let m = &state.metrics;
-    m.requests.with_label_values(&[ROUTE, resp.status().as_str()]).inc();
-    m.request_seconds.with_label_values(&[ROUTE]).observe(started.elapsed().as_secs_f64());
+    m.requests
+        .with_label_values(&[ROUTE, resp.status().as_str()])
+        .inc();
+    m.request_seconds
+        .with_label_values(&[ROUTE])
+        .observe(started.elapsed().as_secs_f64());
     resp
 }
 
 async fn predict(state: &AppState, req: Request) -> Result<Prediction, SeaError> {
     let engine = state.engine()?;
     let (image, parsed) = parse(state, req).await?;
-    let deadline_ms = parsed.deadline_ms.map(Duration::from_millis).or(state.default_deadline);
+    let deadline_ms = parsed
+        .deadline_ms
+        .map(Duration::from_millis)
+        .or(state.default_deadline);
     let deadline = deadline_ms.map(|d| Instant::now() + d);
-    engine.predict(PredictRequest { image, options: parsed.options, deadline }).await
+    engine
+        .predict(PredictRequest {
+            image,
+            options: parsed.options,
+            deadline,
+        })
+        .await
 }
 
 /// Image bytes and options from any of the three body forms.
@@ -154,27 +183,41 @@ async fn parse(state: &AppState, req: Request) -> Result<(Bytes, ParsedOptions),
 fn content_type(h: &HeaderMap) -> String {
     h.get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
-        .map(|v| v.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
+        .map(|v| {
+            v.split(';')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_ascii_lowercase()
+        })
         .unwrap_or_default()
 }
 
 fn json_body(bytes: &[u8], opts: &mut ParsedOptions) -> Result<Bytes, SeaError> {
-    let value: serde_json::Value =
-        serde_json::from_slice(bytes).map_err(|e| SeaError::BadRequest(format!("invalid JSON body: {e}")))?;
+    let value: serde_json::Value = serde_json::from_slice(bytes)
+        .map_err(|e| SeaError::BadRequest(format!("invalid JSON body: {e}")))?;
     let serde_json::Value::Object(map) = value else {
-        return Err(SeaError::BadRequest("JSON body must be an object with an \"image\" member".into()));
+        return Err(SeaError::BadRequest(
+            "JSON body must be an object with an \"image\" member".into(),
+        ));
     };
     let mut image = None;
     for (k, v) in &map {
         if k == "image" {
-            let s = v.as_str().ok_or_else(|| SeaError::BadRequest("\"image\" must be a base64 string".into()))?;
+            let s = v
+                .as_str()
+                .ok_or_else(|| SeaError::BadRequest("\"image\" must be a base64 string".into()))?;
             let s = s.split_once("base64,").map(|(_, d)| d).unwrap_or(s);
-            image = Some(B64.decode(s.trim()).map_err(|e| SeaError::BadRequest(format!("\"image\" is not valid base64: {e}")))?);
+            image = Some(B64.decode(s.trim()).map_err(|e| {
+                SeaError::BadRequest(format!("\"image\" is not valid base64: {e}"))
+            })?);
         } else {
             opts.set_json(k, v)?;
         }
     }
-    image.map(Bytes::from).ok_or_else(|| SeaError::BadRequest("JSON body has no \"image\" member".into()))
+    image
+        .map(Bytes::from)
+        .ok_or_else(|| SeaError::BadRequest("JSON body has no \"image\" member".into()))
 }
 
 async fn multipart_body(req: Request, opts: &mut ParsedOptions) -> Result<Bytes, SeaError> {
@@ -182,9 +225,16 @@ async fn multipart_body(req: Request, opts: &mut ParsedOptions) -> Result<Bytes,
         .await
         .map_err(|e| SeaError::BadRequest(format!("invalid multipart body: {e}")))?;
     let mut image = None;
-    while let Some(field) = mp.next_field().await.map_err(|e| SeaError::BadRequest(format!("invalid multipart body: {e}")))? {
+    while let Some(field) = mp
+        .next_field()
+        .await
+        .map_err(|e| SeaError::BadRequest(format!("invalid multipart body: {e}")))?
+    {
         let name = field.name().unwrap_or_default().to_string();
-        let data = field.bytes().await.map_err(|e| SeaError::BadRequest(format!("invalid multipart field {name:?}: {e}")))?;
+        let data = field
+            .bytes()
+            .await
+            .map_err(|e| SeaError::BadRequest(format!("invalid multipart field {name:?}: {e}")))?;
         if name == "image" {
             image = Some(data);
         } else {
@@ -255,8 +305,14 @@ pub struct Point {
 impl From<Prediction> for AffordanceResponse {
     fn from(p: Prediction) -> Self {
         AffordanceResponse {
-            model: ModelRef { name: p.model_name, version: p.model_version },
-            image: Size { width: p.width, height: p.height },
+            model: ModelRef {
+                name: p.model_name,
+                version: p.model_version,
+            },
+            image: Size {
+                width: p.width,
+                height: p.height,
+            },
             batch_size: p.batch_size,
             timing_ms: p.timing,
             predictions: p
@@ -276,7 +332,10 @@ impl From<Prediction> for AffordanceResponse {
                         threshold: h.threshold,
                         encoding: h.encoding,
                         data: B64.encode(&h.data),
-                        peak: Point { x: h.peak.0, y: h.peak.1 },
+                        peak: Point {
+                            x: h.peak.0,
+                            y: h.peak.1,
+                        },
                         bbox: h.bbox,
                         coverage: h.coverage,
                     }),

@@ -20,9 +20,17 @@ impl ParsedOptions {
     pub fn set(&mut self, key: &str, value: &str) -> Result<()> {
         let o = &mut self.options;
         match key {
-            "top_k" => o.top_k = Some(value.parse().map_err(|_| bad(key, value, "a positive integer"))?),
+            "top_k" => {
+                o.top_k = Some(
+                    value
+                        .parse()
+                        .map_err(|_| bad(key, value, "a positive integer"))?,
+                )
+            }
             "threshold" => {
-                let t: f32 = value.parse().map_err(|_| bad(key, value, "a number in [0, 1]"))?;
+                let t: f32 = value
+                    .parse()
+                    .map_err(|_| bad(key, value, "a number in [0, 1]"))?;
                 if !t.is_finite() {
                     return Err(bad(key, value, "a number in [0, 1]"));
                 }
@@ -43,7 +51,9 @@ impl ParsedOptions {
                     _ => return Err(bad(key, value, "top1 or all")),
                 }
             }
-            "deadline_ms" => self.deadline_ms = Some(value.parse().map_err(|_| bad(key, value, "milliseconds"))?),
+            "deadline_ms" => {
+                self.deadline_ms = Some(value.parse().map_err(|_| bad(key, value, "milliseconds"))?)
+            }
             _ => {
                 return Err(SeaError::BadOptions(format!(
                     "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, deadline_ms)"

@@ -22,8 +22,18 @@ pub struct AppState {
 
 impl AppState {
     /// State with no model yet.
-    pub fn new(metrics: Arc<Metrics>, default_deadline: Option<Duration>, max_body_bytes: usize) -> Self {
-        AppState { engine: RwLock::new(None), draining: AtomicBool::new(false), metrics, default_deadline, max_body_bytes }
+    pub fn new(
+        metrics: Arc<Metrics>,
+        default_deadline: Option<Duration>,
+        max_body_bytes: usize,
+    ) -> Self {
+        AppState {
+            engine: RwLock::new(None),
+            draining: AtomicBool::new(false),
+            metrics,
+            default_deadline,
+            max_body_bytes,
+        }
     }
 
     /// Installs a warm engine; the server becomes ready.
@@ -34,7 +44,11 @@ impl AppState {
 
     /// Removes the engine (for shutdown), returning it.
     pub fn take_engine(&self) -> Option<Arc<Engine>> {
-        let e = self.engine.write().unwrap_or_else(|p| p.into_inner()).take();
+        let e = self
+            .engine
+            .write()
+            .unwrap_or_else(|p| p.into_inner())
+            .take();
         self.metrics.ready.set(0);
         e
     }
@@ -53,7 +67,10 @@ impl AppState {
 
     /// The engine regardless of draining (for model metadata).
     pub fn current_engine(&self) -> Option<Arc<Engine>> {
-        self.engine.read().unwrap_or_else(|p| p.into_inner()).clone()
+        self.engine
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// Marks the server as draining: readiness goes false, new predictions are refused.
@@ -64,6 +81,7 @@ impl AppState {
 
     /// Model warm and not draining.
     pub fn is_ready(&self) -> bool {
-        !self.draining.load(Ordering::SeqCst) && self.engine.read().map(|e| e.is_some()).unwrap_or(false)
+        !self.draining.load(Ordering::SeqCst)
+            && self.engine.read().map(|e| e.is_some()).unwrap_or(false)
     }
 }

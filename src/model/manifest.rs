@@ -119,7 +119,10 @@ impl TensorSpec {
 impl FileSpec {
     /// The declared tensor `name` (input or output).
     pub fn tensor(&self, name: &str) -> Option<&TensorSpec> {
-        self.inputs.iter().chain(&self.outputs).find(|t| t.name == name)
+        self.inputs
+            .iter()
+            .chain(&self.outputs)
+            .find(|t| t.name == name)
     }
 }
 
@@ -148,27 +151,40 @@ impl Manifest {
             )));
         }
         if !(0.0..=1.0).contains(&self.heatmap.beta) {
-            return Err(bad(format!("heatmap.beta {} is outside [0, 1]", self.heatmap.beta)));
+            return Err(bad(format!(
+                "heatmap.beta {} is outside [0, 1]",
+                self.heatmap.beta
+            )));
         }
         let p = &self.preprocess;
-        if p.resize != "bilinear" || p.keep_aspect || p.channel_order != "RGB" || p.layout != "NCHW" {
-            return Err(bad("preprocess: only bilinear, keep_aspect=false, RGB, NCHW are supported"));
+        if p.resize != "bilinear" || p.keep_aspect || p.channel_order != "RGB" || p.layout != "NCHW"
+        {
+            return Err(bad(
+                "preprocess: only bilinear, keep_aspect=false, RGB, NCHW are supported",
+            ));
         }
         if p.width == 0 || p.height == 0 || p.std.iter().any(|s| *s <= 0.0) || p.scale <= 0.0 {
             return Err(bad("preprocess: sizes, std and scale must be positive"));
         }
         if self.heatmap.upsample != "bilinear_half_pixel" {
-            return Err(bad(format!("heatmap.upsample {:?} is not supported", self.heatmap.upsample)));
+            return Err(bad(format!(
+                "heatmap.upsample {:?} is not supported",
+                self.heatmap.upsample
+            )));
         }
         if self.actions.is_empty() || self.objects.is_empty() || self.pairs.is_empty() {
             return Err(bad("actions, objects and pairs must not be empty"));
         }
         for (i, (a, o)) in self.pairs.iter().enumerate() {
             if self.action_index(a).is_none() || self.object_index(o).is_none() {
-                return Err(bad(format!("pairs[{i}]: ({a}, {o}) is not in the action/object vocabularies")));
+                return Err(bad(format!(
+                    "pairs[{i}]: ({a}, {o}) is not in the action/object vocabularies"
+                )));
             }
         }
-        if !self.captions.template.contains("{action}") || !self.captions.template.contains("{object}") {
+        if !self.captions.template.contains("{action}")
+            || !self.captions.template.contains("{object}")
+        {
             return Err(bad("captions.template must contain {action} and {object}"));
         }
         for key in ["vision", "text"] {

@@ -46,11 +46,17 @@ pub struct LoadOptions {
 pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSession>)> {
     let manifest = Manifest::load(dir)?;
     let vision_spec = manifest.files.get(&opts.vision_file).ok_or_else(|| {
-        SeaError::Bundle(format!("manifest.json: files has no {:?} entry", opts.vision_file))
+        SeaError::Bundle(format!(
+            "manifest.json: files has no {:?} entry",
+            opts.vision_file
+        ))
     })?;
     let text_spec = &manifest.files["text"];
     let logits_dim = |name: &str| vision_spec.tensor(name).and_then(|t| t.fixed(1));
-    for (name, want) in [("action_logits", manifest.actions.len()), ("object_logits", manifest.objects.len())] {
+    for (name, want) in [
+        ("action_logits", manifest.actions.len()),
+        ("object_logits", manifest.objects.len()),
+    ] {
         if logits_dim(name) != Some(want as i64) {
             return Err(SeaError::Bundle(format!(
                 "{}: {name} width {:?} does not match the vocabulary size {want}",
@@ -67,7 +73,9 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSess
             vision_spec.path, manifest.grid.height, manifest.grid.width
         )));
     }
-    let image_dims = vision_spec.tensor("image").map(|t| (t.fixed(1), t.fixed(2), t.fixed(3)));
+    let image_dims = vision_spec
+        .tensor("image")
+        .map(|t| (t.fixed(1), t.fixed(2), t.fixed(3)));
     let p = &manifest.preprocess;
     if image_dims != Some((Some(3), Some(p.height as i64), Some(p.width as i64))) {
         return Err(SeaError::Bundle(format!(
@@ -92,39 +100,65 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSess
         check_output(&out, &manifest, patches, embed_dim, &vision_spec.path)?;
         sessions.push(s);
     }
-    let spec = ModelSpec { dir: dir.to_path_buf(), manifest, pairs, embed_dim, patches };
+    let spec = ModelSpec {
+        dir: dir.to_path_buf(),
+        manifest,
+        pairs,
+        embed_dim,
+        patches,
+    };
     Ok((spec, sessions))
 }
 
-fn check_output(out: &VisionOutput, m: &Manifest, patches: usize, dim: usize, file: &str) -> Result<()> {
+fn check_output(
+    out: &VisionOutput,
+    m: &Manifest,
+    patches: usize,
+    dim: usize,
+    file: &str,
+) -> Result<()> {
     let ok = out.action_logits.len() == m.actions.len()
         && out.object_logits.len() == m.objects.len()
         && out.patch_embeds.len() == patches * dim;
     if ok {
         Ok(())
     } else {
-        Err(SeaError::Bundle(format!("{file}: warm-up outputs do not have the declared sizes")))
+        Err(SeaError::Bundle(format!(
+            "{file}: warm-up outputs do not have the declared sizes"
+        )))
     }
 }
 
 /// Tokenizes every pair's caption and runs the text encoder once.
 fn embed_pairs(dir: &Path, m: &Manifest, text_spec: &manifest::FileSpec) -> Result<Vec<Pair>> {
     let tok_path = dir.join(&m.text.tokenizer);
-    let tokenizer = tokenizers::Tokenizer::from_file(&tok_path)
-        .map_err(|e| SeaError::Bundle(format!("{}: cannot load tokenizer: {e}", m.text.tokenizer)))?;
+    let tokenizer = tokenizers::Tokenizer::from_file(&tok_path).map_err(|e| {
+        SeaError::Bundle(format!("{}: cannot load tokenizer: {e}", m.text.tokenizer))
+    })?;
     let len = m.text.context_length;
     let mut pairs = Vec::with_capacity(m.pairs.len());
     let mut ids = Vec::with_capacity(m.pairs.len() * len);
     for (a, o) in &m.pairs {
-        let (action, object) = (m.action_index(a).unwrap_or(0), m.object_index(o).unwrap_or(0));
+        let (action, object) = (
+            m.action_index(a).unwrap_or(0),
+            m.object_index(o).unwrap_or(0),
+        );
         let caption = m.caption(action, object);
         ids.extend(token_ids(&tokenizer, &caption, len, &m.text.tokenizer)?);
-        pairs.push(Pair { action, object, caption, text_embed: Vec::new() });
+        pairs.push(Pair {
+            action,
+            object,
+            caption,
+            text_embed: Vec::new(),
+        });
     }
     let mut session = session::open(dir, text_spec, 1)?;
     let (embeds, dim) = session::embed_text(&mut session, &ids, pairs.len(), len)?;
     if dim == 0 || embeds.len() != dim * pairs.len() {
-        return Err(SeaError::Bundle(format!("{}: text_embeds has an unexpected size", text_spec.path)));
+        return Err(SeaError::Bundle(format!(
+            "{}: text_embeds has an unexpected size",
+            text_spec.path
+        )));
     }
     for (pair, e) in pairs.iter_mut().zip(embeds.chunks_exact(dim)) {
         pair.text_embed = crate::postprocess::unit(e);
@@ -134,7 +168,12 @@ fn embed_pairs(dir: &Path, m: &Manifest, text_spec: &manifest::FileSpec) -> Resu
 
 /// Token ids of `text`, exactly `len` long: the tokenizer's own truncation and padding, then
 /// zero padding / truncation keeping the final token, should the file not set them.
-pub fn token_ids(tok: &tokenizers::Tokenizer, text: &str, len: usize, file: &str) -> Result<Vec<i64>> {
+pub fn token_ids(
+    tok: &tokenizers::Tokenizer,
+    text: &str,
+    len: usize,
+    file: &str,
+) -> Result<Vec<i64>> {
     let enc = tok
         .encode(text, true)
         .map_err(|e| SeaError::Bundle(format!("{file}: cannot tokenize {text:?}: {e}")))?;
@@ -151,6 +190,9 @@ pub fn token_ids(tok: &tokenizers::Tokenizer, text: &str, len: usize, file: &str
 impl ModelSpec {
     /// Preprocessing target size (width, height).
     pub fn input_size(&self) -> (u32, u32) {
-        (self.manifest.preprocess.width, self.manifest.preprocess.height)
+        (
+            self.manifest.preprocess.width,
+            self.manifest.preprocess.height,
+        )
     }
 }

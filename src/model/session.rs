@@ -2,8 +2,8 @@
 
 use std::path::Path;
 
-use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
+use ort::session::builder::GraphOptimizationLevel;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 
 use super::manifest::{Dim, FileSpec};
@@ -14,7 +14,9 @@ pub fn open(dir: &Path, spec: &FileSpec, intra_threads: usize) -> Result<Session
     let path = dir.join(&spec.path);
     let shown = spec.path.as_str();
     if !path.is_file() {
-        return Err(SeaError::Bundle(format!("{shown}: missing from the bundle")));
+        return Err(SeaError::Bundle(format!(
+            "{shown}: missing from the bundle"
+        )));
     }
     let env = crate::ort_env::environment(None)?;
     let fail = |e: String| SeaError::Bundle(format!("{shown}: {e}"));
@@ -52,7 +54,10 @@ fn check_signature(session: &Session, spec: &FileSpec) -> Result<()> {
             )));
         };
         let (Some(ty), Some(shape)) = (vt.tensor_type(), vt.tensor_shape()) else {
-            return Err(SeaError::Bundle(format!("{}: {} is not a tensor", spec.path, t.name)));
+            return Err(SeaError::Bundle(format!(
+                "{}: {} is not a tensor",
+                spec.path, t.name
+            )));
         };
         if dtype_name(ty) != t.dtype {
             return Err(SeaError::Bundle(format!(
@@ -65,7 +70,10 @@ fn check_signature(session: &Session, spec: &FileSpec) -> Result<()> {
         }
         let dims: &[i64] = shape;
         let mismatch = dims.len() != t.shape.len()
-            || dims.iter().zip(&t.shape).any(|(d, m)| matches!(m, Dim::Fixed(n) if *d >= 0 && d != n));
+            || dims
+                .iter()
+                .zip(&t.shape)
+                .any(|(d, m)| matches!(m, Dim::Fixed(n) if *d >= 0 && d != n));
         if mismatch {
             return Err(SeaError::Bundle(format!(
                 "{}: {} has shape {dims:?}, the manifest says {:?}",
@@ -95,16 +103,26 @@ pub struct VisionSession {
 impl VisionSession {
     /// Wraps a checked session; `shape` is [3, H, W].
     pub fn new(session: Session, shape: [usize; 3]) -> Self {
-        VisionSession { session, input_len: shape.iter().product(), shape }
+        VisionSession {
+            session,
+            input_len: shape.iter().product(),
+            shape,
+        }
     }
 
     /// Runs `batch` images packed in `input` (batch × 3 × H × W floats).
     pub fn run(&mut self, input: &[f32], batch: usize) -> Result<VisionOutput> {
         let [c, h, w] = self.shape;
-        let tensor = TensorRef::from_array_view(([batch, c, h, w], input)).map_err(SeaError::internal)?;
-        let outputs = self.session.run(ort::inputs!["image" => tensor]).map_err(SeaError::internal)?;
+        let tensor =
+            TensorRef::from_array_view(([batch, c, h, w], input)).map_err(SeaError::internal)?;
+        let outputs = self
+            .session
+            .run(ort::inputs!["image" => tensor])
+            .map_err(SeaError::internal)?;
         let take = |name: &str| -> Result<Vec<f32>> {
-            let (_, data) = outputs[name].try_extract_tensor::<f32>().map_err(SeaError::internal)?;
+            let (_, data) = outputs[name]
+                .try_extract_tensor::<f32>()
+                .map_err(SeaError::internal)?;
             Ok(data.to_vec())
         };
         Ok(VisionOutput {
@@ -117,10 +135,19 @@ impl VisionSession {
 }
 
 /// Runs the text encoder once over token ids [n, len] → embeddings [n, dim].
-pub fn embed_text(session: &mut Session, ids: &[i64], n: usize, len: usize) -> Result<(Vec<f32>, usize)> {
+pub fn embed_text(
+    session: &mut Session,
+    ids: &[i64],
+    n: usize,
+    len: usize,
+) -> Result<(Vec<f32>, usize)> {
     let tensor = TensorRef::from_array_view(([n, len], ids)).map_err(SeaError::internal)?;
-    let outputs = session.run(ort::inputs!["input_ids" => tensor]).map_err(SeaError::internal)?;
-    let (shape, data) = outputs["text_embeds"].try_extract_tensor::<f32>().map_err(SeaError::internal)?;
+    let outputs = session
+        .run(ort::inputs!["input_ids" => tensor])
+        .map_err(SeaError::internal)?;
+    let (shape, data) = outputs["text_embeds"]
+        .try_extract_tensor::<f32>()
+        .map_err(SeaError::internal)?;
     let dim = shape.last().copied().unwrap_or(0).max(0) as usize;
     Ok((data.to_vec(), dim))
 }

@@ -1,0 +1,43 @@
+"""The bundle validator accepts the shipped bundle and names the problem in a broken one."""
+
+import json
+
+import pytest
+
+from sea.manifest import BundleError, validate
+
+
+def _edit(bundle, fn):
+    path = bundle / "manifest.json"
+    m = json.loads(path.read_text())
+    fn(m)
+    path.write_text(json.dumps(m))
+
+
+def test_shipped_bundle_is_valid(bundle_copy):
+    m = validate(bundle_copy)
+    assert m["name"] == "sea-tiny" and m["provenance"]["synthetic"] is True
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda m: m.update(format_version=2), "format_version"),
+    (lambda m: m["heatmap"].update(beta=1.5), "beta"),
+    (lambda m: m["pairs"].append(["juggle", "knife"]), "pairs/"),
+    (lambda m: m["files"]["vision"]["outputs"][0].update(name="logits"), "no tensor named 'logits'"),
+    (lambda m: m["files"]["vision"]["outputs"][0]["shape"].__setitem__(1, 3), "action_logits"),
+    (lambda m: m["files"]["text"]["inputs"][0].update(dtype="float32"), "input_ids is int64"),
+    (lambda m: m["files"]["vision"].update(path="missing.onnx"), "missing.onnx: missing"),
+    (lambda m: m.pop("grid"), "'grid' is a required property"),
+])
+def test_broken_manifest_is_rejected_with_a_clear_message(bundle_copy, mutate, message):
+    _edit(bundle_copy, mutate)
+    with pytest.raises(BundleError, match=None) as e:
+        validate(bundle_copy)
+    assert message in str(e.value), str(e.value)
+
+
+def test_corrupt_onnx_and_checksum(bundle_copy):
+    (bundle_copy / "text.onnx").write_bytes(b"not onnx")
+    with pytest.raises(BundleError) as e:
+        validate(bundle_copy)
+    assert "text.onnx: sha256 does not match" in str(e.value)

@@ -1,0 +1,41 @@
+"""A short training run on tiny synthetic data: the loss falls, export matches PyTorch."""
+
+import json
+
+import numpy as np
+
+from sea import export as ex
+from sea.config import load_config
+from sea.eval import evaluate
+from sea.bundle import Bundle
+from sea.train import load_checkpoint, train
+
+
+def test_training_smoke_run_loss_falls_and_export_is_exact(small_data, tmp_path):
+    cfg = load_config("tiny", {"train.epochs": 6, "train.batch_size": 16, "train.warmup_steps": 5})
+    r = train(cfg, small_data, tmp_path / "run", log=lambda s: None)
+    h = r["history"]
+    first = np.mean([x["loss"] for x in h[:4]])
+    last = np.mean([x["loss"] for x in h[-4:]])
+    assert last < 0.8 * first, (first, last)
+
+    model, ck, tok = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    out = tmp_path / "bundle"
+    prov = {"synthetic": True, "data": str(small_data), "split": "Seen", "config": ck["config"], "commit": "test",
+            "metrics": {}, "version": "0.0.1", "description": "test"}
+    diffs = ex.export(model, tok, out, ck["actions"], ck["objects"], [tuple(p) for p in ck["pairs"]], prov,
+                      small_data, "Seen", int8=True)
+    assert all(v <= 1e-4 for v in diffs.values()), diffs
+    index = json.loads((out / "golden" / "index.json").read_text())
+    assert len(index["cases"]) == 4
+    res = evaluate(Bundle(out), small_data, "Seen")
+    assert res["images"] > 0 and 0 <= res["overall"]["T_a@1"] <= 1
+    res8 = evaluate(Bundle(out, vision_file="vision.int8.onnx"), small_data, "Seen")
+    assert res8["images"] == res["images"]
+
+
+def test_training_is_deterministic(small_data, tmp_path):
+    cfg = lambda: load_config("tiny", {"train.epochs": 1, "train.batch_size": 16})  # noqa: E731
+    a = train(cfg(), small_data, tmp_path / "a", log=lambda s: None)["history"]
+    b = train(cfg(), small_data, tmp_path / "b", log=lambda s: None)["history"]
+    assert [x["loss"] for x in a] == [x["loss"] for x in b]

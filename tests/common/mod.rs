@@ -1,0 +1,177 @@
+//! Shared helpers: a real server on an ephemeral port with `models/sea-tiny`, and image
+//! fixtures made in code.
+#![allow(dead_code)]
+
+use std::io::Cursor;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Parser;
+use image::{DynamicImage, ImageFormat, Rgb, RgbImage};
+use sea_serve::config::{Cli, Command, ServeArgs};
+use sea_serve::server::Server;
+
+/// The default bundle.
+pub fn bundle() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/sea-tiny")
+}
+
+/// `serve` arguments as the CLI would parse them, on 127.0.0.1:0, plus `extra` flags.
+pub fn serve_args(extra: &[&str]) -> ServeArgs {
+    let model = bundle();
+    let mut argv = vec![
+        "sea-serve",
+        "serve",
+        "--http-addr",
+        "127.0.0.1:0",
+        "--model",
+        model.to_str().unwrap(),
+    ];
+    argv.extend_from_slice(extra);
+    match Cli::parse_from(argv).command {
+        Command::Serve(a) => a,
+        _ => unreachable!(),
+    }
+}
+
+/// Starts a server and waits until the model is warm.
+pub async fn start(extra: &[&str]) -> (Server, String) {
+    let mut server = Server::start(&serve_args(extra))
+        .await
+        .expect("server starts");
+    server.wait_loaded().await.expect("model loads");
+    let base = format!("http://{}", server.http_addr);
+    (server, base)
+}
+
+/// Stops a server.
+pub async fn stop(server: Server) {
+    server
+        .shutdown(Duration::from_secs(10))
+        .await
+        .expect("clean shutdown");
+}
+
+/// A synthetic test scene: the first golden image of the bundle.
+pub fn golden_image() -> Vec<u8> {
+    std::fs::read(bundle().join("golden/case0.jpg")).expect("golden image")
+}
+
+/// A 64x48 colour gradient.
+pub fn gradient(w: u32, h: u32) -> RgbImage {
+    RgbImage::from_fn(w, h, |x, y| {
+        Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8, 128])
+    })
+}
+
+/// Encodes `img` with the `image` crate.
+pub fn encode(img: &DynamicImage, format: ImageFormat) -> Vec<u8> {
+    let mut buf = Cursor::new(Vec::new());
+    img.write_to(&mut buf, format).expect("encode fixture");
+    buf.into_inner()
+}
+
+/// A JPEG from `jpeg-encoder` (progressive / CMYK / EXIF orientation are its options).
+pub fn jpeg(img: &RgbImage, progressive: bool, cmyk: bool, orientation: Option<u16>) -> Vec<u8> {
+    let mut out = Vec::new();
+    let mut enc = jpeg_encoder::Encoder::new(&mut out, 90);
+    enc.set_progressive(progressive);
+    if let Some(o) = orientation {
+        enc.add_exif_metadata(&exif_orientation(o)).unwrap();
+    }
+    let (w, h) = (img.width() as u16, img.height() as u16);
+    if cmyk {
+        let data: Vec<u8> = img
+            .pixels()
+            .flat_map(|p| {
+                let [r, g, b] = p.0.map(|c| c as f32 / 255.0);
+                let k = 1.0 - r.max(g).max(b);
+                let f = |c: f32| {
+                    if k < 1.0 {
+                        ((1.0 - c - k) / (1.0 - k) * 255.0) as u8
+                    } else {
+                        0
+                    }
+                };
+                [f(r), f(g), f(b), (k * 255.0) as u8]
+            })
+            .collect();
+        enc.encode(&data, w, h, jpeg_encoder::ColorType::Cmyk)
+            .unwrap();
+    } else {
+        enc.encode(img.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)
+            .unwrap();
+    }
+    out
+}
+
+/// A big-endian TIFF block holding one IFD entry: Orientation = `o`.
+fn exif_orientation(o: u16) -> Vec<u8> {
+    let mut t = b"MM\0\x2a\0\0\0\x08".to_vec();
+    t.extend_from_slice(&1u16.to_be_bytes());
+    t.extend_from_slice(&0x0112u16.to_be_bytes());
+    t.extend_from_slice(&3u16.to_be_bytes());
+    t.extend_from_slice(&1u32.to_be_bytes());
+    t.extend_from_slice(&o.to_be_bytes());
+    t.extend_from_slice(&[0, 0]);
+    t.extend_from_slice(&0u32.to_be_bytes());
+    t
+}
+
+/// A well-formed PNG declaring `w`x`h` RGB pixels whose IDAT holds only 1 KiB of zeros:
+/// the shape of a decompression bomb (the header promises far more than the body).
+pub fn png_bomb(w: u32, h: u32) -> Vec<u8> {
+    let mut ihdr = w.to_be_bytes().to_vec();
+    ihdr.extend_from_slice(&h.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+    // zlib stream with one stored deflate block of 1024 zero bytes.
+    let data = vec![0u8; 1024];
+    let mut z = vec![0x78, 0x01, 0x01];
+    z.extend_from_slice(&(data.len() as u16).to_le_bytes());
+    z.extend_from_slice(&(!(data.len() as u16)).to_le_bytes());
+    z.extend_from_slice(&data);
+    z.extend_from_slice(&adler32(&data).to_be_bytes());
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    for (kind, body) in [(&b"IHDR"[..], ihdr), (b"IDAT", z), (b"IEND", vec![])] {
+        out.extend_from_slice(&(body.len() as u32).to_be_bytes());
+        let mut chunk = kind.to_vec();
+        chunk.extend_from_slice(&body);
+        out.extend_from_slice(&chunk);
+        out.extend_from_slice(&crc32(&chunk).to_be_bytes());
+    }
+    out
+}
+
+fn adler32(data: &[u8]) -> u32 {
+    let (mut a, mut b) = (1u32, 0u32);
+    for &x in data {
+        a = (a + u32::from(x)) % 65521;
+        b = (b + a) % 65521;
+    }
+    (b << 16) | a
+}
+
+fn crc32(data: &[u8]) -> u32 {
+    let mut crc = 0xffff_ffffu32;
+    for &b in data {
+        crc ^= u32::from(b);
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xedb8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+/// Reads one metric's value from Prometheus text (exact series name, labels included).
+pub fn metric(text: &str, series: &str) -> f64 {
+    text.lines()
+        .find_map(|l| {
+            l.strip_prefix(series)
+                .and_then(|rest| rest.trim().parse().ok())
+        })
+        .unwrap_or(0.0)
+}

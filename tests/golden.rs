@@ -1,0 +1,222 @@
+//! Parity with `models/sea-tiny/golden` (outputs of the PyTorch model at export time):
+//! the model path from the golden preprocessed tensors, and the image path through the
+//! server's own decoding and resizing.
+
+mod common;
+
+use ndarray::ArrayD;
+use ndarray_npy::read_npy;
+use sea_serve::engine::heatmap_values;
+use sea_serve::model::{self, LoadOptions, ModelSpec};
+use sea_serve::postprocess as pp;
+use serde_json::Value;
+
+fn npy(name: &str) -> Vec<f32> {
+    let a: ArrayD<f32> = read_npy(common::bundle().join("golden").join(name)).expect(name);
+    a.iter().copied().collect()
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// Thresholded maps agree within `tol` except where one side sits at β and the other was cut.
+fn assert_maps_close(got: &[f32], want: &[f32], beta: f32, tol: f32) {
+    assert_eq!(got.len(), want.len());
+    let bad = got
+        .iter()
+        .zip(want)
+        .filter(|(a, b)| {
+            let d = (*a - *b).abs();
+            let at_cut = (**a == 0.0 && (**b - beta).abs() < tol)
+                || (**b == 0.0 && (**a - beta).abs() < tol);
+            d > tol && !at_cut
+        })
+        .count();
+    assert_eq!(bad, 0, "{bad} pixels differ by more than {tol}");
+}
+
+fn load() -> (ModelSpec, Vec<model::session::VisionSession>, Value) {
+    sea_serve::ort_env::environment(None).expect("ONNX Runtime (run scripts/setup-ort.sh)");
+    let opts = LoadOptions {
+        instances: 1,
+        intra_threads: 1,
+        vision_file: "vision".into(),
+    };
+    let (spec, sessions) = model::load(&common::bundle(), &opts).expect("bundle loads");
+    let index: Value = serde_json::from_str(
+        &std::fs::read_to_string(common::bundle().join("golden/index.json")).unwrap(),
+    )
+    .unwrap();
+    (spec, sessions, index)
+}
+
+fn top_labels(spec: &ModelSpec, scores: &[f64], k: usize) -> Vec<(String, String)> {
+    let m = &spec.manifest;
+    pp::top_k(scores, k)
+        .into_iter()
+        .map(|i| {
+            (
+                m.actions[spec.pairs[i].action].label.clone(),
+                m.objects[spec.pairs[i].object].label.clone(),
+            )
+        })
+        .collect()
+}
+
+fn golden_top(case: &Value) -> Vec<(String, String)> {
+    case["top_k"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            (
+                t["action"].as_str().unwrap().to_string(),
+                t["object"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn text_embeddings_match_pytorch() {
+    let (spec, _, _) = load();
+    let golden = npy("text_embeds.npy");
+    let d = spec.embed_dim;
+    for (i, pair) in spec.pairs.iter().enumerate() {
+        let want = pp::unit(&golden[i * d..(i + 1) * d]);
+        assert!(
+            max_diff(&pair.text_embed, &want) < 1e-4,
+            "pair {i} text embedding"
+        );
+    }
+}
+
+#[test]
+fn model_path_matches_golden_outputs() {
+    let (spec, mut sessions, index) = load();
+    let beta = index["beta"].as_f64().unwrap() as f32;
+    for case in index["cases"].as_array().unwrap() {
+        let name = case["name"].as_str().unwrap();
+        let out = sessions[0]
+            .run(&npy(&format!("{name}.input.npy")), 1)
+            .unwrap();
+        assert!(
+            max_diff(
+                &out.action_logits,
+                &npy(&format!("{name}.action_logits.npy"))
+            ) <= 1e-4,
+            "{name} action logits"
+        );
+        assert!(
+            max_diff(
+                &out.object_logits,
+                &npy(&format!("{name}.object_logits.npy"))
+            ) <= 1e-4,
+            "{name} object logits"
+        );
+        assert!(
+            max_diff(&out.patch_embeds, &npy(&format!("{name}.patch_embeds.npy"))) <= 1e-4,
+            "{name} patch embeds"
+        );
+        let scores = pp::pair_scores(
+            &pp::softmax(&out.action_logits),
+            &pp::softmax(&out.object_logits),
+            &spec.pairs,
+        );
+        assert_eq!(
+            top_labels(&spec, &scores, 5),
+            golden_top(case),
+            "{name} top-k"
+        );
+        let best = pp::top_k(&scores, 1)[0];
+        for (t, i) in case["top_k"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(pp::top_k(&scores, 5))
+        {
+            assert!(
+                (t["score"].as_f64().unwrap() - scores[i]).abs() < 1e-5,
+                "{name} score"
+            );
+        }
+        let (w, h) = (
+            case["width"].as_u64().unwrap() as u32,
+            case["height"].as_u64().unwrap() as u32,
+        );
+        let map = heatmap_values(
+            &spec,
+            &out.patch_embeds,
+            &spec.pairs[best].text_embed,
+            w,
+            h,
+            beta,
+        );
+        assert_maps_close(&map, &npy(&format!("{name}.heatmap_top1.npy")), beta, 1e-3);
+    }
+}
+
+/// The server's decode (zune-jpeg) + SIMD bilinear resize against PIL's (libjpeg): JPEG
+/// decoders differ by a level or two per pixel, so the tensors agree within 3 8-bit levels
+/// (3/255/std ≈ 0.053 after normalisation) and 0.3 levels on average; top-1 is identical and
+/// heatmaps agree within 0.05 except at the β cut.
+#[test]
+fn image_path_matches_golden() {
+    let (spec, mut sessions, index) = load();
+    let beta = index["beta"].as_f64().unwrap() as f32;
+    let limits = sea_serve::imaging::ImageLimits {
+        max_pixels: 1 << 30,
+        max_dimension: 1 << 15,
+    };
+    for case in index["cases"].as_array().unwrap() {
+        let name = case["name"].as_str().unwrap();
+        let bytes = std::fs::read(
+            common::bundle()
+                .join("golden")
+                .join(case["image"].as_str().unwrap()),
+        )
+        .unwrap();
+        let (pre, _) =
+            sea_serve::imaging::preprocess(&bytes, limits, &spec.manifest.preprocess).unwrap();
+        let want = npy(&format!("{name}.input.npy"));
+        let d = max_diff(&pre.tensor, &want);
+        let mean = pre
+            .tensor
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .sum::<f32>()
+            / want.len() as f32;
+        eprintln!("{name}: preprocessed tensor max diff {d:.4}, mean {mean:.5}");
+        assert!(
+            d <= 0.054 && mean <= 0.3 / 255.0 / 0.224,
+            "{name}: preprocessed tensor differs by {d} (mean {mean})"
+        );
+        let out = sessions[0].run(&pre.tensor, 1).unwrap();
+        let scores = pp::pair_scores(
+            &pp::softmax(&out.action_logits),
+            &pp::softmax(&out.object_logits),
+            &spec.pairs,
+        );
+        assert_eq!(
+            top_labels(&spec, &scores, 1)[0],
+            golden_top(case)[0],
+            "{name} top-1"
+        );
+        let best = pp::top_k(&scores, 1)[0];
+        let map = heatmap_values(
+            &spec,
+            &out.patch_embeds,
+            &spec.pairs[best].text_embed,
+            pre.width,
+            pre.height,
+            beta,
+        );
+        assert_maps_close(&map, &npy(&format!("{name}.heatmap_top1.npy")), beta, 0.05);
+    }
+}
