@@ -43,7 +43,7 @@ def test_words_tokenizer_frames_like_clip():
     tok = T.build_words(["I will cut with the knife", "I'm going to hold the cup"], 16)
     ids = tok.encode("I will cut with the knife").ids
     eot = T.vocab_size(tok) - 1
-    assert len(ids) == 16 and ids[0] == eot - 1 and ids[6] == eot and ids[7:] == [0] * 9
+    assert len(ids) == 16 and ids[0] == eot - 1 and ids[7] == eot and ids[8:] == [0] * 8
     assert max(ids) == eot  # CLIP's text pooling takes the argmax id
     long = tok.encode(" ".join(["knife"] * 40)).ids
     assert len(long) == 16 and long[-1] == eot
