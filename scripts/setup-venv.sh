@@ -10,11 +10,17 @@ want=$(cat models/requirements-torch.txt models/requirements.txt models/requirem
 if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; then
   exit 0
 fi
-echo "setup-venv: building $VENV (PyTorch is large: a few minutes on first run)" >&2
-rm -rf "$VENV"
-"$PY" -m venv "$VENV"
 pip() { "$VENV/bin/python" -m pip --disable-pip-version-check -q "$@"; }
-pip install -r models/requirements-torch.txt
+torch_pin=$(cut -d= -f3 models/constraints.txt)
+have=$("$VENV/bin/python" -c 'import torch; print(torch.__version__.split("+")[0])' 2>/dev/null || true)
+if [[ "$have" != "$torch_pin" ]]; then
+  echo "setup-venv: building $VENV (PyTorch is large: a few minutes on first run)" >&2
+  rm -rf "$VENV"
+  "$PY" -m venv "$VENV"
+  pip install -r models/requirements-torch.txt
+else
+  echo "setup-venv: updating $VENV (torch $have kept)" >&2
+fi
 pip install -c models/constraints.txt -r models/requirements.txt
 pip install --no-deps -c models/constraints.txt -r models/requirements-nodeps.txt
 pip install --no-deps -e models

@@ -41,6 +41,9 @@ pub struct ModelArgs {
     /// ONNX Runtime intra-op threads per instance (0: cores / instances).
     #[arg(long, env = "SEA_INTRA_THREADS", default_value_t = 0)]
     pub intra_threads: usize,
+    /// Warm-up inferences per instance before the server reports ready.
+    #[arg(long, env = "SEA_WARMUP_RUNS", default_value_t = 1)]
+    pub warmup_runs: usize,
     /// Largest batch the batcher forms.
     #[arg(long, env = "SEA_MAX_BATCH_SIZE", default_value_t = 8)]
     pub max_batch_size: usize,
@@ -81,6 +84,21 @@ pub struct ServeArgs {
     /// HTTP listen address.
     #[arg(long, env = "SEA_HTTP_ADDR", default_value = "0.0.0.0:8080")]
     pub http_addr: SocketAddr,
+    /// gRPC listen address.
+    #[arg(long, env = "SEA_GRPC_ADDR", default_value = "0.0.0.0:50051")]
+    pub grpc_addr: SocketAddr,
+    /// Largest gRPC message in bytes (both directions).
+    #[arg(long, env = "SEA_GRPC_MAX_MESSAGE_BYTES", default_value_t = 16 * 1024 * 1024)]
+    pub grpc_max_message_bytes: usize,
+    /// HTTP/2 keepalive ping interval for gRPC connections, seconds (0: off).
+    #[arg(long, env = "SEA_GRPC_KEEPALIVE_INTERVAL_S", default_value_t = 30)]
+    pub grpc_keepalive_interval_s: u64,
+    /// Seconds to wait for a keepalive ping's answer before closing the connection.
+    #[arg(long, env = "SEA_GRPC_KEEPALIVE_TIMEOUT_S", default_value_t = 10)]
+    pub grpc_keepalive_timeout_s: u64,
+    /// Frames of one PredictStream computed at once; the server stops reading beyond it.
+    #[arg(long, env = "SEA_STREAM_MAX_INFLIGHT", default_value_t = 4)]
+    pub stream_max_inflight: usize,
     /// Largest request body in bytes (HTTP).
     #[arg(long, env = "SEA_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,

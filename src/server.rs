@@ -9,6 +9,7 @@ use anyhow::Context;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
+use crate::api::grpc::{AffordanceService, pb};
 use crate::api::{http, state::AppState};
 use crate::batcher::BatcherConfig;
 use crate::config::{LogFormat, ModelArgs, ServeArgs};
@@ -36,6 +37,7 @@ pub fn engine_settings(m: &ModelArgs) -> (LoadOptions, EngineConfig) {
         instances: m.instances.max(1),
         intra_threads: m.resolved_intra_threads(),
         vision_file: m.vision_file.clone(),
+        warmup_runs: m.warmup_runs.max(1),
     };
     let cfg = EngineConfig {
         limits: ImageLimits {
@@ -64,13 +66,64 @@ pub async fn load_engine(m: &ModelArgs, metrics: Arc<Metrics>) -> anyhow::Result
     Ok(engine)
 }
 
+/// gRPC health service names reported: the server as a whole and the affordance service.
+const HEALTH_SERVICES: [&str; 2] = ["", "sea.v1.Affordance"];
+
+async fn set_health(reporter: &tonic_health::server::HealthReporter, serving: bool) {
+    let status = if serving {
+        tonic_health::ServingStatus::Serving
+    } else {
+        tonic_health::ServingStatus::NotServing
+    };
+    for name in HEALTH_SERVICES {
+        reporter.set_service_status(name, status).await;
+    }
+}
+
 /// A running server (used by `serve` and by the integration tests).
 pub struct Server {
     pub http_addr: SocketAddr,
+    pub grpc_addr: SocketAddr,
     pub state: Arc<AppState>,
     stop: CancellationToken,
     http: JoinHandle<std::io::Result<()>>,
+    grpc: JoinHandle<Result<(), tonic::transport::Error>>,
+    health: tonic_health::server::HealthReporter,
     loader: JoinHandle<anyhow::Result<()>>,
+}
+
+fn grpc_server(
+    args: &ServeArgs,
+    state: Arc<AppState>,
+    health: tonic_health::pb::health_server::HealthServer<
+        impl tonic_health::pb::health_server::Health,
+    >,
+    listener: tokio::net::TcpListener,
+    stop: CancellationToken,
+) -> anyhow::Result<JoinHandle<Result<(), tonic::transport::Error>>> {
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let service = pb::affordance_server::AffordanceServer::new(AffordanceService::new(
+        state,
+        args.stream_max_inflight,
+    ))
+    .max_decoding_message_size(args.grpc_max_message_bytes)
+    .max_encoding_message_size(args.grpc_max_message_bytes);
+    let keepalive = (args.grpc_keepalive_interval_s > 0)
+        .then(|| Duration::from_secs(args.grpc_keepalive_interval_s));
+    let router = tonic::transport::Server::builder()
+        .http2_keepalive_interval(keepalive)
+        .http2_keepalive_timeout(Some(Duration::from_secs(args.grpc_keepalive_timeout_s)))
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(service);
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    Ok(tokio::spawn(router.serve_with_incoming_shutdown(
+        incoming,
+        stop.cancelled_owned(),
+    )))
 }
 
 impl Server {
@@ -89,7 +142,20 @@ impl Server {
             .await
             .with_context(|| format!("cannot bind HTTP on {}", args.http_addr))?;
         let http_addr = listener.local_addr()?;
+        let grpc_listener = tokio::net::TcpListener::bind(args.grpc_addr)
+            .await
+            .with_context(|| format!("cannot bind gRPC on {}", args.grpc_addr))?;
+        let grpc_addr = grpc_listener.local_addr()?;
         let stop = CancellationToken::new();
+        let (health, health_service) = tonic_health::server::health_reporter();
+        set_health(&health, false).await;
+        let grpc = grpc_server(
+            args,
+            state.clone(),
+            health_service,
+            grpc_listener,
+            stop.clone(),
+        )?;
         let app = http::router(state.clone());
         let token = stop.clone();
         let http = tokio::spawn(async move {
@@ -99,19 +165,24 @@ impl Server {
         });
         let model = args.model.clone();
         let st = state.clone();
+        let reporter = health.clone();
         let loader = tokio::spawn(async move {
             let engine = load_engine(&model, metrics).await?;
             let m = &engine.spec.manifest;
             tracing::info!(model = %m.name, version = %m.version, pairs = engine.spec.pairs.len(), "model warm, ready");
             st.set_engine(Arc::new(engine));
+            set_health(&reporter, st.is_ready()).await;
             Ok(())
         });
-        tracing::info!(%http_addr, "listening (HTTP)");
+        tracing::info!(%http_addr, %grpc_addr, "listening (HTTP, gRPC)");
         Ok(Server {
             http_addr,
+            grpc_addr,
             state,
             stop,
             http,
+            grpc,
+            health,
             loader,
         })
     }
@@ -125,15 +196,21 @@ impl Server {
     /// close, queued work completes; bounded by `drain`.
     pub async fn shutdown(self, drain: Duration) -> anyhow::Result<()> {
         self.state.start_draining();
+        set_health(&self.health, false).await;
         self.stop.cancel();
         self.loader.abort();
-        let finished = tokio::time::timeout(drain, self.http).await;
+        let servers = async { (self.http.await, self.grpc.await) };
+        let finished = tokio::time::timeout(drain, servers).await;
         // After the HTTP drain no request holds the engine; queued work completes here.
         if let Some(Ok(engine)) = self.state.take_engine().map(Arc::try_unwrap) {
             tokio::task::spawn_blocking(move || engine.shutdown()).await?;
         }
         match finished {
-            Ok(r) => Ok(r??),
+            Ok((http, grpc)) => {
+                http??;
+                grpc??;
+                Ok(())
+            }
             Err(_) => {
                 anyhow::bail!("drain timeout of {drain:?} passed with requests still in flight")
             }

@@ -43,8 +43,12 @@ fn histogram(name: &str, help: &str) -> Histogram {
         .expect("valid histogram")
 }
 
-/// Routes pre-created in the request counters.
-pub const ROUTES: [&str; 2] = ["/v1/affordance", "grpc:Predict"];
+/// (route, success status) pairs pre-created in the request counters.
+pub const ROUTES: [(&str, &str); 3] = [
+    ("/v1/affordance", "200"),
+    ("grpc:Predict", "OK"),
+    ("grpc:PredictStream", "OK"),
+];
 
 impl Metrics {
     /// Creates and registers every metric.
@@ -120,8 +124,8 @@ impl Metrics {
         for c in collectors {
             m.registry.register(c).expect("unique metric names");
         }
-        for route in ROUTES {
-            m.requests.with_label_values(&[route, "200"]);
+        for (route, ok) in ROUTES {
+            m.requests.with_label_values(&[route, ok]);
             m.request_seconds.with_label_values(&[route]);
         }
         for reason in ["overloaded", "deadline", "cancelled"] {

@@ -46,6 +46,7 @@ fn load() -> (ModelSpec, Vec<model::session::VisionSession>, Value) {
         instances: 1,
         intra_threads: 1,
         vision_file: "vision".into(),
+        warmup_runs: 1,
     };
     let (spec, sessions) = model::load(&common::bundle(), &opts).expect("bundle loads");
     let index: Value = serde_json::from_str(

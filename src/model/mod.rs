@@ -39,10 +39,12 @@ pub struct LoadOptions {
     pub intra_threads: usize,
     /// Key of the vision file in the manifest (`vision`, `vision_int8`, ...).
     pub vision_file: String,
+    /// Warm-up inferences per instance (at least one, which also checks output sizes).
+    pub warmup_runs: usize,
 }
 
 /// Loads and validates a bundle: returns the shared spec and `instances` vision sessions,
-/// warmed up with one batch each.
+/// warmed up with `warmup_runs` single-image batches each.
 pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSession>)> {
     let manifest = Manifest::load(dir)?;
     let vision_spec = manifest.files.get(&opts.vision_file).ok_or_else(|| {
@@ -96,8 +98,12 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSess
     let mut sessions = Vec::with_capacity(opts.instances);
     for _ in 0..opts.instances.max(1) {
         let mut s = VisionSession::new(session::open(dir, vision_spec, opts.intra_threads)?, shape);
-        let out = s.run(&vec![0.0; s.input_len], 1)?;
+        let zeros = vec![0.0; s.input_len];
+        let out = s.run(&zeros, 1)?;
         check_output(&out, &manifest, patches, embed_dim, &vision_spec.path)?;
+        for _ in 1..opts.warmup_runs {
+            s.run(&zeros, 1)?;
+        }
         sessions.push(s);
     }
     let spec = ModelSpec {

@@ -24,6 +24,8 @@ pub fn serve_args(extra: &[&str]) -> ServeArgs {
         "serve",
         "--http-addr",
         "127.0.0.1:0",
+        "--grpc-addr",
+        "127.0.0.1:0",
         "--model",
         model.to_str().unwrap(),
     ];

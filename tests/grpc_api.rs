@@ -1,0 +1,268 @@
+//! `sea.v1.Affordance`, health and reflection over a real tonic client and server.
+
+mod common;
+
+use std::time::Duration;
+
+use sea_serve::api::grpc::pb;
+use sea_serve::api::grpc::pb::affordance_client::AffordanceClient;
+use tokio_stream::StreamExt;
+use tonic::Code;
+use tonic_health::pb::HealthCheckRequest;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+async fn client(server: &sea_serve::server::Server) -> AffordanceClient<tonic::transport::Channel> {
+    AffordanceClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap()
+}
+
+fn frame(image: Vec<u8>, id: u64) -> pb::PredictRequest {
+    pb::PredictRequest {
+        image,
+        frame_id: id,
+        top_k: 3,
+        ..Default::default()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unary_matches_http_for_the_same_image() {
+    let (server, base) = common::start(&[]).await;
+    let img = common::golden_image();
+    let g = client(&server)
+        .await
+        .predict(frame(img.clone(), 7))
+        .await
+        .unwrap()
+        .into_inner();
+    let h: serde_json::Value = reqwest::Client::new()
+        .post(format!("{base}/v1/affordance?top_k=3"))
+        .header("content-type", "image/jpeg")
+        .body(img)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(g.frame_id, 7);
+    assert_eq!(
+        (g.width, g.height),
+        (
+            h["image"]["width"].as_u64().unwrap() as u32,
+            h["image"]["height"].as_u64().unwrap() as u32
+        )
+    );
+    assert_eq!(g.predictions.len(), 3);
+    for (gp, hp) in g
+        .predictions
+        .iter()
+        .zip(h["predictions"].as_array().unwrap())
+    {
+        assert_eq!(gp.caption, hp["caption"].as_str().unwrap());
+        assert_eq!(
+            (gp.action.as_str(), gp.object.as_str()),
+            (
+                hp["action"].as_str().unwrap(),
+                hp["object"].as_str().unwrap()
+            )
+        );
+        assert!((gp.score - hp["score"].as_f64().unwrap()).abs() < 1e-12);
+    }
+    use base64::Engine as _;
+    let png = base64::engine::general_purpose::STANDARD
+        .decode(h["predictions"][0]["heatmap"]["data"].as_str().unwrap())
+        .unwrap();
+    let gh = g.predictions[0].heatmap.as_ref().unwrap();
+    assert_eq!(gh.data, png, "same heatmap bytes over both transports");
+    assert_eq!(
+        gh.peak.as_ref().map(|p| p.x),
+        h["predictions"][0]["heatmap"]["peak"]["x"]
+            .as_u64()
+            .map(|x| x as u32)
+    );
+
+    let info = client(&server)
+        .await
+        .get_model(pb::GetModelRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.name, "sea-tiny");
+    assert!(info.provenance_json.contains("\"synthetic\":true"));
+    common::stop(server).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stream_answers_in_order_and_survives_a_bad_frame() {
+    let (server, _) = common::start(&["--stream-max-inflight", "4"]).await;
+    let img = common::golden_image();
+    let n = 60u64;
+    let bad = 30u64;
+    let frames: Vec<pb::PredictRequest> = (0..n)
+        .map(|i| {
+            if i == bad {
+                frame(b"not an image".to_vec(), 1000 + i)
+            } else {
+                frame(img.clone(), 1000 + i)
+            }
+        })
+        .collect();
+    let mut out = client(&server)
+        .await
+        .predict_stream(tokio_stream::iter(frames))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut got = Vec::new();
+    while let Some(r) = out.next().await {
+        got.push(r.unwrap());
+    }
+    assert_eq!(got.len() as u64, n);
+    for (i, r) in got.iter().enumerate() {
+        assert_eq!(
+            r.frame_id,
+            1000 + i as u64,
+            "responses come back in request order"
+        );
+        if i as u64 == bad {
+            let e = r
+                .error
+                .as_ref()
+                .expect("the bad frame gets an error response");
+            assert_eq!(e.code, "undecodable_image");
+            assert!(r.predictions.is_empty());
+        } else {
+            assert!(r.error.is_none(), "frame {i}: {:?}", r.error);
+            assert_eq!(r.predictions.len(), 3);
+        }
+    }
+    common::stop(server).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn errors_map_to_grpc_codes_and_deadlines_are_honoured() {
+    let (server, _) = common::start(&[
+        "--max-batch-size",
+        "8",
+        "--max-queue-delay-us",
+        "1500000",
+        "--max-pixels",
+        "100000",
+    ])
+    .await;
+    let mut c = client(&server).await;
+    let mut req = tonic::Request::new(frame(common::golden_image(), 1));
+    req.set_timeout(Duration::from_millis(100));
+    let e = c.predict(req).await.unwrap_err();
+    assert_eq!(e.code(), Code::DeadlineExceeded, "{e}");
+
+    let e = c.predict(frame(b"garbage".to_vec(), 2)).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("not an image"));
+    let e = c
+        .predict(pb::PredictRequest {
+            top_k: 10_000,
+            ..frame(common::golden_image(), 3)
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    let e = c
+        .predict(frame(common::png_bomb(20_000, 20_000), 4))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted);
+    common::stop(server).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_goes_not_serving_serving_not_serving() {
+    // Enough warm-up work that the watch below starts before the model is ready.
+    let mut server =
+        sea_serve::server::Server::start(&common::serve_args(&["--warmup-runs", "300"]))
+            .await
+            .unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = HealthClient::new(channel);
+    let mut watch = health
+        .watch(HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let first = watch.next().await.unwrap().unwrap().status;
+    assert_eq!(
+        first,
+        ServingStatus::NotServing as i32,
+        "not serving while the model warms up"
+    );
+    server.wait_loaded().await.unwrap();
+    let second = watch.next().await.unwrap().unwrap().status;
+    assert_eq!(second, ServingStatus::Serving as i32);
+    let named = health
+        .check(HealthCheckRequest {
+            service: "sea.v1.Affordance".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(named.status, ServingStatus::Serving as i32);
+    let stopping = tokio::spawn(server.shutdown(Duration::from_secs(10)));
+    let third = watch.next().await.unwrap().unwrap().status;
+    assert_eq!(
+        third,
+        ServingStatus::NotServing as i32,
+        "not serving while draining"
+    );
+    drop(watch);
+    drop(health);
+    stopping.await.unwrap().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflection_lists_both_services() {
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+
+    let (server, _) = common::start(&[]).await;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut c = ServerReflectionClient::new(channel);
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut resp = c
+        .server_reflection_info(tokio_stream::iter(vec![req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let msg = resp.next().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = msg.message_response else {
+        panic!("no list")
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(
+        names.contains(&"sea.v1.Affordance".to_string()),
+        "{names:?}"
+    );
+    assert!(
+        names.contains(&"grpc.health.v1.Health".to_string()),
+        "{names:?}"
+    );
+    drop(resp);
+    common::stop(server).await;
+}
