@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# The whole benchmark in one run (docs/benchmarks.md): for each model, the raw ONNX Runtime
+# ceiling, sea-serve over HTTP and gRPC, and the Python FastAPI baseline, driven by the same
+# closed-loop load generator with the same 640x480 JPEG; then the plot and ratio tables.
+#   bench/run.sh                 # sea-tiny, sea-base fp32, sea-base int8
+#   SEA_BENCH_MODELS=tiny bench/run.sh
+#   SEA_BENCH_SECONDS=10 bench/run.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup-ort.sh
+./scripts/setup-venv.sh
+PY=$PWD/.venv/bin/python
+SECONDS_PER=${SEA_BENCH_SECONDS:-8}
+LEVELS=${SEA_BENCH_LEVELS:-1,2,4,8,16,32}
+THREADS=${SEA_BENCH_THREADS:-$(nproc)}
+OUT=docs/benchmarks
+mkdir -p "$OUT"
+cargo build --profile perf --bin sea-serve -p sea-serve -p sea-bench
+BIN=target/perf
+# The request image: a real 640x480 JPEG (a synthetic scene from the bundle, upscaled).
+IMG=$(mktemp --suffix .jpg)
+$PY - "$IMG" <<'PYEOF'
+import sys
+from PIL import Image
+Image.open("models/sea-tiny/golden/case0.jpg").convert("RGB").resize((640, 480), Image.BICUBIC).save(sys.argv[1], quality=90)
+PYEOF
+if [[ ! -f models/build/sea-base/manifest.json ]]; then
+  (cd models && $PY -m sea.export --random-init --config base --int8 --out build/sea-base)
+fi
+declare -A DIRS=([tiny]=models/sea-tiny [base]=models/build/sea-base [base-int8]=models/build/sea-base)
+declare -A FILES=([tiny]=vision [base]=vision [base-int8]=vision_int8)
+MODELS=${SEA_BENCH_MODELS:-tiny base base-int8}
+wait_ready() { for _ in $(seq 600); do curl -sf "$1" >/dev/null && return 0; sleep 0.1; done; echo "not ready: $1" >&2; return 1; }
+: > "$OUT/ceiling.csv"; : > "$OUT/load.csv"
+for m in $MODELS; do
+  dir=${DIRS[$m]}; vf=${FILES[$m]}
+  echo "== $m: raw ONNX Runtime ceiling" >&2
+  $BIN/sea-bench ceiling --model "$dir" --vision-file "$vf" --threads "$THREADS" --seconds "$SECONDS_PER" --label raw-ort | sed "s/,sea-[a-z]*,/,$m,/" >> "$OUT/ceiling.csv"
+  echo "== $m: sea-serve" >&2
+  SEA_LOG_FORMAT=json $BIN/sea-serve serve --model "$dir" --vision-file "$vf" --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
+    --intra-threads "$THREADS" --max-batch-size 8 --max-queue-delay-us 2000 --max-queue-size 256 2>/dev/null &
+  pid=$!
+  wait_ready http://127.0.0.1:18080/readyz
+  $BIN/sea-bench load --url http://127.0.0.1:18080/v1/affordance --protocol http --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/load.csv"
+  $BIN/sea-bench load --url http://127.0.0.1:15051 --protocol grpc --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/load.csv"
+  kill -TERM $pid; wait $pid || true
+  echo "== $m: Python baseline" >&2
+  SEA_MODEL=$dir SEA_VISION_FILE=$vf SEA_INTRA_THREADS=$THREADS $PY -m uvicorn server:app --app-dir bench/python_baseline \
+    --host 127.0.0.1 --port 18090 --log-level warning &
+  pid=$!
+  wait_ready http://127.0.0.1:18090/readyz
+  $BIN/sea-bench load --url http://127.0.0.1:18090/v1/affordance --protocol http --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label python-fastapi --model-label "$m" >> "$OUT/load.csv"
+  kill -TERM $pid; wait $pid || true
+done
+rm -f "$IMG"
+# One header per file.
+for f in ceiling load; do awk 'NR==1 || !/^system,/' "$OUT/$f.csv" > "$OUT/$f.tmp" && mv "$OUT/$f.tmp" "$OUT/$f.csv"; done
+$PY bench/report.py "$OUT"

@@ -1,0 +1,309 @@
+//! sea-bench: the numbers behind docs/benchmarks.md.
+//!
+//! - `ceiling`: ONNX Runtime alone (no server) on a bundle's vision model plus the heatmap
+//!   postprocessing of the top pair, at several batch sizes;
+//! - `load`: a closed-loop load generator (N concurrent clients, each sending the next
+//!   request when the last is answered) against an HTTP or gRPC endpoint, with the server's
+//!   CPU time and peak RSS read from /proc.
+//!
+//! Both print CSV rows on stdout. Loopback targets only.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use clap::{Parser, Subcommand};
+use sea_serve::api::grpc::pb;
+use sea_serve::engine::heatmap_values;
+use sea_serve::model::{self, LoadOptions};
+use sea_serve::postprocess as pp;
+
+#[derive(Parser)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Raw ONNX Runtime ceiling: vision model + top-1 heatmap, per batch size.
+    Ceiling(CeilingArgs),
+    /// Closed-loop load against a server.
+    Load(LoadArgs),
+}
+
+#[derive(clap::Args)]
+struct CeilingArgs {
+    #[arg(long, default_value = "models/sea-tiny")]
+    model: PathBuf,
+    #[arg(long, default_value = "vision")]
+    vision_file: String,
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16")]
+    batches: Vec<usize>,
+    /// Seconds per batch size.
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Heatmap size (the image size the server would upsample to).
+    #[arg(long, default_value_t = 640)]
+    width: u32,
+    #[arg(long, default_value_t = 480)]
+    height: u32,
+    /// Label for the `system` column.
+    #[arg(long, default_value = "raw-ort")]
+    label: String,
+}
+
+#[derive(clap::Args)]
+struct LoadArgs {
+    /// http://127.0.0.1:8080/v1/affordance (HTTP) or http://127.0.0.1:50051 (gRPC).
+    #[arg(long)]
+    url: String,
+    #[arg(long, default_value = "http")]
+    protocol: String,
+    #[arg(long)]
+    image: PathBuf,
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16,32")]
+    concurrency: Vec<usize>,
+    /// Seconds per concurrency level (after a 1 s warm-up).
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// Server process id, for CPU and RSS.
+    #[arg(long)]
+    pid: Option<u32>,
+    #[arg(long)]
+    label: String,
+    /// Model label for the CSV.
+    #[arg(long, default_value = "sea-tiny")]
+    model_label: String,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() as f64 - 1.0) * q).round() as usize]
+}
+
+fn ceiling(args: CeilingArgs) -> anyhow::Result<()> {
+    let CeilingArgs {
+        model: model_dir,
+        vision_file,
+        batches,
+        seconds,
+        threads,
+        width: w,
+        height: h,
+        label,
+    } = args;
+    sea_serve::ort_env::environment(None)?;
+    let opts = LoadOptions {
+        instances: 1,
+        intra_threads: threads,
+        vision_file,
+        warmup_runs: 3,
+    };
+    let (spec, mut sessions) = model::load(&model_dir, &opts)?;
+    let s = &mut sessions[0];
+    let beta = spec.manifest.heatmap.beta;
+    println!("system,model,batch,latency_ms_p50,latency_ms_p99,images_per_s");
+    for &b in &batches {
+        let input: Vec<f32> = (0..s.input_len * b)
+            .map(|i| ((i % 255) as f32 / 127.0) - 1.0)
+            .collect();
+        s.run(&input, b)?;
+        let mut lat = Vec::new();
+        let start = Instant::now();
+        let mut images = 0usize;
+        while start.elapsed().as_secs_f64() < seconds {
+            let t = Instant::now();
+            let out = s.run(&input, b)?;
+            let (a, o, p) = (
+                out.action_logits.len() / b,
+                out.object_logits.len() / b,
+                out.patch_embeds.len() / b,
+            );
+            for i in 0..b {
+                let scores = pp::pair_scores(
+                    &pp::softmax(&out.action_logits[i * a..(i + 1) * a]),
+                    &pp::softmax(&out.object_logits[i * o..(i + 1) * o]),
+                    &spec.pairs,
+                );
+                let best = pp::top_k(&scores, 5)[0];
+                let map = heatmap_values(
+                    &spec,
+                    &out.patch_embeds[i * p..(i + 1) * p],
+                    &spec.pairs[best].text_embed,
+                    w,
+                    h,
+                    beta,
+                );
+                std::hint::black_box(pp::stats(&map, w as usize));
+            }
+            lat.push(t.elapsed().as_secs_f64() * 1e3);
+            images += b;
+        }
+        let total = start.elapsed().as_secs_f64();
+        lat.sort_by(f64::total_cmp);
+        println!(
+            "{label},{},{b},{:.3},{:.3},{:.2}",
+            spec.manifest.name,
+            percentile(&lat, 0.5),
+            percentile(&lat, 0.99),
+            images as f64 / total
+        );
+    }
+    Ok(())
+}
+
+/// (utime + stime) seconds and peak RSS (bytes) of a process.
+fn proc_stats(pid: u32) -> Option<(f64, u64)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let hwm = status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse::<u64>()
+        .ok()?
+        * 1024;
+    Some((ticks / 100.0, hwm))
+}
+
+enum Target {
+    Http(reqwest::Client, String),
+    Grpc(pb::affordance_client::AffordanceClient<tonic::transport::Channel>),
+}
+
+impl Target {
+    async fn send(&mut self, image: &Arc<Vec<u8>>) -> bool {
+        match self {
+            Target::Http(c, url) => {
+                match c
+                    .post(url.as_str())
+                    .header("content-type", "image/jpeg")
+                    .body(image.as_ref().clone())
+                    .send()
+                    .await
+                {
+                    Ok(r) => r.status().is_success() && r.bytes().await.is_ok(),
+                    Err(_) => false,
+                }
+            }
+            Target::Grpc(c) => c
+                .predict(pb::PredictRequest {
+                    image: image.as_ref().clone(),
+                    ..Default::default()
+                })
+                .await
+                .is_ok(),
+        }
+    }
+}
+
+async fn target(protocol: &str, url: &str) -> anyhow::Result<Target> {
+    if !url.contains("127.0.0.1") && !url.contains("localhost") {
+        bail!("loopback targets only");
+    }
+    Ok(match protocol {
+        "http" => Target::Http(
+            reqwest::Client::builder()
+                .pool_max_idle_per_host(64)
+                .build()?,
+            url.to_string(),
+        ),
+        "grpc" => Target::Grpc(
+            pb::affordance_client::AffordanceClient::connect(url.to_string())
+                .await?
+                .max_decoding_message_size(64 << 20),
+        ),
+        other => bail!("unknown protocol {other}"),
+    })
+}
+
+async fn load(args: LoadArgs) -> anyhow::Result<()> {
+    let LoadArgs {
+        url,
+        protocol,
+        image,
+        concurrency: levels,
+        seconds,
+        pid,
+        label,
+        model_label,
+    } = args;
+    let img = Arc::new(std::fs::read(&image).with_context(|| image.display().to_string())?);
+    println!(
+        "system,model,protocol,concurrency,requests,errors,throughput_rps,p50_ms,p90_ms,p99_ms,server_cpu_cores,peak_rss_mb"
+    );
+    for &n in &levels {
+        let stop = Arc::new(AtomicBool::new(false));
+        let measuring = Arc::new(AtomicBool::new(false));
+        let mut tasks = Vec::new();
+        for _ in 0..n {
+            let mut t = target(&protocol, &url).await?;
+            let (img, stop, measuring) = (img.clone(), stop.clone(), measuring.clone());
+            tasks.push(tokio::spawn(async move {
+                let (mut lat, mut errors) = (Vec::new(), 0usize);
+                while !stop.load(Ordering::Relaxed) {
+                    let start = Instant::now();
+                    let ok = t.send(&img).await;
+                    if measuring.load(Ordering::Relaxed) {
+                        if ok {
+                            lat.push(start.elapsed().as_secs_f64() * 1e3);
+                        } else {
+                            errors += 1;
+                        }
+                    }
+                }
+                (lat, errors)
+            }));
+        }
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let before = pid.and_then(proc_stats);
+        measuring.store(true, Ordering::Relaxed);
+        let t0 = Instant::now();
+        tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
+        measuring.store(false, Ordering::Relaxed);
+        let elapsed = t0.elapsed().as_secs_f64();
+        let after = pid.and_then(proc_stats);
+        stop.store(true, Ordering::Relaxed);
+        let (mut lat, mut errors) = (Vec::new(), 0);
+        for t in tasks {
+            let (l, e) = t.await?;
+            lat.extend(l);
+            errors += e;
+        }
+        lat.sort_by(f64::total_cmp);
+        let cpu = match (before, after) {
+            (Some(b), Some(a)) => format!("{:.2}", (a.0 - b.0) / elapsed),
+            _ => String::new(),
+        };
+        let rss = after
+            .map(|a| format!("{:.1}", a.1 as f64 / 1e6))
+            .unwrap_or_default();
+        println!(
+            "{label},{model_label},{protocol},{n},{},{errors},{:.2},{:.2},{:.2},{:.2},{cpu},{rss}",
+            lat.len(),
+            lat.len() as f64 / elapsed,
+            percentile(&lat, 0.5),
+            percentile(&lat, 0.9),
+            percentile(&lat, 0.99)
+        );
+    }
+    Ok(())
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    match Cli::parse().cmd {
+        Cmd::Ceiling(args) => tokio::task::spawn_blocking(move || ceiling(args)).await?,
+        Cmd::Load(args) => load(args).await,
+    }
+}

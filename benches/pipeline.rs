@@ -1,0 +1,78 @@
+//! Micro-benchmarks of the per-request CPU work outside ONNX Runtime:
+//! decode + resize + normalise of a 640×480 JPEG, and heatmap postprocessing.
+//!
+//!     cargo bench --bench pipeline
+
+use std::hint::black_box;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use fast_image_resize::Resizer;
+use image::{Rgb, RgbImage};
+use sea_serve::imaging::{self, ImageLimits};
+use sea_serve::model::manifest::Manifest;
+use sea_serve::postprocess as pp;
+
+fn scene_jpeg() -> Vec<u8> {
+    // A textured 640x480 scene (not flat colour, so the decoder does real work).
+    let img = RgbImage::from_fn(640, 480, |x, y| {
+        let v = ((x * 7 + y * 13) ^ (x * y)) as u8;
+        Rgb([v, v.wrapping_mul(3), (x / 3) as u8])
+    });
+    let mut out = Vec::new();
+    jpeg_encoder::Encoder::new(&mut out, 90)
+        .encode(img.as_raw(), 640, 480, jpeg_encoder::ColorType::Rgb)
+        .unwrap();
+    out
+}
+
+fn bench(c: &mut Criterion) {
+    let manifest =
+        Manifest::load(std::path::Path::new("models/sea-tiny")).expect("models/sea-tiny");
+    let spec = manifest.preprocess.clone();
+    let jpeg = scene_jpeg();
+    let limits = ImageLimits {
+        max_pixels: 40_000_000,
+        max_dimension: 16_384,
+    };
+    c.bench_function("preprocess/jpeg640x480_decode_resize_normalise", |b| {
+        let mut resizer = Resizer::new();
+        let mut out = Vec::new();
+        b.iter(|| {
+            let img = imaging::decode(black_box(&jpeg), limits).unwrap();
+            imaging::to_tensor(&img, &spec, &mut resizer, &mut out).unwrap();
+            black_box(&out);
+        })
+    });
+    let img = imaging::decode(&jpeg, limits).unwrap();
+    c.bench_function("preprocess/resize_normalise_only", |b| {
+        let mut resizer = Resizer::new();
+        let mut out = Vec::new();
+        b.iter(|| imaging::to_tensor(black_box(&img), &spec, &mut resizer, &mut out).unwrap())
+    });
+
+    let (gh, gw, d) = (manifest.grid.height, manifest.grid.width, 64usize);
+    let patches: Vec<f32> = (0..gh * gw * d)
+        .map(|i| ((i * 31 % 97) as f32 / 97.0) - 0.5)
+        .collect();
+    let text = pp::unit(&(0..d).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>());
+    c.bench_function(
+        "postprocess/heatmap640x480_cosine_upsample_minmax_stats",
+        |b| {
+            b.iter(|| {
+                let grid = pp::cosine_map(black_box(&patches), d, &text);
+                let mut map = pp::upsample(&grid, gw, gh, 640, 480);
+                pp::normalise_threshold(&mut map, 0.5);
+                black_box(pp::stats(&map, 640));
+            })
+        },
+    );
+    let grid = pp::cosine_map(&patches, d, &text);
+    let mut map = pp::upsample(&grid, gw, gh, 640, 480);
+    pp::normalise_threshold(&mut map, 0.5);
+    c.bench_function("postprocess/png_encode640x480", |b| {
+        b.iter(|| black_box(pp::png_gray(black_box(&map), 640, 480)))
+    });
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
