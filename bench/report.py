@@ -34,16 +34,19 @@ for m in models:
         lines.append(f"| {b} | {float(ceil[b]['latency_ms_p50']):.2f} | {float(ceil[b]['images_per_s']):.1f} | "
                      f"{float(ceil[b]['images_per_s']) / float(ceil[1]['images_per_s']):.2f} |")
     lines.append("")
-    lines.append("| system | saturated req/s (at conc.) | / raw ceiling | / Python | p99 at saturation ms | p99 / Python p99 | p50 at conc. 1 ms | − raw b1 ms | peak RSS MB | errors |")
+    top = max(int(r["concurrency"]) for r in load if r["model"] == m)
+    py_top = next((x for x in series.get("python-fastapi (http)", []) if int(x["concurrency"]) == top), None)
+    lines.append(f"| system | saturated req/s (at conc.) | / raw ceiling | / Python | p99 at conc. {top} ms | p99 / Python p99 (conc. {top}) | p50 at conc. 1 ms | − raw b1 ms | peak RSS MB | errors |")
     lines.append("|---|---|---|---|---|---|---|---|---|---|")
     for k, r in sat.items():
         c1 = next(x for x in series[k] if x["concurrency"] == "1")
         thr = float(r["throughput_rps"])
         vs_py = f"{thr / float(py['throughput_rps']):.2f}" if py else ""
-        p99_py = f"{float(r['p99_ms']) / float(py['p99_ms']):.2f}" if py else ""
+        r_top = next(x for x in series[k] if int(x["concurrency"]) == top)
+        p99_py = f"{float(r_top['p99_ms']) / float(py_top['p99_ms']):.2f}" if py_top else ""
         rss = max(float(x["peak_rss_mb"] or 0) for x in series[k])
         errs = sum(int(x["errors"]) for x in series[k])
-        lines.append(f"| {k} | {thr:.1f} ({r['concurrency']}) | {thr / best:.3f} | {vs_py} | {float(r['p99_ms']):.1f} | {p99_py} | "
+        lines.append(f"| {k} | {thr:.1f} ({r['concurrency']}) | {thr / best:.3f} | {vs_py} | {float(r_top['p99_ms']):.1f} | {p99_py} | "
                      f"{float(c1['p50_ms']):.2f} | {float(c1['p50_ms']) - b1:+.2f} | {rss:.0f} | {errs} |")
     lines.append(f"\nraw ceiling: {best:.1f} images/s at batch {best_b}; raw batch-1 p50 {b1:.2f} ms\n")
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))

@@ -15,7 +15,7 @@ LEVELS=${SEA_BENCH_LEVELS:-1,2,4,8,16,32}
 THREADS=${SEA_BENCH_THREADS:-$(nproc)}
 OUT=docs/benchmarks
 mkdir -p "$OUT"
-cargo build --profile perf --bin sea-serve -p sea-serve -p sea-bench
+cargo build --profile perf -p sea-serve -p sea-bench --bins
 BIN=target/perf
 # The request image: a real 640x480 JPEG (a synthetic scene from the bundle, upscaled).
 IMG=$(mktemp --suffix .jpg)
@@ -38,7 +38,7 @@ for m in $MODELS; do
   $BIN/sea-bench ceiling --model "$dir" --vision-file "$vf" --threads "$THREADS" --seconds "$SECONDS_PER" --label raw-ort | sed "s/,sea-[a-z]*,/,$m,/" >> "$OUT/ceiling.csv"
   echo "== $m: sea-serve" >&2
   SEA_LOG_FORMAT=json $BIN/sea-serve serve --model "$dir" --vision-file "$vf" --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
-    --intra-threads "$THREADS" --max-batch-size 8 --max-queue-delay-us 2000 --max-queue-size 256 2>/dev/null &
+    --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2>/dev/null &
   pid=$!
   wait_ready http://127.0.0.1:18080/readyz
   $BIN/sea-bench load --url http://127.0.0.1:18080/v1/affordance --protocol http --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/load.csv"

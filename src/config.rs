@@ -48,7 +48,8 @@ pub struct ModelArgs {
     #[arg(long, env = "SEA_MAX_BATCH_SIZE", default_value_t = 8)]
     pub max_batch_size: usize,
     /// Longest wait, in microseconds from a batch's first image, before the batch closes.
-    #[arg(long, env = "SEA_MAX_QUEUE_DELAY_US", default_value_t = 2000)]
+    /// 0 (Triton's default): take what is queued when an instance is free, never wait.
+    #[arg(long, env = "SEA_MAX_QUEUE_DELAY_US", default_value_t = 0)]
     pub max_queue_delay_us: u64,
     /// Images that may wait in the queue; beyond it requests are rejected at once (503).
     #[arg(long, env = "SEA_MAX_QUEUE_SIZE", default_value_t = 64)]

@@ -1,13 +1,27 @@
 use clap::Parser;
 use sea_serve::config::{Cli, Command};
 
-#[tokio::main]
-async fn main() -> std::process::ExitCode {
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    let result = match cli.command {
-        Command::Serve(args) => sea_serve::server::run(args).await,
-        Command::Predict(args) => sea_serve::predict_cli::run(args).await,
+    // Blocking-pool threads run decode and postprocessing: a few per core keep the cores
+    // busy; hundreds (tokio's default limit) only add malloc arenas and memory.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .max_blocking_threads(2 * num_cpus::get())
+        .build();
+    let runtime = match runtime {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("sea-serve: cannot start the async runtime: {e}");
+            return std::process::ExitCode::FAILURE;
+        }
     };
+    let result = runtime.block_on(async {
+        match cli.command {
+            Command::Serve(args) => sea_serve::server::run(args).await,
+            Command::Predict(args) => sea_serve::predict_cli::run(args).await,
+        }
+    });
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

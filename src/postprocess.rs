@@ -4,7 +4,8 @@
 
 use std::io::Cursor;
 
-use image::{ExtendedColorType, ImageEncoder, codecs::png::PngEncoder};
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{ExtendedColorType, ImageEncoder};
 
 use crate::model::Pair;
 
@@ -136,7 +137,8 @@ pub fn stats(map: &[f32], w: usize) -> MapStats {
     }
 }
 
-/// 8-bit grayscale PNG of a [0,1] map (value · 255, rounded).
+/// 8-bit grayscale PNG of a [0,1] map (value · 255, rounded). Fast compression: heatmaps
+/// are mostly zeros, so it costs little size and saves most of the encoding time.
 pub fn png_gray(map: &[f32], w: u32, h: u32) -> Vec<u8> {
     let px: Vec<u8> = map
         .iter()
@@ -144,7 +146,8 @@ pub fn png_gray(map: &[f32], w: u32, h: u32) -> Vec<u8> {
         .collect();
     let mut out = Cursor::new(Vec::new());
     // Encoding an in-memory buffer of the right length cannot fail.
-    let _ = PngEncoder::new(&mut out).write_image(&px, w, h, ExtendedColorType::L8);
+    let _ = PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
+        .write_image(&px, w, h, ExtendedColorType::L8);
     out.into_inner()
 }
 

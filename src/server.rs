@@ -6,6 +6,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
+use axum::serve::ListenerExt;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
@@ -119,7 +120,8 @@ fn grpc_server(
         .add_service(health)
         .add_service(reflection)
         .add_service(service);
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    // TCP_NODELAY: without it small HTTP/2 frames wait for delayed ACKs (~40 ms per call).
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     Ok(tokio::spawn(router.serve_with_incoming_shutdown(
         incoming,
         stop.cancelled_owned(),
@@ -159,6 +161,9 @@ impl Server {
         let app = http::router(state.clone());
         let token = stop.clone();
         let http = tokio::spawn(async move {
+            let listener = listener.tap_io(|tcp| {
+                let _ = tcp.set_nodelay(true);
+            });
             axum::serve(listener, app.into_make_service())
                 .with_graceful_shutdown(token.cancelled_owned())
                 .await
