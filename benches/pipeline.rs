@@ -12,8 +12,21 @@ use sea_serve::imaging::{self, ImageLimits};
 use sea_serve::model::manifest::Manifest;
 use sea_serve::postprocess as pp;
 
+/// The bench's request image: a synthetic scene of the bundle, upscaled to 640x480.
+fn scene_from_golden() -> Vec<u8> {
+    let img = image::open("models/sea-tiny/golden/case0.jpg")
+        .expect("golden image")
+        .to_rgb8();
+    let img = image::imageops::resize(&img, 640, 480, image::imageops::FilterType::Triangle);
+    let mut out = Vec::new();
+    jpeg_encoder::Encoder::new(&mut out, 90)
+        .encode(img.as_raw(), 640, 480, jpeg_encoder::ColorType::Rgb)
+        .unwrap();
+    out
+}
+
+/// A worst case: high-frequency texture everywhere (many non-zero DCT coefficients).
 fn scene_jpeg() -> Vec<u8> {
-    // A textured 640x480 scene (not flat colour, so the decoder does real work).
     let img = RgbImage::from_fn(640, 480, |x, y| {
         let v = ((x * 7 + y * 13) ^ (x * y)) as u8;
         Rgb([v, v.wrapping_mul(3), (x / 3) as u8])
@@ -34,15 +47,31 @@ fn bench(c: &mut Criterion) {
         max_pixels: 40_000_000,
         max_dimension: 16_384,
     };
-    c.bench_function("preprocess/jpeg640x480_decode_resize_normalise", |b| {
-        let mut resizer = Resizer::new();
-        let mut out = Vec::new();
-        b.iter(|| {
-            let img = imaging::decode(black_box(&jpeg), limits).unwrap();
-            imaging::to_tensor(&img, &spec, &mut resizer, &mut out).unwrap();
-            black_box(&out);
-        })
-    });
+    let scene = scene_from_golden();
+    c.bench_function(
+        "preprocess/scene_jpeg640x480_decode_resize_normalise",
+        |b| {
+            let mut resizer = Resizer::new();
+            let mut out = Vec::new();
+            b.iter(|| {
+                let img = imaging::decode(black_box(&scene), limits).unwrap();
+                imaging::to_tensor(&img, &spec, &mut resizer, &mut out).unwrap();
+                black_box(&out);
+            })
+        },
+    );
+    c.bench_function(
+        "preprocess/textured_jpeg640x480_decode_resize_normalise",
+        |b| {
+            let mut resizer = Resizer::new();
+            let mut out = Vec::new();
+            b.iter(|| {
+                let img = imaging::decode(black_box(&jpeg), limits).unwrap();
+                imaging::to_tensor(&img, &spec, &mut resizer, &mut out).unwrap();
+                black_box(&out);
+            })
+        },
+    );
     let img = imaging::decode(&jpeg, limits).unwrap();
     c.bench_function("preprocess/resize_normalise_only", |b| {
         let mut resizer = Resizer::new();
