@@ -8,7 +8,7 @@ use image::{Rgb, RgbImage};
 
 use crate::api::http::AffordanceResponse;
 use crate::config::PredictArgs;
-use crate::engine::{Engine, HeatmapEncoding, PredictOptions, PredictRequest};
+use crate::engine::{HeatmapEncoding, PredictOptions, PredictRequest};
 use crate::telemetry::Metrics;
 
 /// Runs the command.
@@ -39,7 +39,8 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
             &args.overlay,
             pred.predictions.first().and_then(|p| p.heatmap.as_ref()),
         ) {
-            let img = crate::imaging::decode(&bytes, engine_limits(&engine))?.to_rgb8();
+            let limits = crate::server::engine_settings(&args.model).1.limits;
+            let img = crate::imaging::decode(&bytes, limits)?.to_rgb8();
             let out = dir.join(format!(
                 "{}.overlay.png",
                 path.file_stem().unwrap_or_default().to_string_lossy()
@@ -67,13 +68,6 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
     }
     engine.shutdown();
     Ok(())
-}
-
-fn engine_limits(_e: &Engine) -> crate::imaging::ImageLimits {
-    crate::imaging::ImageLimits {
-        max_pixels: u64::MAX,
-        max_dimension: u32::MAX,
-    }
 }
 
 /// Red heatmap blended over the image (alpha = heat · 0.6).

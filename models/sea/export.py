@@ -130,8 +130,8 @@ def write_golden(model: SEA, out: Path, data: Path, split: str, actions, objects
     cfg = model.cfg
     test = load_split(data, split).test
     chosen, seen_pairs = [], set()
-    for s in test:  # the first image of `count` different pairs, spread over the split
-        if (s.action, s.obj) not in seen_pairs and len(chosen) < count and len(seen_pairs) % 1 == 0:
+    for s in test:  # the first image of each of the first `count` pairs (folder order)
+        if (s.action, s.obj) not in seen_pairs:
             seen_pairs.add((s.action, s.obj))
             chosen.append(s)
         if len(chosen) == count:
