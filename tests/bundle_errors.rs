@@ -1,0 +1,119 @@
+//! A broken bundle is refused at load with a message naming the file and the problem.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use sea_serve::model::{self, LoadOptions};
+
+fn copy_bundle(name: &str) -> PathBuf {
+    let dst = std::env::temp_dir().join(format!("sea-bundle-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dst);
+    std::fs::create_dir_all(&dst).unwrap();
+    for entry in std::fs::read_dir(common::bundle()).unwrap() {
+        let p = entry.unwrap().path();
+        if p.is_file() {
+            std::fs::copy(&p, dst.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    dst
+}
+
+fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+    let path = dir.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    f(&mut m);
+    std::fs::write(path, serde_json::to_string(&m).unwrap()).unwrap();
+}
+
+fn load_error(dir: &Path) -> String {
+    sea_serve::ort_env::environment(None).expect("ONNX Runtime");
+    let opts = LoadOptions {
+        instances: 1,
+        intra_threads: 1,
+        vision_file: "vision".into(),
+        warmup_runs: 1,
+    };
+    let err = model::load(dir, &opts)
+        .err()
+        .expect("the broken bundle must be refused")
+        .to_string();
+    let _ = std::fs::remove_dir_all(dir);
+    err
+}
+
+#[test]
+fn each_breakage_names_the_file_and_the_problem() {
+    let cases: Vec<(&str, Box<dyn FnOnce(&Path)>, &[&str])> = vec![
+        (
+            "beta",
+            Box::new(|d| edit_manifest(d, |m| m["heatmap"]["beta"] = 1.5.into())),
+            &["manifest.json", "beta"],
+        ),
+        (
+            "pair",
+            Box::new(|d| {
+                edit_manifest(d, |m| {
+                    m["pairs"]
+                        .as_array_mut()
+                        .unwrap()
+                        .push(serde_json::json!(["juggle", "knife"]))
+                })
+            }),
+            &["manifest.json", "juggle"],
+        ),
+        (
+            "missing vision",
+            Box::new(|d| std::fs::remove_file(d.join("vision.onnx")).unwrap()),
+            &["vision.onnx", "missing"],
+        ),
+        (
+            "missing tokenizer",
+            Box::new(|d| std::fs::remove_file(d.join("tokenizer.json")).unwrap()),
+            &["tokenizer.json"],
+        ),
+        (
+            "tensor name",
+            Box::new(|d| {
+                edit_manifest(d, |m| {
+                    m["files"]["vision"]["outputs"][0]["name"] = "logits".into()
+                })
+            }),
+            &["vision.onnx", "logits"],
+        ),
+        (
+            "vocabulary size",
+            Box::new(|d| {
+                edit_manifest(d, |m| {
+                    m["actions"]
+                        .as_array_mut()
+                        .unwrap()
+                        .push(serde_json::json!({"label": "juggle", "phrase": "juggle"}))
+                })
+            }),
+            &["vision.onnx", "action_logits", "vocabulary size"],
+        ),
+        (
+            "not onnx",
+            Box::new(|d| std::fs::write(d.join("text.onnx"), b"not onnx").unwrap()),
+            &["text.onnx"],
+        ),
+        (
+            "not json",
+            Box::new(|d| std::fs::write(d.join("manifest.json"), b"{").unwrap()),
+            &["manifest.json", "invalid manifest"],
+        ),
+    ];
+    for (name, breakage, expected) in cases {
+        let dir = copy_bundle(&name.replace(' ', "-"));
+        breakage(&dir);
+        let msg = load_error(&dir);
+        for needle in expected {
+            assert!(
+                msg.contains(needle),
+                "{name}: {msg:?} does not mention {needle:?}"
+            );
+        }
+    }
+}
