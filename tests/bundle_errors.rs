@@ -45,7 +45,13 @@ fn load_error(dir: &Path) -> String {
 
 #[test]
 fn each_breakage_names_the_file_and_the_problem() {
-    let cases: Vec<(&str, Box<dyn FnOnce(&Path)>, &[&str])> = vec![
+    // (name, how to break the copy, what the error must mention)
+    type Case = (
+        &'static str,
+        Box<dyn FnOnce(&Path)>,
+        &'static [&'static str],
+    );
+    let cases: Vec<Case> = vec![
         (
             "beta",
             Box::new(|d| edit_manifest(d, |m| m["heatmap"]["beta"] = 1.5.into())),
