@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::oneshot;
 
 use crate::batcher::{Batcher, BatcherConfig, Inference, Job};
+use crate::config::ModelArgs;
 use crate::error::{Result, SeaError};
 use crate::imaging::{self, ImageLimits};
 use crate::model::{self, LoadOptions, ModelSpec};
@@ -113,6 +114,30 @@ pub struct EngineConfig {
     pub max_top_k: usize,
 }
 
+/// Load and engine settings from the model flags.
+pub fn settings(m: &ModelArgs) -> (LoadOptions, EngineConfig) {
+    let load = LoadOptions {
+        instances: m.instances.max(1),
+        intra_threads: m.resolved_intra_threads(),
+        vision_file: m.vision_file.clone(),
+        warmup_runs: m.warmup_runs.max(1),
+    };
+    let cfg = EngineConfig {
+        limits: ImageLimits {
+            max_pixels: m.max_pixels,
+            max_dimension: m.max_dimension,
+        },
+        batcher: BatcherConfig {
+            max_batch_size: m.max_batch_size.max(1),
+            max_queue_delay: Duration::from_micros(m.max_queue_delay_us),
+            max_queue_size: m.max_queue_size.max(1),
+        },
+        default_top_k: m.default_top_k,
+        max_top_k: m.max_top_k,
+    };
+    (load, cfg)
+}
+
 /// A loaded model with its batcher.
 pub struct Engine {
     pub spec: Arc<ModelSpec>,
@@ -136,6 +161,7 @@ impl Engine {
     ) -> Result<Engine> {
         let (spec, sessions) = model::load(dir, opts)?;
         let m = &spec.manifest;
+        metrics.model_info.reset(); // one series: the model being served (hot reload swaps it)
         metrics
             .model_info
             .with_label_values(&[m.name.as_str(), m.version.as_str()])
@@ -147,6 +173,21 @@ impl Engine {
             metrics,
             cfg,
         })
+    }
+
+    /// Loads the bundle at `dir` with the model flags `m` on the blocking pool (the ONNX
+    /// Runtime library first, so its errors come first).
+    pub async fn from_args(
+        m: &ModelArgs,
+        dir: &std::path::Path,
+        metrics: Arc<Metrics>,
+    ) -> Result<Engine> {
+        crate::ort_env::environment(m.ort_lib.as_deref())?;
+        let (load, cfg) = settings(m);
+        let dir = dir.to_path_buf();
+        tokio::task::spawn_blocking(move || Engine::load(&dir, &load, cfg, metrics))
+            .await
+            .map_err(SeaError::internal)?
     }
 
     /// Images waiting in the queue.

@@ -8,13 +8,14 @@ use image::{Rgb, RgbImage};
 
 use crate::api::http::AffordanceResponse;
 use crate::config::PredictArgs;
-use crate::engine::{HeatmapEncoding, PredictOptions, PredictRequest};
+use crate::engine::{Engine, HeatmapEncoding, PredictOptions, PredictRequest};
 use crate::telemetry::Metrics;
 
 /// Runs the command.
 pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
     crate::server::init_logging(crate::config::LogFormat::Human);
-    let engine = crate::server::load_engine(&args.model, Arc::new(Metrics::new())).await?;
+    let engine =
+        Engine::from_args(&args.model, &args.model.model, Arc::new(Metrics::new())).await?;
     if let Some(dir) = &args.overlay {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
@@ -39,7 +40,7 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
             &args.overlay,
             pred.predictions.first().and_then(|p| p.heatmap.as_ref()),
         ) {
-            let limits = crate::server::engine_settings(&args.model).1.limits;
+            let limits = crate::engine::settings(&args.model).1.limits;
             let img = crate::imaging::decode(&bytes, limits)?.to_rgb8();
             let out = dir.join(format!(
                 "{}.overlay.png",

@@ -12,11 +12,8 @@ use tokio_util::sync::CancellationToken;
 
 use crate::api::grpc::{AffordanceService, pb};
 use crate::api::{http, state::AppState};
-use crate::batcher::BatcherConfig;
-use crate::config::{LogFormat, ModelArgs, ServeArgs};
-use crate::engine::{Engine, EngineConfig};
-use crate::imaging::ImageLimits;
-use crate::model::LoadOptions;
+use crate::config::{LogFormat, ServeArgs};
+use crate::engine::Engine;
 use crate::telemetry::Metrics;
 
 /// Starts `tracing` output in the chosen format (RUST_LOG filters; default `info`).
@@ -30,41 +27,6 @@ pub fn init_logging(format: LogFormat) {
         LogFormat::Json => builder.json().try_init(),
         LogFormat::Human => builder.try_init(),
     };
-}
-
-/// Engine and load settings from the model flags.
-pub fn engine_settings(m: &ModelArgs) -> (LoadOptions, EngineConfig) {
-    let load = LoadOptions {
-        instances: m.instances.max(1),
-        intra_threads: m.resolved_intra_threads(),
-        vision_file: m.vision_file.clone(),
-        warmup_runs: m.warmup_runs.max(1),
-    };
-    let cfg = EngineConfig {
-        limits: ImageLimits {
-            max_pixels: m.max_pixels,
-            max_dimension: m.max_dimension,
-        },
-        batcher: BatcherConfig {
-            max_batch_size: m.max_batch_size.max(1),
-            max_queue_delay: Duration::from_micros(m.max_queue_delay_us),
-            max_queue_size: m.max_queue_size.max(1),
-        },
-        default_top_k: m.default_top_k,
-        max_top_k: m.max_top_k,
-    };
-    (load, cfg)
-}
-
-/// Loads the engine on the blocking pool (ORT library first, so its errors come first).
-pub async fn load_engine(m: &ModelArgs, metrics: Arc<Metrics>) -> anyhow::Result<Engine> {
-    crate::ort_env::environment(m.ort_lib.as_deref())?;
-    let (load, cfg) = engine_settings(m);
-    let dir = m.model.clone();
-    let engine = tokio::task::spawn_blocking(move || Engine::load(&dir, &load, cfg, metrics))
-        .await?
-        .with_context(|| format!("cannot load model bundle {}", m.model.display()))?;
-    Ok(engine)
 }
 
 /// gRPC health service names reported: the server as a whole and the affordance service.
@@ -139,6 +101,7 @@ impl Server {
             metrics.clone(),
             deadline,
             args.max_body_bytes,
+            Some(args.model.clone()),
         ));
         let listener = tokio::net::TcpListener::bind(args.http_addr)
             .await
@@ -172,7 +135,9 @@ impl Server {
         let st = state.clone();
         let reporter = health.clone();
         let loader = tokio::spawn(async move {
-            let engine = load_engine(&model, metrics).await?;
+            let engine = Engine::from_args(&model, &model.model, metrics)
+                .await
+                .with_context(|| format!("cannot load model bundle {}", model.model.display()))?;
             let m = &engine.spec.manifest;
             tracing::info!(model = %m.name, version = %m.version, pairs = engine.spec.pairs.len(), "model warm, ready");
             st.set_engine(Arc::new(engine));
@@ -238,13 +203,32 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
             return server.shutdown(Duration::from_secs(args.drain_timeout_s)).await;
         }
     }
-    shutdown_signal().await;
+    reload_on_sighup(&server.state).await;
     tracing::info!("shutdown signal: draining");
     server
         .shutdown(Duration::from_secs(args.drain_timeout_s))
         .await?;
     tracing::info!("drained, exiting");
     Ok(())
+}
+
+/// Serves SIGHUP as "reload the model from disk" until SIGTERM / SIGINT arrives.
+async fn reload_on_sighup(state: &AppState) {
+    #[cfg(unix)]
+    if let Ok(mut hup) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()) {
+        let stop = shutdown_signal();
+        tokio::pin!(stop);
+        loop {
+            tokio::select! {
+                _ = &mut stop => return,
+                _ = hup.recv() => match state.reload(None).await {
+                    Ok(e) => tracing::info!(model = %e.spec.manifest.name, version = %e.spec.manifest.version, "SIGHUP: reloaded"),
+                    Err(e) => tracing::error!(error = %e, "SIGHUP: reload failed; the previous model keeps serving"),
+                },
+            }
+        }
+    }
+    shutdown_signal().await;
 }
 
 async fn shutdown_signal() {

@@ -35,7 +35,8 @@ pub fn status_of(e: SeaError) -> Status {
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => Status::unavailable(msg),
         SeaError::DeadlineExceeded { .. } => Status::deadline_exceeded(msg),
         SeaError::NotFound(_) => Status::not_found(msg),
-        SeaError::Bundle(_) | SeaError::Internal(_) => Status::internal(msg),
+        SeaError::Bundle(_) => Status::failed_precondition(msg),
+        SeaError::Internal(_) => Status::internal(msg),
     }
 }
 

@@ -35,7 +35,8 @@ pub fn status_of(e: &SeaError) -> StatusCode {
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
         SeaError::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
         SeaError::NotFound(_) => StatusCode::NOT_FOUND,
-        SeaError::Bundle(_) | SeaError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        SeaError::Bundle(_) => StatusCode::UNPROCESSABLE_ENTITY,
+        SeaError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }
 
@@ -68,6 +69,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         )
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
+        .route("/admin/reload", post(reload))
         .with_state(state)
 }
 
@@ -110,6 +112,36 @@ async fn model_info(
         "preprocess": m.preprocess, "grid": m.grid, "heatmap": m.heatmap,
         "provenance": m.provenance,
     })))
+}
+
+/// `POST /admin/reload` with an optional JSON body `{"model": "<bundle dir>"}`: loads,
+/// validates and warms the bundle, then swaps it in; a broken bundle is refused (422) and
+/// the serving model stays.
+async fn reload(
+    State(state): State<Arc<AppState>>,
+    body: Bytes,
+) -> Result<Json<serde_json::Value>, SeaError> {
+    let dir = if body.is_empty() {
+        None
+    } else {
+        let v: serde_json::Value = serde_json::from_slice(&body)
+            .map_err(|e| SeaError::BadRequest(format!("invalid JSON body: {e}")))?;
+        v.get("model")
+            .and_then(|m| m.as_str())
+            .map(std::path::PathBuf::from)
+    };
+    let previous = state
+        .current_engine()
+        .map(|e| json!({"name": e.spec.manifest.name, "version": e.spec.manifest.version}));
+    let engine = state
+        .reload(dir)
+        .await
+        .inspect_err(|e| tracing::error!(error = %e, "reload refused"))?;
+    let m = &engine.spec.manifest;
+    tracing::info!(model = %m.name, version = %m.version, "reloaded");
+    Ok(Json(
+        json!({"model": {"name": m.name, "version": m.version, "dir": engine.spec.dir}, "previous": previous}),
+    ))
 }
 
 const ROUTE: &str = "/v1/affordance";

@@ -1,10 +1,12 @@
 //! What every edge shares: the current engine (absent until the model is warm), the
 //! draining flag and the metrics.
 
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
+use crate::config::ModelArgs;
 use crate::engine::Engine;
 use crate::error::{Result, SeaError};
 use crate::telemetry::Metrics;
@@ -18,6 +20,8 @@ pub struct AppState {
     pub default_deadline: Option<Duration>,
     /// Largest HTTP body.
     pub max_body_bytes: usize,
+    /// How to load a model again (hot reload); the lock also serialises reloads.
+    model_args: tokio::sync::Mutex<Option<ModelArgs>>,
 }
 
 impl AppState {
@@ -26,6 +30,7 @@ impl AppState {
         metrics: Arc<Metrics>,
         default_deadline: Option<Duration>,
         max_body_bytes: usize,
+        model_args: Option<ModelArgs>,
     ) -> Self {
         AppState {
             engine: RwLock::new(None),
@@ -33,7 +38,26 @@ impl AppState {
             metrics,
             default_deadline,
             max_body_bytes,
+            model_args: tokio::sync::Mutex::new(model_args),
         }
+    }
+
+    /// Hot reload: loads, validates and warms the bundle at `dir` (default: the current
+    /// one) beside the serving model, then swaps it in. Requests already holding the old
+    /// engine finish on it; its queue drains and its threads exit when the last one is
+    /// done. On error nothing changes.
+    pub async fn reload(&self, dir: Option<PathBuf>) -> Result<Arc<Engine>> {
+        let mut args = self.model_args.lock().await;
+        let Some(args) = args.as_mut() else {
+            return Err(SeaError::NotReady(
+                "this server was started without reload support".into(),
+            ));
+        };
+        let dir = dir.unwrap_or_else(|| args.model.clone());
+        let engine = Arc::new(Engine::from_args(args, &dir, self.metrics.clone()).await?);
+        args.model = dir;
+        self.set_engine(engine.clone());
+        Ok(engine)
     }
 
     /// Installs a warm engine; the server becomes ready.

@@ -1,0 +1,152 @@
+//! Hot reload: under load a reload loses no request; a broken bundle is refused and the
+//! serving model stays.
+
+mod common;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use serde_json::{Value, json};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
+    let (server, base) = common::start(&["--max-queue-size", "256"]).await;
+    let c = reqwest::Client::new();
+    // A second bundle: the same files with another version, to see the swap happen.
+    let v2 = std::env::temp_dir().join(format!("sea-reload-v2-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&v2);
+    std::fs::create_dir_all(&v2).unwrap();
+    for e in std::fs::read_dir(common::bundle()).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_file() {
+            std::fs::copy(&p, v2.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    let mut m: Value =
+        serde_json::from_str(&std::fs::read_to_string(v2.join("manifest.json")).unwrap()).unwrap();
+    m["version"] = "0.2.0".into();
+    std::fs::write(v2.join("manifest.json"), m.to_string()).unwrap();
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let img = common::golden_image();
+    let mut clients = Vec::new();
+    for _ in 0..4 {
+        let (c, url, img, stop) = (
+            c.clone(),
+            format!("{base}/v1/affordance?heatmap=none"),
+            img.clone(),
+            stop.clone(),
+        );
+        clients.push(tokio::spawn(async move {
+            let (mut ok, mut failed, mut versions) =
+                (0, Vec::new(), std::collections::BTreeSet::new());
+            while !stop.load(Ordering::Relaxed) {
+                let r = c
+                    .post(&url)
+                    .header("content-type", "image/jpeg")
+                    .body(img.clone())
+                    .send()
+                    .await
+                    .unwrap();
+                let status = r.status().as_u16();
+                let v: Value = r.json().await.unwrap();
+                if status == 200 {
+                    ok += 1;
+                    versions.insert(v["model"]["version"].as_str().unwrap().to_string());
+                } else {
+                    failed.push(v);
+                }
+            }
+            (ok, failed, versions)
+        }));
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let r = c
+        .post(format!("{base}/admin/reload"))
+        .json(&json!({"model": v2}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["model"]["version"], "0.2.0");
+    assert_eq!(body["previous"]["version"], "0.1.0");
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+
+    let broken = std::env::temp_dir().join("sea-no-such-bundle");
+    let r = c
+        .post(format!("{base}/admin/reload"))
+        .json(&json!({"model": broken}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    let err: Value = r.json().await.unwrap();
+    assert_eq!(err["error"]["code"], "bad_bundle");
+    assert!(
+        err["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("manifest.json"),
+        "{err}"
+    );
+
+    let r = c.post(format!("{base}/admin/reload")).send().await.unwrap(); // the current (v2) again
+    assert_eq!(r.status(), 200);
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    stop.store(true, Ordering::Relaxed);
+    let (mut ok, mut versions) = (0, std::collections::BTreeSet::new());
+    for t in clients {
+        let (n, failed, v) = t.await.unwrap();
+        assert!(
+            failed.is_empty(),
+            "requests failed across reloads: {failed:?}"
+        );
+        ok += n;
+        versions.extend(v);
+    }
+    assert!(ok > 0);
+    assert!(
+        versions.contains("0.1.0") && versions.contains("0.2.0"),
+        "{versions:?}"
+    );
+    let model: Value = c
+        .get(format!("{base}/v1/model"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(model["version"], "0.2.0");
+    let text = c
+        .get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(
+        common::metric(&text, "sea_model_info{name=\"sea-tiny\",version=\"0.2.0\"}"),
+        1.0
+    );
+    let stale: Vec<&str> = text
+        .lines()
+        .filter(|l| l.contains("version=\"0.1.0\""))
+        .collect();
+    assert!(
+        stale.is_empty(),
+        "the old model's info series is gone: {stale:?}"
+    );
+    assert_eq!(
+        c.get(format!("{base}/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    common::stop(server).await;
+    let _ = std::fs::remove_dir_all(&v2);
+}
