@@ -100,6 +100,16 @@ pub struct ServeArgs {
     /// Frames of one PredictStream computed at once; the server stops reading beyond it.
     #[arg(long, env = "SEA_STREAM_MAX_INFLIGHT", default_value_t = 4)]
     pub stream_max_inflight: usize,
+    /// Bearer token required on predict, model and admin routes (HTTP `Authorization:
+    /// Bearer <key>`, gRPC `authorization` metadata). Unset: no authentication.
+    #[arg(long, env = "SEA_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// Also require the API key on /metrics (probes /healthz and /readyz always stay open).
+    #[arg(long, env = "SEA_PROTECT_METRICS", default_value_t = false)]
+    pub protect_metrics: bool,
+    /// Origins allowed by CORS on the HTTP API (comma-separated, `*` for any). Unset: CORS off.
+    #[arg(long, env = "SEA_CORS_ORIGINS", value_delimiter = ',')]
+    pub cors_origins: Vec<String>,
     /// Largest request body in bytes (HTTP).
     #[arg(long, env = "SEA_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,

@@ -28,6 +28,9 @@ pub enum SeaError {
     /// The request's deadline passed before it could be computed.
     #[error("deadline exceeded after {waited_ms} ms (queued, not computed)")]
     DeadlineExceeded { waited_ms: u64 },
+    /// Missing or wrong API key.
+    #[error("{0}")]
+    Unauthorized(String),
     /// A named model that is not the one served.
     #[error("{0}")]
     NotFound(String),
@@ -52,6 +55,7 @@ impl SeaError {
             SeaError::NotReady(_) => "not_ready",
             SeaError::DeadlineExceeded { .. } => "deadline_exceeded",
             SeaError::NotFound(_) => "not_found",
+            SeaError::Unauthorized(_) => "unauthorized",
             SeaError::Bundle(_) => "bad_bundle",
             SeaError::Internal(_) => "internal",
         }

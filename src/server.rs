@@ -10,8 +10,10 @@ use axum::serve::ListenerExt;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
+use crate::api::auth::ApiKey;
 use crate::api::grpc::{AffordanceService, pb};
-use crate::api::{http, state::AppState};
+use crate::api::http;
+use crate::api::state::{AppState, EdgeConfig};
 use crate::config::{LogFormat, ServeArgs};
 use crate::engine::Engine;
 use crate::telemetry::Metrics;
@@ -68,12 +70,26 @@ fn grpc_server(
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
+    let key = state.edge.api_key.clone();
     let service = pb::affordance_server::AffordanceServer::new(AffordanceService::new(
         state,
         args.stream_max_inflight,
     ))
     .max_decoding_message_size(args.grpc_max_message_bytes)
     .max_encoding_message_size(args.grpc_max_message_bytes);
+    // Health and reflection stay open for probes and tooling; the affordance service needs the key.
+    let service = tonic::service::interceptor::InterceptedService::new(
+        service,
+        move |req: tonic::Request<()>| {
+            let auth = req
+                .metadata()
+                .get("authorization")
+                .and_then(|v| v.to_str().ok());
+            key.check(auth)
+                .map(|()| req)
+                .map_err(crate::api::grpc::status_of)
+        },
+    );
     let keepalive = (args.grpc_keepalive_interval_s > 0)
         .then(|| Duration::from_secs(args.grpc_keepalive_interval_s));
     let router = tonic::transport::Server::builder()
@@ -95,12 +111,17 @@ impl Server {
     /// model loads) and loads the model in the background.
     pub async fn start(args: &ServeArgs) -> anyhow::Result<Server> {
         let metrics = Arc::new(Metrics::new());
-        let deadline =
-            (args.default_deadline_ms > 0).then(|| Duration::from_millis(args.default_deadline_ms));
+        let edge = EdgeConfig {
+            default_deadline: (args.default_deadline_ms > 0)
+                .then(|| Duration::from_millis(args.default_deadline_ms)),
+            max_body_bytes: args.max_body_bytes,
+            api_key: ApiKey::new(args.api_key.as_deref()),
+            protect_metrics: args.protect_metrics,
+            cors_origins: args.cors_origins.clone(),
+        };
         let state = Arc::new(AppState::new(
             metrics.clone(),
-            deadline,
-            args.max_body_bytes,
+            edge,
             Some(args.model.clone()),
         ));
         let listener = tokio::net::TcpListener::bind(args.http_addr)

@@ -35,6 +35,7 @@ pub fn status_of(e: SeaError) -> Status {
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => Status::unavailable(msg),
         SeaError::DeadlineExceeded { .. } => Status::deadline_exceeded(msg),
         SeaError::NotFound(_) => Status::not_found(msg),
+        SeaError::Unauthorized(_) => Status::unauthenticated(msg),
         SeaError::Bundle(_) => Status::failed_precondition(msg),
         SeaError::Internal(_) => Status::internal(msg),
     }
@@ -205,7 +206,7 @@ impl Affordance for AffordanceService {
         request: Request<pb::PredictRequest>,
     ) -> Result<Response<pb::PredictResponse>, Status> {
         let started = Instant::now();
-        let deadline = deadline_of(&request, self.state.default_deadline);
+        let deadline = deadline_of(&request, self.state.edge.default_deadline);
         let result = predict_one(&self.state, request.into_inner(), deadline).await;
         let m = &self.state.metrics;
         let code = match &result {
@@ -231,7 +232,7 @@ impl Affordance for AffordanceService {
             async move {
                 let frame = frame?;
                 let id = frame.frame_id;
-                let deadline = state.default_deadline.map(|d| Instant::now() + d);
+                let deadline = state.edge.default_deadline.map(|d| Instant::now() + d);
                 let result = predict_one(&state, frame, deadline).await;
                 let code = match &result {
                     Ok(_) => "OK".to_string(),

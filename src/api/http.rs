@@ -7,7 +7,8 @@ use std::time::{Duration, Instant};
 
 use axum::body::Body;
 use axum::extract::{FromRequest, Multipart, Request, State};
-use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::http::{HeaderMap, HeaderName, HeaderValue, Method, StatusCode, header};
+use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
@@ -16,6 +17,7 @@ use base64::engine::general_purpose::STANDARD as B64;
 use bytes::Bytes;
 use serde::Serialize;
 use serde_json::json;
+use tower_http::cors::{AllowOrigin, Any, CorsLayer};
 
 use super::options::ParsedOptions;
 use super::state::AppState;
@@ -35,6 +37,7 @@ pub fn status_of(e: &SeaError) -> StatusCode {
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
         SeaError::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
         SeaError::NotFound(_) => StatusCode::NOT_FOUND,
+        SeaError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
         SeaError::Bundle(_) => StatusCode::UNPROCESSABLE_ENTITY,
         SeaError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
@@ -58,19 +61,62 @@ impl IntoResponse for SeaError {
     }
 }
 
-/// The router over shared state.
+/// The router over shared state: predict, model and admin routes behind the optional API
+/// key; /healthz, /readyz (and /metrics unless protected) open for probes; optional CORS.
 pub fn router(state: Arc<AppState>) -> Router {
-    Router::new()
+    let mut protected = Router::new()
         .route("/v1/affordance", post(affordance))
         .route("/v1/model", get(model_info))
+        .route("/admin/reload", post(reload));
+    let mut open = Router::new()
         .route(
             "/healthz",
             get(|| async { Json(json!({"status": "alive"})) }),
         )
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
-        .route("/admin/reload", post(reload))
-        .with_state(state)
+        .route("/readyz", get(readyz));
+    if state.edge.protect_metrics {
+        protected = protected.route("/metrics", get(metrics));
+    } else {
+        open = open.route("/metrics", get(metrics));
+    }
+    let protected =
+        protected.route_layer(middleware::from_fn_with_state(state.clone(), require_key));
+    let app = protected.merge(open).with_state(state.clone());
+    match cors(&state.edge.cors_origins) {
+        Some(layer) => app.layer(layer),
+        None => app,
+    }
+}
+
+async fn require_key(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+    let auth = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
+    match state.edge.api_key.check(auth) {
+        Ok(()) => next.run(req).await,
+        Err(e) => e.into_response(),
+    }
+}
+
+fn cors(origins: &[String]) -> Option<CorsLayer> {
+    if origins.is_empty() {
+        return None;
+    }
+    let layer = CorsLayer::new()
+        .allow_methods([Method::GET, Method::POST])
+        .allow_headers([
+            header::CONTENT_TYPE,
+            header::AUTHORIZATION,
+            HeaderName::from_static(DEADLINE_HEADER),
+        ]);
+    Some(if origins.iter().any(|o| o == "*") {
+        layer.allow_origin(Any)
+    } else {
+        layer.allow_origin(AllowOrigin::list(
+            origins.iter().filter_map(|o| HeaderValue::from_str(o).ok()),
+        ))
+    })
 }
 
 async fn readyz(State(state): State<Arc<AppState>>) -> Response {
@@ -168,7 +214,7 @@ async fn predict(state: &AppState, req: Request) -> Result<Prediction, SeaError>
     let deadline_ms = parsed
         .deadline_ms
         .map(Duration::from_millis)
-        .or(state.default_deadline);
+        .or(state.edge.default_deadline);
     let deadline = deadline_ms.map(|d| Instant::now() + d);
     engine
         .predict(PredictRequest {
@@ -192,7 +238,7 @@ async fn parse(state: &AppState, req: Request) -> Result<(Bytes, ParsedOptions),
         opts.set("deadline_ms", v)?;
     }
     let ctype = content_type(req.headers());
-    let limit = state.max_body_bytes;
+    let limit = state.edge.max_body_bytes;
     let (parts, body) = req.into_parts();
     let bytes = axum::body::to_bytes(body, limit)
         .await

@@ -6,38 +6,46 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
+use super::auth::ApiKey;
 use crate::config::ModelArgs;
 use crate::engine::Engine;
 use crate::error::{Result, SeaError};
 use crate::telemetry::Metrics;
+
+/// Settings every edge applies to a request before the engine sees it.
+#[derive(Clone, Default)]
+pub struct EdgeConfig {
+    /// Deadline for requests that bring none.
+    pub default_deadline: Option<Duration>,
+    /// Largest HTTP body.
+    pub max_body_bytes: usize,
+    /// Bearer token for predict, model and admin routes.
+    pub api_key: ApiKey,
+    /// Whether /metrics needs the key too.
+    pub protect_metrics: bool,
+    /// CORS origins (empty: CORS off).
+    pub cors_origins: Vec<String>,
+}
 
 /// Shared server state.
 pub struct AppState {
     engine: RwLock<Option<Arc<Engine>>>,
     draining: AtomicBool,
     pub metrics: Arc<Metrics>,
-    /// Deadline for requests that bring none.
-    pub default_deadline: Option<Duration>,
-    /// Largest HTTP body.
-    pub max_body_bytes: usize,
+    /// Settings the edges apply.
+    pub edge: EdgeConfig,
     /// How to load a model again (hot reload); the lock also serialises reloads.
     model_args: tokio::sync::Mutex<Option<ModelArgs>>,
 }
 
 impl AppState {
     /// State with no model yet.
-    pub fn new(
-        metrics: Arc<Metrics>,
-        default_deadline: Option<Duration>,
-        max_body_bytes: usize,
-        model_args: Option<ModelArgs>,
-    ) -> Self {
+    pub fn new(metrics: Arc<Metrics>, edge: EdgeConfig, model_args: Option<ModelArgs>) -> Self {
         AppState {
             engine: RwLock::new(None),
             draining: AtomicBool::new(false),
             metrics,
-            default_deadline,
-            max_body_bytes,
+            edge,
             model_args: tokio::sync::Mutex::new(model_args),
         }
     }

@@ -1,0 +1,151 @@
+//! Optional API key on predict/model/admin routes and gRPC; probes stay open; CORS.
+
+mod common;
+
+use sea_serve::api::grpc::pb;
+use sea_serve::api::grpc::pb::affordance_client::AffordanceClient;
+use tonic::Code;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn api_key_guards_predictions_and_admin_but_not_probes() {
+    let (server, base) = common::start(&[
+        "--api-key",
+        "s3cret",
+        "--cors-origins",
+        "https://ops.example",
+    ])
+    .await;
+    let c = reqwest::Client::new();
+    let url = format!("{base}/v1/affordance?heatmap=none");
+    let img = common::golden_image();
+    let post = |auth: Option<&str>| {
+        let mut r = c
+            .post(&url)
+            .header("content-type", "image/jpeg")
+            .body(img.clone());
+        if let Some(a) = auth {
+            r = r.header("authorization", a);
+        }
+        r.send()
+    };
+    for (auth, want) in [
+        (None, 401),
+        (Some("Bearer wrong"), 401),
+        (Some("s3cret"), 401),
+        (Some("Bearer s3cret"), 200),
+    ] {
+        let r = post(auth).await.unwrap();
+        assert_eq!(r.status(), want, "{auth:?}");
+        if want == 401 {
+            let v: serde_json::Value = r.json().await.unwrap();
+            assert_eq!(v["error"]["code"], "unauthorized");
+        }
+    }
+    assert_eq!(
+        c.post(format!("{base}/admin/reload"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        401
+    );
+    assert_eq!(
+        c.get(format!("{base}/v1/model"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        401
+    );
+    for open in ["/healthz", "/readyz", "/metrics"] {
+        assert_eq!(
+            c.get(format!("{base}{open}"))
+                .send()
+                .await
+                .unwrap()
+                .status(),
+            200,
+            "{open}"
+        );
+    }
+
+    // CORS preflight from an allowed origin, and none for another.
+    let pre = |origin: &str| {
+        c.request(reqwest::Method::OPTIONS, &url)
+            .header("origin", origin)
+            .header("access-control-request-method", "POST")
+            .header(
+                "access-control-request-headers",
+                "authorization,content-type",
+            )
+            .send()
+    };
+    let r = pre("https://ops.example").await.unwrap();
+    assert_eq!(
+        r.headers().get("access-control-allow-origin").unwrap(),
+        "https://ops.example"
+    );
+    let r = pre("https://evil.example").await.unwrap();
+    assert!(r.headers().get("access-control-allow-origin").is_none());
+
+    // gRPC: the affordance service needs the key in metadata; health stays open.
+    let mut g = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap();
+    let e = g.get_model(pb::GetModelRequest {}).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+    let mut req = tonic::Request::new(pb::GetModelRequest {});
+    req.metadata_mut()
+        .insert("authorization", "Bearer s3cret".parse().unwrap());
+    assert_eq!(
+        g.get_model(req).await.unwrap().into_inner().name,
+        "sea-tiny"
+    );
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let s = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        s.into_inner().status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    common::stop(server).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_can_be_protected_too() {
+    let (server, base) = common::start(&["--api-key", "k", "--protect-metrics"]).await;
+    let c = reqwest::Client::new();
+    assert_eq!(
+        c.get(format!("{base}/metrics"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        401
+    );
+    let r = c
+        .get(format!("{base}/metrics"))
+        .header("authorization", "Bearer k")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(
+        c.get(format!("{base}/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    common::stop(server).await;
+}
