@@ -67,19 +67,24 @@ fn source(dst: usize, scale: f32, len: usize) -> (usize, usize, f32) {
 }
 
 /// Bilinear upsampling of a `gw`×`gh` grid to `w`×`h` with half-pixel centres and edge clamp.
-/// Hand-written because it must equal PyTorch's `interpolate(align_corners=False)`, which the
-/// model was trained and tested with; image resizers differ at the borders.
+/// Hand-written because it must equal PyTorch's `interpolate(align_corners=False)` (up to
+/// float rounding), which the model was trained and tested with; image resizers differ at
+/// the borders.
 pub fn upsample(grid: &[f32], gw: usize, gh: usize, w: usize, h: usize) -> Vec<f32> {
     let (sx, sy) = (gw as f32 / w as f32, gh as f32 / h as f32);
     let xs: Vec<(usize, usize, f32)> = (0..w).map(|x| source(x, sx, gw)).collect();
-    let mut out = Vec::with_capacity(w * h);
-    for y in 0..h {
+    let mut out = vec![0f32; w * h];
+    let mut row = vec![0f32; gw];
+    // Vertical pass on the small grid row first, then one lerp per output pixel (the
+    // profile showed the per-pixel three-lerp form as the server's hottest function).
+    for (y, out_row) in out.chunks_exact_mut(w).enumerate() {
         let (y0, y1, ly) = source(y, sy, gh);
         let (r0, r1) = (&grid[y0 * gw..(y0 + 1) * gw], &grid[y1 * gw..(y1 + 1) * gw]);
-        for &(x0, x1, lx) in &xs {
-            let top = (1.0 - lx) * r0[x0] + lx * r0[x1];
-            let bottom = (1.0 - lx) * r1[x0] + lx * r1[x1];
-            out.push((1.0 - ly) * top + ly * bottom);
+        for ((t, a), b) in row.iter_mut().zip(r0).zip(r1) {
+            *t = (1.0 - ly) * a + ly * b;
+        }
+        for (o, &(x0, x1, lx)) in out_row.iter_mut().zip(&xs) {
+            *o = (1.0 - lx) * row[x0] + lx * row[x1];
         }
     }
     out
@@ -142,7 +147,7 @@ pub fn stats(map: &[f32], w: usize) -> MapStats {
 pub fn png_gray(map: &[f32], w: u32, h: u32) -> Vec<u8> {
     let px: Vec<u8> = map
         .iter()
-        .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .map(|v| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8) // round half up, without a libm call
         .collect();
     let mut out = Cursor::new(Vec::new());
     // Encoding an in-memory buffer of the right length cannot fail.
