@@ -31,28 +31,30 @@ declare -A DIRS=([tiny]=models/sea-tiny [base]=models/build/sea-base [base-int8]
 declare -A FILES=([tiny]=vision [base]=vision [base-int8]=vision_int8)
 MODELS=${SEA_BENCH_MODELS:-tiny base base-int8}
 wait_ready() { for _ in $(seq 600); do curl -sf "$1" >/dev/null && return 0; sleep 0.1; done; echo "not ready: $1" >&2; return 1; }
-: > "$OUT/ceiling.csv"; : > "$OUT/load.csv"
 for m in $MODELS; do
+  : > "$OUT/$m-ceiling.csv"; : > "$OUT/$m-load.csv"
   dir=${DIRS[$m]}; vf=${FILES[$m]}
   echo "== $m: raw ONNX Runtime ceiling" >&2
-  $BIN/sea-bench ceiling --model "$dir" --vision-file "$vf" --threads "$THREADS" --seconds "$SECONDS_PER" --label raw-ort | sed "s/,sea-[a-z]*,/,$m,/" >> "$OUT/ceiling.csv"
+  $BIN/sea-bench ceiling --model "$dir" --vision-file "$vf" --threads "$THREADS" --seconds "$SECONDS_PER" --label raw-ort | sed "s/,sea-[a-z]*,/,$m,/" >> "$OUT/$m-ceiling.csv"
   echo "== $m: sea-serve" >&2
   SEA_LOG_FORMAT=json $BIN/sea-serve serve --model "$dir" --vision-file "$vf" --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
     --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2>/dev/null &
   pid=$!
   wait_ready http://127.0.0.1:18080/readyz
-  $BIN/sea-bench load --url http://127.0.0.1:18080/v1/affordance --protocol http --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/load.csv"
-  $BIN/sea-bench load --url http://127.0.0.1:15051 --protocol grpc --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/load.csv"
+  $BIN/sea-bench load --url http://127.0.0.1:18080/v1/affordance --protocol http --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/$m-load.csv"
+  $BIN/sea-bench load --url http://127.0.0.1:15051 --protocol grpc --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/$m-load.csv"
   kill -TERM $pid; wait $pid || true
   echo "== $m: Python baseline" >&2
   SEA_MODEL=$dir SEA_VISION_FILE=$vf SEA_INTRA_THREADS=$THREADS $PY -m uvicorn server:app --app-dir bench/python_baseline \
     --host 127.0.0.1 --port 18090 --log-level warning &
   pid=$!
   wait_ready http://127.0.0.1:18090/readyz
-  $BIN/sea-bench load --url http://127.0.0.1:18090/v1/affordance --protocol http --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label python-fastapi --model-label "$m" >> "$OUT/load.csv"
+  $BIN/sea-bench load --url http://127.0.0.1:18090/v1/affordance --protocol http --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label python-fastapi --model-label "$m" >> "$OUT/$m-load.csv"
   kill -TERM $pid; wait $pid || true
 done
 rm -f "$IMG"
-# One header per file.
-for f in ceiling load; do awk 'NR==1 || !/^system,/' "$OUT/$f.csv" > "$OUT/$f.tmp" && mv "$OUT/$f.tmp" "$OUT/$f.csv"; done
+# Per-model files (a run of some models keeps the others' results), merged with one header.
+for f in ceiling load; do
+  cat $(ls "$OUT"/{tiny,base,base-int8}-$f.csv 2>/dev/null) | awk 'NR==1 || !/^system,/' > "$OUT/$f.csv"
+done
 $PY bench/report.py "$OUT"
