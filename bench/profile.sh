@@ -28,9 +28,13 @@ data=$(mktemp)
 perf record -q -F 299 --call-graph dwarf,32768 -p $pid -o "$data" -- sleep 8 2>/dev/null
 wait $load
 kill -TERM $pid; wait $pid || true
-perf report -i "$data" --no-children --sort dso --stdio 2>/dev/null | grep -E '^ +[0-9]' | head -8
+report=$(mktemp)
+perf report -i "$data" --no-children --sort dso --stdio -g none > "$report" 2>/dev/null
+grep -E '^ +[0-9]' "$report" | head -8 || true
 echo
-perf report -i "$data" --no-children --sort symbol --stdio 2>/dev/null | grep -E '^ +[0-9]' | head -25
+perf report -i "$data" --no-children --sort dso,symbol --stdio -g none > "$report" 2>/dev/null
+grep -E '^ +[0-9]' "$report" | head -25 || true
+rm -f "$report"
 perf script -i "$data" 2>/dev/null | inferno-collapse-perf | inferno-flamegraph --title "sea-serve $name, HTTP, $CONC clients" > "docs/benchmarks/flamegraph-$name-http.svg"
 rm -f "$data" "$IMG"
 echo "wrote docs/benchmarks/flamegraph-$name-http.svg"
