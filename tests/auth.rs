@@ -50,20 +50,12 @@ async fn api_key_guards_predictions_and_admin_but_not_probes() {
         401
     );
     assert_eq!(
-        c.get(format!("{base}/v1/model"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
+        common::get_status(&c, format!("{base}/v1/model")).await,
         401
     );
     for open in ["/healthz", "/readyz", "/metrics"] {
         assert_eq!(
-            c.get(format!("{base}{open}"))
-                .send()
-                .await
-                .unwrap()
-                .status(),
+            common::get_status(&c, format!("{base}{open}")).await,
             200,
             "{open}"
         );
@@ -124,14 +116,7 @@ async fn api_key_guards_predictions_and_admin_but_not_probes() {
 async fn metrics_can_be_protected_too() {
     let (server, base) = common::start(&["--api-key", "k", "--protect-metrics"]).await;
     let c = reqwest::Client::new();
-    assert_eq!(
-        c.get(format!("{base}/metrics"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        401
-    );
+    assert_eq!(common::get_status(&c, format!("{base}/metrics")).await, 401);
     let r = c
         .get(format!("{base}/metrics"))
         .header("authorization", "Bearer k")
@@ -139,13 +124,6 @@ async fn metrics_can_be_protected_too() {
         .await
         .unwrap();
     assert_eq!(r.status(), 200);
-    assert_eq!(
-        c.get(format!("{base}/readyz"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
+    assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
     common::stop(server).await;
 }

@@ -2,22 +2,9 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use sea_serve::model::{self, LoadOptions};
-
-fn copy_bundle(name: &str) -> PathBuf {
-    let dst = std::env::temp_dir().join(format!("sea-bundle-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dst);
-    std::fs::create_dir_all(&dst).unwrap();
-    for entry in std::fs::read_dir(common::bundle()).unwrap() {
-        let p = entry.unwrap().path();
-        if p.is_file() {
-            std::fs::copy(&p, dst.join(p.file_name().unwrap())).unwrap();
-        }
-    }
-    dst
-}
 
 fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
     let path = dir.join("manifest.json");
@@ -112,7 +99,7 @@ fn each_breakage_names_the_file_and_the_problem() {
         ),
     ];
     for (name, breakage, expected) in cases {
-        let dir = copy_bundle(&name.replace(' ', "-"));
+        let dir = common::copy_bundle(&name.replace(' ', "-"));
         breakage(&dir);
         let msg = load_error(&dir);
         for needle in expected {

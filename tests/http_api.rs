@@ -93,14 +93,7 @@ async fn answers_every_body_form_with_captions_and_heatmaps() {
         raw["predictions"][0]["caption"]
     );
 
-    let model: Value = c
-        .get(format!("{base}/v1/model"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model: Value = common::get_json(&c, format!("{base}/v1/model")).await;
     assert_eq!(model["name"], "sea-tiny");
     assert!(model["pairs"].as_array().unwrap().len() >= 12);
     common::stop(server).await;
@@ -341,30 +334,9 @@ async fn bad_input_gets_its_4xx_and_the_server_stays_ready() {
 async fn probes_and_metrics_from_start_up() {
     let (server, base) = common::start(&[]).await;
     let c = reqwest::Client::new();
-    assert_eq!(
-        c.get(format!("{base}/healthz"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
-    assert_eq!(
-        c.get(format!("{base}/readyz"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
-    let text = c
-        .get(format!("{base}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    assert_eq!(common::get_status(&c, format!("{base}/healthz")).await, 200);
+    assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
+    let text = common::metrics_text(&c, &base).await;
     for family in [
         "sea_requests_total",
         "sea_request_duration_seconds",
@@ -417,14 +389,7 @@ async fn concurrent_requests_form_batches() {
         max_batch = max_batch.max(t.await.unwrap()["batch_size"].as_u64().unwrap());
     }
     assert!(max_batch > 1, "no batch larger than one was formed");
-    let text = c
-        .get(format!("{base}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = common::metrics_text(&c, &base).await;
     let (sum, count) = (
         common::metric(&text, "sea_batch_size_sum"),
         common::metric(&text, "sea_batch_size_count"),
@@ -483,14 +448,7 @@ async fn overload_sheds_with_503_and_loses_nothing() {
         "a queue of 2 must shed some of {n} concurrent requests"
     );
     assert!(ok > 0);
-    let text = c
-        .get(format!("{base}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = common::metrics_text(&c, &base).await;
     assert_eq!(
         common::metric(
             &text,
@@ -505,14 +463,7 @@ async fn overload_sheds_with_503_and_loses_nothing() {
         ) as usize,
         shed
     );
-    assert_eq!(
-        c.get(format!("{base}/readyz"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
+    assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
     common::stop(server).await;
 }
 
@@ -548,14 +499,7 @@ async fn deadlines_and_departed_clients_are_not_computed() {
         .await;
     assert!(gone.is_err());
     tokio::time::sleep(Duration::from_millis(2500)).await;
-    let text = c
-        .get(format!("{base}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = common::metrics_text(&c, &base).await;
     assert!(
         common::metric(&text, "sea_rejected_total{reason=\"cancelled\"}") >= 1.0,
         "{text}"

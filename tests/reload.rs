@@ -13,15 +13,7 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
     let (server, base) = common::start(&["--max-queue-size", "256"]).await;
     let c = reqwest::Client::new();
     // A second bundle: the same files with another version, to see the swap happen.
-    let v2 = std::env::temp_dir().join(format!("sea-reload-v2-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&v2);
-    std::fs::create_dir_all(&v2).unwrap();
-    for e in std::fs::read_dir(common::bundle()).unwrap() {
-        let p = e.unwrap().path();
-        if p.is_file() {
-            std::fs::copy(&p, v2.join(p.file_name().unwrap())).unwrap();
-        }
-    }
+    let v2 = common::copy_bundle("reload-v2");
     let mut m: Value =
         serde_json::from_str(&std::fs::read_to_string(v2.join("manifest.json")).unwrap()).unwrap();
     m["version"] = "0.2.0".into();
@@ -110,23 +102,9 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
         versions.contains("0.1.0") && versions.contains("0.2.0"),
         "{versions:?}"
     );
-    let model: Value = c
-        .get(format!("{base}/v1/model"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model: Value = common::get_json(&c, format!("{base}/v1/model")).await;
     assert_eq!(model["version"], "0.2.0");
-    let text = c
-        .get(format!("{base}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = common::metrics_text(&c, &base).await;
     assert_eq!(
         common::metric(&text, "sea_model_info{name=\"sea-tiny\",version=\"0.2.0\"}"),
         1.0
@@ -139,14 +117,7 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
         stale.is_empty(),
         "the old model's info series is gone: {stale:?}"
     );
-    assert_eq!(
-        c.get(format!("{base}/readyz"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
+    assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
     common::stop(server).await;
     let _ = std::fs::remove_dir_all(&v2);
 }

@@ -177,3 +177,38 @@ pub fn metric(text: &str, series: &str) -> f64 {
         })
         .unwrap_or(0.0)
 }
+
+/// GET `url` and its JSON body.
+pub async fn get_json(c: &reqwest::Client, url: String) -> serde_json::Value {
+    c.get(url).send().await.unwrap().json().await.unwrap()
+}
+
+/// GET `url` and its status.
+pub async fn get_status(c: &reqwest::Client, url: String) -> reqwest::StatusCode {
+    c.get(url).send().await.unwrap().status()
+}
+
+/// The server's Prometheus text.
+pub async fn metrics_text(c: &reqwest::Client, base: &str) -> String {
+    c.get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
+/// A copy of the default bundle's files in a fresh temporary folder named after `name`.
+pub fn copy_bundle(name: &str) -> PathBuf {
+    let dst = std::env::temp_dir().join(format!("sea-bundle-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dst);
+    std::fs::create_dir_all(&dst).unwrap();
+    for entry in std::fs::read_dir(bundle()).unwrap() {
+        let p = entry.unwrap().path();
+        if p.is_file() {
+            std::fs::copy(&p, dst.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    dst
+}
