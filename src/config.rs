@@ -21,13 +21,20 @@ pub enum Command {
     Serve(ServeArgs),
     /// Predict intentions and heatmaps for image files, through the same engine.
     Predict(PredictArgs),
+    /// Score a bundle on an AGD20K-layout test split (KLD/SIM/NSS, T_a@k, T_o@k).
+    Eval(EvalArgs),
 }
 
 /// Settings of the model runtime, shared by every command.
 #[derive(Debug, Clone, Args)]
 pub struct ModelArgs {
     /// Model bundle directory (see docs/model-bundle.md).
-    #[arg(long, env = "SEA_MODEL", default_value = "models/sea-tiny")]
+    #[arg(
+        long,
+        alias = "bundle",
+        env = "SEA_MODEL",
+        default_value = "models/sea-tiny"
+    )]
     pub model: PathBuf,
     /// Vision file key in the manifest's `files` (e.g. `vision_int8`).
     #[arg(long, env = "SEA_VISION_FILE", default_value = "vision")]
@@ -141,6 +148,50 @@ pub struct PredictArgs {
     /// Print JSON (the HTTP response body) instead of text.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Test split of an AGD20K-layout dataset.
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+#[value(rename_all = "lower")]
+pub enum Split {
+    Seen,
+    Unseen,
+}
+
+impl Split {
+    /// The folder name AGD20K uses.
+    pub fn folder(self) -> &'static str {
+        match self {
+            Split::Seen => "Seen",
+            Split::Unseen => "Unseen",
+        }
+    }
+}
+
+/// `sea-serve eval`.
+#[derive(Debug, Clone, Args)]
+pub struct EvalArgs {
+    /// The bundle is `--model` (alias `--bundle`); the model flags apply as for `serve`.
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Dataset root holding `Seen/` and/or `Unseen/` in AGD20K's layout.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Which test split to score.
+    #[arg(long, value_enum, ignore_case = true, default_value_t = Split::Seen)]
+    pub split: Split,
+    /// Also score the map of the ground-truth (action, object) pair (LOCATE's protocol).
+    #[arg(long)]
+    pub gt_intent: bool,
+    /// Print the full report (overall, per action, per image) as JSON instead of tables.
+    #[arg(long)]
+    pub json: bool,
+    /// Write overlay pictures of the N images with the worst top-1 KLD into DIR.
+    #[arg(long, num_args = 2, value_names = ["N", "DIR"])]
+    pub worst: Option<Vec<String>>,
+    /// Score only the first N images (in folder order).
+    #[arg(long)]
+    pub limit: Option<usize>,
 }
 
 impl ModelArgs {

@@ -105,6 +105,15 @@ pub struct Prediction {
     pub timing: Timing,
 }
 
+/// The network's outputs for one image, with the image's displayed (upright) size.
+#[derive(Debug)]
+pub struct RawOutput {
+    pub inference: Inference,
+    pub width: u32,
+    pub height: u32,
+    pub preprocess: Duration,
+}
+
 /// Engine settings beyond the model's.
 #[derive(Debug, Clone, Copy)]
 pub struct EngineConfig {
@@ -142,6 +151,7 @@ pub fn settings(m: &ModelArgs) -> (LoadOptions, EngineConfig) {
 pub struct Engine {
     pub spec: Arc<ModelSpec>,
     batcher: Batcher,
+    instances: usize,
     metrics: Arc<Metrics>,
     cfg: EngineConfig,
 }
@@ -166,10 +176,12 @@ impl Engine {
             .model_info
             .with_label_values(&[m.name.as_str(), m.version.as_str()])
             .set(1);
+        let instances = sessions.len();
         let batcher = Batcher::start(sessions, cfg.batcher, metrics.clone());
         Ok(Engine {
             spec: Arc::new(spec),
             batcher,
+            instances,
             metrics,
             cfg,
         })
@@ -188,6 +200,17 @@ impl Engine {
         tokio::task::spawn_blocking(move || Engine::load(&dir, &load, cfg, metrics))
             .await
             .map_err(SeaError::internal)?
+    }
+
+    /// The image limits requests are decoded under.
+    pub fn limits(&self) -> ImageLimits {
+        self.cfg.limits
+    }
+
+    /// Images a bulk client (`sea-serve eval`) should keep in flight: two full batches per
+    /// instance, within the queue.
+    pub fn inflight_capacity(&self) -> usize {
+        (2 * self.cfg.batcher.max_batch_size * self.instances).min(self.cfg.batcher.max_queue_size)
     }
 
     /// Images waiting in the queue.
@@ -216,9 +239,36 @@ impl Engine {
     /// Answers one image.
     pub async fn predict(&self, req: PredictRequest) -> Result<Prediction> {
         let (k, beta) = self.resolve(&req.options)?;
+        let raw = self.infer(req.image, req.deadline).await?;
+        let spec = self.spec.clone();
+        let options = req.options;
+        let t1 = Instant::now();
+        let preprocess = raw.preprocess;
+        let mut prediction = tokio::task::spawn_blocking(move || {
+            answer(
+                &spec,
+                &raw.inference,
+                raw.width,
+                raw.height,
+                k,
+                beta,
+                &options,
+            )
+        })
+        .await
+        .map_err(SeaError::internal)?;
+        let post = t1.elapsed();
+        self.metrics.postprocess_seconds.observe(post.as_secs_f64());
+        prediction.timing.preprocess = ms(preprocess);
+        prediction.timing.postprocess = ms(post);
+        Ok(prediction)
+    }
+
+    /// Runs one image through preprocessing, the queue and the model: the network's raw
+    /// outputs, before any postprocessing (`predict` and `sea-serve eval` build on it).
+    pub async fn infer(&self, image: Bytes, deadline: Option<Instant>) -> Result<RawOutput> {
         let spec = self.spec.clone();
         let limits = self.cfg.limits;
-        let image = req.image;
         let t0 = Instant::now();
         let (pre, _) = tokio::task::spawn_blocking(move || {
             imaging::preprocess(&image, limits, &spec.manifest.preprocess)
@@ -235,13 +285,13 @@ impl Engine {
         let job = Job {
             input: pre.tensor,
             enqueued: Instant::now(),
-            deadline: req.deadline,
+            deadline,
             reply: tx,
             span: tracing::Span::current(),
         };
         let enqueued = job.enqueued;
         self.batcher.submit(job)?;
-        let inference = match req.deadline {
+        let inference = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), rx).await.map_err(|_| {
                 self.metrics.rejected.with_label_values(&["deadline"]).inc();
                 SeaError::DeadlineExceeded {
@@ -251,20 +301,12 @@ impl Engine {
             None => rx.await,
         }
         .map_err(|_| SeaError::Internal("the model worker stopped".into()))??;
-
-        let spec = self.spec.clone();
-        let options = req.options;
-        let t1 = Instant::now();
-        let mut prediction = tokio::task::spawn_blocking(move || {
-            answer(&spec, &inference, width, height, k, beta, &options)
+        Ok(RawOutput {
+            inference,
+            width,
+            height,
+            preprocess,
         })
-        .await
-        .map_err(SeaError::internal)?;
-        let post = t1.elapsed();
-        self.metrics.postprocess_seconds.observe(post.as_secs_f64());
-        prediction.timing.preprocess = ms(preprocess);
-        prediction.timing.postprocess = ms(post);
-        Ok(prediction)
     }
 
     /// Stops taking work and answers everything queued.

@@ -20,6 +20,7 @@ fn main() -> std::process::ExitCode {
         match cli.command {
             Command::Serve(args) => sea_serve::server::run(args).await,
             Command::Predict(args) => sea_serve::predict_cli::run(args).await,
+            Command::Eval(args) => sea_serve::eval::run(args).await,
         }
     });
     match result {

@@ -4,7 +4,6 @@
 use std::sync::Arc;
 
 use anyhow::Context;
-use image::{Rgb, RgbImage};
 
 use crate::api::http::AffordanceResponse;
 use crate::config::PredictArgs;
@@ -46,7 +45,12 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
                 "{}.overlay.png",
                 path.file_stem().unwrap_or_default().to_string_lossy()
             ));
-            overlay(&img, &map.data)
+            let heat: Vec<f32> = map
+                .data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            crate::overlay::blend(&img, &heat, [255, 0, 0])
                 .save(&out)
                 .with_context(|| format!("cannot write {}", out.display()))?;
         }
@@ -69,16 +73,4 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
     }
     engine.shutdown();
     Ok(())
-}
-
-/// Red heatmap blended over the image (alpha = heat · 0.6).
-fn overlay(img: &RgbImage, raw_f32: &[u8]) -> RgbImage {
-    let mut out = img.clone();
-    for (px, v) in out.pixels_mut().zip(raw_f32.chunks_exact(4)) {
-        let a = f32::from_le_bytes([v[0], v[1], v[2], v[3]]).clamp(0.0, 1.0) * 0.6;
-        let Rgb([r, g, b]) = *px;
-        let mix = |c: u8, t: f32| ((1.0 - a) * c as f32 + a * t).round() as u8;
-        *px = Rgb([mix(r, 255.0), mix(g, 0.0), mix(b, 0.0)]);
-    }
-    out
 }

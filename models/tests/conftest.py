@@ -1,10 +1,12 @@
 import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE = ROOT / "sea-tiny"
+REPO = ROOT.parent
 
 
 @pytest.fixture(scope="session")
@@ -22,3 +24,10 @@ def bundle_copy(tmp_path) -> Path:
     dst = tmp_path / "bundle"
     shutil.copytree(BUNDLE, dst)
     return dst
+
+
+@pytest.fixture(scope="session")
+def sea_serve_binary() -> Path:
+    """The debug sea-serve binary, built (or confirmed current) by cargo first."""
+    subprocess.run(["cargo", "build", "--bin", "sea-serve"], cwd=REPO, check=True)
+    return REPO / "target" / "debug" / "sea-serve"

@@ -25,10 +25,8 @@ def _port() -> int:
 
 
 @pytest.fixture(scope="module")
-def server():
-    binary = REPO / "target" / "debug" / "sea-serve"
-    if not binary.exists():
-        subprocess.run(["cargo", "build", "--bin", "sea-serve"], cwd=REPO, check=True)
+def server(sea_serve_binary):
+    binary = sea_serve_binary
     http, grpc_port = _port(), _port()
     proc = subprocess.Popen([str(binary), "serve", "--http-addr", f"127.0.0.1:{http}", "--grpc-addr", f"127.0.0.1:{grpc_port}",
                              "--model", str(REPO / "models" / "sea-tiny")], cwd=REPO)

@@ -1,0 +1,66 @@
+"""`sea-serve eval` (Rust, through the serving engine) against `sea.eval` (Python, through
+onnxruntime) on the same bundle and the same synthetic test split."""
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from sea import eval as sea_eval
+from sea.bundle import Bundle
+
+REPO = Path(__file__).resolve().parents[2]
+BUNDLE = REPO / "models" / "sea-tiny"
+KEYS = sea_eval.KEYS
+
+
+def rust_eval(binary: Path, data: Path) -> dict:
+    out = subprocess.run([str(binary), "eval", "--bundle", str(BUNDLE), "--data", str(data), "--split", "seen",
+                          "--gt-intent", "--json"], cwd=REPO, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout)
+
+
+@pytest.fixture(scope="module")
+def lossless_split(small_data, tmp_path_factory) -> Path:
+    """The synthetic Seen test split with each image stored as a PNG at the model's input size
+    (resized once, by PIL): both sides then decode and resize to identical pixels, so the
+    comparison isolates everything after the decoder. GT maps are copied untouched."""
+    size = Bundle(BUNDLE).manifest["preprocess"]["width"]
+    src, dst = small_data / "Seen" / "testset", tmp_path_factory.mktemp("lossless") / "Seen" / "testset"
+    for img in sorted((src / "egocentric").glob("*/*/*.jpg")):
+        out = dst / img.relative_to(src).with_suffix(".png")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with Image.open(img) as im:
+            im.convert("RGB").resize((size, size), Image.BILINEAR).save(out)
+    shutil.copytree(src / "GT", dst / "GT")
+    return dst.parents[1]
+
+
+def test_rust_and_python_agree_to_1e4(sea_serve_binary, lossless_split):
+    py = sea_eval.evaluate(Bundle(BUNDLE), lossless_split, "Seen")
+    rs = rust_eval(sea_serve_binary, lossless_split)
+    assert rs["images"] == py["images"] == 62
+    for k in KEYS:
+        assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=1e-4), k
+    rows = {r["image"]: r for r in rs["rows"]}
+    for p in py["rows"]:
+        r = rows[p["image"]]
+        assert (r["pred_action"], r["pred_object"]) == (p["pred_action"], p["pred_object"])
+        for k in KEYS:
+            assert r[k] == pytest.approx(p[k], abs=1e-4), (p["image"], k)
+    for a, g in py["per_action"].items():
+        for k in KEYS:
+            assert rs["per_action"][a][k] == pytest.approx(g[k], abs=1e-4), (a, k)
+
+
+def test_jpeg_split_agrees_within_decoder_differences(sea_serve_binary, small_data):
+    """On the JPEG originals the decoders differ (zune-jpeg vs libjpeg, ≤ 2 levels; see
+    docs/evaluation.md), so only the summary is compared, at the size of that effect."""
+    py = sea_eval.evaluate(Bundle(BUNDLE), small_data, "Seen")
+    rs = rust_eval(sea_serve_binary, small_data)
+    for k in KEYS:
+        tol = 1e-9 if k.startswith("T_") else 0.02 if k.endswith("NSS") else 5e-3
+        assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=tol), k
