@@ -18,7 +18,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Serve the model over HTTP (and gRPC).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Predict intentions and heatmaps for image files, through the same engine.
     Predict(PredictArgs),
     /// Score a bundle on an AGD20K-layout test split (KLD/SIM/NSS, T_a@k, T_o@k).
@@ -117,6 +117,27 @@ pub struct ServeArgs {
     /// Origins allowed by CORS on the HTTP API (comma-separated, `*` for any). Unset: CORS off.
     #[arg(long, env = "SEA_CORS_ORIGINS", value_delimiter = ',')]
     pub cors_origins: Vec<String>,
+    /// Separate address for the admin routes (`/admin/*`, plus probes and metrics); when
+    /// set, the main HTTP address no longer serves `/admin/*`.
+    #[arg(long, env = "SEA_ADMIN_ADDR")]
+    pub admin_addr: Option<SocketAddr>,
+    /// Open connections per listener; beyond it new connections are turned away at once
+    /// (plain HTTP with a 503 JSON answer).
+    #[arg(long, env = "SEA_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+    /// Seconds a connection has for its TLS handshake and first bytes, and an HTTP/1
+    /// request for its whole head (slow-loris guard).
+    #[arg(long, env = "SEA_HEADER_READ_TIMEOUT_S", default_value_t = 10)]
+    pub header_read_timeout_s: u64,
+    /// Seconds an HTTP request body has to arrive completely (408 after it).
+    #[arg(long, env = "SEA_BODY_READ_TIMEOUT_S", default_value_t = 30)]
+    pub body_read_timeout_s: u64,
+    /// TLS certificate chain (PEM) for every listener; needs --tls-key. Unset: plain TCP.
+    #[arg(long, env = "SEA_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM) matching --tls-cert.
+    #[arg(long, env = "SEA_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
     /// Largest request body in bytes (HTTP).
     #[arg(long, env = "SEA_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,

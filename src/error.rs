@@ -28,6 +28,9 @@ pub enum SeaError {
     /// The request's deadline passed before it could be computed.
     #[error("deadline exceeded after {waited_ms} ms (queued, not computed)")]
     DeadlineExceeded { waited_ms: u64 },
+    /// The client did not send its request (body) within the read timeout.
+    #[error("{0}")]
+    ReadTimeout(String),
     /// Missing or wrong API key.
     #[error("{0}")]
     Unauthorized(String),
@@ -54,6 +57,7 @@ impl SeaError {
             SeaError::Overloaded { .. } => "overloaded",
             SeaError::NotReady(_) => "not_ready",
             SeaError::DeadlineExceeded { .. } => "deadline_exceeded",
+            SeaError::ReadTimeout(_) => "request_timeout",
             SeaError::NotFound(_) => "not_found",
             SeaError::Unauthorized(_) => "unauthorized",
             SeaError::Bundle(_) => "bad_bundle",

@@ -18,7 +18,7 @@ fn main() -> std::process::ExitCode {
     };
     let result = runtime.block_on(async {
         match cli.command {
-            Command::Serve(args) => sea_serve::server::run(args).await,
+            Command::Serve(args) => sea_serve::server::run(*args).await,
             Command::Predict(args) => sea_serve::predict_cli::run(args).await,
             Command::Eval(args) => sea_serve::eval::run(args).await,
         }

@@ -6,13 +6,13 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use axum::serve::ListenerExt;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
 use crate::api::auth::ApiKey;
 use crate::api::grpc::{AffordanceService, pb};
-use crate::api::http;
+use crate::api::http::{self, Surface};
+use crate::api::listener::{self, ListenerConfig, Protocol};
 use crate::api::state::{AppState, EdgeConfig};
 use crate::config::{LogFormat, ServeArgs};
 use crate::engine::Engine;
@@ -49,9 +49,11 @@ async fn set_health(reporter: &tonic_health::server::HealthReporter, serving: bo
 pub struct Server {
     pub http_addr: SocketAddr,
     pub grpc_addr: SocketAddr,
+    /// Where `/admin/*` is served when it has its own address.
+    pub admin_addr: Option<SocketAddr>,
     pub state: Arc<AppState>,
     stop: CancellationToken,
-    http: JoinHandle<std::io::Result<()>>,
+    http: Vec<JoinHandle<std::io::Result<()>>>,
     grpc: JoinHandle<Result<(), tonic::transport::Error>>,
     health: tonic_health::server::HealthReporter,
     loader: JoinHandle<anyhow::Result<()>>,
@@ -63,7 +65,7 @@ fn grpc_server(
     health: tonic_health::pb::health_server::HealthServer<
         impl tonic_health::pb::health_server::Health,
     >,
-    listener: tokio::net::TcpListener,
+    incoming: impl futures::Stream<Item = std::io::Result<listener::Conn>> + Send + 'static,
     stop: CancellationToken,
 ) -> anyhow::Result<JoinHandle<Result<(), tonic::transport::Error>>> {
     let reflection = tonic_reflection::server::Builder::configure()
@@ -93,13 +95,14 @@ fn grpc_server(
     let keepalive = (args.grpc_keepalive_interval_s > 0)
         .then(|| Duration::from_secs(args.grpc_keepalive_interval_s));
     let router = tonic::transport::Server::builder()
+        // A unary call (reading its message included) must finish within the body-read
+        // timeout; streams are bounded by keepalive and their in-flight window instead.
+        .timeout(Duration::from_secs(args.body_read_timeout_s))
         .http2_keepalive_interval(keepalive)
         .http2_keepalive_timeout(Some(Duration::from_secs(args.grpc_keepalive_timeout_s)))
         .add_service(health)
         .add_service(reflection)
         .add_service(service);
-    // TCP_NODELAY: without it small HTTP/2 frames wait for delayed ACKs (~40 ms per call).
-    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     Ok(tokio::spawn(router.serve_with_incoming_shutdown(
         incoming,
         stop.cancelled_owned(),
@@ -115,6 +118,7 @@ impl Server {
             default_deadline: (args.default_deadline_ms > 0)
                 .then(|| Duration::from_millis(args.default_deadline_ms)),
             max_body_bytes: args.max_body_bytes,
+            body_read_timeout: Duration::from_secs(args.body_read_timeout_s),
             api_key: ApiKey::new(args.api_key.as_deref()),
             protect_metrics: args.protect_metrics,
             cors_origins: args.cors_origins.clone(),
@@ -124,34 +128,64 @@ impl Server {
             edge,
             Some(args.model.clone()),
         ));
-        let listener = tokio::net::TcpListener::bind(args.http_addr)
-            .await
-            .with_context(|| format!("cannot bind HTTP on {}", args.http_addr))?;
-        let http_addr = listener.local_addr()?;
+        let tls = match (&args.tls_cert, &args.tls_key) {
+            (Some(cert), Some(key)) => Some(crate::api::tls::load(cert, key)?),
+            _ => None,
+        };
+        let stop = CancellationToken::new();
+        let edge = |name, protocol, tls: Option<&tokio_rustls::TlsAcceptor>| ListenerConfig {
+            name,
+            protocol,
+            max_connections: args.max_connections,
+            first_bytes_timeout: Duration::from_secs(args.header_read_timeout_s),
+            tls: tls.cloned(),
+        };
+        let header_timeout = Duration::from_secs(args.header_read_timeout_s);
+        let mut http = Vec::new();
+        let serve = |addr: SocketAddr, name, surface| {
+            let state = state.clone();
+            let (stop, metrics) = (stop.clone(), metrics.clone());
+            let cfg = edge(name, Protocol::Http, tls.as_ref().map(|t| &t.http));
+            async move {
+                let tcp = tokio::net::TcpListener::bind(addr)
+                    .await
+                    .with_context(|| format!("cannot bind {name} on {addr}"))?;
+                let local = tcp.local_addr()?;
+                let incoming = listener::incoming(tcp, cfg, metrics, stop.clone());
+                let app = http::router(state, surface);
+                let task = tokio::spawn(listener::serve_http(incoming, app, header_timeout, stop));
+                anyhow::Ok((local, task))
+            }
+        };
+        let (admin_addr, public) = match args.admin_addr {
+            Some(a) => {
+                let (addr, task) = serve(a, "admin", Surface::Admin).await?;
+                http.push(task);
+                (Some(addr), Surface::Public)
+            }
+            None => (None, Surface::All),
+        };
+        let (http_addr, task) = serve(args.http_addr, "http", public).await?;
+        http.push(task);
         let grpc_listener = tokio::net::TcpListener::bind(args.grpc_addr)
             .await
             .with_context(|| format!("cannot bind gRPC on {}", args.grpc_addr))?;
         let grpc_addr = grpc_listener.local_addr()?;
-        let stop = CancellationToken::new();
+        let grpc_incoming = listener::incoming(
+            grpc_listener,
+            edge("grpc", Protocol::Grpc, tls.as_ref().map(|t| &t.grpc)),
+            metrics.clone(),
+            stop.clone(),
+        );
         let (health, health_service) = tonic_health::server::health_reporter();
         set_health(&health, false).await;
         let grpc = grpc_server(
             args,
             state.clone(),
             health_service,
-            grpc_listener,
+            grpc_incoming,
             stop.clone(),
         )?;
-        let app = http::router(state.clone());
-        let token = stop.clone();
-        let http = tokio::spawn(async move {
-            let listener = listener.tap_io(|tcp| {
-                let _ = tcp.set_nodelay(true);
-            });
-            axum::serve(listener, app.into_make_service())
-                .with_graceful_shutdown(token.cancelled_owned())
-                .await
-        });
         let model = args.model.clone();
         let st = state.clone();
         let reporter = health.clone();
@@ -165,10 +199,11 @@ impl Server {
             set_health(&reporter, st.is_ready()).await;
             Ok(())
         });
-        tracing::info!(%http_addr, %grpc_addr, "listening (HTTP, gRPC)");
+        tracing::info!(%http_addr, %grpc_addr, admin = ?admin_addr, tls = tls.is_some(), "listening (HTTP, gRPC)");
         Ok(Server {
             http_addr,
             grpc_addr,
+            admin_addr,
             state,
             stop,
             http,
@@ -190,7 +225,16 @@ impl Server {
         set_health(&self.health, false).await;
         self.stop.cancel();
         self.loader.abort();
-        let servers = async { (self.http.await, self.grpc.await) };
+        let servers = async {
+            let mut http = Ok(Ok(()));
+            for task in self.http {
+                let r = task.await;
+                if http.as_ref().is_ok_and(|r| r.is_ok()) {
+                    http = r;
+                }
+            }
+            (http, self.grpc.await)
+        };
         let finished = tokio::time::timeout(drain, servers).await;
         // After the HTTP drain no request holds the engine; queued work completes here.
         if let Some(Ok(engine)) = self.state.take_engine().map(Arc::try_unwrap) {

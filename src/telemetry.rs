@@ -31,6 +31,10 @@ pub struct Metrics {
     pub model_info: IntGaugeVec,
     /// `sea_ready`: 1 when the model is warm and the server is not draining.
     pub ready: IntGauge,
+    /// `sea_connections{listener}`: open connections.
+    pub connections: IntGaugeVec,
+    /// `sea_connections_rejected_total{listener}`: connections turned away at the limit.
+    pub connections_rejected: IntCounterVec,
 }
 
 const LATENCY_BUCKETS: [f64; 16] = [
@@ -81,8 +85,23 @@ impl Metrics {
             &["name", "version"],
         )
         .expect("valid gauge");
+        let connections = IntGaugeVec::new(
+            Opts::new("sea_connections", "Open connections by listener"),
+            &["listener"],
+        )
+        .expect("valid gauge");
+        let connections_rejected = IntCounterVec::new(
+            Opts::new(
+                "sea_connections_rejected_total",
+                "Connections turned away at the connection limit, by listener",
+            ),
+            &["listener"],
+        )
+        .expect("valid counter");
         let m = Metrics {
             requests,
+            connections,
+            connections_rejected,
             request_seconds,
             queue_seconds: histogram(
                 "sea_queue_duration_seconds",
@@ -120,6 +139,8 @@ impl Metrics {
             Box::new(m.rejected.clone()),
             Box::new(m.model_info.clone()),
             Box::new(m.ready.clone()),
+            Box::new(m.connections.clone()),
+            Box::new(m.connections_rejected.clone()),
         ];
         for c in collectors {
             m.registry.register(c).expect("unique metric names");
@@ -127,6 +148,10 @@ impl Metrics {
         for (route, ok) in ROUTES {
             m.requests.with_label_values(&[route, ok]);
             m.request_seconds.with_label_values(&[route]);
+        }
+        for listener in ["http", "grpc"] {
+            m.connections.with_label_values(&[listener]);
+            m.connections_rejected.with_label_values(&[listener]);
         }
         for reason in ["overloaded", "deadline", "cancelled"] {
             m.rejected.with_label_values(&[reason]);

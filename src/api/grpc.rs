@@ -33,7 +33,9 @@ pub fn status_of(e: SeaError) -> Status {
         | SeaError::UnsupportedMediaType(_) => Status::invalid_argument(msg),
         SeaError::TooLarge(_) => Status::resource_exhausted(msg),
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => Status::unavailable(msg),
-        SeaError::DeadlineExceeded { .. } => Status::deadline_exceeded(msg),
+        SeaError::DeadlineExceeded { .. } | SeaError::ReadTimeout(_) => {
+            Status::deadline_exceeded(msg)
+        }
         SeaError::NotFound(_) => Status::not_found(msg),
         SeaError::Unauthorized(_) => Status::unauthenticated(msg),
         SeaError::Bundle(_) => Status::failed_precondition(msg),

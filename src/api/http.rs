@@ -20,7 +20,7 @@ use serde_json::json;
 use tower_http::cors::{AllowOrigin, Any, CorsLayer};
 
 use super::options::ParsedOptions;
-use super::state::AppState;
+use super::state::{AppState, EdgeConfig};
 use crate::engine::{HeatmapEncoding, PredictRequest, Prediction, Timing};
 use crate::error::SeaError;
 
@@ -36,6 +36,7 @@ pub fn status_of(e: &SeaError) -> StatusCode {
         SeaError::BadOptions(_) => StatusCode::UNPROCESSABLE_ENTITY,
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
         SeaError::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
+        SeaError::ReadTimeout(_) => StatusCode::REQUEST_TIMEOUT,
         SeaError::NotFound(_) => StatusCode::NOT_FOUND,
         SeaError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
         SeaError::Bundle(_) => StatusCode::UNPROCESSABLE_ENTITY,
@@ -61,13 +62,29 @@ impl IntoResponse for SeaError {
     }
 }
 
+/// Which routes a listener serves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Surface {
+    /// Everything (no separate admin address).
+    All,
+    /// The API without `/admin/*`.
+    Public,
+    /// `/admin/*` with the probes and metrics.
+    Admin,
+}
+
 /// The router over shared state: predict, model and admin routes behind the optional API
 /// key; /healthz, /readyz (and /metrics unless protected) open for probes; optional CORS.
-pub fn router(state: Arc<AppState>) -> Router {
-    let mut protected = Router::new()
-        .route("/v1/affordance", post(affordance))
-        .route("/v1/model", get(model_info))
-        .route("/admin/reload", post(reload));
+pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
+    let mut protected = Router::new();
+    if surface != Surface::Admin {
+        protected = protected
+            .route("/v1/affordance", post(affordance))
+            .route("/v1/model", get(model_info));
+    }
+    if surface != Surface::Public {
+        protected = protected.route("/admin/reload", post(reload));
+    }
     let mut open = Router::new()
         .route(
             "/healthz",
@@ -165,8 +182,9 @@ async fn model_info(
 /// the serving model stays.
 async fn reload(
     State(state): State<Arc<AppState>>,
-    body: Bytes,
+    body: Body,
 ) -> Result<Json<serde_json::Value>, SeaError> {
+    let body = read_body(&state.edge, body).await?;
     let dir = if body.is_empty() {
         None
     } else {
@@ -225,6 +243,28 @@ async fn predict(state: &AppState, req: Request) -> Result<Prediction, SeaError>
         .await
 }
 
+/// The whole body, within the size limit and the body-read timeout.
+async fn read_body(edge: &EdgeConfig, body: Body) -> Result<Bytes, SeaError> {
+    let limit = edge.max_body_bytes;
+    let read = axum::body::to_bytes(body, limit);
+    match tokio::time::timeout(edge.body_read_timeout, read).await {
+        Ok(Ok(bytes)) => Ok(bytes),
+        Ok(Err(e)) => {
+            let over = std::error::Error::source(&e)
+                .is_some_and(|s| s.is::<http_body_util::LengthLimitError>());
+            Err(if over {
+                SeaError::TooLarge(format!("request body exceeds {limit} bytes"))
+            } else {
+                SeaError::BadRequest(format!("cannot read the request body: {e}"))
+            })
+        }
+        Err(_) => Err(SeaError::ReadTimeout(format!(
+            "the request body did not arrive within {} s",
+            edge.body_read_timeout.as_secs_f64()
+        ))),
+    }
+}
+
 /// Image bytes and options from any of the three body forms.
 async fn parse(state: &AppState, req: Request) -> Result<(Bytes, ParsedOptions), SeaError> {
     let mut opts = ParsedOptions::default();
@@ -238,11 +278,8 @@ async fn parse(state: &AppState, req: Request) -> Result<(Bytes, ParsedOptions),
         opts.set("deadline_ms", v)?;
     }
     let ctype = content_type(req.headers());
-    let limit = state.edge.max_body_bytes;
     let (parts, body) = req.into_parts();
-    let bytes = axum::body::to_bytes(body, limit)
-        .await
-        .map_err(|_| SeaError::TooLarge(format!("request body exceeds {limit} bytes")))?;
+    let bytes = read_body(&state.edge, body).await?;
     let image = if ctype.starts_with("image/") || ctype == "application/octet-stream" {
         bytes
     } else if ctype == "application/json" {

@@ -19,6 +19,8 @@ pub struct EdgeConfig {
     pub default_deadline: Option<Duration>,
     /// Largest HTTP body.
     pub max_body_bytes: usize,
+    /// Time an HTTP body has to arrive.
+    pub body_read_timeout: Duration,
     /// Bearer token for predict, model and admin routes.
     pub api_key: ApiKey,
     /// Whether /metrics needs the key too.

@@ -31,7 +31,7 @@ pub fn serve_args(extra: &[&str]) -> ServeArgs {
     ];
     argv.extend_from_slice(extra);
     match Cli::parse_from(argv).command {
-        Command::Serve(a) => a,
+        Command::Serve(a) => *a,
         _ => unreachable!(),
     }
 }
