@@ -5,12 +5,12 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 CARGO_ARGS ?=
 
-.PHONY: serve test test-rust test-python lint setup-ort setup-venv model clean
+.PHONY: serve test test-rust test-python lint deny deny-advisories fuzz load setup-ort setup-venv model clean
 
 serve: setup-ort
 	cargo run $(CARGO_ARGS) --bin sea-serve -- serve
 
-test: setup-ort setup-venv lint test-rust test-python
+test: setup-ort setup-venv lint deny test-rust test-python
 
 setup-ort:
 	./scripts/setup-ort.sh
@@ -21,6 +21,24 @@ setup-venv:
 lint:
 	cargo fmt --all -- --check
 	cargo clippy --all-targets -- -D warnings
+
+# Supply chain: licences, banned crates, sources (offline). cargo-deny is installed if missing.
+deny:
+	command -v cargo-deny >/dev/null || cargo install --locked cargo-deny
+	cargo deny --offline check licenses bans sources
+
+# RustSec advisories: needs github.com (the advisory database); not reachable on our CI.
+deny-advisories:
+	command -v cargo-deny >/dev/null || cargo install --locked cargo-deny
+	cargo deny check advisories
+
+# libFuzzer runs of every fuzz target (2 M executions each; see fuzz/run.sh). Not in `test`.
+fuzz: setup-ort
+	./fuzz/run.sh
+
+# Overload, soak (10 min) and graceful-shutdown tests (see tests/load/run.sh). Not in `test`.
+load: setup-ort
+	./tests/load/run.sh
 
 test-rust: setup-ort
 	cargo test $(CARGO_ARGS)

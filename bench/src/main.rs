@@ -4,9 +4,12 @@
 //!   postprocessing of the top pair, at several batch sizes;
 //! - `load`: a closed-loop load generator (N concurrent clients, each sending the next
 //!   request when the last is answered) against an HTTP or gRPC endpoint, with the server's
-//!   CPU time and peak RSS read from /proc.
+//!   CPU time and peak RSS read from /proc;
+//! - `open`: an open-loop generator at a fixed rate (overload, soak, shutdown; `open_loop`).
 //!
 //! Both print CSV rows on stdout. Loopback targets only.
+
+mod open_loop;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -32,6 +35,8 @@ enum Cmd {
     Ceiling(CeilingArgs),
     /// Closed-loop load against a server.
     Load(LoadArgs),
+    /// Open-loop load at a fixed rate.
+    Open(open_loop::OpenArgs),
 }
 
 #[derive(clap::Args)]
@@ -305,5 +310,6 @@ async fn main() -> anyhow::Result<()> {
     match Cli::parse().cmd {
         Cmd::Ceiling(args) => tokio::task::spawn_blocking(move || ceiling(args)).await?,
         Cmd::Load(args) => load(args).await,
+        Cmd::Open(args) => open_loop::run(args).await,
     }
 }

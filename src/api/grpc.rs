@@ -75,7 +75,8 @@ impl AffordanceService {
     }
 }
 
-fn options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaError> {
+/// The engine options of a gRPC request (enums checked; ranges are the engine's job).
+pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaError> {
     let heatmap = match pb::HeatmapEncoding::try_from(r.heatmap) {
         Ok(pb::HeatmapEncoding::Png) => HeatmapEncoding::Png,
         Ok(pb::HeatmapEncoding::RawF32) => HeatmapEncoding::Raw,
@@ -112,7 +113,7 @@ async fn predict_one(
     deadline: Option<Instant>,
 ) -> Result<pb::PredictResponse, SeaError> {
     let engine = state.engine()?;
-    let options = options(&r)?;
+    let options = request_options(&r)?;
     let frame_id = r.frame_id;
     let p = engine
         .predict(PredictRequest {

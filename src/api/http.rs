@@ -228,7 +228,7 @@ async fn affordance(State(state): State<Arc<AppState>>, req: Request) -> Respons
 
 async fn predict(state: &AppState, req: Request) -> Result<Prediction, SeaError> {
     let engine = state.engine()?;
-    let (image, parsed) = parse(state, req).await?;
+    let (image, parsed) = parse_request(&state.edge, req).await?;
     let deadline_ms = parsed
         .deadline_ms
         .map(Duration::from_millis)
@@ -265,8 +265,12 @@ async fn read_body(edge: &EdgeConfig, body: Body) -> Result<Bytes, SeaError> {
     }
 }
 
-/// Image bytes and options from any of the three body forms.
-async fn parse(state: &AppState, req: Request) -> Result<(Bytes, ParsedOptions), SeaError> {
+/// Image bytes and options from any of the three body forms (query string, headers and
+/// body; public for the fuzz target).
+pub async fn parse_request(
+    edge: &EdgeConfig,
+    req: Request,
+) -> Result<(Bytes, ParsedOptions), SeaError> {
     let mut opts = ParsedOptions::default();
     if let Some(q) = req.uri().query() {
         for (k, v) in form_urlencoded::parse(q.as_bytes()) {
@@ -279,7 +283,7 @@ async fn parse(state: &AppState, req: Request) -> Result<(Bytes, ParsedOptions),
     }
     let ctype = content_type(req.headers());
     let (parts, body) = req.into_parts();
-    let bytes = read_body(&state.edge, body).await?;
+    let bytes = read_body(edge, body).await?;
     let image = if ctype.starts_with("image/") || ctype == "application/octet-stream" {
         bytes
     } else if ctype == "application/json" {

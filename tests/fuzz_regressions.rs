@@ -1,0 +1,40 @@
+//! Replays the fuzz seeds and every input a fuzz run ever found a bug with
+//! (`fuzz/seeds/<target>/*`, `fuzz/regressions/<target>/*`) through the fuzz harness, so a
+//! fixed crash stays fixed. The fuzzing itself: `fuzz/run.sh`.
+
+#[path = "../fuzz/harness.rs"]
+mod harness;
+
+use std::path::Path;
+
+fn replay(target: &str, run: fn(&[u8])) -> usize {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
+    let mut n = 0;
+    for dir in ["seeds", "regressions"] {
+        let Ok(entries) = std::fs::read_dir(root.join(dir).join(target)) else {
+            continue;
+        };
+        for e in entries {
+            let p = e.unwrap().path();
+            eprintln!("{target}: {}", p.display());
+            run(&std::fs::read(&p).unwrap());
+            n += 1;
+        }
+    }
+    n
+}
+
+#[test]
+fn image_inputs() {
+    assert!(replay("image", harness::image) >= 10);
+}
+
+#[test]
+fn http_request_inputs() {
+    assert!(replay("http_request", harness::http_request) >= 5);
+}
+
+#[test]
+fn grpc_request_inputs() {
+    assert!(replay("grpc_request", harness::grpc_request) >= 3);
+}

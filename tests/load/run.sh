@@ -1,0 +1,81 @@
+#!/usr/bin/env bash
+# Overload, soak and graceful-shutdown tests against a real sea-serve (perf profile: release
+# without LTO) on loopback, bounded in requests and time. Results: tests/load/results/*.csv,
+# summarised in docs/reliability.md.
+#
+#   tests/load/run.sh [capacity|overload|soak|shutdown|all]     (default: all)
+#   SOAK_SECONDS=600 (default) OVERLOAD_SECONDS=30 (default)
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+what=${1:-all}
+SOAK_SECONDS=${SOAK_SECONDS:-600}
+OVERLOAD_SECONDS=${OVERLOAD_SECONDS:-30}
+HTTP=127.0.0.1:18080 GRPC=127.0.0.1:18051
+IMG=models/sea-tiny/golden/case0.jpg
+OUT=tests/load/results
+mkdir -p "$OUT"
+
+./scripts/setup-ort.sh >/dev/null
+cargo build --profile perf --bin sea-serve
+cargo build --profile perf -p sea-bench
+BIN=target/perf/sea-serve BENCH=target/perf/sea-bench
+
+PID=
+start() {
+  "$BIN" serve --http-addr "$HTTP" --grpc-addr "$GRPC" --log-format json "$@" 2>>"$OUT/server.log" &
+  PID=$!
+  for _ in $(seq 300); do
+    curl -sf "http://$HTTP/readyz" >/dev/null && return 0
+    sleep 0.1
+  done
+  echo "server did not become ready" >&2; exit 1
+}
+stop() { kill -TERM "$PID" 2>/dev/null || true; wait "$PID" || true; }
+trap 'kill -9 $PID 2>/dev/null || true' EXIT
+
+capacity() {
+  # Closed loop, 16 clients, 10 s: the sustainable rate of this machine.
+  "$BENCH" load --url "http://$HTTP/v1/affordance" --image "$IMG" --concurrency 16 --seconds 10 \
+    --pid "$PID" --label capacity > "$OUT/capacity.csv"
+  awk -F, 'NR==2 {printf "%d\n", $7}' "$OUT/capacity.csv"
+}
+
+: > "$OUT/server.log"
+start
+CAP=$(capacity)
+echo "capacity: $CAP requests/s (HTTP, closed loop, 16 clients)"
+[[ $what == capacity ]] && { stop; exit 0; }
+
+if [[ $what == overload || $what == all ]]; then
+  {
+    "$BENCH" open --url "http://$HTTP/v1/affordance" --image "$IMG" --rate $((CAP * 8 / 10)) --seconds 10 \
+      --interval 5 --pid "$PID" --label baseline-80pct-http | tail -n +1
+    for proto in http grpc; do
+      url="http://$HTTP/v1/affordance"; [[ $proto == grpc ]] && url="http://$GRPC"
+      "$BENCH" open --protocol $proto --url "$url" --image "$IMG" --rate $((CAP * 4)) --seconds "$OVERLOAD_SECONDS" \
+        --interval 5 --pid "$PID" --label "overload-4x-$proto" | tail -n +2
+      "$BENCH" open --protocol $proto --url "$url" --image "$IMG" --rate $((CAP / 2)) --seconds 10 \
+        --interval 2 --pid "$PID" --label "recovery-50pct-$proto" | tail -n +2
+    done
+  } | tee "$OUT/overload.csv"
+fi
+
+if [[ $what == soak || $what == all ]]; then
+  "$BENCH" open --url "http://$HTTP/v1/affordance" --image "$IMG" --rate $((CAP * 8 / 10)) \
+    --seconds "$SOAK_SECONDS" --interval 60 --pid "$PID" --label soak-80pct-http | tee "$OUT/soak.csv"
+fi
+stop
+
+if [[ $what == shutdown || $what == all ]]; then
+  start --drain-timeout-s 10
+  t0=$(date +%s.%N)
+  "$BENCH" open --url "http://$HTTP/v1/affordance" --image "$IMG" --rate $((CAP * 8 / 10)) --seconds 8 \
+    --interval 2 --pid "$PID" --sigterm-after 4 --ready-url "http://$HTTP/readyz" --label shutdown \
+    2> >(tee "$OUT/shutdown.txt" >&2) | tee "$OUT/shutdown.csv" &
+  LOAD=$!
+  rc=0; wait "$PID" || rc=$?
+  t1=$(date +%s.%N)
+  wait "$LOAD"
+  echo "server exit status $rc, $(echo "$t1 - $t0 - 4" | bc) s after SIGTERM" | tee -a "$OUT/shutdown.txt"
+  [[ $rc == 0 ]] || { echo "server did not exit 0" >&2; exit 1; }
+fi
