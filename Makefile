@@ -25,7 +25,7 @@ lint:
 # Supply chain: licences, banned crates, sources (offline). cargo-deny is installed if missing.
 deny:
 	command -v cargo-deny >/dev/null || cargo install --locked cargo-deny
-	cargo deny --offline check licenses bans sources
+	cargo deny check --hide-inclusion-graph licenses bans sources
 
 # RustSec advisories: needs github.com (the advisory database); not reachable on our CI.
 deny-advisories:

@@ -6,6 +6,11 @@
 //! share the queue's receiver behind a mutex: while one instance computes, another forms
 //! the next batch. Before compute, requests whose caller has gone (reply channel closed)
 //! are dropped and requests past their deadline are answered with `DeadlineExceeded`.
+//!
+//! Admission happens before any work: a request takes a queue [`Slot`] before its image is
+//! decoded and gives it back when its job leaves the queue for a batch. So the queue bound
+//! covers images being preprocessed too, and a request shed under overload costs almost
+//! nothing (decoding it first would take the CPU the model needs).
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
@@ -36,8 +41,13 @@ pub struct Inference {
     pub batch_size: usize,
 }
 
+/// A place in the queue, reserved before preprocessing.
+pub struct Slot(#[allow(dead_code)] tokio::sync::OwnedSemaphorePermit);
+
 /// One queued image.
 pub struct Job {
+    /// Released when the job leaves the queue.
+    pub slot: Option<Slot>,
     pub input: Vec<f32>,
     pub enqueued: Instant,
     pub deadline: Option<Instant>,
@@ -56,6 +66,7 @@ pub struct BatcherConfig {
 /// Handle to the queue; dropping it lets the instance threads finish the queue and exit.
 pub struct Batcher {
     tx: SyncSender<Job>,
+    slots: Arc<tokio::sync::Semaphore>,
     depth: Arc<AtomicUsize>,
     workers: Vec<JoinHandle<()>>,
     metrics: Arc<Metrics>,
@@ -91,6 +102,7 @@ impl Batcher {
             .collect();
         Batcher {
             tx,
+            slots: Arc::new(tokio::sync::Semaphore::new(cfg.max_queue_size.max(1))),
             depth,
             workers,
             metrics,
@@ -98,7 +110,24 @@ impl Batcher {
         }
     }
 
-    /// Enqueues a job, or rejects it at once when the queue is full.
+    /// Reserves a place in the queue, or rejects the request at once when there is none.
+    pub fn reserve(&self) -> Result<Slot> {
+        match self.slots.clone().try_acquire_owned() {
+            Ok(permit) => Ok(Slot(permit)),
+            Err(_) => Err(self.overloaded()),
+        }
+    }
+
+    fn overloaded(&self) -> SeaError {
+        self.metrics
+            .rejected
+            .with_label_values(&["overloaded"])
+            .inc();
+        let retry_after_s = (self.max_queue_delay.as_secs_f64().ceil() as u32).max(1);
+        SeaError::Overloaded { retry_after_s }
+    }
+
+    /// Enqueues a job (holding its [`Slot`], so the queue has room).
     pub fn submit(&self, job: Job) -> Result<()> {
         self.depth.fetch_add(1, Ordering::SeqCst);
         match self.tx.try_send(job) {
@@ -109,13 +138,9 @@ impl Batcher {
                 Ok(())
             }
             Err(TrySendError::Full(_)) => {
+                // Only reachable with a job submitted without a slot.
                 self.depth.fetch_sub(1, Ordering::SeqCst);
-                self.metrics
-                    .rejected
-                    .with_label_values(&["overloaded"])
-                    .inc();
-                let retry_after_s = (self.max_queue_delay.as_secs_f64().ceil() as u32).max(1);
-                Err(SeaError::Overloaded { retry_after_s })
+                Err(self.overloaded())
             }
             Err(TrySendError::Disconnected(_)) => {
                 self.depth.fetch_sub(1, Ordering::SeqCst);
@@ -169,6 +194,8 @@ impl Worker {
                 },
             };
             self.depth.fetch_sub(1, Ordering::SeqCst);
+            let mut job = job;
+            job.slot = None; // out of the queue: its place is free
             if let Some(job) = self.admit(job) {
                 close_at.get_or_insert(job.enqueued + self.cfg.max_queue_delay);
                 batch.push(job);

@@ -147,6 +147,10 @@ pub struct ServeArgs {
     /// Seconds to finish in-flight requests after SIGTERM/SIGINT before exiting.
     #[arg(long, env = "SEA_DRAIN_TIMEOUT_S", default_value_t = 30)]
     pub drain_timeout_s: u64,
+    /// Milliseconds open HTTP connections stay after SIGTERM, so requests already on their
+    /// way get an answer (503 "shutting down", `Connection: close`) rather than a reset.
+    #[arg(long, env = "SEA_DRAIN_GRACE_MS", default_value_t = 500)]
+    pub drain_grace_ms: u64,
     /// Log format.
     #[arg(long, env = "SEA_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
     pub log_format: LogFormat,

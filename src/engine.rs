@@ -267,6 +267,8 @@ impl Engine {
     /// Runs one image through preprocessing, the queue and the model: the network's raw
     /// outputs, before any postprocessing (`predict` and `sea-serve eval` build on it).
     pub async fn infer(&self, image: Bytes, deadline: Option<Instant>) -> Result<RawOutput> {
+        // Admission first: under overload a request is shed before it costs a decode.
+        let slot = self.batcher.reserve()?;
         let spec = self.spec.clone();
         let limits = self.cfg.limits;
         let t0 = Instant::now();
@@ -283,6 +285,7 @@ impl Engine {
         let (tx, rx) = oneshot::channel();
         let (width, height) = (pre.width, pre.height);
         let job = Job {
+            slot: Some(slot),
             input: pre.tensor,
             enqueued: Instant::now(),
             deadline,

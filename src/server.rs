@@ -141,6 +141,7 @@ impl Server {
             tls: tls.cloned(),
         };
         let header_timeout = Duration::from_secs(args.header_read_timeout_s);
+        let grace = Duration::from_millis(args.drain_grace_ms);
         let mut http = Vec::new();
         let serve = |addr: SocketAddr, name, surface| {
             let state = state.clone();
@@ -153,7 +154,13 @@ impl Server {
                 let local = tcp.local_addr()?;
                 let incoming = listener::incoming(tcp, cfg, metrics, stop.clone());
                 let app = http::router(state, surface);
-                let task = tokio::spawn(listener::serve_http(incoming, app, header_timeout, stop));
+                let task = tokio::spawn(listener::serve_http(
+                    incoming,
+                    app,
+                    header_timeout,
+                    grace,
+                    stop,
+                ));
                 anyhow::Ok((local, task))
             }
         };

@@ -192,3 +192,37 @@ async fn admin_routes_live_only_on_the_admin_address() {
     );
     common::stop(server).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_during_the_drain_get_503_and_connection_close_not_a_reset() {
+    let (server, _) = common::start(&["--drain-grace-ms", "2000"]).await;
+    let mut conn = TcpStream::connect(server.http_addr).await.unwrap();
+    conn.write_all(b"GET /readyz HTTP/1.1\r\nhost: x\r\n\r\n")
+        .await
+        .unwrap();
+    let mut buf = [0u8; 4096];
+    let n = conn.read(&mut buf).await.unwrap();
+    assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 200"));
+
+    let drain = tokio::spawn(server.shutdown(Duration::from_secs(10)));
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let image = common::golden_image();
+    let head = format!(
+        "POST /v1/affordance HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: {}\r\n\r\n",
+        image.len()
+    );
+    conn.write_all(head.as_bytes()).await.unwrap();
+    conn.write_all(&image).await.unwrap();
+    let (answer, closed) =
+        read_until_closed(&mut conn, Instant::now(), Duration::from_secs(5)).await;
+    assert!(answer.starts_with("HTTP/1.1 503"), "{answer}");
+    assert!(
+        answer.contains("connection: close") && answer.contains("not_ready"),
+        "{answer}"
+    );
+    assert!(
+        closed.is_some(),
+        "the server closes the connection after its answer"
+    );
+    drain.await.unwrap().unwrap();
+}

@@ -16,6 +16,9 @@ fn replay(target: &str, run: fn(&[u8])) -> usize {
         };
         for e in entries {
             let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "md") {
+                continue;
+            }
             eprintln!("{target}: {}", p.display());
             run(&std::fs::read(&p).unwrap());
             n += 1;

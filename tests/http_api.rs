@@ -463,6 +463,11 @@ async fn overload_sheds_with_503_and_loses_nothing() {
         ) as usize,
         shed
     );
+    // Shed before decoding: only accepted images were preprocessed (warm-up bypasses it).
+    assert_eq!(
+        common::metric(&text, "sea_preprocess_duration_seconds_count") as usize,
+        ok
+    );
     assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
     common::stop(server).await;
 }

@@ -271,6 +271,11 @@ pub async fn run(a: OpenArgs) -> anyhow::Result<()> {
             next_report += a.interval;
         }
     }
+    // The last interval ends with the run.
+    let intervals = (a.seconds / a.interval).ceil() as usize;
+    while rss_series.len() < intervals {
+        rss_series.push(a.pid.and_then(rss_mb));
+    }
     for t in tasks {
         t.await?;
     }

@@ -98,11 +98,27 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
     }
     let protected =
         protected.route_layer(middleware::from_fn_with_state(state.clone(), require_key));
-    let app = protected.merge(open).with_state(state.clone());
+    let app = protected
+        .merge(open)
+        .layer(middleware::map_response_with_state(
+            state.clone(),
+            close_when_draining,
+        ))
+        .with_state(state.clone());
     match cors(&state.edge.cors_origins) {
         Some(layer) => app.layer(layer),
         None => app,
     }
+}
+
+/// While draining, every answer asks the client to close its connection, so nothing new
+/// is sent on a connection that is about to go.
+async fn close_when_draining(State(state): State<Arc<AppState>>, mut resp: Response) -> Response {
+    if state.is_draining() {
+        resp.headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
+    resp
 }
 
 async fn require_key(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {

@@ -237,12 +237,14 @@ fn turn_away(mut tcp: TcpStream, cfg: &ListenerConfig) {
     }
 }
 
-/// Serves HTTP/1.1 and HTTP/2 on `incoming` with `app` until `stop`, then lets open
-/// connections finish their requests (graceful shutdown).
+/// Serves HTTP/1.1 and HTTP/2 on `incoming` with `app` until `stop`; then keeps the open
+/// connections for `grace` (requests already sent get their answer, and the app closes
+/// each connection after it) before the graceful shutdown lets in-flight requests finish.
 pub async fn serve_http(
     incoming: impl Stream<Item = io::Result<Conn>>,
     app: axum::Router,
     header_read_timeout: Duration,
+    grace: Duration,
     stop: CancellationToken,
 ) -> io::Result<()> {
     let mut builder = auto::Builder::new(TokioExecutor::new());
@@ -271,6 +273,7 @@ pub async fn serve_http(
             let _ = served.await;
         });
     }
+    tokio::time::sleep(grace).await;
     graceful.shutdown().await;
     Ok(())
 }

@@ -113,6 +113,11 @@ impl AppState {
         self.metrics.ready.set(0);
     }
 
+    /// Shutting down: no new predictions.
+    pub fn is_draining(&self) -> bool {
+        self.draining.load(Ordering::SeqCst)
+    }
+
     /// Model warm and not draining.
     pub fn is_ready(&self) -> bool {
         !self.draining.load(Ordering::SeqCst)
