@@ -5,6 +5,7 @@
 #
 #   tests/load/run.sh [capacity|overload|soak|shutdown|all]     (default: all)
 #   SOAK_SECONDS=600 (default) OVERLOAD_SECONDS=30 (default)
+#   SERVER_ARGS="--max-queue-size 16" SUFFIX=-queue16   extra server flags, results file suffix
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 what=${1:-all}
@@ -13,6 +14,8 @@ OVERLOAD_SECONDS=${OVERLOAD_SECONDS:-30}
 HTTP=127.0.0.1:18080 GRPC=127.0.0.1:18051
 IMG=models/sea-tiny/golden/case0.jpg
 OUT=tests/load/results
+SUFFIX=${SUFFIX:-}
+read -r -a EXTRA <<< "${SERVER_ARGS:-}"
 mkdir -p "$OUT"
 
 ./scripts/setup-ort.sh >/dev/null
@@ -22,7 +25,7 @@ BIN=target/perf/sea-serve BENCH=target/perf/sea-bench
 
 PID=
 start() {
-  "$BIN" serve --http-addr "$HTTP" --grpc-addr "$GRPC" --log-format json "$@" 2>>"$OUT/server.log" &
+  "$BIN" serve --http-addr "$HTTP" --grpc-addr "$GRPC" --log-format json "${EXTRA[@]}" "$@" 2>>"$OUT/server$SUFFIX.log" &
   PID=$!
   for _ in $(seq 300); do
     curl -sf "http://$HTTP/readyz" >/dev/null && return 0
@@ -36,11 +39,11 @@ trap 'kill -9 $PID 2>/dev/null || true' EXIT
 capacity() {
   # Closed loop, 16 clients, 10 s: the sustainable rate of this machine.
   "$BENCH" load --url "http://$HTTP/v1/affordance" --image "$IMG" --concurrency 16 --seconds 10 \
-    --pid "$PID" --label capacity > "$OUT/capacity.csv"
-  awk -F, 'NR==2 {printf "%d\n", $7}' "$OUT/capacity.csv"
+    --pid "$PID" --label capacity > "$OUT/capacity$SUFFIX.csv"
+  awk -F, 'NR==2 {printf "%d\n", $7}' "$OUT/capacity$SUFFIX.csv"
 }
 
-: > "$OUT/server.log"
+: > "$OUT/server$SUFFIX.log"
 start
 CAP=$(capacity)
 echo "capacity: $CAP requests/s (HTTP, closed loop, 16 clients)"
@@ -57,12 +60,12 @@ if [[ $what == overload || $what == all ]]; then
       "$BENCH" open --protocol $proto --url "$url" --image "$IMG" --rate $((CAP / 2)) --seconds 10 \
         --interval 2 --pid "$PID" --label "recovery-50pct-$proto" | tail -n +2
     done
-  } | tee "$OUT/overload.csv"
+  } | tee "$OUT/overload$SUFFIX.csv"
 fi
 
 if [[ $what == soak || $what == all ]]; then
   "$BENCH" open --url "http://$HTTP/v1/affordance" --image "$IMG" --rate $((CAP * 8 / 10)) \
-    --seconds "$SOAK_SECONDS" --interval 60 --pid "$PID" --label soak-80pct-http | tee "$OUT/soak.csv"
+    --seconds "$SOAK_SECONDS" --interval 60 --pid "$PID" --label soak-80pct-http | tee "$OUT/soak$SUFFIX.csv"
 fi
 stop
 
@@ -71,11 +74,11 @@ if [[ $what == shutdown || $what == all ]]; then
   t0=$(date +%s.%N)
   "$BENCH" open --url "http://$HTTP/v1/affordance" --image "$IMG" --rate $((CAP * 8 / 10)) --seconds 8 \
     --interval 2 --pid "$PID" --sigterm-after 4 --ready-url "http://$HTTP/readyz" --label shutdown \
-    2> >(tee "$OUT/shutdown.txt" >&2) | tee "$OUT/shutdown.csv" &
+    2> >(tee "$OUT/shutdown$SUFFIX.txt" >&2) | tee "$OUT/shutdown$SUFFIX.csv" &
   LOAD=$!
   rc=0; wait "$PID" || rc=$?
   t1=$(date +%s.%N)
   wait "$LOAD"
-  echo "server exit status $rc, $(echo "$t1 - $t0 - 4" | bc) s after SIGTERM" | tee -a "$OUT/shutdown.txt"
+  echo "server exit status $rc, $(echo "$t1 - $t0 - 4" | bc) s after SIGTERM" | tee -a "$OUT/shutdown$SUFFIX.txt"
   [[ $rc == 0 ]] || { echo "server did not exit 0" >&2; exit 1; }
 fi
