@@ -48,6 +48,9 @@ pub struct PredictOptions {
     pub threshold: Option<f32>,
     pub heatmap: HeatmapEncoding,
     pub heatmaps: HeatmapScope,
+    /// Heatmaps at this (width, height) instead of the image's (the Open Inference Protocol
+    /// returns one fixed-size tensor for a batch of images of any size).
+    pub heatmap_size: Option<(u32, u32)>,
 }
 
 /// One image to answer.
@@ -340,13 +343,14 @@ pub fn answer(
             let pair = &spec.pairs[i];
             let wants_map = options.heatmap != HeatmapEncoding::None
                 && (rank == 0 || options.heatmaps == HeatmapScope::All);
+            let (w, h) = options.heatmap_size.unwrap_or((width, height));
             let heatmap = wants_map.then(|| {
                 heatmap(
                     spec,
                     &out.patch_embeds,
                     &pair.text_embed,
-                    width,
-                    height,
+                    w,
+                    h,
                     beta,
                     options.heatmap,
                 )

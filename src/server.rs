@@ -13,6 +13,7 @@ use crate::api::auth::ApiKey;
 use crate::api::grpc::{AffordanceService, pb};
 use crate::api::http::{self, Surface};
 use crate::api::listener::{self, ListenerConfig, Protocol};
+use crate::api::oip::grpc::{InferenceService, pb as oip_pb};
 use crate::api::state::{AppState, EdgeConfig};
 use crate::config::{LogFormat, ServeArgs};
 use crate::engine::Engine;
@@ -73,25 +74,30 @@ fn grpc_server(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
     let key = state.edge.api_key.clone();
+    // Health and reflection stay open for probes and tooling; the model services need the key.
+    let check_key = move |req: tonic::Request<()>| {
+        let auth = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok());
+        key.check(auth)
+            .map(|()| req)
+            .map_err(crate::api::grpc::status_of)
+    };
+    let max = args.grpc_max_message_bytes;
     let service = pb::affordance_server::AffordanceServer::new(AffordanceService::new(
-        state,
+        state.clone(),
         args.stream_max_inflight,
     ))
-    .max_decoding_message_size(args.grpc_max_message_bytes)
-    .max_encoding_message_size(args.grpc_max_message_bytes);
-    // Health and reflection stay open for probes and tooling; the affordance service needs the key.
-    let service = tonic::service::interceptor::InterceptedService::new(
-        service,
-        move |req: tonic::Request<()>| {
-            let auth = req
-                .metadata()
-                .get("authorization")
-                .and_then(|v| v.to_str().ok());
-            key.check(auth)
-                .map(|()| req)
-                .map_err(crate::api::grpc::status_of)
-        },
-    );
+    .max_decoding_message_size(max)
+    .max_encoding_message_size(max);
+    let service = tonic::service::interceptor::InterceptedService::new(service, check_key.clone());
+    let oip = oip_pb::grpc_inference_service_server::GrpcInferenceServiceServer::new(
+        InferenceService::new(state),
+    )
+    .max_decoding_message_size(max)
+    .max_encoding_message_size(max);
+    let oip = tonic::service::interceptor::InterceptedService::new(oip, check_key);
     let keepalive = (args.grpc_keepalive_interval_s > 0)
         .then(|| Duration::from_secs(args.grpc_keepalive_interval_s));
     let router = tonic::transport::Server::builder()
@@ -102,7 +108,8 @@ fn grpc_server(
         .http2_keepalive_timeout(Some(Duration::from_secs(args.grpc_keepalive_timeout_s)))
         .add_service(health)
         .add_service(reflection)
-        .add_service(service);
+        .add_service(service)
+        .add_service(oip);
     Ok(tokio::spawn(router.serve_with_incoming_shutdown(
         incoming,
         stop.cancelled_owned(),

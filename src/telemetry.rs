@@ -48,8 +48,10 @@ fn histogram(name: &str, help: &str) -> Histogram {
 }
 
 /// (route, success status) pairs pre-created in the request counters.
-pub const ROUTES: [(&str, &str); 3] = [
+pub const ROUTES: [(&str, &str); 5] = [
     ("/v1/affordance", "200"),
+    ("/v2/models/infer", "200"),
+    ("grpc:ModelInfer", "OK"),
     ("grpc:Predict", "OK"),
     ("grpc:PredictStream", "OK"),
 ];
@@ -157,6 +159,14 @@ impl Metrics {
             m.rejected.with_label_values(&[reason]);
         }
         m
+    }
+
+    /// Counts one finished request of `route` with its status and latency since `started`.
+    pub fn record_request(&self, route: &str, status: &str, started: std::time::Instant) {
+        self.requests.with_label_values(&[route, status]).inc();
+        self.request_seconds
+            .with_label_values(&[route])
+            .observe(started.elapsed().as_secs_f64());
     }
 
     /// Prometheus text exposition.

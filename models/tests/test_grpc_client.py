@@ -2,12 +2,9 @@
 also checks graceful shutdown: SIGTERM mid-stream, every frame answered, exit status 0."""
 
 import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import grpc
@@ -18,30 +15,10 @@ sys.path.insert(0, str(REPO / "examples" / "python"))
 import client as sea_client  # noqa: E402
 
 
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
-def server(sea_serve_binary):
-    binary = sea_serve_binary
-    http, grpc_port = _port(), _port()
-    proc = subprocess.Popen([str(binary), "serve", "--http-addr", f"127.0.0.1:{http}", "--grpc-addr", f"127.0.0.1:{grpc_port}",
-                             "--model", str(REPO / "models" / "sea-tiny")], cwd=REPO)
-    for _ in range(200):
-        try:
-            if urllib.request.urlopen(f"http://127.0.0.1:{http}/readyz", timeout=1).status == 200:
-                break
-        except OSError:
-            time.sleep(0.05)
-    else:
-        proc.kill()
-        pytest.fail("sea-serve did not become ready")
-    yield proc, f"127.0.0.1:{grpc_port}"
-    if proc.poll() is None:
-        proc.kill()
+def server(sea_server):
+    proc, _, grpc_addr = sea_server
+    return proc, grpc_addr
 
 
 def test_unary_stream_and_graceful_shutdown(server):

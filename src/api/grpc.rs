@@ -43,6 +43,14 @@ pub fn status_of(e: SeaError) -> Status {
     }
 }
 
+/// The status label a finished call is counted under (`OK`, `InvalidArgument`, ...).
+pub fn code_label<T>(result: &Result<T, SeaError>) -> String {
+    match result {
+        Ok(_) => "OK".to_string(),
+        Err(e) => format!("{:?}", status_of(e.clone()).code()),
+    }
+}
+
 /// Parses a `grpc-timeout` value ("100m", "2S", ...).
 pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
     let (num, unit) = v.split_at(v.len().checked_sub(1)?);
@@ -104,6 +112,7 @@ pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaErro
         threshold: r.threshold,
         heatmap,
         heatmaps,
+        heatmap_size: None,
     })
 }
 
@@ -211,15 +220,9 @@ impl Affordance for AffordanceService {
         let started = Instant::now();
         let deadline = deadline_of(&request, self.state.edge.default_deadline);
         let result = predict_one(&self.state, request.into_inner(), deadline).await;
-        let m = &self.state.metrics;
-        let code = match &result {
-            Ok(_) => "OK".to_string(),
-            Err(e) => format!("{:?}", status_of(e.clone()).code()),
-        };
-        m.requests.with_label_values(&["grpc:Predict", &code]).inc();
-        m.request_seconds
-            .with_label_values(&["grpc:Predict"])
-            .observe(started.elapsed().as_secs_f64());
+        self.state
+            .metrics
+            .record_request("grpc:Predict", &code_label(&result), started);
         result.map(Response::new).map_err(status_of)
     }
 
@@ -237,14 +240,10 @@ impl Affordance for AffordanceService {
                 let id = frame.frame_id;
                 let deadline = state.edge.default_deadline.map(|d| Instant::now() + d);
                 let result = predict_one(&state, frame, deadline).await;
-                let code = match &result {
-                    Ok(_) => "OK".to_string(),
-                    Err(e) => format!("{:?}", status_of(e.clone()).code()),
-                };
                 state
                     .metrics
                     .requests
-                    .with_label_values(&["grpc:PredictStream", &code])
+                    .with_label_values(&["grpc:PredictStream", &code_label(&result)])
                     .inc();
                 Ok(result.unwrap_or_else(|e| error_frame(id, &e)))
             }

@@ -80,7 +80,8 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
     if surface != Surface::Admin {
         protected = protected
             .route("/v1/affordance", post(affordance))
-            .route("/v1/model", get(model_info));
+            .route("/v1/model", get(model_info))
+            .merge(super::oip::rest::protected_routes());
     }
     if surface != Surface::Public {
         protected = protected.route("/admin/reload", post(reload));
@@ -91,6 +92,9 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
             get(|| async { Json(json!({"status": "alive"})) }),
         )
         .route("/readyz", get(readyz));
+    if surface != Surface::Admin {
+        open = open.merge(super::oip::rest::open_routes());
+    }
     if state.edge.protect_metrics {
         protected = protected.route("/metrics", get(metrics));
     } else {
@@ -232,13 +236,9 @@ async fn affordance(State(state): State<Arc<AppState>>, req: Request) -> Respons
         Ok(p) => Json(AffordanceResponse::from(p)).into_response(),
         Err(e) => e.into_response(),
     };
-    let m = &state.metrics;
-    m.requests
-        .with_label_values(&[ROUTE, resp.status().as_str()])
-        .inc();
-    m.request_seconds
-        .with_label_values(&[ROUTE])
-        .observe(started.elapsed().as_secs_f64());
+    state
+        .metrics
+        .record_request(ROUTE, resp.status().as_str(), started);
     resp
 }
 
@@ -260,7 +260,7 @@ async fn predict(state: &AppState, req: Request) -> Result<Prediction, SeaError>
 }
 
 /// The whole body, within the size limit and the body-read timeout.
-async fn read_body(edge: &EdgeConfig, body: Body) -> Result<Bytes, SeaError> {
+pub async fn read_body(edge: &EdgeConfig, body: Body) -> Result<Bytes, SeaError> {
     let limit = edge.max_body_bytes;
     let read = axum::body::to_bytes(body, limit);
     match tokio::time::timeout(edge.body_read_timeout, read).await {

@@ -5,6 +5,7 @@ pub mod auth;
 pub mod grpc;
 pub mod http;
 pub mod listener;
+pub mod oip;
 pub mod options;
 pub mod state;
 pub mod tls;

@@ -1,0 +1,102 @@
+"""Open Inference Protocol v2 against the real sea-serve binary, with the unmodified Triton
+client (`tritonclient`, HTTP and gRPC): health, metadata, inference with binary data and
+with JSON, bad input, and agreement with the native API on the same image."""
+
+import json
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tritonclient.grpc as tgrpc
+import tritonclient.http as thttp
+from tritonclient.utils import InferenceServerException
+
+REPO = Path(__file__).resolve().parents[2]
+GOLDEN = REPO / "models" / "sea-tiny" / "golden"
+MODEL = "sea-tiny"
+
+
+@pytest.fixture(scope="module")
+def server(sea_server):
+    _, http, grpc_addr = sea_server
+    return http, grpc_addr
+
+
+def images() -> list[bytes]:
+    return [(GOLDEN / f"case{i}.jpg").read_bytes() for i in (0, 1)]
+
+
+def native_top(http: str, image: bytes, k: int) -> list[dict]:
+    req = urllib.request.Request(f"http://{http}/v1/affordance?top_k={k}&heatmap=none", data=image,
+                                 headers={"content-type": "image/jpeg"})
+    return json.loads(urllib.request.urlopen(req).read())["predictions"]
+
+
+def check_result(result, http: str):
+    captions = result.as_numpy("captions")
+    scores = result.as_numpy("scores")
+    heat = result.as_numpy("heatmap")
+    assert captions.shape == (2, 3) and scores.shape == (2, 3) and heat.shape == (2, 128, 128)
+    assert result.as_numpy("actions").shape == (2, 3)
+    for row, image in enumerate(images()):
+        native = native_top(http, image, 3)
+        got = [c.decode() if isinstance(c, bytes) else c for c in captions[row]]
+        assert got == [p["caption"] for p in native]
+        assert np.allclose(scores[row], [p["score"] for p in native], atol=1e-6)
+        assert np.all(np.diff(scores[row]) <= 0)
+    # min-max normalised, thresholded at β = 0.5: zeros, or values in [β, 1]
+    assert heat.max() == pytest.approx(1.0, abs=1e-6)
+    assert np.all((heat == 0) | ((heat >= 0.5 - 1e-6) & (heat <= 1 + 1e-6)))
+
+
+def test_http_client(server):
+    http, _ = server
+    c = thttp.InferenceServerClient(url=http)
+    assert c.is_server_live() and c.is_server_ready() and c.is_model_ready(MODEL)
+    assert c.get_server_metadata()["name"] == "sea-serve"
+    meta = c.get_model_metadata(MODEL)
+    assert [i["name"] for i in meta["inputs"]] == ["image"] and meta["inputs"][0]["datatype"] == "BYTES"
+    assert {o["name"] for o in meta["outputs"]} == {"actions", "objects", "captions", "scores", "heatmap"}
+    assert next(o for o in meta["outputs"] if o["name"] == "heatmap")["shape"] == [-1, 128, 128]
+
+    for binary in (True, False):
+        inp = thttp.InferInput("image", [2], "BYTES")
+        inp.set_data_from_numpy(np.array(images(), dtype=np.object_), binary_data=True)
+        outs = [thttp.InferRequestedOutput(n, binary_data=binary) for n in ("actions", "captions", "scores", "heatmap")]
+        check_result(c.infer(MODEL, [inp], outputs=outs, parameters={"top_k": 3}, request_id="r1"), http)
+
+    bad = thttp.InferInput("image", [1], "BYTES")
+    bad.set_data_from_numpy(np.array([b"not an image"], dtype=np.object_), binary_data=True)
+    with pytest.raises(InferenceServerException) as e:
+        c.infer(MODEL, [bad])
+    assert "400" in str(e.value.status()) and "not an image" in e.value.message()
+    with pytest.raises(InferenceServerException) as e:
+        c.get_model_metadata("no-such-model")
+    assert "404" in str(e.value.status())
+    assert c.is_server_ready()
+
+
+def test_grpc_client(server):
+    http, grpc_addr = server
+    c = tgrpc.InferenceServerClient(url=grpc_addr)
+    assert c.is_server_live() and c.is_server_ready() and c.is_model_ready(MODEL)
+    assert c.get_server_metadata().name == "sea-serve"
+    meta = c.get_model_metadata(MODEL)
+    assert [i.name for i in meta.inputs] == ["image"]
+    assert {o.name for o in meta.outputs} == {"actions", "objects", "captions", "scores", "heatmap"}
+
+    inp = tgrpc.InferInput("image", [2], "BYTES")
+    inp.set_data_from_numpy(np.array(images(), dtype=np.object_))
+    outs = [tgrpc.InferRequestedOutput(n) for n in ("actions", "captions", "scores", "heatmap")]
+    check_result(c.infer(MODEL, [inp], outputs=outs, parameters={"top_k": 3}, request_id="r2"), http)
+
+    bad = tgrpc.InferInput("image", [1], "BYTES")
+    bad.set_data_from_numpy(np.array([b"not an image"], dtype=np.object_))
+    with pytest.raises(InferenceServerException) as e:
+        c.infer(MODEL, [bad])
+    assert e.value.status() == "StatusCode.INVALID_ARGUMENT"
+    with pytest.raises(InferenceServerException) as e:
+        c.infer("no-such-model", [inp])
+    assert e.value.status() == "StatusCode.NOT_FOUND"
+    assert c.is_server_ready()

@@ -1,0 +1,191 @@
+//! OIP v2 over gRPC: `inference.GRPCInferenceService` (ServerLive, ServerReady, ModelReady,
+//! ServerMetadata, ModelMetadata, ModelInfer). BYTES and FP32 tensors travel as raw
+//! contents (as tritonclient sends and expects them); typed `bytes_contents` input is
+//! accepted too. Errors map through `api::grpc::status_of`.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use bytes::Bytes;
+use tonic::{Request, Response, Status};
+
+use super::Param;
+use crate::api::grpc::{code_label, status_of};
+use crate::api::state::AppState;
+use crate::error::SeaError;
+
+/// Code generated from proto/inference/grpc_predict_v2.proto.
+#[allow(clippy::all)]
+pub mod pb {
+    tonic::include_proto!("inference");
+}
+
+use pb::infer_parameter::ParameterChoice;
+
+const ROUTE: &str = "grpc:ModelInfer";
+
+/// The OIP gRPC service over the shared state.
+pub struct InferenceService {
+    state: Arc<AppState>,
+}
+
+impl InferenceService {
+    pub fn new(state: Arc<AppState>) -> Self {
+        InferenceService { state }
+    }
+}
+
+fn param(p: &pb::InferParameter) -> Param {
+    match &p.parameter_choice {
+        Some(ParameterChoice::BoolParam(b)) => Param::Bool(*b),
+        Some(ParameterChoice::Int64Param(i)) => Param::Int(*i),
+        Some(ParameterChoice::Uint64Param(u)) => Param::Int(i64::try_from(*u).unwrap_or(i64::MAX)),
+        Some(ParameterChoice::DoubleParam(d)) => Param::Float(*d),
+        Some(ParameterChoice::StringParam(s)) => Param::Str(s.clone()),
+        None => Param::Str(String::new()),
+    }
+}
+
+fn images_of(r: &mut pb::ModelInferRequest) -> Result<Vec<Bytes>, SeaError> {
+    let [input] = r.inputs.as_slice() else {
+        return Err(SeaError::BadRequest(format!(
+            "the model takes exactly one input, \"image\"; the request has {}",
+            r.inputs.len()
+        )));
+    };
+    let images = match (r.raw_input_contents.pop(), &input.contents) {
+        (Some(raw), _) => super::split_elements(&Bytes::from(raw))?,
+        (None, Some(c)) => c
+            .bytes_contents
+            .iter()
+            .map(|b| Bytes::from(b.clone()))
+            .collect(),
+        (None, None) => {
+            return Err(SeaError::BadRequest(
+                "input \"image\" carries no data".into(),
+            ));
+        }
+    };
+    super::check_input(&input.name, &input.datatype, &input.shape, images.len())?;
+    Ok(images)
+}
+
+impl InferenceService {
+    async fn run_infer(
+        &self,
+        mut r: pb::ModelInferRequest,
+    ) -> Result<pb::ModelInferResponse, SeaError> {
+        let engine = self.state.engine()?;
+        super::check_model(&engine.spec, &r.model_name, &r.model_version)?;
+        if r.raw_input_contents.len() > 1 {
+            return Err(SeaError::BadRequest(
+                "raw_input_contents has more entries than inputs".into(),
+            ));
+        }
+        let images = images_of(&mut r)?;
+        let options = super::options(r.parameters.iter().map(|(k, v)| (k.as_str(), param(v))))?;
+        let names: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
+        let wanted = super::wanted_outputs(&names)?;
+        let deadline = self.state.edge.default_deadline.map(|d| Instant::now() + d);
+        let outputs = super::infer(&engine, images, options, deadline, &wanted).await?;
+        let m = &engine.spec.manifest;
+        let mut resp = pb::ModelInferResponse {
+            model_name: m.name.clone(),
+            model_version: m.version.clone(),
+            id: r.id,
+            ..Default::default()
+        };
+        for o in outputs {
+            resp.raw_output_contents.push(o.data.raw());
+            resp.outputs
+                .push(pb::model_infer_response::InferOutputTensor {
+                    name: o.name.into(),
+                    datatype: o.datatype.into(),
+                    shape: o.shape,
+                    ..Default::default()
+                });
+        }
+        Ok(resp)
+    }
+}
+
+#[tonic::async_trait]
+impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceService {
+    async fn server_live(
+        &self,
+        _: Request<pb::ServerLiveRequest>,
+    ) -> Result<Response<pb::ServerLiveResponse>, Status> {
+        Ok(Response::new(pb::ServerLiveResponse { live: true }))
+    }
+
+    async fn server_ready(
+        &self,
+        _: Request<pb::ServerReadyRequest>,
+    ) -> Result<Response<pb::ServerReadyResponse>, Status> {
+        Ok(Response::new(pb::ServerReadyResponse {
+            ready: self.state.is_ready(),
+        }))
+    }
+
+    async fn model_ready(
+        &self,
+        r: Request<pb::ModelReadyRequest>,
+    ) -> Result<Response<pb::ModelReadyResponse>, Status> {
+        let r = r.into_inner();
+        let ready = self.state.is_ready()
+            && self
+                .state
+                .engine()
+                .is_ok_and(|e| super::check_model(&e.spec, &r.name, &r.version).is_ok());
+        Ok(Response::new(pb::ModelReadyResponse { ready }))
+    }
+
+    async fn server_metadata(
+        &self,
+        _: Request<pb::ServerMetadataRequest>,
+    ) -> Result<Response<pb::ServerMetadataResponse>, Status> {
+        Ok(Response::new(pb::ServerMetadataResponse {
+            name: "sea-serve".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+            extensions: super::EXTENSIONS.iter().map(|e| e.to_string()).collect(),
+        }))
+    }
+
+    async fn model_metadata(
+        &self,
+        r: Request<pb::ModelMetadataRequest>,
+    ) -> Result<Response<pb::ModelMetadataResponse>, Status> {
+        let r = r.into_inner();
+        let engine = self.state.engine().map_err(status_of)?;
+        super::check_model(&engine.spec, &r.name, &r.version).map_err(status_of)?;
+        let tensors = |ts: Vec<super::TensorMeta>| {
+            ts.into_iter()
+                .map(|t| pb::model_metadata_response::TensorMetadata {
+                    name: t.name.into(),
+                    datatype: t.datatype.into(),
+                    shape: t.shape,
+                })
+                .collect()
+        };
+        let m = &engine.spec.manifest;
+        Ok(Response::new(pb::ModelMetadataResponse {
+            name: m.name.clone(),
+            versions: vec![m.version.clone()],
+            platform: "sea-serve".into(),
+            inputs: tensors(super::inputs()),
+            outputs: tensors(super::outputs(&engine.spec)),
+        }))
+    }
+
+    async fn model_infer(
+        &self,
+        r: Request<pb::ModelInferRequest>,
+    ) -> Result<Response<pb::ModelInferResponse>, Status> {
+        let started = Instant::now();
+        let result = self.run_infer(r.into_inner()).await;
+        self.state
+            .metrics
+            .record_request(ROUTE, &code_label(&result), started);
+        result.map(Response::new).map_err(status_of)
+    }
+}

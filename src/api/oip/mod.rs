@@ -1,0 +1,342 @@
+//! The Open Inference Protocol v2 (KServe / Triton) beside the native API: the model's
+//! tensor interface, and the translation between OIP tensors and engine requests shared by
+//! the REST (`rest`) and gRPC (`grpc`) edges. Every image row goes through
+//! [`Engine::predict`] like a native request, so rows join the same dynamic batches.
+//!
+//! Model interface (see docs/oip.md):
+//! - input `image` BYTES `[B]`: one encoded image (JPEG, PNG, ...) per row;
+//! - request parameters `top_k` (int) and `threshold` (β, number);
+//! - outputs `actions`, `objects`, `captions` BYTES `[B, k]`, `scores` FP32 `[B, k]` and
+//!   `heatmap` FP32 `[B, H, W]`: the top-1 heatmap at the model's input size (β applied).
+
+pub mod grpc;
+pub mod rest;
+
+use std::time::Instant;
+
+use bytes::Bytes;
+
+use crate::engine::{Engine, HeatmapEncoding, HeatmapScope, PredictOptions, PredictRequest};
+use crate::error::{Result, SeaError};
+use crate::model::ModelSpec;
+
+/// The only input.
+pub const INPUT: &str = "image";
+/// Every output, in the order they are returned.
+pub const OUTPUTS: [&str; 5] = ["actions", "objects", "captions", "scores", "heatmap"];
+/// Protocol extensions sea-serve implements.
+pub const EXTENSIONS: [&str; 2] = ["binary_tensor_data", "parameters"];
+
+/// Name, datatype and shape of one tensor (-1: variable).
+#[derive(Debug, Clone)]
+pub struct TensorMeta {
+    pub name: &'static str,
+    pub datatype: &'static str,
+    pub shape: Vec<i64>,
+}
+
+/// The model's inputs.
+pub fn inputs() -> Vec<TensorMeta> {
+    vec![TensorMeta {
+        name: INPUT,
+        datatype: "BYTES",
+        shape: vec![-1],
+    }]
+}
+
+/// The model's outputs (the heatmap at the model's input size).
+pub fn outputs(spec: &ModelSpec) -> Vec<TensorMeta> {
+    let (w, h) = spec.input_size();
+    let ranked = |name, datatype| TensorMeta {
+        name,
+        datatype,
+        shape: vec![-1, -1],
+    };
+    vec![
+        ranked("actions", "BYTES"),
+        ranked("objects", "BYTES"),
+        ranked("captions", "BYTES"),
+        ranked("scores", "FP32"),
+        TensorMeta {
+            name: "heatmap",
+            datatype: "FP32",
+            shape: vec![-1, i64::from(h), i64::from(w)],
+        },
+    ]
+}
+
+/// Checks the model name (and version, when given) a request addresses.
+pub fn check_model(spec: &ModelSpec, name: &str, version: &str) -> Result<()> {
+    let m = &spec.manifest;
+    if name != m.name || !(version.is_empty() || version == m.version) {
+        return Err(SeaError::NotFound(format!(
+            "model {name:?} version {version:?} is not served (this server has {:?} version {:?})",
+            m.name, m.version
+        )));
+    }
+    Ok(())
+}
+
+/// A parameter value as either transport carries it.
+#[derive(Debug, Clone)]
+pub enum Param {
+    Bool(bool),
+    Int(i64),
+    Float(f64),
+    Str(String),
+}
+
+/// Engine options from request parameters: `top_k`, `threshold`; other names (Triton's
+/// `binary_data_output`, `priority`, `timeout`, ...) are left to the protocol layer.
+pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result<PredictOptions> {
+    let mut o = PredictOptions {
+        heatmap: HeatmapEncoding::Raw,
+        heatmaps: HeatmapScope::Top1,
+        ..PredictOptions::default()
+    };
+    for (key, value) in params {
+        let bad = |want: &str| {
+            SeaError::BadOptions(format!("parameter {key}={value:?}: expected {want}"))
+        };
+        match key {
+            "top_k" => {
+                let k = match &value {
+                    Param::Int(i) => *i,
+                    Param::Str(s) => s.parse().map_err(|_| bad("an integer"))?,
+                    _ => return Err(bad("an integer")),
+                };
+                o.top_k = Some(usize::try_from(k).map_err(|_| bad("a positive integer"))?);
+            }
+            "threshold" => {
+                let t = match &value {
+                    Param::Float(f) => *f,
+                    Param::Int(i) => *i as f64,
+                    Param::Str(s) => s.parse().map_err(|_| bad("a number"))?,
+                    Param::Bool(_) => return Err(bad("a number")),
+                };
+                o.threshold = Some(t as f32);
+            }
+            _ => {}
+        }
+    }
+    Ok(o)
+}
+
+/// Splits a BYTES tensor in raw form: each element is a 4-byte little-endian length and
+/// that many bytes.
+pub fn split_elements(raw: &Bytes) -> Result<Vec<Bytes>> {
+    let mut out = Vec::new();
+    let mut at = 0usize;
+    while at < raw.len() {
+        let Some(len) = raw.get(at..at + 4) else {
+            return Err(SeaError::BadRequest(format!(
+                "BYTES tensor: {} trailing bytes do not hold a 4-byte length",
+                raw.len() - at
+            )));
+        };
+        let len = u32::from_le_bytes([len[0], len[1], len[2], len[3]]) as usize;
+        let end = at + 4 + len;
+        if end > raw.len() {
+            return Err(SeaError::BadRequest(format!(
+                "BYTES tensor: element {} declares {len} bytes, {} remain",
+                out.len(),
+                raw.len() - at - 4
+            )));
+        }
+        out.push(raw.slice(at + 4..end));
+        at = end;
+    }
+    Ok(out)
+}
+
+/// Checks the `image` input's declaration against the elements it carries.
+pub fn check_input(name: &str, datatype: &str, shape: &[i64], elements: usize) -> Result<()> {
+    if name != INPUT {
+        return Err(SeaError::BadRequest(format!(
+            "unknown input {name:?}: the model takes one input, {INPUT:?} (BYTES, one encoded image per row)"
+        )));
+    }
+    if datatype != "BYTES" {
+        return Err(SeaError::BadRequest(format!(
+            "input {INPUT:?} must be BYTES (encoded images), got {datatype}"
+        )));
+    }
+    let declared = shape
+        .iter()
+        .try_fold(1i64, |n, &d| if d < 0 { None } else { n.checked_mul(d) });
+    let rows_ok = matches!(shape, [_] | [_, 1]);
+    if !rows_ok || declared != Some(elements as i64) || elements == 0 {
+        return Err(SeaError::BadRequest(format!(
+            "input {INPUT:?} has shape {shape:?} but carries {elements} images; expected [B] (or [B, 1]) with B ≥ 1"
+        )));
+    }
+    Ok(())
+}
+
+/// An output tensor's contents.
+#[derive(Debug, Clone)]
+pub enum Data {
+    Bytes(Vec<Vec<u8>>),
+    Fp32(Vec<f32>),
+}
+
+impl Data {
+    /// The raw (binary) form: BYTES length-prefixed, FP32 little-endian.
+    pub fn raw(&self) -> Vec<u8> {
+        match self {
+            Data::Bytes(items) => items
+                .iter()
+                .flat_map(|b| {
+                    (b.len() as u32)
+                        .to_le_bytes()
+                        .into_iter()
+                        .chain(b.iter().copied())
+                })
+                .collect(),
+            Data::Fp32(v) => v.iter().flat_map(|f| f.to_le_bytes()).collect(),
+        }
+    }
+}
+
+/// One output tensor.
+#[derive(Debug, Clone)]
+pub struct Output {
+    pub name: &'static str,
+    pub datatype: &'static str,
+    pub shape: Vec<i64>,
+    pub data: Data,
+}
+
+/// Resolves requested output names (empty: all).
+pub fn wanted_outputs(names: &[String]) -> Result<Vec<&'static str>> {
+    if names.is_empty() {
+        return Ok(OUTPUTS.to_vec());
+    }
+    names
+        .iter()
+        .map(|n| {
+            OUTPUTS.iter().find(|o| *o == n).copied().ok_or_else(|| {
+                SeaError::BadRequest(format!(
+                    "unknown output {n:?} (outputs: {})",
+                    OUTPUTS.join(", ")
+                ))
+            })
+        })
+        .collect()
+}
+
+/// Runs every row through the engine (concurrently, so they batch) and builds the
+/// requested outputs.
+pub async fn infer(
+    engine: &Engine,
+    images: Vec<Bytes>,
+    mut options: PredictOptions,
+    deadline: Option<Instant>,
+    wanted: &[&'static str],
+) -> Result<Vec<Output>> {
+    let (w, h) = engine.spec.input_size();
+    options.heatmap_size = Some((w, h));
+    if !wanted.contains(&"heatmap") {
+        options.heatmap = HeatmapEncoding::None;
+    }
+    let rows = images.into_iter().map(|image| {
+        engine.predict(PredictRequest {
+            image,
+            options: options.clone(),
+            deadline,
+        })
+    });
+    let predictions = futures::future::try_join_all(rows).await?;
+    let b = predictions.len() as i64;
+    let k = predictions.first().map_or(0, |p| p.predictions.len()) as i64;
+    let text = |f: fn(&crate::engine::PairPrediction) -> &str| {
+        Data::Bytes(
+            predictions
+                .iter()
+                .flat_map(|p| p.predictions.iter().map(|x| f(x).as_bytes().to_vec()))
+                .collect(),
+        )
+    };
+    let mut out = Vec::new();
+    for &name in wanted {
+        let (datatype, shape, data) = match name {
+            "actions" => ("BYTES", vec![b, k], text(|x| &x.action)),
+            "objects" => ("BYTES", vec![b, k], text(|x| &x.object)),
+            "captions" => ("BYTES", vec![b, k], text(|x| &x.caption)),
+            "scores" => {
+                let v = predictions
+                    .iter()
+                    .flat_map(|p| p.predictions.iter().map(|x| x.score as f32))
+                    .collect();
+                ("FP32", vec![b, k], Data::Fp32(v))
+            }
+            _ => {
+                let v = predictions
+                    .iter()
+                    .flat_map(|p| {
+                        let map = p.predictions.first().and_then(|x| x.heatmap.as_ref());
+                        map.map(|m| {
+                            m.data
+                                .chunks_exact(4)
+                                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                                .collect::<Vec<_>>()
+                        })
+                        .unwrap_or_default()
+                    })
+                    .collect();
+                ("FP32", vec![b, i64::from(h), i64::from(w)], Data::Fp32(v))
+            }
+        };
+        out.push(Output {
+            name,
+            datatype,
+            shape,
+            data,
+        });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bytes_elements_round_trip_and_reject_truncation() {
+        let data = Data::Bytes(vec![b"ab".to_vec(), vec![], b"xyz".to_vec()]);
+        let raw = Bytes::from(data.raw());
+        let back: Vec<Vec<u8>> = split_elements(&raw)
+            .unwrap()
+            .iter()
+            .map(|b| b.to_vec())
+            .collect();
+        assert_eq!(back, vec![b"ab".to_vec(), vec![], b"xyz".to_vec()]);
+        assert!(split_elements(&raw.slice(..raw.len() - 1)).is_err());
+        assert!(split_elements(&Bytes::from_static(&[1, 0])).is_err());
+    }
+
+    #[test]
+    fn input_shape_must_match_the_elements() {
+        assert!(check_input("image", "BYTES", &[2], 2).is_ok());
+        assert!(check_input("image", "BYTES", &[2, 1], 2).is_ok());
+        assert!(check_input("image", "BYTES", &[3], 2).is_err());
+        assert!(check_input("image", "FP32", &[1], 1).is_err());
+        assert!(check_input("pixels", "BYTES", &[1], 1).is_err());
+        assert!(check_input("image", "BYTES", &[0], 0).is_err());
+        assert!(check_input("image", "BYTES", &[-1], 1).is_err());
+    }
+
+    #[test]
+    fn parameters_become_options() {
+        let o = options([
+            ("top_k", Param::Int(3)),
+            ("threshold", Param::Str("0.25".into())),
+            ("priority", Param::Int(1)),
+        ])
+        .unwrap();
+        assert_eq!(o.top_k, Some(3));
+        assert_eq!(o.threshold, Some(0.25));
+        assert!(options([("top_k", Param::Int(-1))]).is_err());
+        assert!(options([("threshold", Param::Bool(true))]).is_err());
+    }
+}

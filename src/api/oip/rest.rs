@@ -1,0 +1,360 @@
+//! OIP v2 over HTTP: `/v2`, health, model metadata and readiness, and `infer` with the JSON
+//! tensor format and Triton's binary-data extension (`Inference-Header-Content-Length`,
+//! `binary_data_size`, `binary_data` outputs). Errors are the protocol's `{"error": msg}`,
+//! with the status of the one HTTP mapping (`api::http::status_of`).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::body::Body;
+use axum::extract::{Path, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use base64::Engine as _;
+use base64::engine::general_purpose::STANDARD as B64;
+use bytes::Bytes;
+use serde::Deserialize;
+use serde_json::{Map, Value, json};
+
+use super::{Data, Output, Param};
+use crate::api::http::{read_body, status_of};
+use crate::api::state::AppState;
+use crate::error::SeaError;
+
+const HEADER_LENGTH: &str = "inference-header-content-length";
+const ROUTE: &str = "/v2/models/infer";
+
+/// An error in the protocol's shape.
+struct OipError(SeaError);
+
+impl From<SeaError> for OipError {
+    fn from(e: SeaError) -> Self {
+        OipError(e)
+    }
+}
+
+impl IntoResponse for OipError {
+    fn into_response(self) -> Response {
+        (
+            status_of(&self.0),
+            Json(json!({"error": self.0.to_string()})),
+        )
+            .into_response()
+    }
+}
+
+/// Routes open to probes: server metadata and health.
+pub fn open_routes() -> Router<Arc<AppState>> {
+    Router::new()
+        .route("/v2", get(server_metadata))
+        .route(
+            "/v2/health/live",
+            get(|| async { Json(json!({"live": true})) }),
+        )
+        .route("/v2/health/ready", get(server_ready))
+}
+
+/// Routes behind the API key: model metadata, readiness and inference.
+pub fn protected_routes() -> Router<Arc<AppState>> {
+    Router::new()
+        .route("/v2/models/{name}", get(model_metadata))
+        .route(
+            "/v2/models/{name}/versions/{version}",
+            get(model_metadata_v),
+        )
+        .route("/v2/models/{name}/ready", get(model_ready))
+        .route(
+            "/v2/models/{name}/versions/{version}/ready",
+            get(model_ready_v),
+        )
+        .route("/v2/models/{name}/infer", post(infer))
+        .route("/v2/models/{name}/versions/{version}/infer", post(infer_v))
+}
+
+async fn server_metadata() -> Json<Value> {
+    Json(
+        json!({"name": "sea-serve", "version": env!("CARGO_PKG_VERSION"), "extensions": super::EXTENSIONS}),
+    )
+}
+
+async fn server_ready(State(state): State<Arc<AppState>>) -> Response {
+    let ready = state.is_ready();
+    let status = if ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (status, Json(json!({"ready": ready}))).into_response()
+}
+
+fn metadata(state: &AppState, name: &str, version: &str) -> Result<Json<Value>, OipError> {
+    let engine = state.engine()?;
+    super::check_model(&engine.spec, name, version)?;
+    let tensors = |ts: Vec<super::TensorMeta>| -> Vec<Value> {
+        ts.into_iter()
+            .map(|t| json!({"name": t.name, "datatype": t.datatype, "shape": t.shape}))
+            .collect()
+    };
+    let m = &engine.spec.manifest;
+    Ok(Json(json!({
+        "name": m.name,
+        "versions": [m.version],
+        "platform": "sea-serve",
+        "inputs": tensors(super::inputs()),
+        "outputs": tensors(super::outputs(&engine.spec)),
+    })))
+}
+
+async fn model_metadata(
+    State(s): State<Arc<AppState>>,
+    Path(name): Path<String>,
+) -> Result<Json<Value>, OipError> {
+    metadata(&s, &name, "")
+}
+
+async fn model_metadata_v(
+    State(s): State<Arc<AppState>>,
+    Path((name, version)): Path<(String, String)>,
+) -> Result<Json<Value>, OipError> {
+    metadata(&s, &name, &version)
+}
+
+fn ready(state: &AppState, name: &str, version: &str) -> Response {
+    let ok = state.is_ready()
+        && state
+            .engine()
+            .is_ok_and(|e| super::check_model(&e.spec, name, version).is_ok());
+    let status = if ok {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (status, Json(json!({"name": name, "ready": ok}))).into_response()
+}
+
+async fn model_ready(State(s): State<Arc<AppState>>, Path(name): Path<String>) -> Response {
+    ready(&s, &name, "")
+}
+
+async fn model_ready_v(
+    State(s): State<Arc<AppState>>,
+    Path((name, version)): Path<(String, String)>,
+) -> Response {
+    ready(&s, &name, &version)
+}
+
+#[derive(Deserialize)]
+struct InferRequest {
+    #[serde(default)]
+    id: Option<String>,
+    #[serde(default)]
+    parameters: Map<String, Value>,
+    inputs: Vec<InputTensor>,
+    #[serde(default)]
+    outputs: Vec<RequestedOutput>,
+}
+
+#[derive(Deserialize)]
+struct InputTensor {
+    name: String,
+    shape: Vec<i64>,
+    datatype: String,
+    #[serde(default)]
+    parameters: Map<String, Value>,
+    #[serde(default)]
+    data: Option<Value>,
+}
+
+#[derive(Deserialize)]
+struct RequestedOutput {
+    name: String,
+    #[serde(default)]
+    parameters: Map<String, Value>,
+}
+
+fn param(v: &Value) -> Param {
+    match v {
+        Value::Bool(b) => Param::Bool(*b),
+        Value::Number(n) => n
+            .as_i64()
+            .map(Param::Int)
+            .unwrap_or(Param::Float(n.as_f64().unwrap_or(f64::NAN))),
+        Value::String(s) => Param::Str(s.clone()),
+        other => Param::Str(other.to_string()),
+    }
+}
+
+/// JSON `data` of a BYTES input: (nested) arrays of base64 strings, one per image.
+fn json_elements(data: &Value, out: &mut Vec<Bytes>) -> Result<(), SeaError> {
+    match data {
+        Value::Array(items) => items.iter().try_for_each(|v| json_elements(v, out)),
+        Value::String(s) => {
+            let b = B64.decode(s).map_err(|e| {
+                SeaError::BadRequest(format!(
+                    "input \"image\": data must be base64 strings ({e})"
+                ))
+            })?;
+            out.push(b.into());
+            Ok(())
+        }
+        _ => Err(SeaError::BadRequest(
+            "input \"image\": data must be base64 strings, one per image".into(),
+        )),
+    }
+}
+
+/// The JSON header and the binary tail of an infer body.
+fn split_body(headers: &HeaderMap, body: &Bytes) -> Result<(Bytes, Bytes), SeaError> {
+    let Some(v) = headers.get(HEADER_LENGTH) else {
+        return Ok((body.clone(), Bytes::new()));
+    };
+    let n: usize = v
+        .to_str()
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .ok_or_else(|| SeaError::BadRequest(format!("{HEADER_LENGTH} must be a byte count")))?;
+    if n > body.len() {
+        return Err(SeaError::BadRequest(format!(
+            "{HEADER_LENGTH} is {n} but the body has {} bytes",
+            body.len()
+        )));
+    }
+    Ok((body.slice(..n), body.slice(n..)))
+}
+
+fn images_of(req: &InferRequest, mut binary: Bytes) -> Result<Vec<Bytes>, SeaError> {
+    let [input] = req.inputs.as_slice() else {
+        return Err(SeaError::BadRequest(format!(
+            "the model takes exactly one input, \"image\"; the request has {}",
+            req.inputs.len()
+        )));
+    };
+    let images = match input.parameters.get("binary_data_size") {
+        Some(size) => {
+            let n = size.as_u64().ok_or_else(|| {
+                SeaError::BadRequest("binary_data_size must be a byte count".into())
+            })? as usize;
+            if n > binary.len() {
+                return Err(SeaError::BadRequest(format!(
+                    "binary_data_size is {n} but {} binary bytes follow the header",
+                    binary.len()
+                )));
+            }
+            super::split_elements(&binary.split_to(n))?
+        }
+        None => {
+            let mut out = Vec::new();
+            let data = input.data.as_ref().ok_or_else(|| {
+                SeaError::BadRequest("input \"image\" has neither data nor binary_data_size".into())
+            })?;
+            json_elements(data, &mut out)?;
+            out
+        }
+    };
+    super::check_input(&input.name, &input.datatype, &input.shape, images.len())?;
+    Ok(images)
+}
+
+async fn infer(State(s): State<Arc<AppState>>, Path(name): Path<String>, req: Request) -> Response {
+    infer_counted(&s, &name, "", req).await
+}
+
+async fn infer_v(
+    State(s): State<Arc<AppState>>,
+    Path((name, version)): Path<(String, String)>,
+    req: Request,
+) -> Response {
+    infer_counted(&s, &name, &version, req).await
+}
+
+async fn infer_counted(state: &AppState, name: &str, version: &str, req: Request) -> Response {
+    let started = Instant::now();
+    let resp = match run_infer(state, name, version, req).await {
+        Ok(r) => r,
+        Err(e) => e.into_response(),
+    };
+    state
+        .metrics
+        .record_request(ROUTE, resp.status().as_str(), started);
+    resp
+}
+
+async fn run_infer(
+    state: &AppState,
+    name: &str,
+    version: &str,
+    req: Request,
+) -> Result<Response, OipError> {
+    let engine = state.engine()?;
+    super::check_model(&engine.spec, name, version)?;
+    let (parts, body) = req.into_parts();
+    let body = read_body(&state.edge, Body::new(body)).await?;
+    let (head, binary) = split_body(&parts.headers, &body)?;
+    let request: InferRequest = serde_json::from_slice(&head)
+        .map_err(|e| SeaError::BadRequest(format!("invalid inference request JSON: {e}")))?;
+    let images = images_of(&request, binary)?;
+    let options = super::options(
+        request
+            .parameters
+            .iter()
+            .map(|(k, v)| (k.as_str(), param(v))),
+    )?;
+    let names: Vec<String> = request.outputs.iter().map(|o| o.name.clone()).collect();
+    let wanted = super::wanted_outputs(&names)?;
+    let all_binary = request
+        .parameters
+        .get("binary_data_output")
+        .and_then(Value::as_bool)
+        .unwrap_or(false);
+    let binary_of = |name: &str| {
+        request
+            .outputs
+            .iter()
+            .find(|o| o.name == name)
+            .and_then(|o| o.parameters.get("binary_data").and_then(Value::as_bool))
+            .unwrap_or(all_binary)
+    };
+    let deadline = state.edge.default_deadline.map(|d| Instant::now() + d);
+    let outputs = super::infer(&engine, images, options, deadline, &wanted).await?;
+    let m = &engine.spec.manifest;
+    let mut tail = Vec::new();
+    let outputs: Vec<Value> = outputs
+        .into_iter()
+        .map(|o| output_json(o, binary_of, &mut tail))
+        .collect();
+    let mut header = json!({"model_name": m.name, "model_version": m.version, "outputs": outputs});
+    if let Some(id) = request.id {
+        header["id"] = json!(id);
+    }
+    let header = serde_json::to_vec(&header).map_err(SeaError::internal)?;
+    if tail.is_empty() {
+        return Ok(([(header::CONTENT_TYPE, "application/json")], header).into_response());
+    }
+    let len = header.len();
+    let mut body = header;
+    body.extend_from_slice(&tail);
+    let mut resp = ([(header::CONTENT_TYPE, "application/octet-stream")], body).into_response();
+    resp.headers_mut()
+        .insert(HEADER_LENGTH, HeaderValue::from(len));
+    Ok(resp)
+}
+
+fn output_json(o: Output, binary: impl Fn(&str) -> bool, tail: &mut Vec<u8>) -> Value {
+    let mut v = json!({"name": o.name, "datatype": o.datatype, "shape": o.shape});
+    if binary(o.name) {
+        let raw = o.data.raw();
+        v["parameters"] = json!({"binary_data_size": raw.len()});
+        tail.extend_from_slice(&raw);
+    } else {
+        v["data"] = match o.data {
+            Data::Bytes(items) => items
+                .iter()
+                .map(|b| json!(String::from_utf8_lossy(b)))
+                .collect(),
+            Data::Fp32(f) => json!(f),
+        };
+    }
+    v
+}
