@@ -5,12 +5,12 @@ SHELL := /bin/bash
 PY := .venv/bin/python
 CARGO_ARGS ?=
 
-.PHONY: serve test test-rust test-python lint deny deny-advisories fuzz load setup-ort setup-venv model clean
+.PHONY: serve test test-rust test-dist test-python lint deny deny-advisories fuzz load setup-ort setup-venv model clean
 
 serve: setup-ort
 	cargo run $(CARGO_ARGS) --bin sea-serve -- serve
 
-test: setup-ort setup-venv lint deny test-rust test-python
+test: setup-ort setup-venv lint deny test-rust test-dist test-python
 
 setup-ort:
 	./scripts/setup-ort.sh
@@ -18,9 +18,10 @@ setup-ort:
 setup-venv:
 	./scripts/setup-venv.sh
 
-lint:
+lint: setup-venv
 	cargo fmt --all -- --check
 	cargo clippy --all-targets -- -D warnings
+	.venv/bin/hadolint Dockerfile
 
 # Supply chain: licences, banned crates, sources (offline). cargo-deny is installed if missing.
 deny:
@@ -42,6 +43,13 @@ load: setup-ort
 
 test-rust: setup-ort
 	cargo test $(CARGO_ARGS)
+
+# The container image's build script, outside Docker (debug profile: the test build), and a
+# smoke run of its output as the image runs it.
+# (Outside the checkout, so nothing finds the repository's .ort/ by accident.)
+test-dist: setup-ort
+	PROFILE=dev DIST=/tmp/sea-serve-dist ./scripts/build-dist.sh
+	DIST=/tmp/sea-serve-dist ./scripts/smoke-dist.sh
 
 test-python: setup-venv
 	cd models && ../$(PY) -m pytest -q
