@@ -212,10 +212,16 @@ impl Target {
     }
 }
 
-async fn target(protocol: &str, url: &str) -> anyhow::Result<Target> {
+/// Refuses anything but loopback targets (load tests never leave the machine).
+fn loopback_only(url: &str) -> anyhow::Result<()> {
     if !url.contains("127.0.0.1") && !url.contains("localhost") {
         bail!("loopback targets only");
     }
+    Ok(())
+}
+
+async fn target(protocol: &str, url: &str) -> anyhow::Result<Target> {
+    loopback_only(url)?;
     Ok(match protocol {
         "http" => Target::Http(
             reqwest::Client::builder()

@@ -128,9 +128,7 @@ fn contains(body: &[u8], what: &str) -> bool {
 }
 
 async fn target(protocol: &str, url: &str) -> anyhow::Result<Target> {
-    if !url.contains("127.0.0.1") && !url.contains("localhost") {
-        bail!("loopback targets only");
-    }
+    super::loopback_only(url)?;
     Ok(match protocol {
         "http" => Target::Http(
             reqwest::Client::builder()
