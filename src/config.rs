@@ -23,6 +23,8 @@ pub enum Command {
     Predict(PredictArgs),
     /// Score a bundle on an AGD20K-layout test split (KLD/SIM/NSS, T_a@k, T_o@k).
     Eval(EvalArgs),
+    /// Print the OpenAPI 3 document of the native HTTP API (docs/openapi.json).
+    Openapi,
 }
 
 /// Settings of the model runtime, shared by every command.

@@ -18,7 +18,7 @@ use crate::postprocess as pp;
 use crate::telemetry::Metrics;
 
 /// How heatmaps are returned.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum HeatmapEncoding {
     /// 8-bit grayscale PNG.
@@ -88,7 +88,7 @@ pub struct PairPrediction {
 }
 
 /// Time spent per stage, milliseconds.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
+#[derive(Debug, Clone, Copy, Default, Serialize, utoipa::ToSchema)]
 pub struct Timing {
     pub queue: f64,
     pub preprocess: f64,

@@ -18,6 +18,7 @@ use bytes::Bytes;
 use serde::Serialize;
 use serde_json::json;
 use tower_http::cors::{AllowOrigin, Any, CorsLayer};
+use utoipa::ToSchema;
 
 use super::options::ParsedOptions;
 use super::state::{AppState, EdgeConfig};
@@ -47,7 +48,12 @@ pub fn status_of(e: &SeaError) -> StatusCode {
 impl IntoResponse for SeaError {
     fn into_response(self) -> Response {
         let status = status_of(&self);
-        let body = Json(json!({"error": {"code": self.code(), "message": self.to_string()}}));
+        let body = Json(ErrorBody {
+            error: ErrorDetail {
+                code: self.code().into(),
+                message: self.to_string(),
+            },
+        });
         let mut resp = (status, body).into_response();
         let retry = match &self {
             SeaError::Overloaded { retry_after_s } => Some(*retry_after_s),
@@ -60,6 +66,31 @@ impl IntoResponse for SeaError {
         }
         resp
     }
+}
+
+/// The body of every native error answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}
+
+/// What went wrong.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorDetail {
+    /// Stable machine code: `undecodable_image`, `bad_request`, `too_large`,
+    /// `unsupported_media_type`, `invalid_options`, `overloaded`, `not_ready`,
+    /// `deadline_exceeded`, `request_timeout`, `unauthorized`, `not_found`, `bad_bundle`,
+    /// `internal`.
+    pub code: String,
+    /// For the person reading it.
+    pub message: String,
+}
+
+/// A probe's answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ProbeStatus {
+    /// `alive`, `ready` or `not_ready`.
+    pub status: String,
 }
 
 /// Which routes a listener serves.
@@ -87,9 +118,10 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
         protected = protected.route("/admin/reload", post(reload));
     }
     let mut open = Router::new()
+        .route("/healthz", get(healthz))
         .route(
-            "/healthz",
-            get(|| async { Json(json!({"status": "alive"})) }),
+            "/openapi.json",
+            get(|| async { Json(super::openapi::document()) }),
         )
         .route("/readyz", get(readyz));
     if surface != Surface::Admin {
@@ -156,18 +188,35 @@ fn cors(origins: &[String]) -> Option<CorsLayer> {
     })
 }
 
-async fn readyz(State(state): State<Arc<AppState>>) -> Response {
-    if state.is_ready() {
-        Json(json!({"status": "ready"})).into_response()
-    } else {
-        (
-            StatusCode::SERVICE_UNAVAILABLE,
-            Json(json!({"status": "not_ready"})),
-        )
-            .into_response()
-    }
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/healthz", tag = "probes",
+    responses((status = 200, description = "Alive", body = ProbeStatus)))]
+async fn healthz() -> Json<ProbeStatus> {
+    Json(ProbeStatus {
+        status: "alive".into(),
+    })
 }
 
+/// Readiness: 200 only when the model is loaded and warm and the server is not draining.
+#[utoipa::path(get, path = "/readyz", tag = "probes", responses(
+    (status = 200, description = "Ready", body = ProbeStatus),
+    (status = 503, description = "Loading or draining", body = ProbeStatus)))]
+async fn readyz(State(state): State<Arc<AppState>>) -> Response {
+    let (code, status) = if state.is_ready() {
+        (StatusCode::OK, "ready")
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, "not_ready")
+    };
+    let body = ProbeStatus {
+        status: status.into(),
+    };
+    (code, Json(body)).into_response()
+}
+
+/// Prometheus text exposition of every `sea_*` metric.
+#[utoipa::path(get, path = "/metrics", tag = "probes", responses(
+    (status = 200, description = "Prometheus text format 0.0.4", body = String, content_type = "text/plain"),
+    (status = 401, description = "Missing or wrong API key (with --protect-metrics)", body = ErrorBody)))]
 async fn metrics(State(state): State<Arc<AppState>>) -> Response {
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
@@ -176,6 +225,12 @@ async fn metrics(State(state): State<Arc<AppState>>) -> Response {
         .into_response()
 }
 
+/// The served model: name, version, vocabularies, valid pairs with their captions,
+/// preprocessing, patch grid, heatmap β and provenance.
+#[utoipa::path(get, path = "/v1/model", tag = "model", responses(
+    (status = 200, description = "The model", body = Object),
+    (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 503, description = "Still loading", body = ErrorBody)))]
 async fn model_info(
     State(state): State<Arc<AppState>>,
 ) -> Result<Json<serde_json::Value>, SeaError> {
@@ -200,6 +255,14 @@ async fn model_info(
 /// `POST /admin/reload` with an optional JSON body `{"model": "<bundle dir>"}`: loads,
 /// validates and warms the bundle, then swaps it in; a broken bundle is refused (422) and
 /// the serving model stays.
+#[utoipa::path(post, path = "/admin/reload", tag = "admin",
+    request_body(content = ReloadRequest, description = "Optional; empty body reloads the current bundle", content_type = "application/json"),
+    responses(
+        (status = 200, description = "Swapped in: the new and the previous model", body = Object),
+        (status = 400, description = "Malformed body", body = ErrorBody),
+        (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+        (status = 422, description = "Broken bundle; the old model keeps serving", body = ErrorBody),
+        (status = 503, description = "No model loaded yet", body = ErrorBody)))]
 async fn reload(
     State(state): State<Arc<AppState>>,
     body: Body,
@@ -230,6 +293,28 @@ async fn reload(
 
 const ROUTE: &str = "/v1/affordance";
 
+#[utoipa::path(post, path = "/v1/affordance", tag = "affordance",
+    params(
+        ("top_k" = Option<u32>, Query, description = "Predictions returned (default 5, at most --max-top-k)"),
+        ("threshold" = Option<f32>, Query, description = "β override in [0, 1]"),
+        ("heatmap" = Option<HeatmapEncoding>, Query, description = "png (default), raw (float32 LE, base64) or none"),
+        ("heatmaps" = Option<String>, Query, description = "top1 (default) or all"),
+        ("deadline_ms" = Option<u64>, Query, description = "Give up after this many milliseconds (504)"),
+        ("x-sea-deadline-ms" = Option<u64>, Header, description = "Same as deadline_ms"),
+    ),
+    request_body(description = "The image: raw bytes, multipart field `image`, or JSON with base64", content(
+        (Vec<u8> = "image/jpeg"), (Vec<u8> = "image/png"), (Vec<u8> = "application/octet-stream"),
+        (AffordanceForm = "multipart/form-data"), (AffordanceJson = "application/json"))),
+    responses(
+        (status = 200, description = "Ranked intentions with heatmaps", body = AffordanceResponse),
+        (status = 400, description = "Not a decodable image or a malformed body", body = ErrorBody),
+        (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+        (status = 408, description = "The body did not arrive within the read timeout", body = ErrorBody),
+        (status = 413, description = "Body or image too large", body = ErrorBody),
+        (status = 415, description = "Unsupported content type", body = ErrorBody),
+        (status = 422, description = "Options out of range or unknown", body = ErrorBody),
+        (status = 503, description = "Overloaded (Retry-After) or not ready", body = ErrorBody),
+        (status = 504, description = "Deadline exceeded", body = ErrorBody)))]
 async fn affordance(State(state): State<Arc<AppState>>, req: Request) -> Response {
     let started = Instant::now();
     let resp = match predict(&state, req).await {
@@ -379,8 +464,49 @@ async fn multipart_body(req: Request, opts: &mut ParsedOptions) -> Result<Bytes,
     image.ok_or_else(|| SeaError::BadRequest("multipart body has no `image` field".into()))
 }
 
+/// The options of `POST /v1/affordance`, in any body form (and the query string).
+#[derive(serde::Deserialize, ToSchema)]
+#[allow(dead_code)]
+pub struct AffordanceOptions {
+    pub top_k: Option<u32>,
+    pub threshold: Option<f32>,
+    pub heatmap: Option<HeatmapEncoding>,
+    /// `top1` or `all`.
+    pub heatmaps: Option<String>,
+    pub deadline_ms: Option<u64>,
+}
+
+/// The JSON body form of `POST /v1/affordance` (documentation of what `json_body` reads;
+/// options may also be given as strings).
+#[derive(serde::Deserialize, ToSchema)]
+#[allow(dead_code)]
+pub struct AffordanceJson {
+    /// The encoded image, base64.
+    pub image: String,
+    #[serde(flatten)]
+    pub options: AffordanceOptions,
+}
+
+/// The multipart form of `POST /v1/affordance`: an `image` file part, options as fields.
+#[derive(serde::Deserialize, ToSchema)]
+#[allow(dead_code)]
+pub struct AffordanceForm {
+    #[schema(format = Binary, value_type = String)]
+    pub image: Vec<u8>,
+    #[serde(flatten)]
+    pub options: AffordanceOptions,
+}
+
+/// The JSON body of `POST /admin/reload`.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct ReloadRequest {
+    /// Bundle directory to load (default: the current one, re-read from disk).
+    pub model: Option<String>,
+}
+
 /// JSON body of a successful `POST /v1/affordance`.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct AffordanceResponse {
     pub model: ModelRef,
     pub image: Size,
@@ -390,21 +516,21 @@ pub struct AffordanceResponse {
 }
 
 /// Model name and version.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct ModelRef {
     pub name: String,
     pub version: String,
 }
 
 /// Image size after EXIF orientation.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct Size {
     pub width: u32,
     pub height: u32,
 }
 
 /// One ranked intention.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct PredictionJson {
     pub rank: usize,
     pub action: String,
@@ -418,7 +544,7 @@ pub struct PredictionJson {
 }
 
 /// A heatmap, its data base64-encoded.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct HeatmapJson {
     pub width: u32,
     pub height: u32,
@@ -431,7 +557,7 @@ pub struct HeatmapJson {
 }
 
 /// A pixel position.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct Point {
     pub x: u32,
     pub y: u32,

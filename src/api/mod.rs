@@ -6,6 +6,7 @@ pub mod grpc;
 pub mod http;
 pub mod listener;
 pub mod oip;
+pub mod openapi;
 pub mod options;
 pub mod state;
 pub mod tls;

@@ -1,0 +1,56 @@
+//! The OpenAPI 3 document of the native HTTP API, generated from the handlers' and wire
+//! types' annotations (utoipa). Served at `/openapi.json`, printed by `sea-serve openapi`,
+//! committed as docs/openapi.json (tests/openapi.rs keeps it current). The Open Inference
+//! Protocol routes follow their own published specification (docs/oip.md).
+
+use utoipa::OpenApi;
+
+use super::http::{
+    AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, ErrorBody, ErrorDetail,
+    HeatmapJson, ModelRef, Point, PredictionJson, ProbeStatus, ReloadRequest, Size,
+};
+use crate::engine::{HeatmapEncoding, Timing};
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "sea-serve",
+        description = "Self-Explainable Affordance inference: one egocentric image in, ranked intentions (captions) with affordance heatmaps out.",
+        license(name = "Apache-2.0")
+    ),
+    paths(
+        super::http::affordance,
+        super::http::model_info,
+        super::http::reload,
+        super::http::healthz,
+        super::http::readyz,
+        super::http::metrics
+    ),
+    components(schemas(
+        AffordanceResponse, ModelRef, Size, PredictionJson, HeatmapJson, Point, Timing,
+        HeatmapEncoding, ErrorBody, ErrorDetail, ProbeStatus, AffordanceJson, AffordanceForm,
+        AffordanceOptions,
+        ReloadRequest
+    )),
+    tags(
+        (name = "affordance", description = "Predictions"),
+        (name = "model", description = "The served model"),
+        (name = "admin", description = "Hot reload (may live on --admin-addr)"),
+        (name = "probes", description = "Health, readiness and metrics")
+    )
+)]
+struct ApiDoc;
+
+/// The document.
+pub fn document() -> utoipa::openapi::OpenApi {
+    ApiDoc::openapi()
+}
+
+/// The document as committed in docs/openapi.json (pretty JSON, trailing newline).
+pub fn document_json() -> String {
+    let mut s = document()
+        .to_pretty_json()
+        .expect("serialisable OpenAPI document");
+    s.push('\n');
+    s
+}
