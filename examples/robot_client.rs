@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use sea_serve::api::grpc::pb::{self, affordance_client::AffordanceClient};
+use sea_serve::api::native::grpc::pb::{self, affordance_client::AffordanceClient};
 use tokio_stream::StreamExt;
 
 #[tokio::main]

@@ -1,10 +1,21 @@
 //! Command line and environment configuration: every setting is a `--flag` and a `SEA_*`
-//! variable; the doc comments are the `--help` text.
+//! variable; the doc comments are the `--help` text. The flags become plain settings
+//! structs here, once ([`ModelArgs::settings`], [`ServeArgs::model_settings`],
+//! [`ServeArgs::edge`]); nothing below this module sees clap.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
+
+use crate::api::auth::ApiKey;
+use crate::api::state::EdgeConfig;
+use crate::engine::batcher::BatcherConfig;
+use crate::engine::{EngineConfig, ModelSettings};
+use crate::imaging::ImageLimits;
+use crate::model::LoadOptions;
+use crate::model::runtime::{Device, RuntimeOptions};
 
 /// sea-serve: Self-Explainable Affordance inference server.
 #[derive(Debug, Parser)]
@@ -166,9 +177,9 @@ pub struct PredictArgs {
     /// Image files.
     #[arg(required = true)]
     pub images: Vec<PathBuf>,
-    /// Predictions per image.
-    #[arg(long, default_value_t = 5)]
-    pub top_k: usize,
+    /// Predictions per image (default: --default-top-k).
+    #[arg(long)]
+    pub top_k: Option<usize>,
     /// Write `<stem>.overlay.png` (heatmap of the top prediction over the image) here.
     #[arg(long)]
     pub overlay: Option<PathBuf>,
@@ -228,6 +239,57 @@ impl ModelArgs {
             self.intra_threads
         } else {
             (num_cpus::get() / self.instances.max(1)).max(1)
+        }
+    }
+
+    /// Runtime, load and engine settings (no default deadline: `serve` adds one).
+    pub fn settings(&self) -> ModelSettings {
+        ModelSettings {
+            runtime: RuntimeOptions {
+                library: self.ort_lib.clone(),
+                device: Device::Cpu,
+            },
+            load: LoadOptions {
+                instances: self.instances.max(1),
+                intra_threads: self.resolved_intra_threads(),
+                vision_file: self.vision_file.clone(),
+                warmup_runs: self.warmup_runs.max(1),
+            },
+            engine: EngineConfig {
+                limits: ImageLimits {
+                    max_pixels: self.max_pixels,
+                    max_dimension: self.max_dimension,
+                },
+                batcher: BatcherConfig {
+                    max_batch_size: self.max_batch_size.max(1),
+                    max_queue_delay: Duration::from_micros(self.max_queue_delay_us),
+                    max_queue_size: self.max_queue_size.max(1),
+                },
+                default_top_k: self.default_top_k,
+                max_top_k: self.max_top_k,
+                default_deadline: None,
+            },
+        }
+    }
+}
+
+impl ServeArgs {
+    /// The model settings with the server's default deadline.
+    pub fn model_settings(&self) -> ModelSettings {
+        let mut s = self.model.settings();
+        s.engine.default_deadline =
+            (self.default_deadline_ms > 0).then(|| Duration::from_millis(self.default_deadline_ms));
+        s
+    }
+
+    /// What every HTTP and gRPC edge applies before the engine.
+    pub fn edge(&self) -> EdgeConfig {
+        EdgeConfig {
+            max_body_bytes: self.max_body_bytes,
+            body_read_timeout: Duration::from_secs(self.body_read_timeout_s),
+            api_key: ApiKey::new(self.api_key.as_deref()),
+            protect_metrics: self.protect_metrics,
+            cors_origins: self.cors_origins.clone(),
         }
     }
 }

@@ -1,5 +1,5 @@
-//! The one error type of sea-serve. Each transport maps it once: HTTP in `api::http::error`,
-//! gRPC in `api::grpc` (when built). Messages are written for the person reading them.
+//! The one error type of sea-serve. Each transport maps it once: HTTP in `api::edge::http`,
+//! gRPC in `api::edge::grpc`. Messages are written for the person reading them.
 
 /// Everything that can go wrong between a request arriving and its answer leaving.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -40,6 +40,9 @@ pub enum SeaError {
     /// The model bundle is unusable; the message names the file and the problem.
     #[error("{0}")]
     Bundle(String),
+    /// The ONNX Runtime library (or an execution provider) cannot be found or loaded.
+    #[error("{0}")]
+    Runtime(String),
     /// A bug or a runtime failure inside the server.
     #[error("internal error: {0}")]
     Internal(String),
@@ -61,6 +64,7 @@ impl SeaError {
             SeaError::NotFound(_) => "not_found",
             SeaError::Unauthorized(_) => "unauthorized",
             SeaError::Bundle(_) => "bad_bundle",
+            SeaError::Runtime(_) => "runtime_unavailable",
             SeaError::Internal(_) => "internal",
         }
     }

@@ -4,22 +4,22 @@
 //! affordance heatmap. The flow of one request, and the module that owns each step:
 //!
 //! ```text
-//! api::http ─┐                 ┌ imaging (decode, EXIF, resize, normalise; blocking pool)
-//!            ├─> engine ───────┼ batcher (bounded queue → batches → model instances, own threads)
-//! (api::grpc)┘                 └ postprocess (pair scores, top-k, captions, heatmaps, PNG)
-//!                                   ▲
-//!                     model (bundle: manifest, ONNX sessions, tokenizer, text embeddings)
+//! server (listeners, router, gRPC services, middleware: auth, metrics)
+//!   └─> api (native HTTP + gRPC, OIP v2, admin; api::edge maps errors once per transport)
+//!         └─> engine (admission, deadline, preprocess → queue → postprocess; ModelInfo)
+//!               ├─ imaging      decode, EXIF, resize, normalise (blocking pool)
+//!               ├─ engine::batcher  bounded queue → batches → model instances (own threads)
+//!               │     └─> model (Runner: sessions, outputs, text, runtime = ONNX Runtime + device)
+//!               └─ postprocess  pair scores, top-k, cosine maps, heatmaps, PNG
 //! ```
 
 pub mod api;
-pub mod batcher;
 pub mod config;
 pub mod engine;
 pub mod error;
 pub mod eval;
 pub mod imaging;
 pub mod model;
-pub mod ort_env;
 pub mod overlay;
 pub mod postprocess;
 pub mod predict_cli;

@@ -7,8 +7,6 @@ use std::io::Cursor;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder};
 
-use crate::model::Pair;
-
 /// `v / |v|` (zero vector stays zero).
 pub fn unit(v: &[f32]) -> Vec<f32> {
     let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
@@ -23,11 +21,16 @@ pub fn softmax(logits: &[f32]) -> Vec<f64> {
     e.into_iter().map(|x| x / s).collect()
 }
 
-/// p(action)·p(object) for every valid pair, renormalised to sum to 1.
-pub fn pair_scores(action_probs: &[f64], object_probs: &[f64], pairs: &[Pair]) -> Vec<f64> {
+/// p(action)·p(object) for every valid (action, object) index pair, renormalised to sum
+/// to 1.
+pub fn pair_scores(
+    action_probs: &[f64],
+    object_probs: &[f64],
+    pairs: impl IntoIterator<Item = (usize, usize)>,
+) -> Vec<f64> {
     let raw: Vec<f64> = pairs
-        .iter()
-        .map(|p| action_probs[p.action] * object_probs[p.object])
+        .into_iter()
+        .map(|(a, o)| action_probs[a] * object_probs[o])
         .collect();
     let total: f64 = raw.iter().sum();
     raw.into_iter()
@@ -187,16 +190,7 @@ mod tests {
 
     #[test]
     fn pair_scores_renormalise_and_rank() {
-        let pairs: Vec<Pair> = [(0, 0), (1, 0)]
-            .iter()
-            .map(|&(action, object)| Pair {
-                action,
-                object,
-                caption: String::new(),
-                text_embed: vec![],
-            })
-            .collect();
-        let s = pair_scores(&[0.2, 0.6, 0.2], &[0.5, 0.5], &pairs);
+        let s = pair_scores(&[0.2, 0.6, 0.2], &[0.5, 0.5], [(0, 0), (1, 0)]);
         assert!((s[0] - 0.25).abs() < 1e-12 && (s[1] - 0.75).abs() < 1e-12);
         assert_eq!(top_k(&s, 5), vec![1, 0]);
     }

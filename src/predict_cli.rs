@@ -5,16 +5,16 @@ use std::sync::Arc;
 
 use anyhow::Context;
 
-use crate::api::http::AffordanceResponse;
+use crate::api::native::types::AffordanceResponse;
 use crate::config::PredictArgs;
-use crate::engine::{Engine, HeatmapEncoding, PredictOptions, PredictRequest};
+use crate::engine::{Engine, HeatmapData, HeatmapFormat, PredictOptions, PredictRequest};
 use crate::telemetry::Metrics;
 
 /// Runs the command.
 pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
-    crate::server::init_logging(crate::config::LogFormat::Human);
-    let engine =
-        Engine::from_args(&args.model, &args.model.model, Arc::new(Metrics::new())).await?;
+    crate::telemetry::logging::init(false);
+    let settings = args.model.settings();
+    let engine = Engine::start(&settings, &args.model.model, Arc::new(Metrics::new())).await?;
     if let Some(dir) = &args.overlay {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
@@ -22,8 +22,8 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
         let bytes =
             std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
         let options = PredictOptions {
-            top_k: Some(args.top_k),
-            heatmap: HeatmapEncoding::Raw,
+            top_k: args.top_k,
+            heatmap: HeatmapFormat::Values,
             ..Default::default()
         };
         let req = PredictRequest {
@@ -35,22 +35,15 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
             .predict(req)
             .await
             .with_context(|| format!("{}", path.display()))?;
-        if let (Some(dir), Some(map)) = (
-            &args.overlay,
-            pred.predictions.first().and_then(|p| p.heatmap.as_ref()),
-        ) {
-            let limits = crate::engine::settings(&args.model).1.limits;
-            let img = crate::imaging::decode(&bytes, limits)?.to_rgb8();
+        let top = pred.predictions.first().and_then(|p| p.heatmap.as_ref());
+        if let (Some(dir), Some(HeatmapData::Values(heat))) = (&args.overlay, top.map(|h| &h.data))
+        {
+            let img = crate::imaging::decode(&bytes, engine.limits())?.to_rgb8();
             let out = dir.join(format!(
                 "{}.overlay.png",
                 path.file_stem().unwrap_or_default().to_string_lossy()
             ));
-            let heat: Vec<f32> = map
-                .data
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            crate::overlay::blend(&img, &heat, [255, 0, 0])
+            crate::overlay::blend(&img, heat, [255, 0, 0])
                 .save(&out)
                 .with_context(|| format!("cannot write {}", out.display()))?;
         }

@@ -2,8 +2,8 @@
 
 mod common;
 
-use sea_serve::api::grpc::pb;
-use sea_serve::api::grpc::pb::affordance_client::AffordanceClient;
+use sea_serve::api::native::grpc::pb;
+use sea_serve::api::native::grpc::pb::affordance_client::AffordanceClient;
 use tonic::Code;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -4,6 +4,7 @@ mod common;
 
 use std::path::Path;
 
+use sea_serve::model::runtime::Runtime;
 use sea_serve::model::{self, LoadOptions};
 
 fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
@@ -15,14 +16,14 @@ fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
 }
 
 fn load_error(dir: &Path) -> String {
-    sea_serve::ort_env::environment(None).expect("ONNX Runtime");
+    let runtime = Runtime::init(&Default::default()).expect("ONNX Runtime");
     let opts = LoadOptions {
         instances: 1,
         intra_threads: 1,
         vision_file: "vision".into(),
         warmup_runs: 1,
     };
-    let err = model::load(dir, &opts)
+    let err = model::load(&runtime, dir, &opts)
         .err()
         .expect("the broken bundle must be refused")
         .to_string();

@@ -6,8 +6,8 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use sea_serve::api::grpc::pb;
-use sea_serve::api::grpc::pb::affordance_client::AffordanceClient;
+use sea_serve::api::native::grpc::pb;
+use sea_serve::api::native::grpc::pb::affordance_client::AffordanceClient;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 

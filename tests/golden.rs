@@ -6,8 +6,8 @@ mod common;
 
 use ndarray::ArrayD;
 use ndarray_npy::read_npy;
-use sea_serve::engine::heatmap_values;
-use sea_serve::model::{self, LoadOptions, ModelSpec};
+use sea_serve::model::runtime::Runtime;
+use sea_serve::model::{self, LoadOptions, ModelSpec, Runner};
 use sea_serve::postprocess as pp;
 use serde_json::Value;
 
@@ -41,14 +41,15 @@ fn assert_maps_close(got: &[f32], want: &[f32], beta: f32, tol: f32) {
 }
 
 fn load() -> (ModelSpec, Vec<model::session::VisionSession>, Value) {
-    sea_serve::ort_env::environment(None).expect("ONNX Runtime (run scripts/setup-ort.sh)");
+    let runtime =
+        Runtime::init(&Default::default()).expect("ONNX Runtime (run scripts/setup-ort.sh)");
     let opts = LoadOptions {
         instances: 1,
         intra_threads: 1,
         vision_file: "vision".into(),
         warmup_runs: 1,
     };
-    let (spec, sessions) = model::load(&common::bundle(), &opts).expect("bundle loads");
+    let (spec, sessions) = model::load(&runtime, &common::bundle(), &opts).expect("bundle loads");
     let index: Value = serde_json::from_str(
         &std::fs::read_to_string(common::bundle().join("golden/index.json")).unwrap(),
     )
@@ -105,7 +106,8 @@ fn model_path_matches_golden_outputs() {
         let name = case["name"].as_str().unwrap();
         let out = sessions[0]
             .run(&npy(&format!("{name}.input.npy")), 1)
-            .unwrap();
+            .unwrap()
+            .remove(0);
         assert!(
             max_diff(
                 &out.action_logits,
@@ -124,11 +126,7 @@ fn model_path_matches_golden_outputs() {
             max_diff(&out.patch_embeds, &npy(&format!("{name}.patch_embeds.npy"))) <= 1e-4,
             "{name} patch embeds"
         );
-        let scores = pp::pair_scores(
-            &pp::softmax(&out.action_logits),
-            &pp::softmax(&out.object_logits),
-            &spec.pairs,
-        );
+        let scores = spec.scores(&out.action_logits, &out.object_logits).pairs;
         assert_eq!(
             top_labels(&spec, &scores, 5),
             golden_top(case),
@@ -150,14 +148,7 @@ fn model_path_matches_golden_outputs() {
             case["width"].as_u64().unwrap() as u32,
             case["height"].as_u64().unwrap() as u32,
         );
-        let map = heatmap_values(
-            &spec,
-            &out.patch_embeds,
-            &spec.pairs[best].text_embed,
-            w,
-            h,
-            beta,
-        );
+        let map = spec.heatmap(&out.patch_embeds, &spec.pairs[best].text_embed, w, h, beta);
         assert_maps_close(&map, &npy(&format!("{name}.heatmap_top1.npy")), beta, 1e-3);
     }
 }
@@ -198,20 +189,15 @@ fn image_path_matches_golden() {
             d <= 0.054 && mean <= 0.3 / 255.0 / 0.224,
             "{name}: preprocessed tensor differs by {d} (mean {mean})"
         );
-        let out = sessions[0].run(&pre.tensor, 1).unwrap();
-        let scores = pp::pair_scores(
-            &pp::softmax(&out.action_logits),
-            &pp::softmax(&out.object_logits),
-            &spec.pairs,
-        );
+        let out = sessions[0].run(&pre.tensor, 1).unwrap().remove(0);
+        let scores = spec.scores(&out.action_logits, &out.object_logits).pairs;
         assert_eq!(
             top_labels(&spec, &scores, 1)[0],
             golden_top(case)[0],
             "{name} top-1"
         );
         let best = pp::top_k(&scores, 1)[0];
-        let map = heatmap_values(
-            &spec,
+        let map = spec.heatmap(
             &out.patch_embeds,
             &spec.pairs[best].text_embed,
             pre.width,

@@ -4,8 +4,8 @@ mod common;
 
 use std::time::Duration;
 
-use sea_serve::api::grpc::pb;
-use sea_serve::api::grpc::pb::affordance_client::AffordanceClient;
+use sea_serve::api::native::grpc::pb;
+use sea_serve::api::native::grpc::pb::affordance_client::AffordanceClient;
 use tokio_stream::StreamExt;
 use tonic::Code;
 use tonic_health::pb::HealthCheckRequest;

@@ -313,15 +313,46 @@ async fn bad_input_gets_its_4xx_and_the_server_stays_ready() {
             400,
             "bad_request",
         ),
+        (
+            "json with a misspelt option",
+            url.clone(),
+            "application/json",
+            format!("{{\"image\": \"{}\", \"topk\": 3}}", B64.encode(&img)).into_bytes(),
+            422,
+            "invalid_options",
+        ),
+        (
+            "json option of the wrong type",
+            url.clone(),
+            "application/json",
+            format!("{{\"image\": \"{}\", \"top_k\": true}}", B64.encode(&img)).into_bytes(),
+            422,
+            "invalid_options",
+        ),
+        (
+            "non-numeric query option",
+            format!("{url}?threshold=high"),
+            "image/jpeg",
+            img.clone(),
+            422,
+            "invalid_options",
+        ),
     ];
     for (name, u, ctype, body, want, code) in cases {
         let (s, v) = post(&c, &u, ctype, body).await;
         assert_eq!(s, want, "{name}: {v}");
         assert_eq!(v["error"]["code"], code, "{name}: {v}");
-        assert!(
-            !v["error"]["message"].as_str().unwrap_or("").is_empty(),
-            "{name}"
-        );
+        let message = v["error"]["message"].as_str().unwrap_or("");
+        assert!(!message.is_empty(), "{name}");
+        if code == "invalid_options" && !name.starts_with("top_k") {
+            // The message names the offending key.
+            assert!(
+                ["topk", "top_k", "threshold", "heatmap"]
+                    .iter()
+                    .any(|k| message.contains(k)),
+                "{name}: {message}"
+            );
+        }
     }
     let ready = c.get(format!("{base}/readyz")).send().await.unwrap();
     assert_eq!(ready.status(), 200);

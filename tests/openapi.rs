@@ -1,6 +1,7 @@
 //! docs/openapi.json is the document the code generates (regenerate with
-//! `cargo run -- openapi > docs/openapi.json`), and the server serves it at /openapi.json.
-//! (schemathesis against the live server: models/tests/test_openapi.py.)
+//! `cargo run -- openapi > docs/openapi.json`), the server serves it at /openapi.json, and
+//! every operation it documents is a route the router answers (schemathesis against the
+//! live server: tests/python/test_openapi.py).
 
 mod common;
 
@@ -15,14 +16,37 @@ fn committed_document_is_current() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn served_document_lists_the_native_routes() {
+async fn served_document_matches_the_router() {
     let (server, base) = common::start(&[]).await;
     let c = reqwest::Client::new();
     let doc = common::get_json(&c, format!("{base}/openapi.json")).await;
-    assert_eq!(
-        doc,
-        serde_json::to_value(sea_serve::api::openapi::document()).unwrap()
-    );
+    let committed: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/openapi.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(doc, committed, "the served document is the committed one");
+    // Every documented operation is routed: the router's own 404 (no route) and 405 (wrong
+    // method) never answer it.
+    let paths = doc["paths"].as_object().unwrap();
+    for (path, ops) in paths {
+        for method in ops.as_object().unwrap().keys() {
+            let m = reqwest::Method::from_bytes(method.to_uppercase().as_bytes()).unwrap();
+            let status = c
+                .request(m, format!("{base}{path}"))
+                .send()
+                .await
+                .unwrap()
+                .status()
+                .as_u16();
+            assert!(
+                status != 404 && status != 405,
+                "{method} {path} is documented but not routed ({status})"
+            );
+        }
+    }
     for path in [
         "/v1/affordance",
         "/v1/model",

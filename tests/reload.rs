@@ -83,6 +83,21 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
         "{err}"
     );
 
+    // A body the parser does not understand reloads nothing (it used to reload the
+    // current bundle): wrong types and misspelt keys are 422 naming the key.
+    for (body, key) in [(json!({"model": 5}), "model"), (json!({"modle": "x"}), "modle")] {
+        let r = c
+            .post(format!("{base}/admin/reload"))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 422, "{body}");
+        let err: Value = r.json().await.unwrap();
+        assert_eq!(err["error"]["code"], "invalid_options", "{err}");
+        assert!(err["error"]["message"].as_str().unwrap().contains(key), "{err}");
+    }
+
     let r = c.post(format!("{base}/admin/reload")).send().await.unwrap(); // the current (v2) again
     assert_eq!(r.status(), 200);
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;

@@ -18,9 +18,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::{Parser, Subcommand};
-use sea_serve::api::grpc::pb;
-use sea_serve::engine::heatmap_values;
-use sea_serve::model::{self, LoadOptions};
+use sea_serve::api::native::grpc::pb;
+use sea_serve::model::runtime::Runtime;
+use sea_serve::model::{self, LoadOptions, Runner};
 use sea_serve::postprocess as pp;
 
 #[derive(Parser)]
@@ -104,19 +104,19 @@ fn ceiling(args: CeilingArgs) -> anyhow::Result<()> {
         height: h,
         label,
     } = args;
-    sea_serve::ort_env::environment(None)?;
+    let runtime = Runtime::init(&Default::default())?;
     let opts = LoadOptions {
         instances: 1,
         intra_threads: threads,
         vision_file,
         warmup_runs: 3,
     };
-    let (spec, mut sessions) = model::load(&model_dir, &opts)?;
+    let (spec, mut sessions) = model::load(&runtime, &model_dir, &opts)?;
     let s = &mut sessions[0];
     let beta = spec.manifest.heatmap.beta;
     println!("system,model,batch,latency_ms_p50,latency_ms_p99,images_per_s");
     for &b in &batches {
-        let input: Vec<f32> = (0..s.input_len * b)
+        let input: Vec<f32> = (0..s.input_len() * b)
             .map(|i| ((i % 255) as f32 / 127.0) - 1.0)
             .collect();
         s.run(&input, b)?;
@@ -125,27 +125,11 @@ fn ceiling(args: CeilingArgs) -> anyhow::Result<()> {
         let mut images = 0usize;
         while start.elapsed().as_secs_f64() < seconds {
             let t = Instant::now();
-            let out = s.run(&input, b)?;
-            let (a, o, p) = (
-                out.action_logits.len() / b,
-                out.object_logits.len() / b,
-                out.patch_embeds.len() / b,
-            );
-            for i in 0..b {
-                let scores = pp::pair_scores(
-                    &pp::softmax(&out.action_logits[i * a..(i + 1) * a]),
-                    &pp::softmax(&out.object_logits[i * o..(i + 1) * o]),
-                    &spec.pairs,
-                );
-                let best = pp::top_k(&scores, 5)[0];
-                let map = heatmap_values(
-                    &spec,
-                    &out.patch_embeds[i * p..(i + 1) * p],
-                    &spec.pairs[best].text_embed,
-                    w,
-                    h,
-                    beta,
-                );
+            for out in s.run(&input, b)? {
+                let scores = spec.scores(&out.action_logits, &out.object_logits);
+                let best = pp::top_k(&scores.pairs, 5)[0];
+                let text = &spec.pairs[best].text_embed;
+                let map = spec.heatmap(&out.patch_embeds, text, w, h, beta);
                 std::hint::black_box(pp::stats(&map, w as usize));
             }
             lat.push(t.elapsed().as_secs_f64() * 1e3);

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use sea_serve::api::grpc::pb;
+use sea_serve::api::native::grpc::pb;
 
 #[derive(clap::Args)]
 pub struct OpenArgs {

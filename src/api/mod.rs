@@ -1,12 +1,13 @@
-//! Transport edges: each turns a wire request into an [`crate::engine::PredictRequest`] and an
-//! [`crate::engine::Prediction`] back into wire form, and maps [`crate::SeaError`] once.
+//! Protocol translation: each surface turns a wire request into an engine request and the
+//! engine's answer back into wire form. `edge` holds what every surface of one transport
+//! shares (the one error mapping, body limits, the client's deadline); `native` is the
+//! `sea.v1` API over HTTP and gRPC, `oip` the Open Inference Protocol v2, `admin` the
+//! operators' routes. Router and service assembly is `server`'s.
 
+pub mod admin;
 pub mod auth;
-pub mod grpc;
-pub mod http;
-pub mod listener;
+pub mod edge;
+pub mod native;
 pub mod oip;
 pub mod openapi;
-pub mod options;
 pub mod state;
-pub mod tls;

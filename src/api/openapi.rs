@@ -5,11 +5,13 @@
 
 use utoipa::OpenApi;
 
-use super::http::{
-    AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, ErrorBody, ErrorDetail,
-    HeatmapJson, ModelRef, Point, PredictionJson, ProbeStatus, ReloadRequest, Size,
+use super::admin::{self, ProbeStatus};
+use super::edge::http::{ErrorBody, ErrorDetail};
+use super::native::http;
+use super::native::types::{
+    AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, HeatmapEncoding,
+    HeatmapJson, HeatmapsParam, ModelRef, Point, PredictionJson, ReloadRequest, Size, TimingMs,
 };
-use crate::engine::{HeatmapEncoding, Timing};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -19,18 +21,17 @@ use crate::engine::{HeatmapEncoding, Timing};
         license(name = "Apache-2.0")
     ),
     paths(
-        super::http::affordance,
-        super::http::model_info,
-        super::http::reload,
-        super::http::healthz,
-        super::http::readyz,
-        super::http::metrics
+        http::affordance,
+        http::model_info,
+        admin::reload,
+        admin::healthz,
+        admin::readyz,
+        admin::metrics
     ),
     components(schemas(
-        AffordanceResponse, ModelRef, Size, PredictionJson, HeatmapJson, Point, Timing,
-        HeatmapEncoding, ErrorBody, ErrorDetail, ProbeStatus, AffordanceJson, AffordanceForm,
-        AffordanceOptions,
-        ReloadRequest
+        AffordanceResponse, ModelRef, Size, PredictionJson, HeatmapJson, Point, TimingMs,
+        HeatmapEncoding, HeatmapsParam, ErrorBody, ErrorDetail, ProbeStatus, AffordanceJson,
+        AffordanceForm, AffordanceOptions, ReloadRequest
     )),
     tags(
         (name = "affordance", description = "Predictions"),

@@ -7,16 +7,13 @@ use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
 use super::auth::ApiKey;
-use crate::config::ModelArgs;
-use crate::engine::Engine;
+use crate::engine::{Engine, ModelInfo, ModelSettings};
 use crate::error::{Result, SeaError};
 use crate::telemetry::Metrics;
 
 /// Settings every edge applies to a request before the engine sees it.
 #[derive(Clone, Default)]
 pub struct EdgeConfig {
-    /// Deadline for requests that bring none.
-    pub default_deadline: Option<Duration>,
     /// Largest HTTP body.
     pub max_body_bytes: usize,
     /// Time an HTTP body has to arrive.
@@ -37,19 +34,31 @@ pub struct AppState {
     /// Settings the edges apply.
     pub edge: EdgeConfig,
     /// How to load a model again (hot reload); the lock also serialises reloads.
-    model_args: tokio::sync::Mutex<Option<ModelArgs>>,
+    source: tokio::sync::Mutex<Option<ModelSource>>,
+}
+
+/// Where the served bundle came from and how it was loaded.
+#[derive(Debug, Clone)]
+pub struct ModelSource {
+    pub dir: PathBuf,
+    pub settings: ModelSettings,
 }
 
 impl AppState {
     /// State with no model yet.
-    pub fn new(metrics: Arc<Metrics>, edge: EdgeConfig, model_args: Option<ModelArgs>) -> Self {
+    pub fn new(metrics: Arc<Metrics>, edge: EdgeConfig, source: Option<ModelSource>) -> Self {
         AppState {
             engine: RwLock::new(None),
             draining: AtomicBool::new(false),
             metrics,
             edge,
-            model_args: tokio::sync::Mutex::new(model_args),
+            source: tokio::sync::Mutex::new(source),
         }
+    }
+
+    /// Loads the configured bundle and installs it (start-up).
+    pub async fn load(&self) -> Result<Arc<Engine>> {
+        self.reload(None).await
     }
 
     /// Hot reload: loads, validates and warms the bundle at `dir` (default: the current
@@ -57,15 +66,16 @@ impl AppState {
     /// engine finish on it; its queue drains and its threads exit when the last one is
     /// done. On error nothing changes.
     pub async fn reload(&self, dir: Option<PathBuf>) -> Result<Arc<Engine>> {
-        let mut args = self.model_args.lock().await;
-        let Some(args) = args.as_mut() else {
+        let mut source = self.source.lock().await;
+        let Some(source) = source.as_mut() else {
             return Err(SeaError::NotReady(
                 "this server was started without reload support".into(),
             ));
         };
-        let dir = dir.unwrap_or_else(|| args.model.clone());
-        let engine = Arc::new(Engine::from_args(args, &dir, self.metrics.clone()).await?);
-        args.model = dir;
+        let dir = dir.unwrap_or_else(|| source.dir.clone());
+        let engine = Engine::start(&source.settings, &dir, self.metrics.clone()).await?;
+        let engine = Arc::new(engine);
+        source.dir = dir;
         self.set_engine(engine.clone());
         Ok(engine)
     }
@@ -105,6 +115,14 @@ impl AppState {
             .read()
             .unwrap_or_else(|p| p.into_inner())
             .clone()
+    }
+
+    /// The served model's metadata, for every transport: available whenever a model is
+    /// loaded (while draining too: it is still true); `NotReady` while loading.
+    pub fn model_info(&self) -> Result<Arc<ModelInfo>> {
+        self.current_engine()
+            .map(|e| e.info().clone())
+            .ok_or_else(|| SeaError::NotReady("model is still loading".into()))
     }
 
     /// Marks the server as draining: readiness goes false, new predictions are refused.

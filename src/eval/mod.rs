@@ -15,7 +15,7 @@ use futures::StreamExt;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::config::EvalArgs;
-use crate::engine::{Engine, RawOutput, heatmap_values};
+use crate::engine::{Engine, RawOutput};
 use crate::model::ModelSpec;
 use crate::postprocess as pp;
 use crate::telemetry::Metrics;
@@ -24,7 +24,7 @@ use report::{Report, ReportHead, Row};
 
 /// Runs the command: prints the table (or the JSON report with `--json`).
 pub async fn run(args: EvalArgs) -> anyhow::Result<()> {
-    crate::server::init_logging(crate::config::LogFormat::Human);
+    crate::telemetry::logging::init(false);
     let split = dataset::load(&args.data, args.split.folder())?;
     let mut samples: Vec<Sample> = split
         .samples
@@ -39,9 +39,9 @@ pub async fn run(args: EvalArgs) -> anyhow::Result<()> {
     if samples.is_empty() {
         anyhow::bail!("{}: no test images with a GT heatmap", split.dir.display());
     }
-    let engine = Arc::new(
-        Engine::from_args(&args.model, &args.model.model, Arc::new(Metrics::new())).await?,
-    );
+    let settings = args.model.settings();
+    let engine =
+        Arc::new(Engine::start(&settings, &args.model.model, Arc::new(Metrics::new())).await?);
     let started = Instant::now();
     let rows = score_all(&engine, &samples, args.gt_intent).await?;
     let seconds = started.elapsed().as_secs_f64();
@@ -179,9 +179,8 @@ fn score(
     let gray = read_gt(gt_path)?;
     let gt = metrics::gt_map(gray.as_raw(), gray.width(), gray.height());
     let out = &raw.inference.output;
-    let pa = pp::softmax(&out.action_logits);
-    let po = pp::softmax(&out.object_logits);
-    let best = pp::top_k(&pp::pair_scores(&pa, &po, &spec.pairs), 1)[0];
+    let scores = spec.scores(&out.action_logits, &out.object_logits);
+    let best = pp::top_k(&scores.pairs, 1)[0];
     let m = &spec.manifest;
     let mut scores = BTreeMap::new();
     let mut put = |prefix: &'static [&'static str; 3], v: metrics::MapScores| {
@@ -262,8 +261,7 @@ async fn write_worst(
         .expect("a bundle pair");
         let bytes = std::fs::read(&s.image)?;
         let img = crate::imaging::decode(&bytes, engine.limits())?.to_rgb8();
-        let heat = heatmap_values(
-            spec,
+        let heat = spec.heatmap(
             &raw.inference.output.patch_embeds,
             &spec.pairs[best].text_embed,
             raw.width,

@@ -1,15 +1,35 @@
 //! A loaded SEA bundle: manifest, vision sessions, and the cached text embedding of every
 //! valid (action, object) caption, so no text encoder runs on the per-image path.
+//!
+//! `model` owns the bundle contract: what the files must declare (`manifest`), the
+//! network's tensors and how a batch splits into per-image outputs (`outputs`), sessions
+//! (`session`, the [`Runner`] the batcher drives), captions' embeddings (`text`) and the
+//! ONNX Runtime library and execution provider (`runtime`).
 
 pub mod manifest;
+pub mod outputs;
+pub mod runtime;
 pub mod session;
+pub mod text;
 
 use std::path::{Path, PathBuf};
 
 use manifest::Manifest;
-use session::{VisionOutput, VisionSession};
+use outputs::OutputSizes;
+use runtime::{Device, Runtime};
+use session::VisionSession;
 
 use crate::error::{Result, SeaError};
+
+/// Runs batches of preprocessed images; the batcher's only view of a model.
+pub trait Runner: Send + 'static {
+    /// What one image gets back.
+    type Output: Send + 'static;
+    /// Floats per image in the packed input.
+    fn input_len(&self) -> usize;
+    /// Runs `batch` images packed in `input`; one output per image, in order.
+    fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<Self::Output>>;
+}
 
 /// One valid (action, object) pair with its caption and unit-length text embedding.
 #[derive(Debug, Clone)]
@@ -30,6 +50,10 @@ pub struct ModelSpec {
     pub embed_dim: usize,
     /// Patches per image N (grid height × width).
     pub patches: usize,
+    /// The manifest's vision file key in use (`vision`, `vision_int8`, ...).
+    pub vision_file: String,
+    /// Where the sessions run.
+    pub device: Device,
 }
 
 /// How many sessions to open and with which threads.
@@ -45,7 +69,11 @@ pub struct LoadOptions {
 
 /// Loads and validates a bundle: returns the shared spec and `instances` vision sessions,
 /// warmed up with `warmup_runs` single-image batches each.
-pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSession>)> {
+pub fn load(
+    runtime: &Runtime,
+    dir: &Path,
+    opts: &LoadOptions,
+) -> Result<(ModelSpec, Vec<VisionSession>)> {
     let manifest = Manifest::load(dir)?;
     let vision_spec = manifest.files.get(&opts.vision_file).ok_or_else(|| {
         SeaError::Bundle(format!(
@@ -53,11 +81,10 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSess
             opts.vision_file
         ))
     })?;
-    let text_spec = &manifest.files["text"];
     let logits_dim = |name: &str| vision_spec.tensor(name).and_then(|t| t.fixed(1));
     for (name, want) in [
-        ("action_logits", manifest.actions.len()),
-        ("object_logits", manifest.objects.len()),
+        (outputs::ACTION_LOGITS, manifest.actions.len()),
+        (outputs::OBJECT_LOGITS, manifest.objects.len()),
     ] {
         if logits_dim(name) != Some(want as i64) {
             return Err(SeaError::Bundle(format!(
@@ -68,7 +95,7 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSess
         }
     }
     let patches = manifest.grid.height * manifest.grid.width;
-    let declared = vision_spec.tensor("patch_embeds");
+    let declared = vision_spec.tensor(outputs::PATCH_EMBEDS);
     if declared.and_then(|t| t.fixed(1)) != Some(patches as i64) {
         return Err(SeaError::Bundle(format!(
             "{}: patch_embeds does not have grid {}x{} = {patches} patches",
@@ -76,7 +103,7 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSess
         )));
     }
     let image_dims = vision_spec
-        .tensor("image")
+        .tensor(outputs::IMAGE)
         .map(|t| (t.fixed(1), t.fixed(2), t.fixed(3)));
     let p = &manifest.preprocess;
     if image_dims != Some((Some(3), Some(p.height as i64), Some(p.width as i64))) {
@@ -86,7 +113,7 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSess
         )));
     }
 
-    let pairs = embed_pairs(dir, &manifest, text_spec)?;
+    let pairs = embed_pairs(runtime, dir, &manifest)?;
     let embed_dim = pairs[0].text_embed.len();
     if declared.and_then(|t| t.fixed(2)) != Some(embed_dim as i64) {
         return Err(SeaError::Bundle(format!(
@@ -95,14 +122,22 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSess
         )));
     }
     let shape = [3, p.height as usize, p.width as usize];
+    let sizes = OutputSizes {
+        actions: manifest.actions.len(),
+        objects: manifest.objects.len(),
+        patches,
+        dim: embed_dim,
+    };
     let mut sessions = Vec::with_capacity(opts.instances);
     for _ in 0..opts.instances.max(1) {
-        let mut s = VisionSession::new(session::open(dir, vision_spec, opts.intra_threads)?, shape);
-        let zeros = vec![0.0; s.input_len];
-        let out = s.run(&zeros, 1)?;
-        check_output(&out, &manifest, patches, embed_dim, &vision_spec.path)?;
+        let session = session::open(runtime, dir, vision_spec, opts.intra_threads)?;
+        let mut s = VisionSession::new(session, shape);
+        let zeros = vec![0.0; s.input_len()];
+        s.run_batch(&zeros, 1)?
+            .check(sizes)
+            .map_err(|e| SeaError::Bundle(format!("{}: warm-up outputs: {e}", vision_spec.path)))?;
         for _ in 1..opts.warmup_runs {
-            s.run(&zeros, 1)?;
+            s.run_batch(&zeros, 1)?;
         }
         sessions.push(s);
     }
@@ -112,88 +147,80 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<(ModelSpec, Vec<VisionSess
         pairs,
         embed_dim,
         patches,
+        vision_file: opts.vision_file.clone(),
+        device: runtime.device(),
     };
     Ok((spec, sessions))
 }
 
-fn check_output(
-    out: &VisionOutput,
-    m: &Manifest,
-    patches: usize,
-    dim: usize,
-    file: &str,
-) -> Result<()> {
-    let ok = out.action_logits.len() == m.actions.len()
-        && out.object_logits.len() == m.objects.len()
-        && out.patch_embeds.len() == patches * dim;
-    if ok {
-        Ok(())
-    } else {
-        Err(SeaError::Bundle(format!(
-            "{file}: warm-up outputs do not have the declared sizes"
-        )))
-    }
-}
-
-/// Tokenizes every pair's caption and runs the text encoder once.
-fn embed_pairs(dir: &Path, m: &Manifest, text_spec: &manifest::FileSpec) -> Result<Vec<Pair>> {
-    let tok_path = dir.join(&m.text.tokenizer);
-    let tokenizer = tokenizers::Tokenizer::from_file(&tok_path).map_err(|e| {
-        SeaError::Bundle(format!("{}: cannot load tokenizer: {e}", m.text.tokenizer))
-    })?;
-    let len = m.text.context_length;
-    let mut pairs = Vec::with_capacity(m.pairs.len());
-    let mut ids = Vec::with_capacity(m.pairs.len() * len);
-    for (a, o) in &m.pairs {
-        let (action, object) = (
+/// Every valid pair with its caption, embedded by the bundle's text encoder in one run.
+fn embed_pairs(runtime: &Runtime, dir: &Path, m: &Manifest) -> Result<Vec<Pair>> {
+    let index = |(a, o): &(String, String)| {
+        (
             m.action_index(a).unwrap_or(0),
             m.object_index(o).unwrap_or(0),
-        );
-        let caption = m.caption(action, object);
-        ids.extend(token_ids(&tokenizer, &caption, len, &m.text.tokenizer)?);
-        pairs.push(Pair {
+        )
+    };
+    let ids: Vec<(usize, usize)> = m.pairs.iter().map(index).collect();
+    let captions: Vec<String> = ids.iter().map(|&(a, o)| m.caption(a, o)).collect();
+    let embeds = text::TextEncoder::open(runtime, dir, m)?.embed(&captions)?;
+    Ok(ids
+        .into_iter()
+        .zip(captions)
+        .zip(embeds)
+        .map(|(((action, object), caption), text_embed)| Pair {
             action,
             object,
             caption,
-            text_embed: Vec::new(),
-        });
-    }
-    let mut session = session::open(dir, text_spec, 1)?;
-    let (embeds, dim) = session::embed_text(&mut session, &ids, pairs.len(), len)?;
-    if dim == 0 || embeds.len() != dim * pairs.len() {
-        return Err(SeaError::Bundle(format!(
-            "{}: text_embeds has an unexpected size",
-            text_spec.path
-        )));
-    }
-    for (pair, e) in pairs.iter_mut().zip(embeds.chunks_exact(dim)) {
-        pair.text_embed = crate::postprocess::unit(e);
-    }
-    Ok(pairs)
+            text_embed,
+        })
+        .collect())
 }
 
-/// Token ids of `text`, exactly `len` long: the tokenizer's own truncation and padding, then
-/// zero padding / truncation keeping the final token, should the file not set them.
-pub fn token_ids(
-    tok: &tokenizers::Tokenizer,
-    text: &str,
-    len: usize,
-    file: &str,
-) -> Result<Vec<i64>> {
-    let enc = tok
-        .encode(text, true)
-        .map_err(|e| SeaError::Bundle(format!("{file}: cannot tokenize {text:?}: {e}")))?;
-    let mut ids: Vec<i64> = enc.get_ids().iter().map(|&i| i64::from(i)).collect();
-    if ids.len() > len {
-        let last = ids[ids.len() - 1];
-        ids.truncate(len);
-        ids[len - 1] = last;
-    }
-    ids.resize(len, 0);
-    Ok(ids)
+/// Class and pair probabilities of one image.
+#[derive(Debug, Clone)]
+pub struct Scores {
+    pub action: Vec<f64>,
+    pub object: Vec<f64>,
+    /// One per entry of [`ModelSpec::pairs`].
+    pub pairs: Vec<f64>,
 }
 
 impl ModelSpec {
+    /// The served heatmap of a unit text embedding at `width × height`: cosine with every
+    /// patch, bilinear upsampling, min-max and β.
+    pub fn heatmap(
+        &self,
+        patch_embeds: &[f32],
+        text: &[f32],
+        width: u32,
+        height: u32,
+        beta: f32,
+    ) -> Vec<f32> {
+        use crate::postprocess as pp;
+        let g = self.manifest.grid;
+        let grid = pp::cosine_map(patch_embeds, self.embed_dim, text);
+        let mut map = pp::upsample(&grid, g.width, g.height, width as usize, height as usize);
+        pp::normalise_threshold(&mut map, beta);
+        map
+    }
+
+    /// Softmax of both heads and the score of every valid pair.
+    pub fn scores(&self, action_logits: &[f32], object_logits: &[f32]) -> Scores {
+        let action = crate::postprocess::softmax(action_logits);
+        let object = crate::postprocess::softmax(object_logits);
+        let pairs = crate::postprocess::pair_scores(
+            &action,
+            &object,
+            self.pairs.iter().map(|p| (p.action, p.object)),
+        );
+        Scores {
+            action,
+            object,
+            pairs,
+        }
+    }
+
     /// Preprocessing target size (width, height).
     pub fn input_size(&self) -> (u32, u32) {
         (

@@ -1,16 +1,25 @@
-//! ONNX Runtime sessions behind typed calls: nothing above this module touches `ort` types.
+//! ONNX Runtime sessions behind typed calls: nothing above `model` touches `ort` types.
+//! [`VisionSession`] is the [`Runner`] the batcher drives.
 
 use std::path::Path;
 
 use ort::session::Session;
-use ort::session::builder::GraphOptimizationLevel;
 use ort::value::{TensorElementType, TensorRef, ValueType};
 
+use super::Runner;
 use super::manifest::{Dim, FileSpec};
+use super::outputs::{self, BatchOutput, ImageOutput};
+use super::runtime::Runtime;
 use crate::error::{Result, SeaError};
 
-/// Opens `dir/spec.path` and checks its inputs/outputs against the manifest's declaration.
-pub fn open(dir: &Path, spec: &FileSpec, intra_threads: usize) -> Result<Session> {
+/// Opens `dir/spec.path` on `runtime` and checks its inputs/outputs against the manifest's
+/// declaration.
+pub fn open(
+    runtime: &Runtime,
+    dir: &Path,
+    spec: &FileSpec,
+    intra_threads: usize,
+) -> Result<Session> {
     let path = dir.join(&spec.path);
     let shown = spec.path.as_str();
     if !path.is_file() {
@@ -18,18 +27,9 @@ pub fn open(dir: &Path, spec: &FileSpec, intra_threads: usize) -> Result<Session
             "{shown}: missing from the bundle"
         )));
     }
-    let env = crate::ort_env::environment(None)?;
-    let fail = |e: String| SeaError::Bundle(format!("{shown}: {e}"));
-    let session = Session::builder(&env)
-        .map_err(|e| fail(e.to_string()))?
-        .with_optimization_level(GraphOptimizationLevel::Level3)
-        .map_err(|e| fail(e.to_string()))?
-        .with_intra_threads(intra_threads)
-        .map_err(|e| fail(e.to_string()))?
-        .with_inter_threads(1)
-        .map_err(|e| fail(e.to_string()))?
-        .commit_from_file(&path)
-        .map_err(|e| fail(format!("cannot load ONNX model: {e}")))?;
+    let session = runtime
+        .session(&path, intra_threads)
+        .map_err(|e| SeaError::Bundle(format!("{shown}: cannot load ONNX model: {e}")))?;
     check_signature(&session, spec)?;
     Ok(session)
 }
@@ -84,19 +84,11 @@ fn check_signature(session: &Session, spec: &FileSpec) -> Result<()> {
     Ok(())
 }
 
-/// Output of the vision model for a batch, row-major, `batch` rows each.
-pub struct VisionOutput {
-    pub batch: usize,
-    pub action_logits: Vec<f32>,
-    pub object_logits: Vec<f32>,
-    pub patch_embeds: Vec<f32>,
-}
-
 /// One vision session (not thread-safe: one batch at a time, `&mut self`).
 pub struct VisionSession {
     session: Session,
     /// Floats per image in the input tensor (3·H·W).
-    pub input_len: usize,
+    input_len: usize,
     shape: [usize; 3],
 }
 
@@ -111,43 +103,36 @@ impl VisionSession {
     }
 
     /// Runs `batch` images packed in `input` (batch × 3 × H × W floats).
-    pub fn run(&mut self, input: &[f32], batch: usize) -> Result<VisionOutput> {
+    pub fn run_batch(&mut self, input: &[f32], batch: usize) -> Result<BatchOutput> {
         let [c, h, w] = self.shape;
         let tensor =
             TensorRef::from_array_view(([batch, c, h, w], input)).map_err(SeaError::internal)?;
-        let outputs = self
+        let out = self
             .session
-            .run(ort::inputs!["image" => tensor])
+            .run(ort::inputs![outputs::IMAGE => tensor])
             .map_err(SeaError::internal)?;
         let take = |name: &str| -> Result<Vec<f32>> {
-            let (_, data) = outputs[name]
+            let (_, data) = out[name]
                 .try_extract_tensor::<f32>()
                 .map_err(SeaError::internal)?;
             Ok(data.to_vec())
         };
-        Ok(VisionOutput {
+        let [a, o, p] = outputs::OUTPUTS;
+        Ok(BatchOutput {
             batch,
-            action_logits: take("action_logits")?,
-            object_logits: take("object_logits")?,
-            patch_embeds: take("patch_embeds")?,
+            tensors: [take(a)?, take(o)?, take(p)?],
         })
     }
 }
 
-/// Runs the text encoder once over token ids [n, len] → embeddings [n, dim].
-pub fn embed_text(
-    session: &mut Session,
-    ids: &[i64],
-    n: usize,
-    len: usize,
-) -> Result<(Vec<f32>, usize)> {
-    let tensor = TensorRef::from_array_view(([n, len], ids)).map_err(SeaError::internal)?;
-    let outputs = session
-        .run(ort::inputs!["input_ids" => tensor])
-        .map_err(SeaError::internal)?;
-    let (shape, data) = outputs["text_embeds"]
-        .try_extract_tensor::<f32>()
-        .map_err(SeaError::internal)?;
-    let dim = shape.last().copied().unwrap_or(0).max(0) as usize;
-    Ok((data.to_vec(), dim))
+impl Runner for VisionSession {
+    type Output = ImageOutput;
+
+    fn input_len(&self) -> usize {
+        self.input_len
+    }
+
+    fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<ImageOutput>> {
+        Ok(self.run_batch(input, batch)?.split())
+    }
 }

@@ -1,16 +1,15 @@
 //! OIP v2 over gRPC: `inference.GRPCInferenceService` (ServerLive, ServerReady, ModelReady,
 //! ServerMetadata, ModelMetadata, ModelInfer). BYTES and FP32 tensors travel as raw
 //! contents (as tritonclient sends and expects them); typed `bytes_contents` input is
-//! accepted too. Errors map through `api::grpc::status_of`.
+//! accepted too. Errors map through `api::edge::grpc::status_of`.
 
 use std::sync::Arc;
-use std::time::Instant;
 
 use bytes::Bytes;
 use tonic::{Request, Response, Status};
 
 use super::Param;
-use crate::api::grpc::{code_label, status_of};
+use crate::api::edge::grpc::{client_budget, status_of};
 use crate::api::state::AppState;
 use crate::error::SeaError;
 
@@ -21,8 +20,6 @@ pub mod pb {
 }
 
 use pb::infer_parameter::ParameterChoice;
-
-const ROUTE: &str = "grpc:ModelInfer";
 
 /// The OIP gRPC service over the shared state.
 pub struct InferenceService {
@@ -73,22 +70,24 @@ fn images_of(r: &mut pb::ModelInferRequest) -> Result<Vec<Bytes>, SeaError> {
 impl InferenceService {
     async fn run_infer(
         &self,
-        mut r: pb::ModelInferRequest,
+        request: Request<pb::ModelInferRequest>,
     ) -> Result<pb::ModelInferResponse, SeaError> {
+        let budget = client_budget(request.metadata());
+        let mut r = request.into_inner();
         let engine = self.state.engine()?;
-        super::check_model(&engine.spec, &r.model_name, &r.model_version)?;
+        super::check_model(engine.info(), &r.model_name, &r.model_version)?;
         if r.raw_input_contents.len() > 1 {
             return Err(SeaError::BadRequest(
                 "raw_input_contents has more entries than inputs".into(),
             ));
         }
         let images = images_of(&mut r)?;
-        let options = super::options(r.parameters.iter().map(|(k, v)| (k.as_str(), param(v))))?;
+        let params = super::options(r.parameters.iter().map(|(k, v)| (k.as_str(), param(v))))?;
         let names: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
         let wanted = super::wanted_outputs(&names)?;
-        let deadline = self.state.edge.default_deadline.map(|d| Instant::now() + d);
-        let outputs = super::infer(&engine, images, options, deadline, &wanted).await?;
-        let m = &engine.spec.manifest;
+        let deadline = engine.deadline(budget.or(params.timeout));
+        let outputs = super::infer(&engine, images, params.options, deadline, &wanted).await?;
+        let m = engine.info();
         let mut resp = pb::ModelInferResponse {
             model_name: m.name.clone(),
             model_version: m.version.clone(),
@@ -135,8 +134,8 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         let ready = self.state.is_ready()
             && self
                 .state
-                .engine()
-                .is_ok_and(|e| super::check_model(&e.spec, &r.name, &r.version).is_ok());
+                .model_info()
+                .is_ok_and(|m| m.answers_to(&r.name, &r.version));
         Ok(Response::new(pb::ModelReadyResponse { ready }))
     }
 
@@ -156,8 +155,8 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         r: Request<pb::ModelMetadataRequest>,
     ) -> Result<Response<pb::ModelMetadataResponse>, Status> {
         let r = r.into_inner();
-        let engine = self.state.engine().map_err(status_of)?;
-        super::check_model(&engine.spec, &r.name, &r.version).map_err(status_of)?;
+        let m = self.state.model_info().map_err(status_of)?;
+        super::check_model(&m, &r.name, &r.version).map_err(status_of)?;
         let tensors = |ts: Vec<super::TensorMeta>| {
             ts.into_iter()
                 .map(|t| pb::model_metadata_response::TensorMetadata {
@@ -167,13 +166,12 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
                 })
                 .collect()
         };
-        let m = &engine.spec.manifest;
         Ok(Response::new(pb::ModelMetadataResponse {
             name: m.name.clone(),
             versions: vec![m.version.clone()],
             platform: "sea-serve".into(),
             inputs: tensors(super::inputs()),
-            outputs: tensors(super::outputs(&engine.spec)),
+            outputs: tensors(super::outputs(&m)),
         }))
     }
 
@@ -181,11 +179,9 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         &self,
         r: Request<pb::ModelInferRequest>,
     ) -> Result<Response<pb::ModelInferResponse>, Status> {
-        let started = Instant::now();
-        let result = self.run_infer(r.into_inner()).await;
-        self.state
-            .metrics
-            .record_request(ROUTE, &code_label(&result), started);
-        result.map(Response::new).map_err(status_of)
+        self.run_infer(r)
+            .await
+            .map(Response::new)
+            .map_err(status_of)
     }
 }

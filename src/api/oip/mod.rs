@@ -5,20 +5,22 @@
 //!
 //! Model interface (see docs/oip.md):
 //! - input `image` BYTES `[B]`: one encoded image (JPEG, PNG, ...) per row;
-//! - request parameters `top_k` (int) and `threshold` (β, number);
+//! - request parameters `top_k` (int), `threshold` (β, number) and Triton's `timeout`
+//!   (microseconds; the request's deadline, as `grpc-timeout` or `x-sea-deadline-ms`);
 //! - outputs `actions`, `objects`, `captions` BYTES `[B, k]`, `scores` FP32 `[B, k]` and
 //!   `heatmap` FP32 `[B, H, W]`: the top-1 heatmap at the model's input size (β applied).
 
 pub mod grpc;
 pub mod rest;
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 
-use crate::engine::{Engine, HeatmapEncoding, HeatmapScope, PredictOptions, PredictRequest};
+use crate::engine::{
+    Engine, HeatmapData, HeatmapFormat, HeatmapScope, ModelInfo, PredictOptions, PredictRequest,
+};
 use crate::error::{Result, SeaError};
-use crate::model::ModelSpec;
 
 /// The only input.
 pub const INPUT: &str = "image";
@@ -45,8 +47,8 @@ pub fn inputs() -> Vec<TensorMeta> {
 }
 
 /// The model's outputs (the heatmap at the model's input size).
-pub fn outputs(spec: &ModelSpec) -> Vec<TensorMeta> {
-    let (w, h) = spec.input_size();
+pub fn outputs(info: &ModelInfo) -> Vec<TensorMeta> {
+    let (w, h) = info.input_size();
     let ranked = |name, datatype| TensorMeta {
         name,
         datatype,
@@ -66,9 +68,8 @@ pub fn outputs(spec: &ModelSpec) -> Vec<TensorMeta> {
 }
 
 /// Checks the model name (and version, when given) a request addresses.
-pub fn check_model(spec: &ModelSpec, name: &str, version: &str) -> Result<()> {
-    let m = &spec.manifest;
-    if name != m.name || !(version.is_empty() || version == m.version) {
+pub fn check_model(m: &ModelInfo, name: &str, version: &str) -> Result<()> {
+    if !m.answers_to(name, version) {
         return Err(SeaError::NotFound(format!(
             "model {name:?} version {version:?} is not served (this server has {:?} version {:?})",
             m.name, m.version
@@ -86,14 +87,23 @@ pub enum Param {
     Str(String),
 }
 
-/// Engine options from request parameters: `top_k`, `threshold`; other names (Triton's
-/// `binary_data_output`, `priority`, `timeout`, ...) are left to the protocol layer.
-pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result<PredictOptions> {
+/// The engine options of a request.
+#[derive(Debug, Clone, Default)]
+pub struct RequestParams {
+    pub options: PredictOptions,
+    /// Triton's `timeout` parameter: the client's time budget.
+    pub timeout: Option<Duration>,
+}
+
+/// Engine options from request parameters: `top_k`, `threshold`, `timeout` (µs); other
+/// names (Triton's `binary_data_output`, `priority`, ...) are left to the protocol layer.
+pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result<RequestParams> {
     let mut o = PredictOptions {
-        heatmap: HeatmapEncoding::Raw,
+        heatmap: HeatmapFormat::Values,
         heatmaps: HeatmapScope::Top1,
         ..PredictOptions::default()
     };
+    let mut timeout = None;
     for (key, value) in params {
         let bad = |want: &str| {
             SeaError::BadOptions(format!("parameter {key}={value:?}: expected {want}"))
@@ -116,10 +126,21 @@ pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result
                 };
                 o.threshold = Some(t as f32);
             }
+            "timeout" => {
+                let us = match &value {
+                    Param::Int(i) => u64::try_from(*i).map_err(|_| bad("microseconds"))?,
+                    Param::Str(s) => s.parse().map_err(|_| bad("microseconds"))?,
+                    _ => return Err(bad("microseconds")),
+                };
+                timeout = (us > 0).then(|| Duration::from_micros(us));
+            }
             _ => {}
         }
     }
-    Ok(o)
+    Ok(RequestParams {
+        options: o,
+        timeout,
+    })
 }
 
 /// Splits a BYTES tensor in raw form: each element is a 4-byte little-endian length and
@@ -234,10 +255,10 @@ pub async fn infer(
     deadline: Option<Instant>,
     wanted: &[&'static str],
 ) -> Result<Vec<Output>> {
-    let (w, h) = engine.spec.input_size();
+    let (w, h) = engine.info().input_size();
     options.heatmap_size = Some((w, h));
     if !wanted.contains(&"heatmap") {
-        options.heatmap = HeatmapEncoding::None;
+        options.heatmap = HeatmapFormat::None;
     }
     let rows = images.into_iter().map(|image| {
         engine.predict(PredictRequest {
@@ -275,13 +296,12 @@ pub async fn infer(
                     .iter()
                     .flat_map(|p| {
                         let map = p.predictions.first().and_then(|x| x.heatmap.as_ref());
-                        map.map(|m| {
-                            m.data
-                                .chunks_exact(4)
-                                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                                .collect::<Vec<_>>()
-                        })
-                        .unwrap_or_default()
+                        match map.map(|m| &m.data) {
+                            Some(HeatmapData::Values(v)) => v.as_slice(),
+                            _ => &[],
+                        }
+                        .iter()
+                        .copied()
                     })
                     .collect();
                 ("FP32", vec![b, i64::from(h), i64::from(w)], Data::Fp32(v))
@@ -328,14 +348,17 @@ mod tests {
 
     #[test]
     fn parameters_become_options() {
-        let o = options([
+        let p = options([
             ("top_k", Param::Int(3)),
             ("threshold", Param::Str("0.25".into())),
             ("priority", Param::Int(1)),
+            ("timeout", Param::Int(250_000)),
         ])
         .unwrap();
-        assert_eq!(o.top_k, Some(3));
-        assert_eq!(o.threshold, Some(0.25));
+        assert_eq!(p.options.top_k, Some(3));
+        assert_eq!(p.options.threshold, Some(0.25));
+        assert_eq!(p.timeout, Some(Duration::from_millis(250)));
+        assert!(options([("timeout", Param::Int(-5))]).is_err());
         assert!(options([("top_k", Param::Int(-1))]).is_err());
         assert!(options([("threshold", Param::Bool(true))]).is_err());
     }

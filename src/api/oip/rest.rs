@@ -1,10 +1,10 @@
 //! OIP v2 over HTTP: `/v2`, health, model metadata and readiness, and `infer` with the JSON
 //! tensor format and Triton's binary-data extension (`Inference-Header-Content-Length`,
 //! `binary_data_size`, `binary_data` outputs). Errors are the protocol's `{"error": msg}`,
-//! with the status of the one HTTP mapping (`api::http::status_of`).
+//! with the status of the one HTTP mapping (`api::edge::http::status_of`).
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::Duration;
 
 use axum::body::Body;
 use axum::extract::{Path, Request, State};
@@ -19,12 +19,12 @@ use serde::Deserialize;
 use serde_json::{Map, Value, json};
 
 use super::{Data, Output, Param};
-use crate::api::http::{read_body, status_of};
+use crate::api::edge::http::{read_body, retry_after, status_of};
+use crate::api::native::http::DEADLINE_HEADER;
 use crate::api::state::AppState;
 use crate::error::SeaError;
 
 const HEADER_LENGTH: &str = "inference-header-content-length";
-const ROUTE: &str = "/v2/models/infer";
 
 /// An error in the protocol's shape.
 struct OipError(SeaError);
@@ -37,11 +37,16 @@ impl From<SeaError> for OipError {
 
 impl IntoResponse for OipError {
     fn into_response(self) -> Response {
-        (
+        let mut resp = (
             status_of(&self.0),
             Json(json!({"error": self.0.to_string()})),
         )
-            .into_response()
+            .into_response();
+        if let Some(s) = retry_after(&self.0) {
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(s));
+        }
+        resp
     }
 }
 
@@ -90,20 +95,19 @@ async fn server_ready(State(state): State<Arc<AppState>>) -> Response {
 }
 
 fn metadata(state: &AppState, name: &str, version: &str) -> Result<Json<Value>, OipError> {
-    let engine = state.engine()?;
-    super::check_model(&engine.spec, name, version)?;
+    let m = state.model_info()?;
+    super::check_model(&m, name, version)?;
     let tensors = |ts: Vec<super::TensorMeta>| -> Vec<Value> {
         ts.into_iter()
             .map(|t| json!({"name": t.name, "datatype": t.datatype, "shape": t.shape}))
             .collect()
     };
-    let m = &engine.spec.manifest;
     Ok(Json(json!({
         "name": m.name,
         "versions": [m.version],
         "platform": "sea-serve",
         "inputs": tensors(super::inputs()),
-        "outputs": tensors(super::outputs(&engine.spec)),
+        "outputs": tensors(super::outputs(&m)),
     })))
 }
 
@@ -124,8 +128,8 @@ async fn model_metadata_v(
 fn ready(state: &AppState, name: &str, version: &str) -> Response {
     let ok = state.is_ready()
         && state
-            .engine()
-            .is_ok_and(|e| super::check_model(&e.spec, name, version).is_ok());
+            .model_info()
+            .is_ok_and(|m| m.answers_to(name, version));
     let status = if ok {
         StatusCode::OK
     } else {
@@ -257,28 +261,32 @@ fn images_of(req: &InferRequest, mut binary: Bytes) -> Result<Vec<Bytes>, SeaErr
     Ok(images)
 }
 
-async fn infer(State(s): State<Arc<AppState>>, Path(name): Path<String>, req: Request) -> Response {
-    infer_counted(&s, &name, "", req).await
+async fn infer(
+    State(s): State<Arc<AppState>>,
+    Path(name): Path<String>,
+    req: Request,
+) -> Result<Response, OipError> {
+    run_infer(&s, &name, "", req).await
 }
 
 async fn infer_v(
     State(s): State<Arc<AppState>>,
     Path((name, version)): Path<(String, String)>,
     req: Request,
-) -> Response {
-    infer_counted(&s, &name, &version, req).await
+) -> Result<Response, OipError> {
+    run_infer(&s, &name, &version, req).await
 }
 
-async fn infer_counted(state: &AppState, name: &str, version: &str, req: Request) -> Response {
-    let started = Instant::now();
-    let resp = match run_infer(state, name, version, req).await {
-        Ok(r) => r,
-        Err(e) => e.into_response(),
+/// The client's budget from the `x-sea-deadline-ms` header (milliseconds).
+fn header_budget(headers: &HeaderMap) -> Result<Option<Duration>, SeaError> {
+    let Some(v) = headers.get(DEADLINE_HEADER) else {
+        return Ok(None);
     };
-    state
-        .metrics
-        .record_request(ROUTE, resp.status().as_str(), started);
-    resp
+    v.to_str()
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .map(|ms| Some(Duration::from_millis(ms)))
+        .ok_or_else(|| SeaError::BadOptions(format!("{DEADLINE_HEADER} must be milliseconds")))
 }
 
 async fn run_infer(
@@ -288,14 +296,15 @@ async fn run_infer(
     req: Request,
 ) -> Result<Response, OipError> {
     let engine = state.engine()?;
-    super::check_model(&engine.spec, name, version)?;
+    super::check_model(engine.info(), name, version)?;
     let (parts, body) = req.into_parts();
+    let header_budget = header_budget(&parts.headers)?;
     let body = read_body(&state.edge, Body::new(body)).await?;
     let (head, binary) = split_body(&parts.headers, &body)?;
     let request: InferRequest = serde_json::from_slice(&head)
         .map_err(|e| SeaError::BadRequest(format!("invalid inference request JSON: {e}")))?;
     let images = images_of(&request, binary)?;
-    let options = super::options(
+    let params = super::options(
         request
             .parameters
             .iter()
@@ -316,9 +325,9 @@ async fn run_infer(
             .and_then(|o| o.parameters.get("binary_data").and_then(Value::as_bool))
             .unwrap_or(all_binary)
     };
-    let deadline = state.edge.default_deadline.map(|d| Instant::now() + d);
-    let outputs = super::infer(&engine, images, options, deadline, &wanted).await?;
-    let m = &engine.spec.manifest;
+    let deadline = engine.deadline(header_budget.or(params.timeout));
+    let outputs = super::infer(&engine, images, params.options, deadline, &wanted).await?;
+    let m = engine.info();
     let mut tail = Vec::new();
     let outputs: Vec<Value> = outputs
         .into_iter()

@@ -1,5 +1,9 @@
 //! Prometheus metrics, all names in one place. Every family is registered (and the common
-//! label sets created) at start-up, so scrapers see them before the first request.
+//! label sets created) at start-up, so scrapers see them before the first request. Request
+//! counts and latencies are recorded by one layer per transport (`server::http`,
+//! `server::grpc`), keyed by the matched route or gRPC method. Log output: `logging`.
+
+pub mod logging;
 
 use prometheus::{
     Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts,
@@ -9,8 +13,11 @@ use prometheus::{
 /// The server's metrics.
 pub struct Metrics {
     pub registry: Registry,
-    /// `sea_requests_total{route,status}`.
+    /// `sea_requests_total{route,status}`: HTTP by matched route (`/v2/models/{name}/infer`),
+    /// gRPC by method (`grpc:Predict`); a stream counts once, with its final status.
     pub requests: IntCounterVec,
+    /// `sea_stream_frames_total{status}`: frames answered on `PredictStream`.
+    pub stream_frames: IntCounterVec,
     /// `sea_request_duration_seconds{route}`: whole request, as the edge sees it.
     pub request_seconds: HistogramVec,
     /// `sea_queue_duration_seconds`: enqueue → batch start.
@@ -50,7 +57,7 @@ fn histogram(name: &str, help: &str) -> Histogram {
 /// (route, success status) pairs pre-created in the request counters.
 pub const ROUTES: [(&str, &str); 5] = [
     ("/v1/affordance", "200"),
-    ("/v2/models/infer", "200"),
+    ("/v2/models/{name}/infer", "200"),
     ("grpc:ModelInfer", "OK"),
     ("grpc:Predict", "OK"),
     ("grpc:PredictStream", "OK"),
@@ -71,6 +78,14 @@ impl Metrics {
             &["route"],
         )
         .expect("valid histogram");
+        let stream_frames = IntCounterVec::new(
+            Opts::new(
+                "sea_stream_frames_total",
+                "Frames answered on PredictStream, by status",
+            ),
+            &["status"],
+        )
+        .expect("valid counter");
         let batch_size = Histogram::with_opts(
             HistogramOpts::new("sea_batch_size", "Images per executed batch").buckets(vec![
                 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0,
@@ -102,6 +117,7 @@ impl Metrics {
         .expect("valid counter");
         let m = Metrics {
             requests,
+            stream_frames,
             connections,
             connections_rejected,
             request_seconds,
@@ -131,6 +147,7 @@ impl Metrics {
         };
         let collectors: Vec<Box<dyn prometheus::core::Collector>> = vec![
             Box::new(m.requests.clone()),
+            Box::new(m.stream_frames.clone()),
             Box::new(m.request_seconds.clone()),
             Box::new(m.queue_seconds.clone()),
             Box::new(m.preprocess_seconds.clone()),
@@ -151,6 +168,7 @@ impl Metrics {
             m.requests.with_label_values(&[route, ok]);
             m.request_seconds.with_label_values(&[route]);
         }
+        m.stream_frames.with_label_values(&["OK"]);
         for listener in ["http", "grpc"] {
             m.connections.with_label_values(&[listener]);
             m.connections_rejected.with_label_values(&[listener]);
@@ -161,7 +179,8 @@ impl Metrics {
         m
     }
 
-    /// Counts one finished request of `route` with its status and latency since `started`.
+    /// Counts one finished request of `route` with its status and latency since `started`
+    /// (called by the transports' metrics layers only).
     pub fn record_request(&self, route: &str, status: &str, started: std::time::Instant) {
         self.requests.with_label_values(&[route, status]).inc();
         self.request_seconds

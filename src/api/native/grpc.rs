@@ -1,16 +1,20 @@
-//! The gRPC edge (tonic): `sea.v1.Affordance` (Predict, PredictStream, GetModel). It turns
-//! wire messages into the same [`PredictRequest`] the HTTP edge builds, and [`status_of`] is
-//! the single gRPC mapping of [`SeaError`].
+//! The native gRPC service (tonic): `sea.v1.Affordance` (Predict, PredictStream, GetModel).
+//! It turns wire messages into the same [`PredictRequest`] the HTTP API builds; errors map
+//! through `api::edge::grpc::status_of`.
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::state::AppState;
-use crate::engine::{HeatmapEncoding, HeatmapScope, PredictOptions, PredictRequest, Prediction};
+use crate::api::edge::f32_le_bytes;
+use crate::api::edge::grpc::{client_budget, code_label, status_of};
+use crate::api::state::AppState;
+use crate::engine::{
+    HeatmapData, HeatmapFormat, HeatmapScope, PredictOptions, PredictRequest, Prediction,
+};
 use crate::error::SeaError;
 
 /// Generated messages and services, and the descriptor set for reflection.
@@ -22,49 +26,6 @@ pub mod pb {
 }
 
 use pb::affordance_server::Affordance;
-
-/// The gRPC status of each error.
-pub fn status_of(e: SeaError) -> Status {
-    let msg = e.to_string();
-    match e {
-        SeaError::BadImage(_)
-        | SeaError::BadRequest(_)
-        | SeaError::BadOptions(_)
-        | SeaError::UnsupportedMediaType(_) => Status::invalid_argument(msg),
-        SeaError::TooLarge(_) => Status::resource_exhausted(msg),
-        SeaError::Overloaded { .. } | SeaError::NotReady(_) => Status::unavailable(msg),
-        SeaError::DeadlineExceeded { .. } | SeaError::ReadTimeout(_) => {
-            Status::deadline_exceeded(msg)
-        }
-        SeaError::NotFound(_) => Status::not_found(msg),
-        SeaError::Unauthorized(_) => Status::unauthenticated(msg),
-        SeaError::Bundle(_) => Status::failed_precondition(msg),
-        SeaError::Internal(_) => Status::internal(msg),
-    }
-}
-
-/// The status label a finished call is counted under (`OK`, `InvalidArgument`, ...).
-pub fn code_label<T>(result: &Result<T, SeaError>) -> String {
-    match result {
-        Ok(_) => "OK".to_string(),
-        Err(e) => format!("{:?}", status_of(e.clone()).code()),
-    }
-}
-
-/// Parses a `grpc-timeout` value ("100m", "2S", ...).
-pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
-    let (num, unit) = v.split_at(v.len().checked_sub(1)?);
-    let n: u64 = num.parse().ok()?;
-    Some(match unit {
-        "H" => Duration::from_secs(n.saturating_mul(3600)),
-        "M" => Duration::from_secs(n.saturating_mul(60)),
-        "S" => Duration::from_secs(n),
-        "m" => Duration::from_millis(n),
-        "u" => Duration::from_micros(n),
-        "n" => Duration::from_nanos(n),
-        _ => return None,
-    })
-}
 
 /// The service over shared state.
 pub struct AffordanceService {
@@ -86,9 +47,9 @@ impl AffordanceService {
 /// The engine options of a gRPC request (enums checked; ranges are the engine's job).
 pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaError> {
     let heatmap = match pb::HeatmapEncoding::try_from(r.heatmap) {
-        Ok(pb::HeatmapEncoding::Png) => HeatmapEncoding::Png,
-        Ok(pb::HeatmapEncoding::RawF32) => HeatmapEncoding::Raw,
-        Ok(pb::HeatmapEncoding::None) => HeatmapEncoding::None,
+        Ok(pb::HeatmapEncoding::Png) => HeatmapFormat::Png,
+        Ok(pb::HeatmapEncoding::RawF32) => HeatmapFormat::Values,
+        Ok(pb::HeatmapEncoding::None) => HeatmapFormat::None,
         Err(_) => {
             return Err(SeaError::BadOptions(format!(
                 "heatmap encoding {} is not defined",
@@ -116,13 +77,20 @@ pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaErro
     })
 }
 
+/// Answers one message; the deadline is the engine's rule over the call's budget, no
+/// later than `call_deadline` (a stream's own deadline bounds each of its frames).
 async fn predict_one(
     state: &AppState,
     r: pb::PredictRequest,
-    deadline: Option<Instant>,
+    call_budget: Option<std::time::Duration>,
+    call_deadline: Option<Instant>,
 ) -> Result<pb::PredictResponse, SeaError> {
     let engine = state.engine()?;
     let options = request_options(&r)?;
+    let deadline = match (engine.deadline(call_budget), call_deadline) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    };
     let frame_id = r.frame_id;
     let p = engine
         .predict(PredictRequest {
@@ -134,12 +102,14 @@ async fn predict_one(
     Ok(response(frame_id, p))
 }
 
+fn heatmap_data(data: HeatmapData) -> (pb::HeatmapEncoding, Vec<u8>) {
+    match data {
+        HeatmapData::Png(png) => (pb::HeatmapEncoding::Png, png),
+        HeatmapData::Values(v) => (pb::HeatmapEncoding::RawF32, f32_le_bytes(&v)),
+    }
+}
+
 fn response(frame_id: u64, p: Prediction) -> pb::PredictResponse {
-    let encoding = |e: HeatmapEncoding| match e {
-        HeatmapEncoding::Png => pb::HeatmapEncoding::Png,
-        HeatmapEncoding::Raw => pb::HeatmapEncoding::RawF32,
-        HeatmapEncoding::None => pb::HeatmapEncoding::None,
-    } as i32;
     pb::PredictResponse {
         frame_id,
         model_name: p.model_name,
@@ -165,18 +135,21 @@ fn response(frame_id: u64, p: Prediction) -> pb::PredictResponse {
                 score: q.score,
                 action_score: q.action_score,
                 object_score: q.object_score,
-                heatmap: q.heatmap.map(|h| pb::Heatmap {
-                    width: h.width,
-                    height: h.height,
-                    threshold: h.threshold,
-                    encoding: encoding(h.encoding),
-                    data: h.data,
-                    peak: Some(pb::Point {
-                        x: h.peak.0,
-                        y: h.peak.1,
-                    }),
-                    bbox: h.bbox.map(|b| b.to_vec()).unwrap_or_default(),
-                    coverage: h.coverage,
+                heatmap: q.heatmap.map(|h| {
+                    let (encoding, data) = heatmap_data(h.data);
+                    pb::Heatmap {
+                        width: h.width,
+                        height: h.height,
+                        threshold: h.threshold,
+                        encoding: encoding as i32,
+                        data,
+                        peak: Some(pb::Point {
+                            x: h.peak.0,
+                            y: h.peak.1,
+                        }),
+                        bbox: h.bbox.map(|b| b.to_vec()).unwrap_or_default(),
+                        coverage: h.coverage,
+                    }
                 }),
             })
             .collect(),
@@ -194,20 +167,6 @@ fn error_frame(frame_id: u64, e: &SeaError) -> pb::PredictResponse {
     }
 }
 
-/// The engine deadline of a call. tonic's transport cancels a call at its `grpc-timeout`
-/// with status CANCELLED; the engine gives up a little earlier (5%, at most 5 ms) so that
-/// the client gets the DEADLINE_EXCEEDED the gRPC spec asks for.
-fn deadline_of<T>(req: &Request<T>, default: Option<Duration>) -> Option<Instant> {
-    let from_header = req
-        .metadata()
-        .get("grpc-timeout")
-        .and_then(|v| v.to_str().ok())
-        .and_then(parse_grpc_timeout);
-    from_header
-        .or(default)
-        .map(|d| Instant::now() + d - (d / 20).min(Duration::from_millis(5)))
-}
-
 /// Response stream of `PredictStream`.
 pub type FrameStream = Pin<Box<dyn Stream<Item = Result<pb::PredictResponse, Status>> + Send>>;
 
@@ -217,13 +176,11 @@ impl Affordance for AffordanceService {
         &self,
         request: Request<pb::PredictRequest>,
     ) -> Result<Response<pb::PredictResponse>, Status> {
-        let started = Instant::now();
-        let deadline = deadline_of(&request, self.state.edge.default_deadline);
-        let result = predict_one(&self.state, request.into_inner(), deadline).await;
-        self.state
-            .metrics
-            .record_request("grpc:Predict", &code_label(&result), started);
-        result.map(Response::new).map_err(status_of)
+        let budget = client_budget(request.metadata());
+        predict_one(&self.state, request.into_inner(), budget, None)
+            .await
+            .map(Response::new)
+            .map_err(status_of)
     }
 
     type PredictStreamStream = FrameStream;
@@ -233,17 +190,20 @@ impl Affordance for AffordanceService {
         request: Request<Streaming<pb::PredictRequest>>,
     ) -> Result<Response<FrameStream>, Status> {
         let state = self.state.clone();
+        // The call's own deadline (if any) bounds every frame; each frame also gets the
+        // server's default budget from when it is read.
+        let call_deadline = client_budget(request.metadata())
+            .and_then(|b| state.engine().ok().and_then(|e| e.deadline(Some(b))));
         let frames = request.into_inner().map(move |frame| {
             let state = state.clone();
             async move {
                 let frame = frame?;
                 let id = frame.frame_id;
-                let deadline = state.edge.default_deadline.map(|d| Instant::now() + d);
-                let result = predict_one(&state, frame, deadline).await;
+                let result = predict_one(&state, frame, None, call_deadline).await;
                 state
                     .metrics
-                    .requests
-                    .with_label_values(&["grpc:PredictStream", &code_label(&result)])
+                    .stream_frames
+                    .with_label_values(&[&code_label(&result)])
                     .inc();
                 Ok(result.unwrap_or_else(|e| error_frame(id, &e)))
             }
@@ -256,49 +216,31 @@ impl Affordance for AffordanceService {
         &self,
         _: Request<pb::GetModelRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
-        let engine = self
-            .state
-            .current_engine()
-            .ok_or_else(|| status_of(SeaError::NotReady("model is still loading".into())))?;
-        let spec = &engine.spec;
-        let m = &spec.manifest;
+        let m = self.state.model_info().map_err(status_of)?;
         let label = |l: &crate::model::manifest::Label| pb::Label {
             label: l.label.clone(),
             phrase: l.phrase.clone(),
         };
+        let (input_width, input_height) = m.input_size();
         Ok(Response::new(pb::ModelInfo {
             name: m.name.clone(),
             version: m.version.clone(),
             description: m.description.clone(),
             actions: m.actions.iter().map(label).collect(),
             objects: m.objects.iter().map(label).collect(),
-            pairs: spec
+            pairs: m
                 .pairs
                 .iter()
                 .map(|p| pb::Pair {
-                    action: m.actions[p.action].label.clone(),
-                    object: m.objects[p.object].label.clone(),
+                    action: p.action.clone(),
+                    object: p.object.clone(),
                     caption: p.caption.clone(),
                 })
                 .collect(),
-            input_width: m.preprocess.width,
-            input_height: m.preprocess.height,
+            input_width,
+            input_height,
             default_threshold: m.heatmap.beta,
             provenance_json: m.provenance.to_string(),
         }))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn grpc_timeout_units() {
-        assert_eq!(parse_grpc_timeout("100m"), Some(Duration::from_millis(100)));
-        assert_eq!(parse_grpc_timeout("2S"), Some(Duration::from_secs(2)));
-        assert_eq!(parse_grpc_timeout("5u"), Some(Duration::from_micros(5)));
-        assert_eq!(parse_grpc_timeout("x"), None);
-        assert_eq!(parse_grpc_timeout(""), None);
     }
 }

@@ -1,38 +1,45 @@
 //! The engine: the one place that knows the order of work for a request —
-//! preprocess (blocking pool) → enqueue (batcher) → await → postprocess (blocking pool).
-//! Both API edges and `sea-serve predict` call [`Engine::predict`].
+//! admission → preprocess (blocking pool) → enqueue (batcher) → await → postprocess
+//! (blocking pool) — and the rules every transport shares: option limits, deadlines and
+//! the model's metadata ([`ModelInfo`]). Every edge, `sea-serve predict` and `sea-serve
+//! eval` call [`Engine::predict`] or [`Engine::infer`]. Answers are values: wire encodings
+//! (base64, little-endian floats, schemas) belong to the edges.
 
+mod answer;
+pub mod batcher;
+mod info;
+
+use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
-use serde::{Deserialize, Serialize};
 use tokio::sync::oneshot;
 
-use crate::batcher::{Batcher, BatcherConfig, Inference, Job};
-use crate::config::ModelArgs;
 use crate::error::{Result, SeaError};
 use crate::imaging::{self, ImageLimits};
+use crate::model::outputs::ImageOutput;
+use crate::model::runtime::{Runtime, RuntimeOptions};
+use crate::model::session::VisionSession;
 use crate::model::{self, LoadOptions, ModelSpec};
-use crate::postprocess as pp;
 use crate::telemetry::Metrics;
+use batcher::{Batcher, BatcherConfig, Inference, Job};
+pub use info::{ModelInfo, PairInfo};
 
-/// How heatmaps are returned.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum HeatmapEncoding {
-    /// 8-bit grayscale PNG.
+/// Which form heatmaps come back in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum HeatmapFormat {
+    /// An 8-bit grayscale PNG (encoded on the blocking pool).
     #[default]
     Png,
-    /// float32 little-endian, row-major.
-    Raw,
+    /// The float values, row-major.
+    Values,
     /// No heatmap.
     None,
 }
 
 /// Which predictions get a heatmap.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum HeatmapScope {
     /// Only the top prediction.
     #[default]
@@ -46,10 +53,9 @@ pub enum HeatmapScope {
 pub struct PredictOptions {
     pub top_k: Option<usize>,
     pub threshold: Option<f32>,
-    pub heatmap: HeatmapEncoding,
+    pub heatmap: HeatmapFormat,
     pub heatmaps: HeatmapScope,
-    /// Heatmaps at this (width, height) instead of the image's (the Open Inference Protocol
-    /// returns one fixed-size tensor for a batch of images of any size).
+    /// Heatmaps at this (width, height) instead of the image's displayed size.
     pub heatmap_size: Option<(u32, u32)>,
 }
 
@@ -58,17 +64,27 @@ pub struct PredictOptions {
 pub struct PredictRequest {
     pub image: Bytes,
     pub options: PredictOptions,
+    /// From [`Engine::deadline`].
     pub deadline: Option<Instant>,
 }
 
-/// A heatmap in its requested encoding.
+/// A heatmap's pixels.
+#[derive(Debug, Clone)]
+pub enum HeatmapData {
+    /// Values in [0, 1] after min-max and β, row-major.
+    Values(Vec<f32>),
+    /// The values quantised to an 8-bit grayscale PNG.
+    Png(Vec<u8>),
+}
+
+/// Where on the object one intention happens.
 #[derive(Debug, Clone)]
 pub struct Heatmap {
     pub width: u32,
     pub height: u32,
+    /// β applied.
     pub threshold: f32,
-    pub encoding: HeatmapEncoding,
-    pub data: Vec<u8>,
+    pub data: HeatmapData,
     pub peak: (u32, u32),
     pub bbox: Option<[u32; 4]>,
     pub coverage: f32,
@@ -88,7 +104,7 @@ pub struct PairPrediction {
 }
 
 /// Time spent per stage, milliseconds.
-#[derive(Debug, Clone, Copy, Default, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, Default)]
 pub struct Timing {
     pub queue: f64,
     pub preprocess: f64,
@@ -111,7 +127,7 @@ pub struct Prediction {
 /// The network's outputs for one image, with the image's displayed (upright) size.
 #[derive(Debug)]
 pub struct RawOutput {
-    pub inference: Inference,
+    pub inference: Inference<ImageOutput>,
     pub width: u32,
     pub height: u32,
     pub preprocess: Duration,
@@ -124,36 +140,23 @@ pub struct EngineConfig {
     pub batcher: BatcherConfig,
     pub default_top_k: usize,
     pub max_top_k: usize,
+    /// Deadline of requests that bring none.
+    pub default_deadline: Option<Duration>,
 }
 
-/// Load and engine settings from the model flags.
-pub fn settings(m: &ModelArgs) -> (LoadOptions, EngineConfig) {
-    let load = LoadOptions {
-        instances: m.instances.max(1),
-        intra_threads: m.resolved_intra_threads(),
-        vision_file: m.vision_file.clone(),
-        warmup_runs: m.warmup_runs.max(1),
-    };
-    let cfg = EngineConfig {
-        limits: ImageLimits {
-            max_pixels: m.max_pixels,
-            max_dimension: m.max_dimension,
-        },
-        batcher: BatcherConfig {
-            max_batch_size: m.max_batch_size.max(1),
-            max_queue_delay: Duration::from_micros(m.max_queue_delay_us),
-            max_queue_size: m.max_queue_size.max(1),
-        },
-        default_top_k: m.default_top_k,
-        max_top_k: m.max_top_k,
-    };
-    (load, cfg)
+/// Everything needed to load a bundle into an engine (built once from the flags).
+#[derive(Debug, Clone)]
+pub struct ModelSettings {
+    pub runtime: RuntimeOptions,
+    pub load: LoadOptions,
+    pub engine: EngineConfig,
 }
 
 /// A loaded model with its batcher.
 pub struct Engine {
     pub spec: Arc<ModelSpec>,
-    batcher: Batcher,
+    info: Arc<ModelInfo>,
+    batcher: Batcher<VisionSession>,
     instances: usize,
     metrics: Arc<Metrics>,
     cfg: EngineConfig,
@@ -163,26 +166,34 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
+/// The margin by which the engine gives up before a client's deadline, so the client gets
+/// the engine's `DeadlineExceeded` rather than a transport cancellation (5 %, at most 5 ms).
+fn margin(budget: Duration) -> Duration {
+    (budget / 20).min(Duration::from_millis(5))
+}
+
 impl Engine {
     /// Loads, validates and warms the bundle, then starts the batcher (blocking: call it
     /// from a blocking context).
     pub fn load(
-        dir: &std::path::Path,
+        runtime: &Runtime,
+        dir: &Path,
         opts: &LoadOptions,
         cfg: EngineConfig,
         metrics: Arc<Metrics>,
     ) -> Result<Engine> {
-        let (spec, sessions) = model::load(dir, opts)?;
-        let m = &spec.manifest;
+        let (spec, sessions) = model::load(runtime, dir, opts)?;
+        let info = Arc::new(ModelInfo::of(&spec));
         metrics.model_info.reset(); // one series: the model being served (hot reload swaps it)
         metrics
             .model_info
-            .with_label_values(&[m.name.as_str(), m.version.as_str()])
+            .with_label_values(&[info.name.as_str(), info.version.as_str()])
             .set(1);
         let instances = sessions.len();
-        let batcher = Batcher::start(sessions, cfg.batcher, metrics.clone());
+        let batcher = Batcher::start(sessions, cfg.batcher, metrics.clone())?;
         Ok(Engine {
             spec: Arc::new(spec),
+            info,
             batcher,
             instances,
             metrics,
@@ -190,24 +201,37 @@ impl Engine {
         })
     }
 
-    /// Loads the bundle at `dir` with the model flags `m` on the blocking pool (the ONNX
-    /// Runtime library first, so its errors come first).
-    pub async fn from_args(
-        m: &ModelArgs,
-        dir: &std::path::Path,
+    /// Initialises the runtime (its errors come first), then loads the bundle at `dir` on
+    /// the blocking pool.
+    pub async fn start(
+        settings: &ModelSettings,
+        dir: &Path,
         metrics: Arc<Metrics>,
     ) -> Result<Engine> {
-        crate::ort_env::environment(m.ort_lib.as_deref())?;
-        let (load, cfg) = settings(m);
-        let dir = dir.to_path_buf();
-        tokio::task::spawn_blocking(move || Engine::load(&dir, &load, cfg, metrics))
+        let runtime = Runtime::init(&settings.runtime)?;
+        let (dir, load, cfg) = (dir.to_path_buf(), settings.load.clone(), settings.engine);
+        tokio::task::spawn_blocking(move || Engine::load(&runtime, &dir, &load, cfg, metrics))
             .await
             .map_err(SeaError::internal)?
+    }
+
+    /// The served model's metadata, the same for every transport.
+    pub fn info(&self) -> &Arc<ModelInfo> {
+        &self.info
     }
 
     /// The image limits requests are decoded under.
     pub fn limits(&self) -> ImageLimits {
         self.cfg.limits
+    }
+
+    /// The one deadline rule: the client's time budget (or the server's default when it
+    /// brings none) from now, less a small margin so the engine answers
+    /// `DeadlineExceeded` before a transport gives up on the call.
+    pub fn deadline(&self, client: Option<Duration>) -> Option<Instant> {
+        client
+            .or(self.cfg.default_deadline)
+            .map(|d| Instant::now() + d - margin(d))
     }
 
     /// Images a bulk client (`sea-serve eval`) should keep in flight: two full batches per
@@ -236,6 +260,14 @@ impl Engine {
                 "threshold must be in [0, 1], got {beta}"
             )));
         }
+        if let Some((w, h)) = o.heatmap_size {
+            let max = self.cfg.limits.max_dimension;
+            if w == 0 || h == 0 || w > max || h > max {
+                return Err(SeaError::BadOptions(format!(
+                    "heatmap size must be within 1..={max} per side, got {w}x{h}"
+                )));
+            }
+        }
         Ok((k.min(self.spec.pairs.len()), beta))
     }
 
@@ -247,19 +279,10 @@ impl Engine {
         let options = req.options;
         let t1 = Instant::now();
         let preprocess = raw.preprocess;
-        let mut prediction = tokio::task::spawn_blocking(move || {
-            answer(
-                &spec,
-                &raw.inference,
-                raw.width,
-                raw.height,
-                k,
-                beta,
-                &options,
-            )
-        })
-        .await
-        .map_err(SeaError::internal)?;
+        let mut prediction =
+            tokio::task::spawn_blocking(move || answer::answer(&spec, &raw, k, beta, &options))
+                .await
+                .map_err(SeaError::internal)?;
         let post = t1.elapsed();
         self.metrics.postprocess_seconds.observe(post.as_secs_f64());
         prediction.timing.preprocess = ms(preprocess);
@@ -267,8 +290,9 @@ impl Engine {
         Ok(prediction)
     }
 
-    /// Runs one image through preprocessing, the queue and the model: the network's raw
-    /// outputs, before any postprocessing (`predict` and `sea-serve eval` build on it).
+    /// Runs one image through admission, preprocessing, the queue and the model: the
+    /// network's raw outputs, before any postprocessing (`predict` and `sea-serve eval`
+    /// build on it).
     pub async fn infer(&self, image: Bytes, deadline: Option<Instant>) -> Result<RawOutput> {
         // Admission first: under overload a request is shed before it costs a decode.
         let slot = self.batcher.reserve()?;
@@ -318,110 +342,5 @@ impl Engine {
     /// Stops taking work and answers everything queued.
     pub fn shutdown(self) {
         self.batcher.shutdown();
-    }
-}
-
-/// Postprocessing of one image's outputs into the answer.
-pub fn answer(
-    spec: &ModelSpec,
-    inf: &Inference,
-    width: u32,
-    height: u32,
-    k: usize,
-    beta: f32,
-    options: &PredictOptions,
-) -> Prediction {
-    let m = &spec.manifest;
-    let out = &inf.output;
-    let pa = pp::softmax(&out.action_logits);
-    let po = pp::softmax(&out.object_logits);
-    let scores = pp::pair_scores(&pa, &po, &spec.pairs);
-    let predictions = pp::top_k(&scores, k)
-        .into_iter()
-        .enumerate()
-        .map(|(rank, i)| {
-            let pair = &spec.pairs[i];
-            let wants_map = options.heatmap != HeatmapEncoding::None
-                && (rank == 0 || options.heatmaps == HeatmapScope::All);
-            let (w, h) = options.heatmap_size.unwrap_or((width, height));
-            let heatmap = wants_map.then(|| {
-                heatmap(
-                    spec,
-                    &out.patch_embeds,
-                    &pair.text_embed,
-                    w,
-                    h,
-                    beta,
-                    options.heatmap,
-                )
-            });
-            PairPrediction {
-                rank: rank + 1,
-                action: m.actions[pair.action].label.clone(),
-                object: m.objects[pair.object].label.clone(),
-                caption: pair.caption.clone(),
-                score: scores[i],
-                action_score: pa[pair.action],
-                object_score: po[pair.object],
-                heatmap,
-            }
-        })
-        .collect();
-    Prediction {
-        model_name: m.name.clone(),
-        model_version: m.version.clone(),
-        width,
-        height,
-        predictions,
-        batch_size: inf.batch_size,
-        timing: Timing {
-            queue: ms(inf.queue),
-            inference: ms(inf.compute),
-            ..Timing::default()
-        },
-    }
-}
-
-/// The served heatmap of one pair at the displayed image size.
-pub fn heatmap_values(
-    spec: &ModelSpec,
-    patches: &[f32],
-    text: &[f32],
-    width: u32,
-    height: u32,
-    beta: f32,
-) -> Vec<f32> {
-    let g = spec.manifest.grid;
-    let grid = pp::cosine_map(patches, spec.embed_dim, text);
-    let mut map = pp::upsample(&grid, g.width, g.height, width as usize, height as usize);
-    pp::normalise_threshold(&mut map, beta);
-    map
-}
-
-fn heatmap(
-    spec: &ModelSpec,
-    patches: &[f32],
-    text: &[f32],
-    width: u32,
-    height: u32,
-    beta: f32,
-    enc: HeatmapEncoding,
-) -> Heatmap {
-    let map = heatmap_values(spec, patches, text, width, height, beta);
-    let s = pp::stats(&map, width as usize);
-    let data = match enc {
-        HeatmapEncoding::Png => pp::png_gray(&map, width, height),
-        HeatmapEncoding::Raw => pp::raw_f32(&map),
-        HeatmapEncoding::None => Vec::new(),
-    };
-    Heatmap {
-        width,
-        height,
-        threshold: beta,
-        encoding: enc,
-        data,
-        peak: s.peak,
-        bbox: s.bbox,
-        coverage: s.coverage,
     }
 }

@@ -21,37 +21,32 @@ use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 
 use crate::error::{Result, SeaError};
-use crate::model::session::VisionSession;
+use crate::model::Runner;
 use crate::telemetry::Metrics;
 
-/// Raw model outputs for one image.
+/// What a request gets back from the batcher: the runner's output for its image, and how
+/// the batch went.
 #[derive(Debug)]
-pub struct ImageOutput {
-    pub action_logits: Vec<f32>,
-    pub object_logits: Vec<f32>,
-    pub patch_embeds: Vec<f32>,
-}
-
-/// What a request gets back from the batcher.
-#[derive(Debug)]
-pub struct Inference {
-    pub output: ImageOutput,
+pub struct Inference<O> {
+    pub output: O,
     pub queue: Duration,
     pub compute: Duration,
     pub batch_size: usize,
 }
 
-/// A place in the queue, reserved before preprocessing.
-pub struct Slot(#[allow(dead_code)] tokio::sync::OwnedSemaphorePermit);
+/// A place in the queue, reserved before preprocessing; the place is freed when it drops.
+pub struct Slot {
+    _permit: tokio::sync::OwnedSemaphorePermit,
+}
 
 /// One queued image.
-pub struct Job {
+pub struct Job<O> {
     /// Released when the job leaves the queue.
     pub slot: Option<Slot>,
     pub input: Vec<f32>,
     pub enqueued: Instant,
     pub deadline: Option<Instant>,
-    pub reply: oneshot::Sender<Result<Inference>>,
+    pub reply: oneshot::Sender<Result<Inference<O>>>,
     pub span: tracing::Span,
 }
 
@@ -64,8 +59,8 @@ pub struct BatcherConfig {
 }
 
 /// Handle to the queue; dropping it lets the instance threads finish the queue and exit.
-pub struct Batcher {
-    tx: SyncSender<Job>,
+pub struct Batcher<R: Runner> {
+    tx: SyncSender<Job<R::Output>>,
     slots: Arc<tokio::sync::Semaphore>,
     depth: Arc<AtomicUsize>,
     workers: Vec<JoinHandle<()>>,
@@ -73,47 +68,41 @@ pub struct Batcher {
     max_queue_delay: Duration,
 }
 
-impl Batcher {
-    /// Starts one thread per session.
-    pub fn start(
-        sessions: Vec<VisionSession>,
-        cfg: BatcherConfig,
-        metrics: Arc<Metrics>,
-    ) -> Batcher {
+impl<R: Runner> Batcher<R> {
+    /// Starts one thread per runner (model instance).
+    pub fn start(runners: Vec<R>, cfg: BatcherConfig, metrics: Arc<Metrics>) -> Result<Self> {
         let (tx, rx) = std::sync::mpsc::sync_channel(cfg.max_queue_size.max(1));
         let rx = Arc::new(Mutex::new(rx));
         let depth = Arc::new(AtomicUsize::new(0));
-        let workers = sessions
-            .into_iter()
-            .enumerate()
-            .map(|(i, session)| {
-                let worker = Worker {
-                    rx: rx.clone(),
-                    depth: depth.clone(),
-                    metrics: metrics.clone(),
-                    cfg,
-                    session,
-                };
-                std::thread::Builder::new()
-                    .name(format!("sea-model-{i}"))
-                    .spawn(move || worker.run())
-                    .expect("spawn model thread")
-            })
-            .collect();
-        Batcher {
+        let mut workers = Vec::with_capacity(runners.len());
+        for (i, runner) in runners.into_iter().enumerate() {
+            let worker = Worker {
+                rx: rx.clone(),
+                depth: depth.clone(),
+                metrics: metrics.clone(),
+                cfg,
+                runner,
+            };
+            let thread = std::thread::Builder::new()
+                .name(format!("sea-model-{i}"))
+                .spawn(move || worker.run())
+                .map_err(|e| SeaError::Internal(format!("cannot start a model thread: {e}")))?;
+            workers.push(thread);
+        }
+        Ok(Batcher {
             tx,
             slots: Arc::new(tokio::sync::Semaphore::new(cfg.max_queue_size.max(1))),
             depth,
             workers,
             metrics,
             max_queue_delay: cfg.max_queue_delay,
-        }
+        })
     }
 
     /// Reserves a place in the queue, or rejects the request at once when there is none.
     pub fn reserve(&self) -> Result<Slot> {
         match self.slots.clone().try_acquire_owned() {
-            Ok(permit) => Ok(Slot(permit)),
+            Ok(permit) => Ok(Slot { _permit: permit }),
             Err(_) => Err(self.overloaded()),
         }
     }
@@ -128,7 +117,7 @@ impl Batcher {
     }
 
     /// Enqueues a job (holding its [`Slot`], so the queue has room).
-    pub fn submit(&self, job: Job) -> Result<()> {
+    pub fn submit(&self, job: Job<R::Output>) -> Result<()> {
         self.depth.fetch_add(1, Ordering::SeqCst);
         match self.tx.try_send(job) {
             Ok(()) => {
@@ -163,15 +152,15 @@ impl Batcher {
     }
 }
 
-struct Worker {
-    rx: Arc<Mutex<Receiver<Job>>>,
+struct Worker<R: Runner> {
+    rx: Arc<Mutex<Receiver<Job<R::Output>>>>,
     depth: Arc<AtomicUsize>,
     metrics: Arc<Metrics>,
     cfg: BatcherConfig,
-    session: VisionSession,
+    runner: R,
 }
 
-impl Worker {
+impl<R: Runner> Worker<R> {
     fn run(mut self) {
         let mut buffer = Vec::new();
         while let Some(batch) = self.next_batch() {
@@ -181,7 +170,7 @@ impl Worker {
 
     /// Blocks for a first job, then gathers until the batch is full or its delay is over.
     /// `None` when the queue is closed and empty.
-    fn next_batch(&self) -> Option<Vec<Job>> {
+    fn next_batch(&self) -> Option<Vec<Job<R::Output>>> {
         let rx = self.rx.lock().unwrap_or_else(|p| p.into_inner());
         let mut batch = Vec::with_capacity(self.cfg.max_batch_size);
         let mut close_at: Option<Instant> = None;
@@ -208,7 +197,7 @@ impl Worker {
     }
 
     /// Drops jobs whose caller left and answers those past their deadline.
-    fn admit(&self, job: Job) -> Option<Job> {
+    fn admit(&self, job: Job<R::Output>) -> Option<Job<R::Output>> {
         if job.reply.is_closed() {
             self.metrics
                 .rejected
@@ -228,9 +217,9 @@ impl Worker {
         Some(job)
     }
 
-    fn execute(&mut self, batch: Vec<Job>, buffer: &mut Vec<f32>) {
+    fn execute(&mut self, batch: Vec<Job<R::Output>>, buffer: &mut Vec<f32>) {
         // Callers may have left, or deadlines passed, while the batch was forming.
-        let batch: Vec<Job> = batch.into_iter().filter_map(|j| self.admit(j)).collect();
+        let batch: Vec<_> = batch.into_iter().filter_map(|j| self.admit(j)).collect();
         if batch.is_empty() {
             return;
         }
@@ -240,27 +229,26 @@ impl Worker {
             buffer.extend_from_slice(&job.input);
         }
         let started = Instant::now();
-        let result = self.session.run(buffer, n);
+        let result = self.runner.run(buffer, n).and_then(|outputs| {
+            if outputs.len() == n {
+                Ok(outputs)
+            } else {
+                Err(SeaError::Internal(format!(
+                    "the model returned {} outputs for a batch of {n}",
+                    outputs.len()
+                )))
+            }
+        });
         let compute = started.elapsed();
         self.metrics
             .inference_seconds
             .observe(compute.as_secs_f64());
         self.metrics.batch_size.observe(n as f64);
         match result {
-            Ok(out) => {
-                let (a, o, p) = (
-                    out.action_logits.len() / n,
-                    out.object_logits.len() / n,
-                    out.patch_embeds.len() / n,
-                );
-                for (i, job) in batch.into_iter().enumerate() {
+            Ok(outputs) => {
+                for (job, output) in batch.into_iter().zip(outputs) {
                     let queue = started.duration_since(job.enqueued);
                     self.metrics.queue_seconds.observe(queue.as_secs_f64());
-                    let output = ImageOutput {
-                        action_logits: out.action_logits[i * a..(i + 1) * a].to_vec(),
-                        object_logits: out.object_logits[i * o..(i + 1) * o].to_vec(),
-                        patch_embeds: out.patch_embeds[i * p..(i + 1) * p].to_vec(),
-                    };
                     job.span.in_scope(|| {
                         tracing::debug!(batch = n, queue_ms = queue.as_secs_f64() * 1e3, "computed")
                     });

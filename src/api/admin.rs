@@ -1,0 +1,98 @@
+//! Operators' routes: liveness and readiness probes, Prometheus metrics, and the hot
+//! reload of the bundle.
+
+use std::sync::Arc;
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::State;
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use serde_json::json;
+use utoipa::ToSchema;
+
+use super::edge::http::{ErrorBody, read_body};
+use super::native::types::{ReloadRequest, parse_json};
+use super::state::AppState;
+use crate::error::SeaError;
+
+/// A probe's answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ProbeStatus {
+    /// `alive`, `ready` or `not_ready`.
+    pub status: String,
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/healthz", tag = "probes",
+    responses((status = 200, description = "Alive", body = ProbeStatus)))]
+pub async fn healthz() -> Json<ProbeStatus> {
+    Json(ProbeStatus {
+        status: "alive".into(),
+    })
+}
+
+/// Readiness: 200 only when the model is loaded and warm and the server is not draining.
+#[utoipa::path(get, path = "/readyz", tag = "probes", responses(
+    (status = 200, description = "Ready", body = ProbeStatus),
+    (status = 503, description = "Loading or draining", body = ProbeStatus)))]
+pub async fn readyz(State(state): State<Arc<AppState>>) -> Response {
+    let (code, status) = if state.is_ready() {
+        (StatusCode::OK, "ready")
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, "not_ready")
+    };
+    let body = ProbeStatus {
+        status: status.into(),
+    };
+    (code, Json(body)).into_response()
+}
+
+/// Prometheus text exposition of every `sea_*` metric.
+#[utoipa::path(get, path = "/metrics", tag = "probes", responses(
+    (status = 200, description = "Prometheus text format 0.0.4", body = String, content_type = "text/plain"),
+    (status = 401, description = "Missing or wrong API key (with --protect-metrics)", body = ErrorBody)))]
+pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        state.metrics.render(),
+    )
+        .into_response()
+}
+
+/// `POST /admin/reload` with an optional JSON body `{"model": "<bundle dir>"}`: loads,
+/// validates and warms the bundle, then swaps it in; a broken bundle is refused (422) and
+/// the serving model stays.
+#[utoipa::path(post, path = "/admin/reload", tag = "admin",
+    request_body(content = ReloadRequest, description = "Optional; empty body reloads the current bundle", content_type = "application/json"),
+    responses(
+        (status = 200, description = "Swapped in: the new and the previous model", body = Object),
+        (status = 400, description = "Malformed body", body = ErrorBody),
+        (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+        (status = 422, description = "Broken bundle, or an unknown key or wrong type in the body; the old model keeps serving", body = ErrorBody),
+        (status = 503, description = "No model loaded yet", body = ErrorBody)))]
+pub async fn reload(
+    State(state): State<Arc<AppState>>,
+    body: Body,
+) -> Result<Json<serde_json::Value>, SeaError> {
+    let body = read_body(&state.edge, body).await?;
+    let request: ReloadRequest = if body.is_empty() {
+        ReloadRequest::default()
+    } else {
+        parse_json(&body, "body", &[])?
+    };
+    let previous = state
+        .model_info()
+        .ok()
+        .map(|m| json!({"name": m.name, "version": m.version}));
+    let engine = state
+        .reload(request.model.map(std::path::PathBuf::from))
+        .await
+        .inspect_err(|e| tracing::error!(error = %e, "reload refused"))?;
+    let m = engine.info();
+    tracing::info!(model = %m.name, version = %m.version, "reloaded");
+    Ok(Json(
+        json!({"model": {"name": m.name, "version": m.version, "dir": engine.spec.dir}, "previous": previous}),
+    ))
+}

@@ -1,0 +1,113 @@
+//! The HTTP edge shared by every HTTP surface (native API, OIP REST, admin): the one HTTP
+//! mapping of [`SeaError`] ([`status_of`]), the native error body, body reading within the
+//! size limit and read timeout, and the content type.
+
+use axum::Json;
+use axum::body::Body;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use bytes::Bytes;
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::api::state::EdgeConfig;
+use crate::error::SeaError;
+
+/// The HTTP status of each error.
+pub fn status_of(e: &SeaError) -> StatusCode {
+    match e {
+        SeaError::BadImage(_) | SeaError::BadRequest(_) => StatusCode::BAD_REQUEST,
+        SeaError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+        SeaError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        SeaError::BadOptions(_) => StatusCode::UNPROCESSABLE_ENTITY,
+        SeaError::Overloaded { .. } | SeaError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
+        SeaError::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
+        SeaError::ReadTimeout(_) => StatusCode::REQUEST_TIMEOUT,
+        SeaError::NotFound(_) => StatusCode::NOT_FOUND,
+        SeaError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
+        SeaError::Bundle(_) => StatusCode::UNPROCESSABLE_ENTITY,
+        SeaError::Runtime(_) | SeaError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
+/// Seconds a client should wait before retrying, when the error says so.
+pub fn retry_after(e: &SeaError) -> Option<u32> {
+    match e {
+        SeaError::Overloaded { retry_after_s } => Some(*retry_after_s),
+        SeaError::NotReady(_) => Some(1),
+        _ => None,
+    }
+}
+
+impl IntoResponse for SeaError {
+    fn into_response(self) -> Response {
+        let status = status_of(&self);
+        let retry = retry_after(&self);
+        let body = Json(ErrorBody {
+            error: ErrorDetail {
+                code: self.code().into(),
+                message: self.to_string(),
+            },
+        });
+        let mut resp = (status, body).into_response();
+        if let Some(s) = retry {
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(s));
+        }
+        resp
+    }
+}
+
+/// The body of every native error answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}
+
+/// What went wrong.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorDetail {
+    /// Stable machine code: `undecodable_image`, `bad_request`, `too_large`,
+    /// `unsupported_media_type`, `invalid_options`, `overloaded`, `not_ready`,
+    /// `deadline_exceeded`, `request_timeout`, `unauthorized`, `not_found`, `bad_bundle`,
+    /// `runtime_unavailable`, `internal`.
+    pub code: String,
+    /// For the person reading it.
+    pub message: String,
+}
+
+/// The whole body, within the size limit and the body-read timeout.
+pub async fn read_body(edge: &EdgeConfig, body: Body) -> Result<Bytes, SeaError> {
+    let limit = edge.max_body_bytes;
+    let read = axum::body::to_bytes(body, limit);
+    match tokio::time::timeout(edge.body_read_timeout, read).await {
+        Ok(Ok(bytes)) => Ok(bytes),
+        Ok(Err(e)) => {
+            let over = std::error::Error::source(&e)
+                .is_some_and(|s| s.is::<http_body_util::LengthLimitError>());
+            Err(if over {
+                SeaError::TooLarge(format!("request body exceeds {limit} bytes"))
+            } else {
+                SeaError::BadRequest(format!("cannot read the request body: {e}"))
+            })
+        }
+        Err(_) => Err(SeaError::ReadTimeout(format!(
+            "the request body did not arrive within {} s",
+            edge.body_read_timeout.as_secs_f64()
+        ))),
+    }
+}
+
+/// The media type of a request, lower-case, without parameters ("" when absent).
+pub fn content_type(h: &HeaderMap) -> String {
+    h.get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .map(|v| {
+            v.split(';')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_ascii_lowercase()
+        })
+        .unwrap_or_default()
+}

@@ -1,0 +1,11 @@
+//! What every surface of one transport shares: the one mapping of [`crate::SeaError`] per
+//! transport, reading bodies within limits, the client's deadline, and wire encodings of
+//! engine values.
+
+pub mod grpc;
+pub mod http;
+
+/// Heatmap values as the wire's raw form: float32 little-endian, row-major.
+pub fn f32_le_bytes(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}

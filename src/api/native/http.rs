@@ -1,0 +1,142 @@
+//! The native HTTP API: `POST /v1/affordance` (raw image, multipart or JSON + base64) and
+//! `GET /v1/model`. Errors are [`SeaError`]'s one HTTP mapping (`api::edge::http`).
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::{FromRequest, Multipart, Request, State};
+use base64::Engine as _;
+use base64::engine::general_purpose::STANDARD as B64;
+use bytes::Bytes;
+
+use super::types::{
+    AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, parse_json, parse_pairs,
+};
+use crate::api::edge::http::{ErrorBody, content_type, read_body};
+use crate::api::state::{AppState, EdgeConfig};
+use crate::engine::{ModelInfo, PredictRequest};
+use crate::error::SeaError;
+
+/// Header carrying a per-request deadline in milliseconds.
+pub const DEADLINE_HEADER: &str = "x-sea-deadline-ms";
+
+/// The served model: name, version, description, vocabularies, valid pairs with their
+/// captions, preprocessing, patch grid, heatmap β, provenance, vision file and device.
+#[utoipa::path(get, path = "/v1/model", tag = "model", responses(
+    (status = 200, description = "The model", body = Object),
+    (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 503, description = "Still loading", body = ErrorBody)))]
+pub async fn model_info(State(state): State<Arc<AppState>>) -> Result<Json<ModelInfo>, SeaError> {
+    Ok(Json(state.model_info()?.as_ref().clone()))
+}
+
+#[utoipa::path(post, path = "/v1/affordance", tag = "affordance",
+    params(
+        ("top_k" = Option<u32>, Query, description = "Predictions returned (default 5, at most --max-top-k)"),
+        ("threshold" = Option<f32>, Query, description = "β override in [0, 1]"),
+        ("heatmap" = Option<super::types::HeatmapEncoding>, Query, description = "png (default), raw (float32 LE, base64; raw_f32 is a synonym) or none"),
+        ("heatmaps" = Option<super::types::HeatmapsParam>, Query, description = "top1 (default) or all"),
+        ("deadline_ms" = Option<u64>, Query, description = "Give up after this many milliseconds (504)"),
+        ("x-sea-deadline-ms" = Option<u64>, Header, description = "Same as deadline_ms"),
+    ),
+    request_body(description = "The image: raw bytes, multipart field `image`, or JSON with base64", content(
+        (Vec<u8> = "image/jpeg"), (Vec<u8> = "image/png"), (Vec<u8> = "application/octet-stream"),
+        (AffordanceForm = "multipart/form-data"), (AffordanceJson = "application/json"))),
+    responses(
+        (status = 200, description = "Ranked intentions with heatmaps", body = AffordanceResponse),
+        (status = 400, description = "Not a decodable image or a malformed body", body = ErrorBody),
+        (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+        (status = 408, description = "The body did not arrive within the read timeout", body = ErrorBody),
+        (status = 413, description = "Body or image too large", body = ErrorBody),
+        (status = 415, description = "Unsupported content type", body = ErrorBody),
+        (status = 422, description = "Options out of range, of the wrong type, or unknown", body = ErrorBody),
+        (status = 503, description = "Overloaded (Retry-After) or not ready", body = ErrorBody),
+        (status = 504, description = "Deadline exceeded", body = ErrorBody)))]
+pub async fn affordance(
+    State(state): State<Arc<AppState>>,
+    req: Request,
+) -> Result<Json<AffordanceResponse>, SeaError> {
+    let engine = state.engine()?;
+    let (image, options) = parse_request(&state.edge, req).await?;
+    let deadline = engine.deadline(options.deadline_ms.map(Duration::from_millis));
+    let prediction = engine
+        .predict(PredictRequest {
+            image,
+            options: options.to_engine()?,
+            deadline,
+        })
+        .await?;
+    Ok(Json(prediction.into()))
+}
+
+/// Image bytes and options from any of the three body forms plus the query string and the
+/// deadline header (public for the fuzz target).
+pub async fn parse_request(
+    edge: &EdgeConfig,
+    req: Request,
+) -> Result<(Bytes, AffordanceOptions), SeaError> {
+    let query: Vec<(String, String)> = req
+        .uri()
+        .query()
+        .map(|q| form_urlencoded::parse(q.as_bytes()).into_owned().collect())
+        .unwrap_or_default();
+    let mut opts = parse_pairs(query.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
+    if let Some(v) = req.headers().get(DEADLINE_HEADER) {
+        let v = v.to_str().unwrap_or_default();
+        opts = opts.merge(parse_pairs([("deadline_ms", v)])?);
+    }
+    let ctype = content_type(req.headers());
+    let (parts, body) = req.into_parts();
+    let bytes = read_body(edge, body).await?;
+    if ctype.starts_with("image/") || ctype == "application/octet-stream" {
+        Ok((bytes, opts))
+    } else if ctype == "application/json" {
+        let body: AffordanceJson = parse_json(&bytes, "body", &["image"])?;
+        let image = body
+            .image
+            .ok_or_else(|| SeaError::BadRequest("JSON body has no \"image\" member".into()))?;
+        let s = image.as_str();
+        let s = s.split_once("base64,").map(|(_, d)| d).unwrap_or(s);
+        let image = B64
+            .decode(s.trim())
+            .map_err(|e| SeaError::BadRequest(format!("\"image\" is not valid base64: {e}")))?;
+        Ok((image.into(), opts.merge(body.options)))
+    } else if ctype == "multipart/form-data" {
+        let req = Request::from_parts(parts, Body::from(bytes));
+        let form = multipart_body(req).await?;
+        Ok((form.image, opts.merge(form.options)))
+    } else {
+        Err(SeaError::UnsupportedMediaType(format!(
+            "content type {ctype:?} is not accepted: send image/*, multipart/form-data with an `image` field, or application/json"
+        )))
+    }
+}
+
+async fn multipart_body(req: Request) -> Result<AffordanceForm, SeaError> {
+    let bad = |e: axum::extract::multipart::MultipartError| {
+        SeaError::BadRequest(format!("invalid multipart body: {e}"))
+    };
+    let mut mp = Multipart::from_request(req, &())
+        .await
+        .map_err(|e| SeaError::BadRequest(format!("invalid multipart body: {e}")))?;
+    let mut image = None;
+    let mut fields = Vec::new();
+    while let Some(field) = mp.next_field().await.map_err(bad)? {
+        let name = field.name().unwrap_or_default().to_string();
+        let data = field
+            .bytes()
+            .await
+            .map_err(|e| SeaError::BadRequest(format!("invalid multipart field {name:?}: {e}")))?;
+        if name == "image" {
+            image = Some(data);
+        } else {
+            fields.push((name, String::from_utf8_lossy(&data).into_owned()));
+        }
+    }
+    let options = parse_pairs(fields.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
+    let image =
+        image.ok_or_else(|| SeaError::BadRequest("multipart body has no `image` field".into()))?;
+    Ok(AffordanceForm { image, options })
+}

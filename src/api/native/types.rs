@@ -1,0 +1,329 @@
+//! The native HTTP API's wire types. The request types are the parsers (serde, unknown keys
+//! and wrong types refused naming the key) and, through utoipa, the OpenAPI schema; the
+//! response types are what `POST /v1/affordance` returns.
+
+use base64::Engine as _;
+use base64::engine::general_purpose::STANDARD as B64;
+use serde::de::{DeserializeOwned, Error as _};
+use serde::{Deserialize, Deserializer, Serialize};
+use utoipa::ToSchema;
+
+use crate::api::edge::f32_le_bytes;
+use crate::engine::{
+    HeatmapData, HeatmapFormat, HeatmapScope, PairPrediction, PredictOptions, Prediction, Timing,
+};
+use crate::error::SeaError;
+
+/// How heatmaps are returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum HeatmapEncoding {
+    /// 8-bit grayscale PNG.
+    #[default]
+    Png,
+    /// float32 little-endian, row-major (`raw_f32` is accepted as a synonym).
+    #[serde(alias = "raw_f32")]
+    Raw,
+    /// No heatmap.
+    None,
+}
+
+/// Which predictions get a heatmap.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum HeatmapsParam {
+    /// Only the top prediction.
+    #[default]
+    Top1,
+    /// Every returned prediction.
+    All,
+}
+
+/// The options of `POST /v1/affordance`, in any body form and the query string. Numbers
+/// may be given as strings (as query strings and multipart fields carry them).
+#[derive(Debug, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AffordanceOptions {
+    /// Predictions returned (default 5, at most --max-top-k).
+    #[serde(default, deserialize_with = "loose")]
+    #[schema(value_type = Option<u32>)]
+    pub top_k: Option<usize>,
+    /// β override in [0, 1].
+    #[serde(default, deserialize_with = "loose")]
+    pub threshold: Option<f32>,
+    /// png (default), raw (float32 LE, base64) or none.
+    #[serde(default)]
+    pub heatmap: Option<HeatmapEncoding>,
+    /// top1 (default) or all.
+    #[serde(default)]
+    pub heatmaps: Option<HeatmapsParam>,
+    /// Give up after this many milliseconds (504).
+    #[serde(default, deserialize_with = "loose")]
+    pub deadline_ms: Option<u64>,
+}
+
+/// The JSON body form of `POST /v1/affordance`.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AffordanceJson {
+    /// The encoded image, base64 (a `data:...;base64,` prefix is accepted). Required: a
+    /// body without it, or with a non-string, is a `bad_request` (400).
+    pub image: Option<String>,
+    #[serde(flatten)]
+    pub options: AffordanceOptions,
+}
+
+/// The multipart form of `POST /v1/affordance`: an `image` file part, options as fields
+/// (each field parsed by [`parse_pairs`]).
+#[derive(Debug, Deserialize, ToSchema)]
+pub struct AffordanceForm {
+    #[schema(format = Binary, value_type = String)]
+    pub image: bytes::Bytes,
+    #[serde(flatten)]
+    pub options: AffordanceOptions,
+}
+
+/// The JSON body of `POST /admin/reload`.
+#[derive(Debug, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReloadRequest {
+    /// Bundle directory to load (default: the current one, re-read from disk).
+    pub model: Option<String>,
+}
+
+/// A number given as a number or as a string holding one; `null` is absent.
+fn loose<'de, D, T>(d: D) -> Result<Option<T>, D::Error>
+where
+    D: Deserializer<'de>,
+    T: Deserialize<'de> + std::str::FromStr,
+{
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Loose<T> {
+        Value(T),
+        Text(String),
+    }
+    match Option::<Loose<T>>::deserialize(d)? {
+        None => Ok(None),
+        Some(Loose::Value(v)) => Ok(Some(v)),
+        Some(Loose::Text(s)) => s
+            .trim()
+            .parse()
+            .map(Some)
+            .map_err(|_| D::Error::custom(format!("{s:?} is not a valid number here"))),
+    }
+}
+
+/// Deserializes `T`, naming the offending key: wrong types and unknown keys are
+/// `invalid_options` (422); malformed syntax, or a bad value of one of the `payload` keys
+/// (the data, not an option), is `bad_request` (400).
+pub fn parse_json<T: DeserializeOwned>(
+    bytes: &[u8],
+    what: &str,
+    payload: &[&str],
+) -> Result<T, SeaError> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        if inner.is_data() && !payload.contains(&path.as_str()) {
+            SeaError::BadOptions(at(&path, &inner))
+        } else {
+            SeaError::BadRequest(format!("invalid JSON {what}: {inner}"))
+        }
+    })
+}
+
+/// Options from key/value text pairs (query string, multipart fields).
+pub fn parse_pairs<'a>(
+    pairs: impl IntoIterator<Item = (&'a str, &'a str)>,
+) -> Result<AffordanceOptions, SeaError> {
+    let map: serde_json::Map<String, serde_json::Value> = pairs
+        .into_iter()
+        .map(|(k, v)| {
+            (
+                k.to_string(),
+                serde_json::Value::String(v.trim().to_string()),
+            )
+        })
+        .collect();
+    serde_path_to_error::deserialize(serde_json::Value::Object(map)).map_err(|e| {
+        let path = e.path().to_string();
+        SeaError::BadOptions(at(&path, e.inner()))
+    })
+}
+
+fn at(path: &str, e: &impl std::fmt::Display) -> String {
+    if path == "." || path.is_empty() {
+        format!("{e} (known options: top_k, threshold, heatmap, heatmaps, deadline_ms)")
+    } else {
+        format!("{path}: {e}")
+    }
+}
+
+impl AffordanceOptions {
+    /// `later` wins where it sets an option (body over query string).
+    pub fn merge(self, later: AffordanceOptions) -> AffordanceOptions {
+        AffordanceOptions {
+            top_k: later.top_k.or(self.top_k),
+            threshold: later.threshold.or(self.threshold),
+            heatmap: later.heatmap.or(self.heatmap),
+            heatmaps: later.heatmaps.or(self.heatmaps),
+            deadline_ms: later.deadline_ms.or(self.deadline_ms),
+        }
+    }
+
+    /// The engine's view (ranges are checked there).
+    pub fn to_engine(&self) -> Result<PredictOptions, SeaError> {
+        if let Some(t) = self.threshold
+            && !t.is_finite()
+        {
+            return Err(SeaError::BadOptions(format!(
+                "threshold: {t} is not a number in [0, 1]"
+            )));
+        }
+        Ok(PredictOptions {
+            top_k: self.top_k,
+            threshold: self.threshold,
+            heatmap: match self.heatmap.unwrap_or_default() {
+                HeatmapEncoding::Png => HeatmapFormat::Png,
+                HeatmapEncoding::Raw => HeatmapFormat::Values,
+                HeatmapEncoding::None => HeatmapFormat::None,
+            },
+            heatmaps: match self.heatmaps.unwrap_or_default() {
+                HeatmapsParam::Top1 => HeatmapScope::Top1,
+                HeatmapsParam::All => HeatmapScope::All,
+            },
+            heatmap_size: None,
+        })
+    }
+}
+
+/// JSON body of a successful `POST /v1/affordance`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct AffordanceResponse {
+    pub model: ModelRef,
+    pub image: Size,
+    pub predictions: Vec<PredictionJson>,
+    pub batch_size: usize,
+    pub timing_ms: TimingMs,
+}
+
+/// Model name and version.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ModelRef {
+    pub name: String,
+    pub version: String,
+}
+
+/// Image size after EXIF orientation.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Size {
+    pub width: u32,
+    pub height: u32,
+}
+
+/// Time spent per stage, milliseconds.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct TimingMs {
+    pub queue: f64,
+    pub preprocess: f64,
+    pub inference: f64,
+    pub postprocess: f64,
+}
+
+/// One ranked intention.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PredictionJson {
+    pub rank: usize,
+    pub action: String,
+    pub object: String,
+    pub caption: String,
+    pub score: f64,
+    pub action_score: f64,
+    pub object_score: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heatmap: Option<HeatmapJson>,
+}
+
+/// A heatmap, its data base64-encoded.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct HeatmapJson {
+    pub width: u32,
+    pub height: u32,
+    pub threshold: f32,
+    pub encoding: HeatmapEncoding,
+    pub data: String,
+    pub peak: Point,
+    pub bbox: Option<[u32; 4]>,
+    pub coverage: f32,
+}
+
+/// A pixel position.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Point {
+    pub x: u32,
+    pub y: u32,
+}
+
+impl From<Timing> for TimingMs {
+    fn from(t: Timing) -> Self {
+        TimingMs {
+            queue: t.queue,
+            preprocess: t.preprocess,
+            inference: t.inference,
+            postprocess: t.postprocess,
+        }
+    }
+}
+
+impl From<PairPrediction> for PredictionJson {
+    fn from(q: PairPrediction) -> Self {
+        PredictionJson {
+            rank: q.rank,
+            action: q.action,
+            object: q.object,
+            caption: q.caption,
+            score: q.score,
+            action_score: q.action_score,
+            object_score: q.object_score,
+            heatmap: q.heatmap.map(|h| {
+                let (encoding, data) = match &h.data {
+                    HeatmapData::Png(png) => (HeatmapEncoding::Png, B64.encode(png)),
+                    HeatmapData::Values(v) => (HeatmapEncoding::Raw, B64.encode(f32_le_bytes(v))),
+                };
+                HeatmapJson {
+                    width: h.width,
+                    height: h.height,
+                    threshold: h.threshold,
+                    encoding,
+                    data,
+                    peak: Point {
+                        x: h.peak.0,
+                        y: h.peak.1,
+                    },
+                    bbox: h.bbox,
+                    coverage: h.coverage,
+                }
+            }),
+        }
+    }
+}
+
+impl From<Prediction> for AffordanceResponse {
+    fn from(p: Prediction) -> Self {
+        AffordanceResponse {
+            model: ModelRef {
+                name: p.model_name,
+                version: p.model_version,
+            },
+            image: Size {
+                width: p.width,
+                height: p.height,
+            },
+            batch_size: p.batch_size,
+            timing_ms: p.timing.into(),
+            predictions: p.predictions.into_iter().map(Into::into).collect(),
+        }
+    }
+}

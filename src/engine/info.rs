@@ -1,0 +1,75 @@
+//! The served model's metadata, built once per load and translated by every transport
+//! (native HTTP and gRPC, OIP REST and gRPC) — never assembled per edge.
+
+use serde::Serialize;
+
+use crate::model::ModelSpec;
+use crate::model::manifest::{Grid, HeatmapSpec, Label, Preprocess};
+
+/// One valid (action, object) pair and its caption.
+#[derive(Debug, Clone, Serialize)]
+pub struct PairInfo {
+    pub action: String,
+    pub object: String,
+    pub caption: String,
+}
+
+/// What a client may know about the served model.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelInfo {
+    pub name: String,
+    pub version: String,
+    /// The bundle's own description (for `sea-tiny`: trained on synthetic data).
+    pub description: String,
+    pub actions: Vec<Label>,
+    pub objects: Vec<Label>,
+    pub pairs: Vec<PairInfo>,
+    pub preprocess: Preprocess,
+    pub grid: Grid,
+    /// Default β and the upsampling method.
+    pub heatmap: HeatmapSpec,
+    pub provenance: serde_json::Value,
+    /// The manifest's vision file in use (`vision`, `vision_int8`, ...).
+    pub vision_file: String,
+    /// The execution provider in use (`cpu`).
+    pub device: String,
+}
+
+impl ModelInfo {
+    /// The metadata of a loaded bundle.
+    pub fn of(spec: &ModelSpec) -> ModelInfo {
+        let m = &spec.manifest;
+        ModelInfo {
+            name: m.name.clone(),
+            version: m.version.clone(),
+            description: m.description.clone(),
+            actions: m.actions.clone(),
+            objects: m.objects.clone(),
+            pairs: spec
+                .pairs
+                .iter()
+                .map(|p| PairInfo {
+                    action: m.actions[p.action].label.clone(),
+                    object: m.objects[p.object].label.clone(),
+                    caption: p.caption.clone(),
+                })
+                .collect(),
+            preprocess: m.preprocess.clone(),
+            grid: m.grid,
+            heatmap: m.heatmap.clone(),
+            provenance: m.provenance.clone(),
+            vision_file: spec.vision_file.clone(),
+            device: spec.device.name().to_string(),
+        }
+    }
+
+    /// The model's input size (width, height).
+    pub fn input_size(&self) -> (u32, u32) {
+        (self.preprocess.width, self.preprocess.height)
+    }
+
+    /// Whether a request for `name` (and `version`, when non-empty) addresses this model.
+    pub fn answers_to(&self, name: &str, version: &str) -> bool {
+        name == self.name && (version.is_empty() || version == self.version)
+    }
+}

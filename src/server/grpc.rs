@@ -1,0 +1,280 @@
+//! The gRPC server: tonic's builder with the model services behind the API key, health for
+//! every service, reflection (`v1` and `v1alpha`, for older tools), and the request metrics
+//! layer keyed by method.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
+
+use http_body::{Body, Frame};
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+use tonic::service::interceptor::InterceptedService;
+use tonic_health::server::HealthReporter;
+use tower::{Layer, Service};
+
+use super::listener::Conn;
+use crate::api::edge::grpc::require_key;
+use crate::api::native::grpc::{AffordanceService, pb};
+use crate::api::oip::grpc::{InferenceService, pb as oip_pb};
+use crate::api::state::AppState;
+use crate::telemetry::Metrics;
+
+/// Services whose methods get their own metric label (anything else is `grpc:unknown`).
+const SERVICES: [&str; 5] = [
+    "sea.v1.Affordance",
+    "inference.GRPCInferenceService",
+    "grpc.health.v1.Health",
+    "grpc.reflection.v1.ServerReflection",
+    "grpc.reflection.v1alpha.ServerReflection",
+];
+
+/// Health service names reported: the server as a whole and each model service.
+const HEALTH_SERVICES: [&str; 3] = ["", "sea.v1.Affordance", "inference.GRPCInferenceService"];
+
+/// gRPC settings from the flags.
+#[derive(Debug, Clone, Copy)]
+pub struct GrpcConfig {
+    pub max_message_bytes: usize,
+    pub stream_max_inflight: usize,
+    /// A unary call (reading its message included) must finish within it.
+    pub call_timeout: Duration,
+    pub keepalive_interval: Option<Duration>,
+    pub keepalive_timeout: Duration,
+}
+
+/// Reports every health service as serving or not.
+pub async fn set_health(reporter: &HealthReporter, serving: bool) {
+    let status = if serving {
+        tonic_health::ServingStatus::Serving
+    } else {
+        tonic_health::ServingStatus::NotServing
+    };
+    for name in HEALTH_SERVICES {
+        reporter.set_service_status(name, status).await;
+    }
+}
+
+fn reflection() -> tonic_reflection::server::Builder<'static> {
+    tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+}
+
+/// Serves gRPC on `incoming` until `stop`; returns the health reporter (not serving yet).
+pub async fn serve(
+    cfg: GrpcConfig,
+    state: Arc<AppState>,
+    incoming: impl futures::Stream<Item = std::io::Result<Conn>> + Send + 'static,
+    stop: CancellationToken,
+) -> anyhow::Result<(
+    HealthReporter,
+    JoinHandle<Result<(), tonic::transport::Error>>,
+)> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    set_health(&health, false).await;
+    // Health and reflection stay open for probes and tooling; the model services need the key.
+    let key = require_key(state.edge.api_key.clone());
+    let max = cfg.max_message_bytes;
+    let native = pb::affordance_server::AffordanceServer::new(AffordanceService::new(
+        state.clone(),
+        cfg.stream_max_inflight,
+    ))
+    .max_decoding_message_size(max)
+    .max_encoding_message_size(max);
+    let oip = oip_pb::grpc_inference_service_server::GrpcInferenceServiceServer::new(
+        InferenceService::new(state.clone()),
+    )
+    .max_decoding_message_size(max)
+    .max_encoding_message_size(max);
+    let router = tonic::transport::Server::builder()
+        // Streams are bounded by keepalive and their in-flight window instead.
+        .timeout(cfg.call_timeout)
+        .http2_keepalive_interval(cfg.keepalive_interval)
+        .http2_keepalive_timeout(Some(cfg.keepalive_timeout))
+        .layer(MetricsLayer {
+            metrics: state.metrics.clone(),
+        })
+        .add_service(health_service)
+        .add_service(reflection().build_v1()?)
+        .add_service(reflection().build_v1alpha()?)
+        .add_service(InterceptedService::new(native, key.clone()))
+        .add_service(InterceptedService::new(oip, key));
+    let task = tokio::spawn(router.serve_with_incoming_shutdown(incoming, stop.cancelled_owned()));
+    Ok((health, task))
+}
+
+/// The metric label of a gRPC path (`/sea.v1.Affordance/Predict` → `grpc:Predict`).
+fn route_label(path: &str) -> String {
+    let mut parts = path.trim_start_matches('/').splitn(2, '/');
+    match (parts.next(), parts.next()) {
+        (Some(service), Some(method)) if SERVICES.contains(&service) => format!("grpc:{method}"),
+        _ => "grpc:unknown".to_string(),
+    }
+}
+
+/// The label of a `grpc-status` value (`OK`, `InvalidArgument`, ...).
+fn status_label(code: &[u8]) -> String {
+    let n = std::str::from_utf8(code)
+        .ok()
+        .and_then(|s| s.parse::<i32>().ok());
+    match n {
+        Some(0) => "OK".to_string(),
+        Some(n) => format!("{:?}", tonic::Code::from(n)),
+        None => "Unknown".to_string(),
+    }
+}
+
+/// Counts every call by method and final status (from the headers of a trailers-only
+/// answer, or from the trailers), with its latency until the answer is complete; a stream
+/// counts once, when it ends.
+#[derive(Clone)]
+struct MetricsLayer {
+    metrics: Arc<Metrics>,
+}
+
+impl<S> Layer<S> for MetricsLayer {
+    type Service = MetricsService<S>;
+
+    fn layer(&self, inner: S) -> Self::Service {
+        MetricsService {
+            inner,
+            metrics: self.metrics.clone(),
+        }
+    }
+}
+
+#[derive(Clone)]
+struct MetricsService<S> {
+    inner: S,
+    metrics: Arc<Metrics>,
+}
+
+impl<S, B, R> Service<axum::http::Request<B>> for MetricsService<S>
+where
+    S: Service<axum::http::Request<B>, Response = axum::http::Response<R>>,
+    S::Future: Send + 'static,
+{
+    type Response = axum::http::Response<MeteredBody<R>>;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, S::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: axum::http::Request<B>) -> Self::Future {
+        let route = route_label(req.uri().path());
+        let started = Instant::now();
+        let metrics = self.metrics.clone();
+        let answer = self.inner.call(req);
+        Box::pin(async move {
+            let resp = answer.await?;
+            let status = resp
+                .headers()
+                .get("grpc-status")
+                .map(|v| status_label(v.as_bytes()));
+            Ok(resp.map(|inner| MeteredBody {
+                inner,
+                call: Some(Call {
+                    metrics,
+                    route,
+                    started,
+                    status,
+                }),
+            }))
+        })
+    }
+}
+
+struct Call {
+    metrics: Arc<Metrics>,
+    route: String,
+    started: Instant,
+    status: Option<String>,
+}
+
+impl Call {
+    fn record(self, fallback: &str) {
+        let status = self.status.as_deref().unwrap_or(fallback);
+        self.metrics
+            .record_request(&self.route, status, self.started);
+    }
+}
+
+/// A response body that records its call when it ends (or is dropped: a client that left
+/// mid-stream counts as `Cancelled`).
+pub struct MeteredBody<B> {
+    inner: B,
+    call: Option<Call>,
+}
+
+impl<B: Body + Unpin> Body for MeteredBody<B> {
+    type Data = B::Data;
+    type Error = B::Error;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<B::Data>, B::Error>>> {
+        let polled = Pin::new(&mut self.inner).poll_frame(cx);
+        match &polled {
+            Poll::Ready(Some(Ok(frame))) => {
+                if let Some(code) = frame.trailers_ref().and_then(|t| t.get("grpc-status"))
+                    && let Some(call) = self.call.as_mut()
+                {
+                    call.status = Some(status_label(code.as_bytes()));
+                }
+            }
+            Poll::Ready(Some(Err(_))) => {
+                if let Some(call) = self.call.take() {
+                    call.record("Unknown");
+                }
+            }
+            Poll::Ready(None) => {
+                if let Some(call) = self.call.take() {
+                    call.record("OK");
+                }
+            }
+            Poll::Pending => {}
+        }
+        polled
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+impl<B> Drop for MeteredBody<B> {
+    fn drop(&mut self) {
+        if let Some(call) = self.call.take() {
+            call.record("Cancelled");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn labels_name_known_methods_only() {
+        assert_eq!(route_label("/sea.v1.Affordance/Predict"), "grpc:Predict");
+        assert_eq!(
+            route_label("/inference.GRPCInferenceService/ModelInfer"),
+            "grpc:ModelInfer"
+        );
+        assert_eq!(route_label("/evil.Service/x"), "grpc:unknown");
+        assert_eq!(route_label("garbage"), "grpc:unknown");
+        assert_eq!(status_label(b"0"), "OK");
+        assert_eq!(status_label(b"3"), "InvalidArgument");
+        assert_eq!(status_label(b"x"), "Unknown");
+    }
+}

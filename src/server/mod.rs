@@ -1,0 +1,233 @@
+//! Process wiring for `sea-serve serve`: state, listeners (`listener`, `tls`), the HTTP
+//! router (`http`) and gRPC server (`grpc`), model loading in the background, signals
+//! (`signals`) and graceful shutdown (readiness off → finish in-flight → exit 0).
+
+pub mod grpc;
+pub mod http;
+pub mod listener;
+pub mod signals;
+pub mod tls;
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+use crate::api::state::{AppState, ModelSource};
+use crate::config::{LogFormat, ServeArgs};
+use crate::telemetry::Metrics;
+use grpc::GrpcConfig;
+use http::Surface;
+use listener::{ListenerConfig, Protocol};
+use tls::TlsAcceptors;
+
+/// A running server (used by `serve` and by the integration tests).
+pub struct Server {
+    pub http_addr: SocketAddr,
+    pub grpc_addr: SocketAddr,
+    /// Where `/admin/*` is served when it has its own address.
+    pub admin_addr: Option<SocketAddr>,
+    pub state: Arc<AppState>,
+    stop: CancellationToken,
+    http: Vec<JoinHandle<std::io::Result<()>>>,
+    grpc: JoinHandle<Result<(), tonic::transport::Error>>,
+    health: tonic_health::server::HealthReporter,
+    loader: JoinHandle<anyhow::Result<()>>,
+}
+
+impl Server {
+    /// Binds the listeners, starts serving at once (probes and metrics answer while the
+    /// model loads) and loads the model in the background.
+    pub async fn start(args: &ServeArgs) -> anyhow::Result<Server> {
+        let metrics = Arc::new(Metrics::new());
+        let source = ModelSource {
+            dir: args.model.model.clone(),
+            settings: args.model_settings(),
+        };
+        let state = Arc::new(AppState::new(metrics.clone(), args.edge(), Some(source)));
+        let tls = match (&args.tls_cert, &args.tls_key) {
+            (Some(cert), Some(key)) => Some(tls::load(cert, key)?),
+            _ => None,
+        };
+        let stop = CancellationToken::new();
+        let mut http = Vec::new();
+        let (admin_addr, public) = match args.admin_addr {
+            Some(a) => {
+                let (addr, task) = serve_http(
+                    args,
+                    &state,
+                    tls.as_ref(),
+                    &stop,
+                    a,
+                    "admin",
+                    Surface::Admin,
+                )
+                .await?;
+                http.push(task);
+                (Some(addr), Surface::Public)
+            }
+            None => (None, Surface::All),
+        };
+        let (http_addr, task) = serve_http(
+            args,
+            &state,
+            tls.as_ref(),
+            &stop,
+            args.http_addr,
+            "http",
+            public,
+        )
+        .await?;
+        http.push(task);
+        let tcp = tokio::net::TcpListener::bind(args.grpc_addr)
+            .await
+            .with_context(|| format!("cannot bind gRPC on {}", args.grpc_addr))?;
+        let grpc_addr = tcp.local_addr()?;
+        let cfg = listener_config(args, "grpc", Protocol::Grpc, tls.as_ref().map(|t| &t.grpc));
+        let incoming = listener::incoming(tcp, cfg, metrics.clone(), stop.clone());
+        let (health, grpc) =
+            grpc::serve(grpc_config(args), state.clone(), incoming, stop.clone()).await?;
+        let (st, reporter) = (state.clone(), health.clone());
+        let dir = args.model.model.clone();
+        let loader = tokio::spawn(async move {
+            let engine = st
+                .load()
+                .await
+                .with_context(|| format!("cannot load model bundle {}", dir.display()))?;
+            let m = engine.info();
+            tracing::info!(model = %m.name, version = %m.version, device = %m.device, pairs = m.pairs.len(), "model warm, ready");
+            grpc::set_health(&reporter, st.is_ready()).await;
+            Ok(())
+        });
+        tracing::info!(%http_addr, %grpc_addr, admin = ?admin_addr, tls = tls.is_some(), "listening (HTTP, gRPC)");
+        Ok(Server {
+            http_addr,
+            grpc_addr,
+            admin_addr,
+            state,
+            stop,
+            http,
+            grpc,
+            health,
+            loader,
+        })
+    }
+
+    /// Waits for the model load to finish (Err when the bundle is unusable).
+    pub async fn wait_loaded(&mut self) -> anyhow::Result<()> {
+        (&mut self.loader).await?
+    }
+
+    /// Drains: readiness off, no new predictions, in-flight requests finish, listeners
+    /// close, queued work completes; bounded by `drain`.
+    pub async fn shutdown(self, drain: Duration) -> anyhow::Result<()> {
+        self.state.start_draining();
+        grpc::set_health(&self.health, false).await;
+        self.stop.cancel();
+        self.loader.abort();
+        let servers = async {
+            let mut http = Ok(Ok(()));
+            for task in self.http {
+                let r = task.await;
+                if http.as_ref().is_ok_and(|r| r.is_ok()) {
+                    http = r;
+                }
+            }
+            (http, self.grpc.await)
+        };
+        let finished = tokio::time::timeout(drain, servers).await;
+        // After the HTTP drain no request holds the engine; queued work completes here.
+        if let Some(Ok(engine)) = self.state.take_engine().map(Arc::try_unwrap) {
+            tokio::task::spawn_blocking(move || engine.shutdown()).await?;
+        }
+        match finished {
+            Ok((http, grpc)) => {
+                http??;
+                grpc??;
+                Ok(())
+            }
+            Err(_) => {
+                anyhow::bail!("drain timeout of {drain:?} passed with requests still in flight")
+            }
+        }
+    }
+}
+
+fn listener_config(
+    args: &ServeArgs,
+    name: &'static str,
+    protocol: Protocol,
+    tls: Option<&tokio_rustls::TlsAcceptor>,
+) -> ListenerConfig {
+    ListenerConfig {
+        name,
+        protocol,
+        max_connections: args.max_connections,
+        first_bytes_timeout: Duration::from_secs(args.header_read_timeout_s),
+        tls: tls.cloned(),
+    }
+}
+
+fn grpc_config(args: &ServeArgs) -> GrpcConfig {
+    GrpcConfig {
+        max_message_bytes: args.grpc_max_message_bytes,
+        stream_max_inflight: args.stream_max_inflight.max(1),
+        call_timeout: Duration::from_secs(args.body_read_timeout_s),
+        keepalive_interval: (args.grpc_keepalive_interval_s > 0)
+            .then(|| Duration::from_secs(args.grpc_keepalive_interval_s)),
+        keepalive_timeout: Duration::from_secs(args.grpc_keepalive_timeout_s),
+    }
+}
+
+/// Binds one HTTP listener serving `surface` and starts its accept loop.
+async fn serve_http(
+    args: &ServeArgs,
+    state: &Arc<AppState>,
+    tls: Option<&TlsAcceptors>,
+    stop: &CancellationToken,
+    addr: SocketAddr,
+    name: &'static str,
+    surface: Surface,
+) -> anyhow::Result<(SocketAddr, JoinHandle<std::io::Result<()>>)> {
+    let tcp = tokio::net::TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("cannot bind {name} on {addr}"))?;
+    let local = tcp.local_addr()?;
+    let cfg = listener_config(args, name, Protocol::Http, tls.map(|t| &t.http));
+    let incoming = listener::incoming(tcp, cfg, state.metrics.clone(), stop.clone());
+    let task = tokio::spawn(listener::serve_http(
+        incoming,
+        http::router(state.clone(), surface),
+        Duration::from_secs(args.header_read_timeout_s),
+        Duration::from_millis(args.drain_grace_ms),
+        stop.clone(),
+    ));
+    Ok((local, task))
+}
+
+/// `sea-serve serve`: runs until SIGTERM / SIGINT, then drains and returns.
+pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
+    crate::telemetry::logging::init(args.log_format == LogFormat::Json);
+    let mut server = Server::start(&args).await?;
+    tokio::select! {
+        r = server.wait_loaded() => {
+            if let Err(e) = r {
+                server.shutdown(Duration::from_secs(1)).await.ok();
+                return Err(e);
+            }
+        }
+        _ = signals::shutdown() => {
+            return server.shutdown(Duration::from_secs(args.drain_timeout_s)).await;
+        }
+    }
+    signals::reload_on_sighup_until_shutdown(&server.state).await;
+    tracing::info!("shutdown signal: draining");
+    server
+        .shutdown(Duration::from_secs(args.drain_timeout_s))
+        .await?;
+    tracing::info!("drained, exiting");
+    Ok(())
+}
