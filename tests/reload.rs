@@ -85,7 +85,10 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
 
     // A body the parser does not understand reloads nothing (it used to reload the
     // current bundle): wrong types and misspelt keys are 422 naming the key.
-    for (body, key) in [(json!({"model": 5}), "model"), (json!({"modle": "x"}), "modle")] {
+    for (body, key) in [
+        (json!({"model": 5}), "model"),
+        (json!({"modle": "x"}), "modle"),
+    ] {
         let r = c
             .post(format!("{base}/admin/reload"))
             .json(&body)
@@ -95,7 +98,10 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
         assert_eq!(r.status(), 422, "{body}");
         let err: Value = r.json().await.unwrap();
         assert_eq!(err["error"]["code"], "invalid_options", "{err}");
-        assert!(err["error"]["message"].as_str().unwrap().contains(key), "{err}");
+        assert!(
+            err["error"]["message"].as_str().unwrap().contains(key),
+            "{err}"
+        );
     }
 
     let r = c.post(format!("{base}/admin/reload")).send().await.unwrap(); // the current (v2) again

@@ -80,7 +80,7 @@ pub async fn reload(
     let request: ReloadRequest = if body.is_empty() {
         ReloadRequest::default()
     } else {
-        parse_json(&body, "body", &[])?
+        parse_json(&body, "body")?
     };
     let previous = state
         .model_info()

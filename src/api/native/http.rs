@@ -12,7 +12,8 @@ use base64::engine::general_purpose::STANDARD as B64;
 use bytes::Bytes;
 
 use super::types::{
-    AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, parse_json, parse_pairs,
+    AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, parse_json_body,
+    parse_pairs,
 };
 use crate::api::edge::http::{ErrorBody, content_type, read_body};
 use crate::api::state::{AppState, EdgeConfig};
@@ -93,11 +94,8 @@ pub async fn parse_request(
     if ctype.starts_with("image/") || ctype == "application/octet-stream" {
         Ok((bytes, opts))
     } else if ctype == "application/json" {
-        let body: AffordanceJson = parse_json(&bytes, "body", &["image"])?;
-        let image = body
-            .image
-            .ok_or_else(|| SeaError::BadRequest("JSON body has no \"image\" member".into()))?;
-        let s = image.as_str();
+        let body = parse_json_body(&bytes)?;
+        let s = body.image.as_str();
         let s = s.split_once("base64,").map(|(_, d)| d).unwrap_or(s);
         let image = B64
             .decode(s.trim())

@@ -40,9 +40,10 @@ pub enum HeatmapsParam {
 }
 
 /// The options of `POST /v1/affordance`, in any body form and the query string. Numbers
-/// may be given as strings (as query strings and multipart fields carry them).
+/// may be given as strings (as query strings and multipart fields carry them). Unknown keys
+/// are refused by [`parse_options`] (not by `deny_unknown_fields`, whose schema would
+/// forbid the `image` member beside the options).
 #[derive(Debug, Default, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
 pub struct AffordanceOptions {
     /// Predictions returned (default 5, at most --max-top-k).
     #[serde(default, deserialize_with = "loose")]
@@ -62,24 +63,22 @@ pub struct AffordanceOptions {
     pub deadline_ms: Option<u64>,
 }
 
-/// The JSON body form of `POST /v1/affordance`.
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
+/// The JSON body form of `POST /v1/affordance` (read by [`parse_json_body`]).
+#[derive(Debug, ToSchema)]
 pub struct AffordanceJson {
-    /// The encoded image, base64 (a `data:...;base64,` prefix is accepted). Required: a
-    /// body without it, or with a non-string, is a `bad_request` (400).
-    pub image: Option<String>,
-    #[serde(flatten)]
+    /// The encoded image, base64 (a `data:...;base64,` prefix is accepted).
+    pub image: String,
+    #[schema(inline)]
     pub options: AffordanceOptions,
 }
 
 /// The multipart form of `POST /v1/affordance`: an `image` file part, options as fields
 /// (each field parsed by [`parse_pairs`]).
-#[derive(Debug, Deserialize, ToSchema)]
+#[derive(Debug, ToSchema)]
 pub struct AffordanceForm {
     #[schema(format = Binary, value_type = String)]
     pub image: bytes::Bytes,
-    #[serde(flatten)]
+    #[schema(inline)]
     pub options: AffordanceOptions,
 }
 
@@ -114,19 +113,15 @@ where
     }
 }
 
-/// Deserializes `T`, naming the offending key: wrong types and unknown keys are
-/// `invalid_options` (422); malformed syntax, or a bad value of one of the `payload` keys
-/// (the data, not an option), is `bad_request` (400).
-pub fn parse_json<T: DeserializeOwned>(
-    bytes: &[u8],
-    what: &str,
-    payload: &[&str],
-) -> Result<T, SeaError> {
+/// Deserializes `T` from JSON, naming the offending key: wrong types and unknown keys (with
+/// `deny_unknown_fields`) are `invalid_options` (422), malformed syntax is `bad_request`
+/// (400).
+pub fn parse_json<T: DeserializeOwned>(bytes: &[u8], what: &str) -> Result<T, SeaError> {
     let de = &mut serde_json::Deserializer::from_slice(bytes);
     serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
-        if inner.is_data() && !payload.contains(&path.as_str()) {
+        if inner.is_data() {
             SeaError::BadOptions(at(&path, &inner))
         } else {
             SeaError::BadRequest(format!("invalid JSON {what}: {inner}"))
@@ -134,28 +129,76 @@ pub fn parse_json<T: DeserializeOwned>(
     })
 }
 
+/// Options from JSON members: unknown keys and wrong types are `invalid_options` (422)
+/// naming the key.
+pub fn parse_options(
+    members: serde_json::Map<String, serde_json::Value>,
+) -> Result<AffordanceOptions, SeaError> {
+    let mut unknown = Vec::new();
+    let value = serde_json::Value::Object(members);
+    let mut note = |path: serde_ignored::Path| unknown.push(path.to_string());
+    let de = serde_ignored::Deserializer::new(value, &mut note);
+    let options: AffordanceOptions = serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        SeaError::BadOptions(at(&path, e.inner()))
+    })?;
+    match unknown.first() {
+        Some(key) => Err(SeaError::BadOptions(format!(
+            "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, deadline_ms)"
+        ))),
+        None => Ok(options),
+    }
+}
+
 /// Options from key/value text pairs (query string, multipart fields).
 pub fn parse_pairs<'a>(
     pairs: impl IntoIterator<Item = (&'a str, &'a str)>,
 ) -> Result<AffordanceOptions, SeaError> {
-    let map: serde_json::Map<String, serde_json::Value> = pairs
-        .into_iter()
-        .map(|(k, v)| {
-            (
-                k.to_string(),
-                serde_json::Value::String(v.trim().to_string()),
-            )
-        })
-        .collect();
-    serde_path_to_error::deserialize(serde_json::Value::Object(map)).map_err(|e| {
-        let path = e.path().to_string();
-        SeaError::BadOptions(at(&path, e.inner()))
+    parse_options(
+        pairs
+            .into_iter()
+            .map(|(k, v)| {
+                (
+                    k.to_string(),
+                    serde_json::Value::String(v.trim().to_string()),
+                )
+            })
+            .collect(),
+    )
+}
+
+/// The JSON body form: an object with an `image` string (malformed: `bad_request`) and
+/// options beside it.
+pub fn parse_json_body(bytes: &[u8]) -> Result<AffordanceJson, SeaError> {
+    let value: serde_json::Value = serde_json::from_slice(bytes)
+        .map_err(|e| SeaError::BadRequest(format!("invalid JSON body: {e}")))?;
+    let serde_json::Value::Object(mut members) = value else {
+        return Err(SeaError::BadRequest(
+            "JSON body must be an object with an \"image\" member".into(),
+        ));
+    };
+    let image = match members.remove("image") {
+        Some(serde_json::Value::String(s)) => s,
+        Some(_) => {
+            return Err(SeaError::BadRequest(
+                "\"image\" must be a base64 string".into(),
+            ));
+        }
+        None => {
+            return Err(SeaError::BadRequest(
+                "JSON body has no \"image\" member".into(),
+            ));
+        }
+    };
+    Ok(AffordanceJson {
+        image,
+        options: parse_options(members)?,
     })
 }
 
 fn at(path: &str, e: &impl std::fmt::Display) -> String {
     if path == "." || path.is_empty() {
-        format!("{e} (known options: top_k, threshold, heatmap, heatmaps, deadline_ms)")
+        e.to_string()
     } else {
         format!("{path}: {e}")
     }

@@ -4,11 +4,14 @@ custom resources (ServiceMonitor, KServe) against what they must agree with, eve
 setting against the real binary's flags, probe paths and dashboard metrics against a
 running server.
 
-kustomize itself cannot be installed here (no PyPI/npm release); `render` applies the
-subset our overlays use — `resources`, `labels` and JSON6902 `patches` — with jsonpatch."""
+Overlays are rendered by `kubectl kustomize` where kubectl is installed; elsewhere by
+`render_subset`, which applies the subset our overlays use — `resources`, `labels` and
+JSON6902 `patches` — with jsonpatch. Where both exist, they must agree (so the fallback stays
+true); `test_renderer` prints which one ran."""
 
 import json
 import re
+import shutil
 import subprocess
 import urllib.request
 from pathlib import Path
@@ -25,13 +28,25 @@ CORE = {"ConfigMap", "Deployment", "Service", "HorizontalPodAutoscaler", "PodDis
 OVERLAYS = sorted(p.parent for p in (DEPLOY / "k8s" / "overlays").glob("*/kustomization.yaml"))
 
 
+KUBECTL = shutil.which("kubectl")
+
+
 def render(kdir: Path) -> list[dict]:
+    return render_kubectl(kdir) if KUBECTL else render_subset(kdir)
+
+
+def render_kubectl(kdir: Path) -> list[dict]:
+    out = subprocess.run([KUBECTL, "kustomize", str(kdir)], check=True, capture_output=True, text=True).stdout
+    return [d for d in yaml.safe_load_all(out) if d]
+
+
+def render_subset(kdir: Path) -> list[dict]:
     k = yaml.safe_load((kdir / "kustomization.yaml").read_text())
     assert set(k) <= {"apiVersion", "kind", "resources", "labels", "patches"}, f"{kdir}: uses more than render() knows"
     docs = []
     for r in k.get("resources", []):
         path = (kdir / r).resolve()
-        docs += render(path) if path.is_dir() else [d for d in yaml.safe_load_all(path.read_text()) if d]
+        docs += render_subset(path) if path.is_dir() else [d for d in yaml.safe_load_all(path.read_text()) if d]
     for group in k.get("labels", []):
         for d in docs:
             d["metadata"].setdefault("labels", {}).update(group["pairs"])
@@ -42,6 +57,15 @@ def render(kdir: Path) -> list[dict]:
         for d in hits:
             docs[docs.index(d)] = jsonpatch.apply_patch(d, yaml.safe_load(p["patch"]))
     return docs
+
+
+@pytest.mark.parametrize("kdir", [DEPLOY / "k8s" / "base", *OVERLAYS], ids=lambda p: p.name)
+def test_renderer(kdir):
+    print(f"rendered by {'kubectl kustomize (' + KUBECTL + ')' if KUBECTL else 'the JSON6902 subset'}")
+    if not KUBECTL:
+        pytest.skip("kubectl not installed: the subset renderer is the only one")
+    key = lambda d: (d["kind"], d["metadata"]["name"])  # noqa: E731
+    assert sorted(render_kubectl(kdir), key=key) == sorted(render_subset(kdir), key=key)
 
 
 def by_kind(docs: list[dict]) -> dict[str, dict]:
