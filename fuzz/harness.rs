@@ -43,6 +43,12 @@ pub fn image(data: &[u8]) {
     }
 }
 
+/// Whether the image pipeline refuses `data` (the regressions' inputs must stay refused: an
+/// error, never a tensor of padding).
+pub fn image_is_refused(data: &[u8]) -> bool {
+    imaging::preprocess(data, LIMITS, preprocess_spec()).is_err()
+}
+
 const CONTENT_TYPES: [&str; 7] = [
     "image/jpeg",
     "application/octet-stream",

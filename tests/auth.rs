@@ -80,6 +80,55 @@ async fn api_key_guards_predictions_and_admin_but_not_probes() {
     let r = pre("https://evil.example").await.unwrap();
     assert!(r.headers().get("access-control-allow-origin").is_none());
 
+    // OIP REST: inference and model metadata need the key; its health routes stay open.
+    let oip = serde_json::json!({"inputs": [{"name": "image", "shape": [1], "datatype": "BYTES",
+        "data": [base64::Engine::encode(&base64::engine::general_purpose::STANDARD, &img)]}]});
+    let infer = format!("{base}/v2/models/sea-tiny/infer");
+    let r = c.post(&infer).json(&oip).send().await.unwrap();
+    assert_eq!(r.status(), 401);
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert!(v["error"].as_str().unwrap().contains("API key"), "{v}");
+    let r = c
+        .post(&infer)
+        .bearer_auth("s3cret")
+        .json(&oip)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(
+        common::get_status(&c, format!("{base}/v2/models/sea-tiny")).await,
+        401
+    );
+    for open in ["/v2", "/v2/health/live", "/v2/health/ready"] {
+        assert_eq!(
+            common::get_status(&c, format!("{base}{open}")).await,
+            200,
+            "{open}"
+        );
+    }
+    // OIP gRPC: the same key in metadata.
+    use sea_serve::api::oip::grpc::pb as oip;
+    let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::connect(format!(
+        "http://{}",
+        server.grpc_addr
+    ))
+    .await
+    .unwrap();
+    let meta = || oip::ModelMetadataRequest {
+        name: "sea-tiny".into(),
+        version: String::new(),
+    };
+    let e = o.model_metadata(meta()).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+    let mut req = tonic::Request::new(meta());
+    req.metadata_mut()
+        .insert("authorization", "Bearer s3cret".parse().unwrap());
+    assert_eq!(
+        o.model_metadata(req).await.unwrap().into_inner().name,
+        "sea-tiny"
+    );
+
     // gRPC: the affordance service needs the key in metadata; health stays open.
     let mut g = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
         .await

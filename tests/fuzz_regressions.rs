@@ -41,3 +41,21 @@ fn http_request_inputs() {
 fn grpc_request_inputs() {
     assert!(replay("grpc_request", harness::grpc_request) >= 3);
 }
+
+/// Each image regression is an input the pipeline must refuse (the bug was accepting it:
+/// grey padding for a truncated JPEG, an allocation for a PNG bomb, a zero-sized image).
+#[test]
+fn image_regressions_stay_refused() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions/image");
+    let mut n = 0;
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        assert!(
+            harness::image_is_refused(&std::fs::read(&p).unwrap()),
+            "{} is accepted again",
+            p.display()
+        );
+        n += 1;
+    }
+    assert!(n >= 3);
+}

@@ -207,14 +207,16 @@ async fn health_goes_not_serving_serving_not_serving() {
     server.wait_loaded().await.unwrap();
     let second = watch.next().await.unwrap().unwrap().status;
     assert_eq!(second, ServingStatus::Serving as i32);
-    let named = health
-        .check(HealthCheckRequest {
-            service: "sea.v1.Affordance".into(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(named.status, ServingStatus::Serving as i32);
+    for service in ["sea.v1.Affordance", "inference.GRPCInferenceService"] {
+        let named = health
+            .check(HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(named.status, ServingStatus::Serving as i32, "{service}");
+    }
     let stopping = tokio::spawn(server.shutdown(Duration::from_secs(10)));
     let third = watch.next().await.unwrap().unwrap().status;
     assert_eq!(
@@ -228,7 +230,7 @@ async fn health_goes_not_serving_serving_not_serving() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn reflection_lists_both_services() {
+async fn reflection_lists_every_service_on_v1_and_v1alpha() {
     use tonic_reflection::pb::v1::ServerReflectionRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
@@ -259,10 +261,39 @@ async fn reflection_lists_both_services() {
         names.contains(&"sea.v1.Affordance".to_string()),
         "{names:?}"
     );
-    assert!(
-        names.contains(&"grpc.health.v1.Health".to_string()),
-        "{names:?}"
-    );
+    for service in ["grpc.health.v1.Health", "inference.GRPCInferenceService"] {
+        assert!(names.contains(&service.to_string()), "{names:?}");
+    }
     drop(resp);
+
+    // The older v1alpha interface (grpcio-reflection, grpcurl < 1.8, Postman) too.
+    use tonic_reflection::pb::v1alpha;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut old = v1alpha::server_reflection_client::ServerReflectionClient::new(channel);
+    let req = v1alpha::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            v1alpha::server_reflection_request::MessageRequest::ListServices(String::new()),
+        ),
+    };
+    let msg = old
+        .server_reflection_info(tokio_stream::iter(vec![req]))
+        .await
+        .unwrap()
+        .into_inner()
+        .next()
+        .await
+        .unwrap()
+        .unwrap();
+    let Some(v1alpha::server_reflection_response::MessageResponse::ListServicesResponse(list)) =
+        msg.message_response
+    else {
+        panic!("no v1alpha list")
+    };
+    assert!(list.service.iter().any(|s| s.name == "sea.v1.Affordance"));
     common::stop(server).await;
 }

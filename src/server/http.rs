@@ -102,6 +102,8 @@ async fn require_key(State(state): State<Arc<AppState>>, req: Request, next: Nex
         .and_then(|v| v.to_str().ok());
     match state.edge.api_key.check(auth) {
         Ok(()) => next.run(req).await,
+        // Each surface answers in its own error shape.
+        Err(e) if req.uri().path().starts_with("/v2/") => oip::rest::OipError(e).into_response(),
         Err(e) => e.into_response(),
     }
 }

@@ -1,10 +1,13 @@
 """Smoke test of examples/python/client.py (grpcio) against the real sea-serve binary, which
-also checks graceful shutdown: SIGTERM mid-stream, every frame answered, exit status 0."""
+also checks graceful shutdown: SIGTERM while a stream is provably open (its request side is
+held half-sent until the server has stopped being ready), every frame answered in order,
+exit status 0."""
 
 import signal
 import sys
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 import grpc
@@ -17,12 +20,18 @@ import client as sea_client  # noqa: E402
 
 @pytest.fixture(scope="module")
 def server(sea_server):
-    proc, _, grpc_addr = sea_server
-    return proc, grpc_addr
+    return sea_server
+
+
+def _ready(http: str) -> bool:
+    try:
+        return urllib.request.urlopen(f"http://{http}/readyz", timeout=1).status == 200
+    except OSError:  # 503 while draining, or refused once the listener closed
+        return False
 
 
 def test_unary_stream_and_graceful_shutdown(server):
-    proc, addr = server
+    proc, http, addr = server
     c = sea_client.Client(addr)
     img = (REPO / "models" / "sea-tiny" / "golden" / "case0.jpg").read_bytes()
     r = c.predict(img, top_k=3)
@@ -32,17 +41,33 @@ def test_unary_stream_and_graceful_shutdown(server):
         c.predict(b"not an image")
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
 
-    frames = [img] * 40
+    half_sent, draining = threading.Event(), threading.Event()
+
+    def frames():
+        for _ in range(20):
+            yield img
+        half_sent.set()
+        assert draining.wait(timeout=30), "the test never signalled"
+        for _ in range(20):
+            yield img
+
     results = {}
-    t = threading.Thread(target=lambda: results.update(out=c.stream(frames, top_k=1)))
+    t = threading.Thread(target=lambda: results.update(out=c.stream(frames(), top_k=1)))
     t.start()
-    time.sleep(0.3)  # the stream is in flight
+    assert half_sent.wait(timeout=30)
+    time.sleep(0.5)  # the first half is computed; the stream stays open
     proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + 10
+    while _ready(http) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not _ready(http), "SIGTERM must turn readiness off"
+    draining.set()
     t.join(timeout=60)
     assert proc.wait(timeout=60) == 0
     out = results["out"]
     assert [r.frame_id for r in out] == list(range(40)), "every frame answered, in order"
-    # Frames already computing finish; frames read after the drain began are refused.
+    # Frames sent before SIGTERM were answered; frames sent into the open stream after the
+    # drain began are refused, on the same stream.
     codes = ["ok" if not r.HasField("error") else r.error.code for r in out]
-    assert codes[0] == "ok" and set(codes) <= {"ok", "not_ready"}, codes
-    assert codes == sorted(codes, key=lambda c: c != "ok"), codes
+    assert set(codes[:20]) == {"ok"}, codes
+    assert set(codes[20:]) == {"not_ready"}, codes

@@ -26,8 +26,9 @@ use crate::error::SeaError;
 
 const HEADER_LENGTH: &str = "inference-header-content-length";
 
-/// An error in the protocol's shape.
-struct OipError(SeaError);
+/// An error in the protocol's shape: `{"error": "<message>"}` with the status of the one
+/// HTTP mapping.
+pub struct OipError(pub SeaError);
 
 impl From<SeaError> for OipError {
     fn from(e: SeaError) -> Self {

@@ -1,0 +1,141 @@
+//! The binary as a user runs it: `sea-serve predict` (the README's quick start) and
+//! `sea-serve serve` reloading its bundle on SIGHUP.
+
+mod common;
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_sea-serve");
+
+fn repo() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn golden() -> String {
+    common::bundle()
+        .join("golden/case0.jpg")
+        .display()
+        .to_string()
+}
+
+#[test]
+fn predict_prints_json_and_writes_the_overlay() {
+    let out = Command::new(BIN)
+        .current_dir(repo())
+        .args(["predict", "--default-top-k", "2", "--json", &golden()])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // --default-top-k is honoured (it used to be ignored in favour of predict's own 5).
+    assert_eq!(v["predictions"].as_array().unwrap().len(), 2, "{v}");
+    assert_eq!(v["predictions"][0]["action"], "beat");
+    assert_eq!(v["predictions"][0]["object"], "drum");
+    assert_eq!(v["predictions"][0]["heatmap"]["encoding"], "raw");
+
+    let dir = std::env::temp_dir().join(format!("sea-predict-{}", std::process::id()));
+    let out = Command::new(BIN)
+        .current_dir(repo())
+        .args(["predict", "--top-k", "3", "--overlay"])
+        .arg(&dir)
+        .arg(golden())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(text.contains("1. I will beat the drum"), "{text}");
+    assert!(text.contains("3. "), "{text}");
+    let overlay = image::open(dir.join("case0.overlay.png")).unwrap();
+    let input = image::open(golden()).unwrap();
+    assert_eq!(
+        (overlay.width(), overlay.height()),
+        (input.width(), input.height())
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+
+    let out = Command::new(BIN)
+        .current_dir(repo())
+        .args(["predict", "no-such-file.jpg"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-file.jpg"));
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn model_version(url: &str) -> Option<String> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let r = reqwest::get(url).await.ok()?;
+        let v: serde_json::Value = r.json().await.ok()?;
+        v["version"].as_str().map(str::to_string)
+    })
+}
+
+fn signal(pid: u32, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill {sig} {pid}");
+}
+
+fn wait_for(what: &str, mut done: impl FnMut() -> bool) {
+    let until = Instant::now() + Duration::from_secs(60);
+    while !done() {
+        assert!(Instant::now() < until, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn sighup_reloads_the_bundle_from_disk() {
+    let bundle = common::copy_bundle("sighup");
+    let (http, grpc) = (free_port(), free_port());
+    let mut child = Command::new(BIN)
+        .current_dir(repo())
+        .args(["serve", "--http-addr", &format!("127.0.0.1:{http}")])
+        .args(["--grpc-addr", &format!("127.0.0.1:{grpc}"), "--model"])
+        .arg(&bundle)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let url = format!("http://127.0.0.1:{http}/v1/model");
+    wait_for("the server", || model_version(&url).is_some());
+    assert_eq!(model_version(&url).as_deref(), Some("0.1.0"));
+
+    let path = bundle.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["version"] = "0.3.0".into();
+    std::fs::write(&path, serde_json::to_string(&m).unwrap()).unwrap();
+    signal(child.id(), "-HUP");
+    wait_for("the reload", || {
+        model_version(&url).as_deref() == Some("0.3.0")
+    });
+
+    signal(child.id(), "-TERM");
+    let status = child.wait().unwrap();
+    assert!(status.success(), "exit after SIGTERM: {status}");
+    let _ = std::fs::remove_dir_all(&bundle);
+}
