@@ -9,7 +9,22 @@ use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer
 use image::{DynamicImage, ImageDecoder, ImageReader};
 
 use crate::error::{Result, SeaError};
-use crate::model::manifest::Preprocess;
+use serde::{Deserialize, Serialize};
+
+/// How an image becomes the model's input tensor (the manifest's `preprocess`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Preprocess {
+    pub width: u32,
+    pub height: u32,
+    pub resize: String,
+    #[serde(default)]
+    pub keep_aspect: bool,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub channel_order: String,
+    pub layout: String,
+    pub scale: f32,
+}
 
 /// Limits checked on the declared image header, before decoding.
 #[derive(Debug, Clone, Copy)]

@@ -1,6 +1,6 @@
 //! Open Inference Protocol v2 over REST: the JSON tensor form with base64 images, the
 //! binary-data extension, and each malformed request's 4xx in the protocol's error shape.
-//! (tritonclient against the binary: models/tests/test_oip_tritonclient.py.)
+//! (tritonclient against the binary: tests/python/test_oip_tritonclient.py.)
 
 mod common;
 

@@ -8,14 +8,21 @@ use axum::body::Body;
 use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 use utoipa::ToSchema;
 
-use super::edge::http::{ErrorBody, read_body};
-use super::native::types::{ReloadRequest, parse_json};
+use super::edge::http::{ErrorBody, parse_json, read_body};
 use super::state::AppState;
 use crate::error::SeaError;
+
+/// The JSON body of `POST /admin/reload`.
+#[derive(Debug, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReloadRequest {
+    /// Bundle directory to load (default: the current one, re-read from disk).
+    pub model: Option<String>,
+}
 
 /// A probe's answer.
 #[derive(Debug, Serialize, ToSchema)]

@@ -5,12 +5,12 @@
 
 use utoipa::OpenApi;
 
-use super::admin::{self, ProbeStatus};
+use super::admin::{self, ProbeStatus, ReloadRequest};
 use super::edge::http::{ErrorBody, ErrorDetail};
 use super::native::http;
 use super::native::types::{
     AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, HeatmapEncoding,
-    HeatmapJson, HeatmapsParam, ModelRef, Point, PredictionJson, ReloadRequest, Size, TimingMs,
+    HeatmapJson, HeatmapsParam, ModelRef, Point, PredictionJson, Size, TimingMs,
 };
 
 #[derive(OpenApi)]

@@ -29,20 +29,7 @@ pub struct Manifest {
     pub files: BTreeMap<String, FileSpec>,
 }
 
-/// How an image becomes the model's input tensor.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Preprocess {
-    pub width: u32,
-    pub height: u32,
-    pub resize: String,
-    #[serde(default)]
-    pub keep_aspect: bool,
-    pub mean: [f32; 3],
-    pub std: [f32; 3],
-    pub channel_order: String,
-    pub layout: String,
-    pub scale: f32,
-}
+pub use crate::imaging::Preprocess;
 
 /// Patch grid of `patch_embeds`.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]

@@ -8,6 +8,7 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use bytes::Bytes;
 use serde::Serialize;
+use serde::de::DeserializeOwned;
 use utoipa::ToSchema;
 
 use crate::api::state::EdgeConfig;
@@ -110,4 +111,29 @@ pub fn content_type(h: &HeaderMap) -> String {
                 .to_ascii_lowercase()
         })
         .unwrap_or_default()
+}
+
+/// Deserializes `T` from JSON, naming the offending key: wrong types and unknown keys (with
+/// `deny_unknown_fields`) are `invalid_options` (422), malformed syntax is `bad_request`
+/// (400).
+pub fn parse_json<T: DeserializeOwned>(bytes: &[u8], what: &str) -> Result<T, SeaError> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        if inner.is_data() {
+            SeaError::BadOptions(at(&path, &inner))
+        } else {
+            SeaError::BadRequest(format!("invalid JSON {what}: {inner}"))
+        }
+    })
+}
+
+/// A deserialisation error with the path of the key it is about (`top_k: invalid type ...`).
+pub fn at(path: &str, e: &impl std::fmt::Display) -> String {
+    if path == "." || path.is_empty() {
+        e.to_string()
+    } else {
+        format!("{path}: {e}")
+    }
 }

@@ -4,11 +4,12 @@
 
 use base64::Engine as _;
 use base64::engine::general_purpose::STANDARD as B64;
-use serde::de::{DeserializeOwned, Error as _};
+use serde::de::Error as _;
 use serde::{Deserialize, Deserializer, Serialize};
 use utoipa::ToSchema;
 
 use crate::api::edge::f32_le_bytes;
+use crate::api::edge::http::at;
 use crate::engine::{
     HeatmapData, HeatmapFormat, HeatmapScope, PairPrediction, PredictOptions, Prediction, Timing,
 };
@@ -82,14 +83,6 @@ pub struct AffordanceForm {
     pub options: AffordanceOptions,
 }
 
-/// The JSON body of `POST /admin/reload`.
-#[derive(Debug, Default, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct ReloadRequest {
-    /// Bundle directory to load (default: the current one, re-read from disk).
-    pub model: Option<String>,
-}
-
 /// A number given as a number or as a string holding one; `null` is absent.
 fn loose<'de, D, T>(d: D) -> Result<Option<T>, D::Error>
 where
@@ -111,22 +104,6 @@ where
             .map(Some)
             .map_err(|_| D::Error::custom(format!("{s:?} is not a valid number here"))),
     }
-}
-
-/// Deserializes `T` from JSON, naming the offending key: wrong types and unknown keys (with
-/// `deny_unknown_fields`) are `invalid_options` (422), malformed syntax is `bad_request`
-/// (400).
-pub fn parse_json<T: DeserializeOwned>(bytes: &[u8], what: &str) -> Result<T, SeaError> {
-    let de = &mut serde_json::Deserializer::from_slice(bytes);
-    serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
-        let inner = e.into_inner();
-        if inner.is_data() {
-            SeaError::BadOptions(at(&path, &inner))
-        } else {
-            SeaError::BadRequest(format!("invalid JSON {what}: {inner}"))
-        }
-    })
 }
 
 /// Options from JSON members: unknown keys and wrong types are `invalid_options` (422)
@@ -194,14 +171,6 @@ pub fn parse_json_body(bytes: &[u8]) -> Result<AffordanceJson, SeaError> {
         image,
         options: parse_options(members)?,
     })
-}
-
-fn at(path: &str, e: &impl std::fmt::Display) -> String {
-    if path == "." || path.is_empty() {
-        e.to_string()
-    } else {
-        format!("{path}: {e}")
-    }
 }
 
 impl AffordanceOptions {
