@@ -71,6 +71,22 @@ fn predict_prints_json_and_writes_the_overlay() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-file.jpg"));
 }
 
+#[test]
+fn a_missing_runtime_library_is_its_own_error() {
+    let out = Command::new(BIN)
+        .current_dir(repo())
+        .args(["predict", "--ort-lib", "/nonexistent/libonnxruntime.so", &golden()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("ONNX Runtime library not found") && err.contains("/nonexistent/"),
+        "{err}"
+    );
+    assert!(!err.contains("bundle"), "not reported as a bundle problem: {err}");
+}
+
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
