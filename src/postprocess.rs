@@ -159,11 +159,6 @@ pub fn png_gray(map: &[f32], w: u32, h: u32) -> Vec<u8> {
     out.into_inner()
 }
 
-/// Little-endian f32 bytes, row-major.
-pub fn raw_f32(map: &[f32]) -> Vec<u8> {
-    map.iter().flat_map(|v| v.to_le_bytes()).collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
