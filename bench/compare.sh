@@ -4,6 +4,7 @@
 # machine's load hits both alike. Used to show a change costs no throughput or latency.
 #   bench/compare.sh OLD_BINARY NEW_BINARY [OUT.csv]
 #   SEA_BENCH_ROUNDS=3 SEA_BENCH_SECONDS=8 SEA_BENCH_LEVELS=1,8,32 bench/compare.sh ...
+#   SEA_BENCH_BIN=path/to/sea-bench skips building the load generator.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 A=$1 B=$2 OUT=${3:-docs/benchmarks/compare.csv}
@@ -13,7 +14,8 @@ LEVELS=${SEA_BENCH_LEVELS:-1,8,32}
 THREADS=${SEA_BENCH_THREADS:-$(nproc)}
 ./scripts/setup-ort.sh
 ./scripts/setup-venv.sh
-cargo build --profile perf -p sea-bench --bins
+BENCH=${SEA_BENCH_BIN:-target/perf/sea-bench}
+[[ -n ${SEA_BENCH_BIN:-} ]] || cargo build --profile perf -p sea-bench --bins
 IMG=$(mktemp --suffix .jpg)
 trap 'rm -f "$IMG"' EXIT
 # The request image of bench/run.sh: a synthetic scene from the bundle, upscaled to 640x480.
@@ -33,7 +35,7 @@ for round in $(seq "$ROUNDS"); do
     wait_ready http://127.0.0.1:18080/readyz
     for proto in http grpc; do
       url=http://127.0.0.1:18080/v1/affordance; [[ $proto == grpc ]] && url=http://127.0.0.1:15051
-      target/perf/sea-bench load --url "$url" --protocol "$proto" --image "$IMG" --concurrency "$LEVELS" \
+      "$BENCH" load --url "$url" --protocol "$proto" --image "$IMG" --concurrency "$LEVELS" \
         --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label tiny | tail -n +2 | sed "s/^/$round,$side,/" >> "$OUT"
     done
     kill -TERM $pid; wait $pid || true

@@ -53,6 +53,33 @@ for m in $MODELS; do
   kill -TERM $pid; wait $pid || true
 done
 rm -f "$IMG"
+# Real photographs at camera resolutions (bench/photos.sh), sea-tiny over HTTP: throughput
+# and latency at concurrency 1 and 16, the raw ceiling at each photo's heatmap size, and the
+# server's own per-stage times one request at a time.
+if [[ " $MODELS " == *" tiny "* ]]; then
+  PHOTOS=$(./bench/photos.sh)
+  : > "$OUT/photos-load.csv"; : > "$OUT/photos-stages.csv"; : > "$OUT/photos-ceiling.csv"
+  for res in 640x480 1280x720 1920x1080; do
+    $BIN/sea-bench ceiling --model models/sea-tiny --threads "$THREADS" --seconds "$SECONDS_PER" --batches 1,16 \
+      --width "${res%x*}" --height "${res#*x}" --label "raw-ort-$res" >> "$OUT/photos-ceiling.csv"
+  done
+  SEA_LOG_FORMAT=json $BIN/sea-serve serve --model models/sea-tiny --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
+    --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2>/dev/null &
+  pid=$!
+  wait_ready http://127.0.0.1:18080/readyz
+  for photo in "$PHOTOS"/*.jpg; do
+    name=$(basename "$photo" .jpg)
+    $BIN/sea-bench load --url http://127.0.0.1:18080/v1/affordance --protocol http --image "$photo" --concurrency 1,16 \
+      --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "tiny/$name" >> "$OUT/photos-load.csv"
+  done
+  $PY bench/stages.py http://127.0.0.1:18080/v1/affordance "$PHOTOS"/*.jpg --label default >> "$OUT/photos-stages.csv"
+  $PY bench/stages.py http://127.0.0.1:18080/v1/affordance "$PHOTOS"/*.jpg --label heatmap_size=grid \
+    --query '?heatmap_size=grid' | tail -n +2 >> "$OUT/photos-stages.csv"
+  kill -TERM $pid; wait $pid || true
+  for f in photos-load photos-ceiling; do
+    awk 'NR==1 || !/^system,/' "$OUT/$f.csv" > "$OUT/$f.tmp" && mv "$OUT/$f.tmp" "$OUT/$f.csv"
+  done
+fi
 # Per-model files (a run of some models keeps the others' results), merged with one header.
 for f in ceiling load; do
   cat $(ls "$OUT"/{tiny,base,base-int8}-$f.csv 2>/dev/null) | awk 'NR==1 || !/^system,/' > "$OUT/$f.csv"

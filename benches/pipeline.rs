@@ -101,6 +101,52 @@ fn bench(c: &mut Criterion) {
     c.bench_function("postprocess/png_encode640x480", |b| {
         b.iter(|| black_box(pp::png_gray(black_box(&map), 640, 480)))
     });
+    for (w, h) in [(640usize, 480usize), (1920, 1080)] {
+        c.bench_function(
+            &format!("postprocess/heatmap{w}x{h}_png_separate_passes"),
+            |b| {
+                b.iter(|| {
+                    let mut map = pp::upsample(black_box(&grid), gw, gh, w, h);
+                    pp::normalise_threshold(&mut map, 0.5);
+                    black_box(pp::stats(&map, w));
+                    black_box(pp::png_gray(&map, w as u32, h as u32))
+                })
+            },
+        );
+        c.bench_function(&format!("postprocess/heatmap{w}x{h}_png_rendered"), |b| {
+            b.iter(|| {
+                let (px, s) = pp::render(black_box(&grid), gw, gh, w, h, 0.5, true);
+                let pp::MapPixels::Gray8(px) = px else {
+                    unreachable!()
+                };
+                black_box(s);
+                black_box(pp::png_gray8(&px, w as u32, h as u32))
+            })
+        });
+    }
+    photos(c, &spec, limits);
+}
+
+/// Real photographs at camera resolutions (`bench/photos.sh`, when fetched): decode +
+/// resize + normalise, as served.
+fn photos(c: &mut Criterion, spec: &sea_serve::imaging::Preprocess, limits: ImageLimits) {
+    let Ok(dir) = std::fs::read_dir("target/bench-photos") else {
+        eprintln!("no target/bench-photos: run bench/photos.sh for the photo benchmarks");
+        return;
+    };
+    let mut files: Vec<_> = dir.filter_map(|e| Some(e.ok()?.path())).collect();
+    files.sort();
+    for path in files {
+        let name = path
+            .file_stem()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .to_string();
+        let bytes = std::fs::read(&path).expect("photo");
+        c.bench_function(&format!("photo/{name}/preprocess"), |b| {
+            b.iter(|| black_box(imaging::preprocess(black_box(&bytes), limits, spec).unwrap()))
+        });
+    }
 }
 
 criterion_group!(benches, bench);

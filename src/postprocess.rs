@@ -145,6 +145,152 @@ pub fn stats(map: &[f32], w: usize) -> MapStats {
     }
 }
 
+/// A rendered heatmap's pixels: the values, or their 8-bit quantisation (for PNG).
+#[derive(Debug, Clone, PartialEq)]
+pub enum MapPixels {
+    Values(Vec<f32>),
+    Gray8(Vec<u8>),
+}
+
+/// The first and last index of each run of equal source cells: where a bilinear sample can
+/// take its extreme values within the run (it is linear in the weight there).
+fn run_ends(src: &[(usize, usize, f32)]) -> Vec<usize> {
+    let mut ends = Vec::new();
+    for i in 0..src.len() {
+        let starts = i == 0 || src[i - 1].0 != src[i].0;
+        let stops = i + 1 == src.len() || src[i + 1].0 != src[i].0;
+        if starts || stops {
+            ends.push(i);
+        }
+    }
+    ends
+}
+
+/// The served heatmap of a `gw`×`gh` grid at `w`×`h` in one pass, without materialising
+/// intermediate maps: bilinear upsampling with half-pixel centres (as [`upsample`]),
+/// min-max normalisation over the *upsampled* values (their extremes are found exactly from
+/// the grid: a bilinear sample is linear in each weight, so within a cell the extremes sit
+/// at the cell's first and last samples on each axis), β, and the [`MapStats`]. With
+/// `gray8` the pixels come out quantised for [`png_gray8`]. Equal to `upsample` +
+/// [`normalise_threshold`] + [`stats`] up to float rounding (tested).
+pub fn render(
+    grid: &[f32],
+    gw: usize,
+    gh: usize,
+    w: usize,
+    h: usize,
+    beta: f32,
+    gray8: bool,
+) -> (MapPixels, MapStats) {
+    let (sx, sy) = (gw as f32 / w as f32, gh as f32 / h as f32);
+    let xs: Vec<(usize, usize, f32)> = (0..w).map(|x| source(x, sx, gw)).collect();
+    let ys: Vec<(usize, usize, f32)> = (0..h).map(|y| source(y, sy, gh)).collect();
+    // Each grid row upsampled horizontally once; an output row is then one lerp of two.
+    let rows: Vec<f32> = grid
+        .chunks_exact(gw)
+        .flat_map(|g| {
+            xs.iter()
+                .map(|&(x0, x1, lx)| (1.0 - lx) * g[x0] + lx * g[x1])
+        })
+        .collect();
+    let row = |y: usize, out: &mut [f32]| {
+        let (y0, y1, ly) = ys[y];
+        let (r0, r1) = (&rows[y0 * w..(y0 + 1) * w], &rows[y1 * w..(y1 + 1) * w]);
+        for ((o, a), b) in out.iter_mut().zip(r0).zip(r1) {
+            *o = (1.0 - ly) * a + ly * b;
+        }
+    };
+    let mut buf = vec![0f32; w];
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    let x_ends = run_ends(&xs);
+    for y in run_ends(&ys) {
+        row(y, &mut buf);
+        for &x in &x_ends {
+            lo = lo.min(buf[x]);
+            hi = hi.max(buf[x]);
+        }
+    }
+    let inv = 1.0 / (hi - lo + 1e-10);
+    let mut values = if gray8 { Vec::new() } else { vec![0f32; w * h] };
+    let mut gray = if gray8 { vec![0u8; w * h] } else { Vec::new() };
+    let mut acc = StatsAcc::default();
+    for y in 0..h {
+        row(y, &mut buf);
+        for v in buf.iter_mut() {
+            let n = (*v - lo) * inv;
+            *v = if n < beta { 0.0 } else { n };
+        }
+        acc.add_row(&buf, y);
+        if gray8 {
+            for (g, v) in gray[y * w..(y + 1) * w].iter_mut().zip(&buf) {
+                *g = (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+            }
+        } else {
+            values[y * w..(y + 1) * w].copy_from_slice(&buf);
+        }
+    }
+    let pixels = if gray8 {
+        MapPixels::Gray8(gray)
+    } else {
+        MapPixels::Values(values)
+    };
+    (pixels, acc.finish(w, h))
+}
+
+/// [`MapStats`] gathered row by row.
+#[derive(Default)]
+struct StatsAcc {
+    peak: Option<(usize, usize, f32)>,
+    bbox: Option<[usize; 4]>,
+    nonzero: usize,
+}
+
+impl StatsAcc {
+    fn add_row(&mut self, row: &[f32], y: usize) {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        if self.peak.is_none_or(|(_, _, v)| max > v)
+            && let Some(x) = row.iter().position(|&v| v == max)
+        {
+            self.peak = Some((x, y, max));
+        }
+        let n = row.iter().filter(|&&v| v > 0.0).count();
+        if n == 0 {
+            return;
+        }
+        self.nonzero += n;
+        let first = row.iter().position(|&v| v > 0.0).unwrap_or(0);
+        let last = row.iter().rposition(|&v| v > 0.0).unwrap_or(0);
+        self.bbox = Some(match self.bbox {
+            None => [first, y, last, y],
+            Some([x0, y0, x1, _]) => [x0.min(first), y0, x1.max(last), y],
+        });
+    }
+
+    fn finish(self, w: usize, h: usize) -> MapStats {
+        let (px, py) = self.peak.map_or((0, 0), |(x, y, _)| (x, y));
+        MapStats {
+            peak: (px as u32, py as u32),
+            bbox: self.bbox.map(|b| b.map(|v| v as u32)),
+            coverage: if w * h == 0 {
+                0.0
+            } else {
+                self.nonzero as f32 / (w * h) as f32
+            },
+        }
+    }
+}
+
+/// 8-bit grayscale PNG of already quantised pixels ([`render`] with `gray8`). Fast
+/// compression and no row filter: heatmaps are mostly zeros, so filters buy little size
+/// and cost most of the encoding time.
+pub fn png_gray8(px: &[u8], w: u32, h: u32) -> Vec<u8> {
+    let mut out = Cursor::new(Vec::new());
+    // Encoding an in-memory buffer of the right length cannot fail.
+    let _ = PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::NoFilter)
+        .write_image(px, w, h, ExtendedColorType::L8);
+    out.into_inner()
+}
+
 /// 8-bit grayscale PNG of a [0,1] map (value · 255, rounded). Fast compression: heatmaps
 /// are mostly zeros, so it costs little size and saves most of the encoding time.
 pub fn png_gray(map: &[f32], w: u32, h: u32) -> Vec<u8> {
@@ -181,6 +327,87 @@ mod tests {
         assert_eq!(s.peak, (1, 1));
         assert_eq!(s.bbox, Some([0, 1, 1, 1]));
         assert!((s.coverage - 0.5).abs() < 1e-6);
+    }
+
+    /// A deterministic pseudo-random grid (no test dependency on a RNG crate).
+    fn grid(gw: usize, gh: usize, seed: u32) -> Vec<f32> {
+        let mut x = seed.wrapping_mul(2_654_435_761).max(1);
+        (0..gw * gh)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                (x % 10_000) as f32 / 5_000.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn render_equals_upsample_normalise_and_stats() {
+        for (i, &(gw, gh, w, h)) in [
+            (8, 8, 640, 480),
+            (8, 8, 128, 128),
+            (14, 14, 1920, 1080),
+            (8, 8, 7, 5),
+            (3, 2, 1, 1),
+            (8, 8, 481, 263),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let g = grid(gw, gh, i as u32 + 1);
+            for beta in [0.0, 0.5] {
+                let mut want = upsample(&g, gw, gh, w, h);
+                normalise_threshold(&mut want, beta);
+                let want_stats = stats(&want, w);
+                let (MapPixels::Values(got), got_stats) = render(&g, gw, gh, w, h, beta, false)
+                else {
+                    panic!("values asked for")
+                };
+                let diff = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    // a value within rounding of β may fall on either side of the cut
+                    .filter(|d| *d < beta.max(1e-3) * 0.99 || beta == 0.0)
+                    .fold(0f32, f32::max);
+                assert!(diff < 2e-6, "{gw}x{gh} -> {w}x{h}, β {beta}: {diff}");
+                let (gp, wp) = (got_stats.peak, want_stats.peak);
+                let peak_value = |p: (u32, u32)| want[p.1 as usize * w + p.0 as usize];
+                assert!(
+                    (peak_value(gp) - peak_value(wp)).abs() < 2e-6,
+                    "{gp:?} vs {wp:?}"
+                );
+                assert!((got_stats.coverage - want_stats.coverage).abs() < 1e-3);
+                match (got_stats.bbox, want_stats.bbox) {
+                    (Some(a), Some(b)) => assert!(
+                        a.iter().zip(&b).all(|(p, q)| p.abs_diff(*q) <= 1),
+                        "{a:?} vs {b:?}"
+                    ),
+                    (a, b) => assert_eq!(a, b),
+                }
+                let (MapPixels::Gray8(px), s8) = render(&g, gw, gh, w, h, beta, true) else {
+                    panic!("gray8 asked for")
+                };
+                assert_eq!(s8, got_stats);
+                let quantised: Vec<u8> = got
+                    .iter()
+                    .map(|v| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
+                    .collect();
+                assert_eq!(px, quantised);
+            }
+        }
+    }
+
+    #[test]
+    fn gray8_png_round_trips() {
+        let (MapPixels::Gray8(px), _) = render(&grid(8, 8, 9), 8, 8, 64, 48, 0.5, true) else {
+            panic!()
+        };
+        let img = image::load_from_memory(&png_gray8(&px, 64, 48))
+            .unwrap()
+            .to_luma8();
+        assert_eq!(img.as_raw(), &px);
     }
 
     #[test]

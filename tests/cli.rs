@@ -75,7 +75,12 @@ fn predict_prints_json_and_writes_the_overlay() {
 fn a_missing_runtime_library_is_its_own_error() {
     let out = Command::new(BIN)
         .current_dir(repo())
-        .args(["predict", "--ort-lib", "/nonexistent/libonnxruntime.so", &golden()])
+        .args([
+            "predict",
+            "--ort-lib",
+            "/nonexistent/libonnxruntime.so",
+            &golden(),
+        ])
         .output()
         .unwrap();
     assert!(!out.status.success());
@@ -84,7 +89,10 @@ fn a_missing_runtime_library_is_its_own_error() {
         err.contains("ONNX Runtime library not found") && err.contains("/nonexistent/"),
         "{err}"
     );
-    assert!(!err.contains("bundle"), "not reported as a bundle problem: {err}");
+    assert!(
+        !err.contains("bundle"),
+        "not reported as a bundle problem: {err}"
+    );
 }
 
 fn free_port() -> u16 {

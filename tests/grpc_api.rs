@@ -84,6 +84,29 @@ async fn unary_matches_http_for_the_same_image() {
             .map(|x| x as u32)
     );
 
+    // heatmap_size over gRPC: the model's input size, with the scale back to the image.
+    let small = client(&server)
+        .await
+        .predict(pb::PredictRequest {
+            heatmap_size: "model".into(),
+            ..frame(common::golden_image(), 8)
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let sh = small.predictions[0].heatmap.as_ref().unwrap();
+    assert_eq!((sh.width, sh.height), (128, 128));
+    assert!((sh.scale_x - small.width as f32 / 128.0).abs() < 1e-5);
+    let e = client(&server)
+        .await
+        .predict(pb::PredictRequest {
+            heatmap_size: "huge".into(),
+            ..frame(common::golden_image(), 9)
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+
     let info = client(&server)
         .await
         .get_model(pb::GetModelRequest {})

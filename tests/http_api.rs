@@ -548,3 +548,62 @@ async fn deadlines_and_departed_clients_are_not_computed() {
     );
     common::stop(server).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn heatmap_size_picks_the_resolution_and_states_the_scale() {
+    let (server, base) = common::start(&[]).await;
+    let c = reqwest::Client::new();
+    let img = common::golden_image();
+    let (iw, ih) = image::load_from_memory(&img)
+        .map(|i| (i.width(), i.height()))
+        .unwrap();
+    let ask = |size: &str| {
+        c.post(format!(
+            "{base}/v1/affordance?heatmap=raw&top_k=1&heatmap_size={size}"
+        ))
+        .header("content-type", "image/jpeg")
+        .body(img.clone())
+        .send()
+    };
+    let longer = iw.max(ih);
+    let side = |v: u32| (v * 32 / longer).max(1);
+    for (size, want) in [
+        ("image", (iw, ih)),
+        ("model", (128, 128)),
+        ("grid", (8, 8)),
+        ("40x30", (40, 30)),
+        ("max_side=32", (side(iw), side(ih))),
+        ("max_side=100000", (iw, ih)),
+    ] {
+        let r = ask(size).await.unwrap();
+        assert_eq!(r.status(), 200, "{size}");
+        let v: Value = r.json().await.unwrap();
+        let h = &v["predictions"][0]["heatmap"];
+        assert_eq!(
+            (
+                h["width"].as_u64().unwrap() as u32,
+                h["height"].as_u64().unwrap() as u32
+            ),
+            want,
+            "{size}"
+        );
+        let floats = B64.decode(h["data"].as_str().unwrap()).unwrap();
+        assert_eq!(floats.len(), 4 * (want.0 * want.1) as usize, "{size}");
+        let scale = h["scale"].as_array().unwrap();
+        assert!((scale[0].as_f64().unwrap() - f64::from(iw) / f64::from(want.0)).abs() < 1e-4);
+        assert!((scale[1].as_f64().unwrap() - f64::from(ih) / f64::from(want.1)).abs() < 1e-4);
+        let (px, py) = (
+            h["peak"]["x"].as_u64().unwrap(),
+            h["peak"]["y"].as_u64().unwrap(),
+        );
+        assert!(
+            px < u64::from(want.0) && py < u64::from(want.1),
+            "{size}: peak in heatmap pixels"
+        );
+    }
+    for bad in ["0x5", "big", "max_side=0", "99999x2"] {
+        let r = ask(bad).await.unwrap();
+        assert_eq!(r.status(), 422, "{bad}");
+    }
+    common::stop(server).await;
+}

@@ -73,6 +73,25 @@ async fn json_and_binary_infer_agree_and_bad_requests_get_4xx() {
     let s0 = f32::from_le_bytes(scores[..4].try_into().unwrap());
     assert!((s0 as f64 - j["outputs"][1]["data"][0].as_f64().unwrap()).abs() < 1e-6);
 
+    // heatmap_size: the grid (8x8) instead of the model size; per-image sizes are refused.
+    let sized = |size: &str| {
+        json!({"parameters": {"heatmap_size": size},
+        "inputs": [{"name": "image", "shape": [1], "datatype": "BYTES", "data": [b64.clone()]}],
+        "outputs": [{"name": "heatmap"}]})
+    };
+    let r = c.post(&url).json(&sized("grid")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let j: Value = r.json().await.unwrap();
+    assert_eq!(j["outputs"][0]["shape"], json!([1, 8, 8]));
+    assert_eq!(j["outputs"][0]["data"].as_array().unwrap().len(), 64);
+    let r = c
+        .post(&url)
+        .json(&sized("max_side=64"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+
     // Malformed requests: status and {"error": message}.
     let input = |shape: Value, datatype: &str, data: Value| json!({"inputs": [{"name": "image", "shape": shape, "datatype": datatype, "data": data}]});
     let cases = [

@@ -29,9 +29,14 @@ def test_training_smoke_run_loss_falls_and_export_is_exact(small_data, tmp_path)
     index = json.loads((out / "golden" / "index.json").read_text())
     assert len(index["cases"]) == 4
     res = evaluate(Bundle(out), small_data, "Seen")
-    assert res["images"] > 0 and 0 <= res["overall"]["T_a@1"] <= 1
+    # The smoke run learns: action accuracy well above chance (measured 0.31 after 6
+    # epochs on this data, deterministic; chance is 1/14 ≈ 0.07), int8 keeping most of it.
+    chance = 1 / len(ck["actions"])
+    assert res["images"] > 0 and res["overall"]["T_a@1"] > 2 * chance, res["overall"]
     res8 = evaluate(Bundle(out, vision_file="vision.int8.onnx"), small_data, "Seen")
     assert res8["images"] == res["images"]
+    print("int8", res8["overall"])
+    assert res8["overall"]["T_a@1"] > 2 * chance, res8["overall"]
 
 
 def test_training_is_deterministic(small_data, tmp_path):

@@ -6,7 +6,7 @@ use super::{
     RawOutput, Timing, ms,
 };
 use crate::model::ModelSpec;
-use crate::postprocess as pp;
+use crate::postprocess::{self as pp, MapPixels};
 
 /// The top `k` intentions of one image, with heatmaps at β as `options` ask.
 pub fn answer(
@@ -19,7 +19,8 @@ pub fn answer(
     let m = &spec.manifest;
     let out = &raw.inference.output;
     let scores = spec.scores(&out.action_logits, &out.object_logits);
-    let (w, h) = options.heatmap_size.unwrap_or((raw.width, raw.height));
+    let (w, h) = options.heatmap_size.resolve((raw.width, raw.height), spec);
+    let scale = (raw.width as f32 / w as f32, raw.height as f32 / h as f32);
     let predictions = pp::top_k(&scores.pairs, k)
         .into_iter()
         .enumerate()
@@ -28,8 +29,22 @@ pub fn answer(
             let wants_map = options.heatmap != HeatmapFormat::None
                 && (rank == 0 || options.heatmaps == HeatmapScope::All);
             let heatmap = wants_map.then(|| {
-                let map = spec.heatmap(&out.patch_embeds, &pair.text_embed, w, h, beta);
-                heatmap(map, w, h, beta, options.heatmap)
+                let png = options.heatmap == HeatmapFormat::Png;
+                let text = &pair.text_embed;
+                let (pixels, s) = spec.render_heatmap(&out.patch_embeds, text, (w, h), beta, png);
+                Heatmap {
+                    width: w,
+                    height: h,
+                    threshold: beta,
+                    scale,
+                    data: match pixels {
+                        MapPixels::Gray8(px) => HeatmapData::Png(pp::png_gray8(&px, w, h)),
+                        MapPixels::Values(v) => HeatmapData::Values(v),
+                    },
+                    peak: s.peak,
+                    bbox: s.bbox,
+                    coverage: s.coverage,
+                }
             });
             PairPrediction {
                 rank: rank + 1,
@@ -55,22 +70,5 @@ pub fn answer(
             inference: ms(raw.inference.compute),
             ..Timing::default()
         },
-    }
-}
-
-fn heatmap(map: Vec<f32>, width: u32, height: u32, beta: f32, format: HeatmapFormat) -> Heatmap {
-    let s = pp::stats(&map, width as usize);
-    let data = match format {
-        HeatmapFormat::Png => HeatmapData::Png(pp::png_gray(&map, width, height)),
-        HeatmapFormat::Values | HeatmapFormat::None => HeatmapData::Values(map),
-    };
-    Heatmap {
-        width,
-        height,
-        threshold: beta,
-        data,
-        peak: s.peak,
-        bbox: s.bbox,
-        coverage: s.coverage,
     }
 }

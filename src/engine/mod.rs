@@ -48,6 +48,96 @@ pub enum HeatmapScope {
     All,
 }
 
+/// The size heatmaps are rendered at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum HeatmapSize {
+    /// The displayed image size (after EXIF orientation).
+    #[default]
+    Image,
+    /// The network's input size (`preprocess.width × height`).
+    Model,
+    /// The patch grid: no upsampling at all (clients that upsample themselves).
+    Grid,
+    /// Exactly this width × height.
+    Exact(u32, u32),
+    /// The image's aspect ratio with the longer side at most this (never upscaled).
+    MaxSide(u32),
+}
+
+impl std::str::FromStr for HeatmapSize {
+    type Err = SeaError;
+
+    /// `image`, `model`, `grid`, `WxH` or `max_side=N` (the same text on every transport).
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = || {
+            SeaError::BadOptions(format!(
+                "heatmap_size {s:?}: expected image, model, grid, WxH or max_side=N"
+            ))
+        };
+        let positive = |v: &str| v.trim().parse::<u32>().ok().filter(|&n| n > 0);
+        Ok(match s.trim() {
+            "" | "image" => HeatmapSize::Image,
+            "model" => HeatmapSize::Model,
+            "grid" => HeatmapSize::Grid,
+            t => match (t.strip_prefix("max_side="), t.split_once(['x', 'X'])) {
+                (Some(n), _) => HeatmapSize::MaxSide(positive(n).ok_or_else(bad)?),
+                (None, Some((w, h))) => {
+                    HeatmapSize::Exact(positive(w).ok_or_else(bad)?, positive(h).ok_or_else(bad)?)
+                }
+                _ => return Err(bad()),
+            },
+        })
+    }
+}
+
+impl HeatmapSize {
+    /// (width, height) for an image of `image` size on `spec`'s model.
+    pub fn resolve(self, image: (u32, u32), spec: &ModelSpec) -> (u32, u32) {
+        match self {
+            HeatmapSize::Image => image,
+            HeatmapSize::Model => spec.input_size(),
+            HeatmapSize::Grid => {
+                let g = spec.manifest.grid;
+                (g.width as u32, g.height as u32)
+            }
+            HeatmapSize::Exact(w, h) => (w, h),
+            HeatmapSize::MaxSide(n) => {
+                let (w, h) = image;
+                let longer = w.max(h).max(1);
+                if longer <= n {
+                    image
+                } else {
+                    let scale =
+                        |v: u32| ((u64::from(v) * u64::from(n) / u64::from(longer)) as u32).max(1);
+                    (scale(w), scale(h))
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::HeatmapSize;
+
+    #[test]
+    fn heatmap_sizes_parse_from_the_same_text_everywhere() {
+        assert_eq!("".parse::<HeatmapSize>().unwrap(), HeatmapSize::Image);
+        assert_eq!("grid".parse::<HeatmapSize>().unwrap(), HeatmapSize::Grid);
+        assert_eq!(
+            "64x48".parse::<HeatmapSize>().unwrap(),
+            HeatmapSize::Exact(64, 48)
+        );
+        assert_eq!(
+            "max_side=320".parse::<HeatmapSize>().unwrap(),
+            HeatmapSize::MaxSide(320)
+        );
+        for bad in ["0x4", "x", "4x", "max_side=", "max_side=-1", "huge"] {
+            assert!(bad.parse::<HeatmapSize>().is_err(), "{bad}");
+        }
+    }
+}
+
 /// Per-request options (same for every transport).
 #[derive(Debug, Clone, Default)]
 pub struct PredictOptions {
@@ -55,8 +145,8 @@ pub struct PredictOptions {
     pub threshold: Option<f32>,
     pub heatmap: HeatmapFormat,
     pub heatmaps: HeatmapScope,
-    /// Heatmaps at this (width, height) instead of the image's displayed size.
-    pub heatmap_size: Option<(u32, u32)>,
+    /// The size heatmaps are rendered at.
+    pub heatmap_size: HeatmapSize,
 }
 
 /// One image to answer.
@@ -84,6 +174,8 @@ pub struct Heatmap {
     pub height: u32,
     /// β applied.
     pub threshold: f32,
+    /// Image pixels per heatmap pixel (x, y): peak and bbox are in heatmap pixels.
+    pub scale: (f32, f32),
     pub data: HeatmapData,
     pub peak: (u32, u32),
     pub bbox: Option<[u32; 4]>,
@@ -260,11 +352,12 @@ impl Engine {
                 "threshold must be in [0, 1], got {beta}"
             )));
         }
-        if let Some((w, h)) = o.heatmap_size {
+        // (max_side never upscales, so only an exact size can ask for too many pixels.)
+        if let HeatmapSize::Exact(w, h) = o.heatmap_size {
             let max = self.cfg.limits.max_dimension;
             if w == 0 || h == 0 || w > max || h > max {
                 return Err(SeaError::BadOptions(format!(
-                    "heatmap size must be within 1..={max} per side, got {w}x{h}"
+                    "heatmap_size must be within 1..={max} per side, got {w}x{h}"
                 )));
             }
         }

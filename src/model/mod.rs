@@ -20,6 +20,7 @@ use runtime::{Device, Runtime};
 use session::VisionSession;
 
 use crate::error::{Result, SeaError};
+use crate::postprocess as pp;
 
 /// Runs batches of preprocessed images; the batcher's only view of a model.
 pub trait Runner: Send + 'static {
@@ -188,7 +189,23 @@ pub struct Scores {
 
 impl ModelSpec {
     /// The served heatmap of a unit text embedding at `width × height`: cosine with every
-    /// patch, bilinear upsampling, min-max and β.
+    /// patch, bilinear upsampling, min-max and β, with its stats (`gray8`: pixels quantised
+    /// for PNG).
+    pub fn render_heatmap(
+        &self,
+        patch_embeds: &[f32],
+        text: &[f32],
+        (width, height): (u32, u32),
+        beta: f32,
+        gray8: bool,
+    ) -> (pp::MapPixels, pp::MapStats) {
+        let g = self.manifest.grid;
+        let grid = pp::cosine_map(patch_embeds, self.embed_dim, text);
+        let (w, h) = (width as usize, height as usize);
+        pp::render(&grid, g.width, g.height, w, h, beta, gray8)
+    }
+
+    /// The heatmap's values alone (see [`ModelSpec::render_heatmap`]).
     pub fn heatmap(
         &self,
         patch_embeds: &[f32],
@@ -197,19 +214,17 @@ impl ModelSpec {
         height: u32,
         beta: f32,
     ) -> Vec<f32> {
-        use crate::postprocess as pp;
-        let g = self.manifest.grid;
-        let grid = pp::cosine_map(patch_embeds, self.embed_dim, text);
-        let mut map = pp::upsample(&grid, g.width, g.height, width as usize, height as usize);
-        pp::normalise_threshold(&mut map, beta);
-        map
+        match self.render_heatmap(patch_embeds, text, (width, height), beta, false) {
+            (pp::MapPixels::Values(v), _) => v,
+            (pp::MapPixels::Gray8(_), _) => unreachable!("values were asked for"),
+        }
     }
 
     /// Softmax of both heads and the score of every valid pair.
     pub fn scores(&self, action_logits: &[f32], object_logits: &[f32]) -> Scores {
-        let action = crate::postprocess::softmax(action_logits);
-        let object = crate::postprocess::softmax(object_logits);
-        let pairs = crate::postprocess::pair_scores(
+        let action = pp::softmax(action_logits);
+        let object = pp::softmax(object_logits);
+        let pairs = pp::pair_scores(
             &action,
             &object,
             self.pairs.iter().map(|p| (p.action, p.object)),

@@ -73,7 +73,7 @@ pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaErro
         threshold: r.threshold,
         heatmap,
         heatmaps,
-        heatmap_size: None,
+        heatmap_size: r.heatmap_size.parse()?,
     })
 }
 
@@ -149,6 +149,8 @@ fn response(frame_id: u64, p: Prediction) -> pb::PredictResponse {
                         }),
                         bbox: h.bbox.map(|b| b.to_vec()).unwrap_or_default(),
                         coverage: h.coverage,
+                        scale_x: h.scale.0,
+                        scale_y: h.scale.1,
                     }
                 }),
             })

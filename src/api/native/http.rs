@@ -39,6 +39,7 @@ pub async fn model_info(State(state): State<Arc<AppState>>) -> Result<Json<Model
         ("threshold" = Option<f32>, Query, description = "β override in [0, 1]"),
         ("heatmap" = Option<super::types::HeatmapEncoding>, Query, description = "png (default), raw (float32 LE, base64; raw_f32 is a synonym) or none"),
         ("heatmaps" = Option<super::types::HeatmapsParam>, Query, description = "top1 (default) or all"),
+        ("heatmap_size" = Option<String>, Query, description = "image (default), model, grid, WxH or max_side=N"),
         ("deadline_ms" = Option<u64>, Query, description = "Give up after this many milliseconds (504)"),
         ("x-sea-deadline-ms" = Option<u64>, Header, description = "Same as deadline_ms"),
     ),

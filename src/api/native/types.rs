@@ -62,6 +62,9 @@ pub struct AffordanceOptions {
     /// Give up after this many milliseconds (504).
     #[serde(default, deserialize_with = "loose")]
     pub deadline_ms: Option<u64>,
+    /// Heatmap size: `image` (default), `model`, `grid`, `WxH` or `max_side=N`.
+    #[serde(default)]
+    pub heatmap_size: Option<String>,
 }
 
 /// The JSON body form of `POST /v1/affordance` (read by [`parse_json_body`]).
@@ -121,7 +124,7 @@ pub fn parse_options(
     })?;
     match unknown.first() {
         Some(key) => Err(SeaError::BadOptions(format!(
-            "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, deadline_ms)"
+            "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, heatmap_size, deadline_ms)"
         ))),
         None => Ok(options),
     }
@@ -182,6 +185,7 @@ impl AffordanceOptions {
             heatmap: later.heatmap.or(self.heatmap),
             heatmaps: later.heatmaps.or(self.heatmaps),
             deadline_ms: later.deadline_ms.or(self.deadline_ms),
+            heatmap_size: later.heatmap_size.or(self.heatmap_size),
         }
     }
 
@@ -206,7 +210,7 @@ impl AffordanceOptions {
                 HeatmapsParam::Top1 => HeatmapScope::Top1,
                 HeatmapsParam::All => HeatmapScope::All,
             },
-            heatmap_size: None,
+            heatmap_size: self.heatmap_size.as_deref().unwrap_or("image").parse()?,
         })
     }
 }
@@ -258,11 +262,14 @@ pub struct PredictionJson {
     pub heatmap: Option<HeatmapJson>,
 }
 
-/// A heatmap, its data base64-encoded.
+/// A heatmap, its data base64-encoded. Peak and bbox are in heatmap pixels; `scale` maps
+/// them to image pixels.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct HeatmapJson {
     pub width: u32,
     pub height: u32,
+    /// Image pixels per heatmap pixel, [x, y].
+    pub scale: [f32; 2],
     pub threshold: f32,
     pub encoding: HeatmapEncoding,
     pub data: String,
@@ -307,6 +314,7 @@ impl From<PairPrediction> for PredictionJson {
                 HeatmapJson {
                     width: h.width,
                     height: h.height,
+                    scale: [h.scale.0, h.scale.1],
                     threshold: h.threshold,
                     encoding,
                     data,

@@ -5,8 +5,9 @@
 //!
 //! Model interface (see docs/oip.md):
 //! - input `image` BYTES `[B]`: one encoded image (JPEG, PNG, ...) per row;
-//! - request parameters `top_k` (int), `threshold` (β, number) and Triton's `timeout`
-//!   (microseconds; the request's deadline, as `grpc-timeout` or `x-sea-deadline-ms`);
+//! - request parameters `top_k` (int), `threshold` (β, number), `heatmap_size` (`model`,
+//!   the default, `grid` or `WxH`) and Triton's `timeout` (microseconds; the request's
+//!   deadline, as `grpc-timeout` or `x-sea-deadline-ms`);
 //! - outputs `actions`, `objects`, `captions` BYTES `[B, k]`, `scores` FP32 `[B, k]` and
 //!   `heatmap` FP32 `[B, H, W]`: the top-1 heatmap at the model's input size (β applied).
 
@@ -18,7 +19,8 @@ use std::time::{Duration, Instant};
 use bytes::Bytes;
 
 use crate::engine::{
-    Engine, HeatmapData, HeatmapFormat, HeatmapScope, ModelInfo, PredictOptions, PredictRequest,
+    Engine, HeatmapData, HeatmapFormat, HeatmapScope, HeatmapSize, ModelInfo, PredictOptions,
+    PredictRequest,
 };
 use crate::error::{Result, SeaError};
 
@@ -125,6 +127,12 @@ pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result
                     Param::Bool(_) => return Err(bad("a number")),
                 };
                 o.threshold = Some(t as f32);
+            }
+            "heatmap_size" => {
+                let Param::Str(text) = &value else {
+                    return Err(bad("model, grid or WxH"));
+                };
+                o.heatmap_size = text.parse()?;
             }
             "timeout" => {
                 let us = match &value {
@@ -255,8 +263,19 @@ pub async fn infer(
     deadline: Option<Instant>,
     wanted: &[&'static str],
 ) -> Result<Vec<Output>> {
-    let (w, h) = engine.info().input_size();
-    options.heatmap_size = Some((w, h));
+    // One tensor for the batch needs one size: the model's (default), the grid's or WxH.
+    let (w, h) = match options.heatmap_size {
+        HeatmapSize::Image => {
+            options.heatmap_size = HeatmapSize::Model;
+            engine.info().input_size()
+        }
+        HeatmapSize::MaxSide(_) => {
+            return Err(SeaError::BadOptions(
+                "heatmap_size: OIP returns one [B, H, W] tensor; use model, grid or WxH".into(),
+            ));
+        }
+        size => size.resolve((0, 0), &engine.spec),
+    };
     if !wanted.contains(&"heatmap") {
         options.heatmap = HeatmapFormat::None;
     }
