@@ -11,7 +11,7 @@ use prost::Message;
 use sea_serve::api::native::grpc::{pb, request_options};
 use sea_serve::api::native::http::parse_request;
 use sea_serve::api::state::EdgeConfig;
-use sea_serve::imaging::{self, ImageLimits};
+use sea_serve::imaging::{self, ImageInput, ImageLimits};
 use sea_serve::model::manifest::{Manifest, Preprocess};
 
 fn preprocess_spec() -> &'static Preprocess {
@@ -99,7 +99,11 @@ pub fn http_request(data: &[u8]) {
         ..EdgeConfig::default()
     };
     if let Ok((image, _)) = runtime().block_on(parse_request(&edge, req)) {
-        assert!(image.len() <= 1 << 20);
+        let len = match image {
+            ImageInput::Encoded(b) => b.len(),
+            ImageInput::Raw(r) => r.data.len(),
+        };
+        assert!(len <= 1 << 20);
     }
 }
 

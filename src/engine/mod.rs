@@ -13,11 +13,10 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use bytes::Bytes;
 use tokio::sync::oneshot;
 
 use crate::error::{Result, SeaError};
-use crate::imaging::{self, ImageLimits};
+use crate::imaging::{self, ImageInput, ImageLimits};
 use crate::model::outputs::ImageOutput;
 use crate::model::runtime::{Runtime, RuntimeOptions};
 use crate::model::session::VisionSession;
@@ -152,7 +151,7 @@ pub struct PredictOptions {
 /// One image to answer.
 #[derive(Debug, Clone)]
 pub struct PredictRequest {
-    pub image: Bytes,
+    pub image: ImageInput,
     pub options: PredictOptions,
     /// From [`Engine::deadline`].
     pub deadline: Option<Instant>,
@@ -386,14 +385,14 @@ impl Engine {
     /// Runs one image through admission, preprocessing, the queue and the model: the
     /// network's raw outputs, before any postprocessing (`predict` and `sea-serve eval`
     /// build on it).
-    pub async fn infer(&self, image: Bytes, deadline: Option<Instant>) -> Result<RawOutput> {
+    pub async fn infer(&self, image: ImageInput, deadline: Option<Instant>) -> Result<RawOutput> {
         // Admission first: under overload a request is shed before it costs a decode.
         let slot = self.batcher.reserve()?;
         let spec = self.spec.clone();
         let limits = self.cfg.limits;
         let t0 = Instant::now();
-        let (pre, _) = tokio::task::spawn_blocking(move || {
-            imaging::preprocess(&image, limits, &spec.manifest.preprocess)
+        let pre = tokio::task::spawn_blocking(move || {
+            imaging::preprocess_input(&image, limits, &spec.manifest.preprocess)
         })
         .await
         .map_err(SeaError::internal)??;

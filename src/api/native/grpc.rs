@@ -16,6 +16,7 @@ use crate::engine::{
     HeatmapData, HeatmapFormat, HeatmapScope, PredictOptions, PredictRequest, Prediction,
 };
 use crate::error::SeaError;
+use crate::imaging::{ImageInput, PixelFormat, RawImage};
 
 /// Generated messages and services, and the descriptor set for reflection.
 pub mod pb {
@@ -77,6 +78,38 @@ pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaErro
     })
 }
 
+/// The encoded bytes or the raw frame of a request (exactly one of them).
+fn image_input(image: Vec<u8>, raw: Option<pb::RawImage>) -> Result<ImageInput, SeaError> {
+    let Some(raw) = raw else {
+        return Ok(image.into());
+    };
+    if !image.is_empty() {
+        return Err(SeaError::BadRequest(
+            "send either image (encoded bytes) or raw (a frame), not both".into(),
+        ));
+    }
+    let format = match pb::PixelFormat::try_from(raw.pixel_format) {
+        Ok(pb::PixelFormat::Rgb8) => PixelFormat::Rgb8,
+        Ok(pb::PixelFormat::Bgr8) => PixelFormat::Bgr8,
+        Ok(pb::PixelFormat::Rgba8) => PixelFormat::Rgba8,
+        Ok(pb::PixelFormat::Bgra8) => PixelFormat::Bgra8,
+        Ok(pb::PixelFormat::Mono8) => PixelFormat::Mono8,
+        _ => {
+            return Err(SeaError::BadOptions(format!(
+                "raw.pixel_format {} is not a pixel format (RGB8, BGR8, RGBA8, BGRA8, MONO8)",
+                raw.pixel_format
+            )));
+        }
+    };
+    Ok(ImageInput::Raw(RawImage {
+        width: raw.width,
+        height: raw.height,
+        format,
+        row_stride: raw.row_stride,
+        data: raw.data.into(),
+    }))
+}
+
 /// Answers one message; the deadline is the engine's rule over the call's budget, no
 /// later than `call_deadline` (a stream's own deadline bounds each of its frames).
 async fn predict_one(
@@ -94,7 +127,7 @@ async fn predict_one(
     let frame_id = r.frame_id;
     let p = engine
         .predict(PredictRequest {
-            image: r.image.into(),
+            image: image_input(r.image, r.raw)?,
             options,
             deadline,
         })

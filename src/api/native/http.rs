@@ -9,7 +9,6 @@ use axum::body::Body;
 use axum::extract::{FromRequest, Multipart, Request, State};
 use base64::Engine as _;
 use base64::engine::general_purpose::STANDARD as B64;
-use bytes::Bytes;
 
 use super::types::{
     AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, parse_json_body,
@@ -19,6 +18,7 @@ use crate::api::edge::http::{ErrorBody, content_type, read_body};
 use crate::api::state::{AppState, EdgeConfig};
 use crate::engine::{ModelInfo, PredictRequest};
 use crate::error::SeaError;
+use crate::imaging::ImageInput;
 
 /// Header carrying a per-request deadline in milliseconds.
 pub const DEADLINE_HEADER: &str = "x-sea-deadline-ms";
@@ -40,10 +40,14 @@ pub async fn model_info(State(state): State<Arc<AppState>>) -> Result<Json<Model
         ("heatmap" = Option<super::types::HeatmapEncoding>, Query, description = "png (default), raw (float32 LE, base64; raw_f32 is a synonym) or none"),
         ("heatmaps" = Option<super::types::HeatmapsParam>, Query, description = "top1 (default) or all"),
         ("heatmap_size" = Option<String>, Query, description = "image (default), model, grid, WxH or max_side=N"),
+        ("pixel_format" = Option<String>, Query, description = "Raw frame (application/octet-stream body): rgb8, bgr8, rgba8, bgra8 or mono8"),
+        ("width" = Option<u32>, Query, description = "Raw frame width"),
+        ("height" = Option<u32>, Query, description = "Raw frame height"),
+        ("row_stride" = Option<u32>, Query, description = "Raw frame bytes per row (default: packed)"),
         ("deadline_ms" = Option<u64>, Query, description = "Give up after this many milliseconds (504)"),
         ("x-sea-deadline-ms" = Option<u64>, Header, description = "Same as deadline_ms"),
     ),
-    request_body(description = "The image: raw bytes, multipart field `image`, or JSON with base64", content(
+    request_body(description = "The image: encoded bytes (or a raw frame with pixel_format, width, height), multipart field `image`, or JSON with base64", content(
         (Vec<u8> = "image/jpeg"), (Vec<u8> = "image/png"), (Vec<u8> = "application/octet-stream"),
         (AffordanceForm = "multipart/form-data"), (AffordanceJson = "application/json"))),
     responses(
@@ -78,7 +82,7 @@ pub async fn affordance(
 pub async fn parse_request(
     edge: &EdgeConfig,
     req: Request,
-) -> Result<(Bytes, AffordanceOptions), SeaError> {
+) -> Result<(ImageInput, AffordanceOptions), SeaError> {
     let query: Vec<(String, String)> = req
         .uri()
         .query()
@@ -92,8 +96,17 @@ pub async fn parse_request(
     let ctype = content_type(req.headers());
     let (parts, body) = req.into_parts();
     let bytes = read_body(edge, body).await?;
+    if ctype == "application/octet-stream" && opts.describes_raw_frame() {
+        let raw = opts.raw_frame(bytes)?;
+        return Ok((ImageInput::Raw(raw), opts));
+    }
+    if opts.describes_raw_frame() {
+        return Err(SeaError::BadRequest(
+            "raw frames (pixel_format, width, height) are sent as application/octet-stream".into(),
+        ));
+    }
     if ctype.starts_with("image/") || ctype == "application/octet-stream" {
-        Ok((bytes, opts))
+        Ok((bytes.into(), opts))
     } else if ctype == "application/json" {
         let body = parse_json_body(&bytes)?;
         let s = body.image.as_str();
@@ -105,7 +118,7 @@ pub async fn parse_request(
     } else if ctype == "multipart/form-data" {
         let req = Request::from_parts(parts, Body::from(bytes));
         let form = multipart_body(req).await?;
-        Ok((form.image, opts.merge(form.options)))
+        Ok((form.image.into(), opts.merge(form.options)))
     } else {
         Err(SeaError::UnsupportedMediaType(format!(
             "content type {ctype:?} is not accepted: send image/*, multipart/form-data with an `image` field, or application/json"

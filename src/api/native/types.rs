@@ -14,6 +14,7 @@ use crate::engine::{
     HeatmapData, HeatmapFormat, HeatmapScope, PairPrediction, PredictOptions, Prediction, Timing,
 };
 use crate::error::SeaError;
+use crate::imaging::RawImage;
 
 /// How heatmaps are returned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, ToSchema)]
@@ -65,6 +66,19 @@ pub struct AffordanceOptions {
     /// Heatmap size: `image` (default), `model`, `grid`, `WxH` or `max_side=N`.
     #[serde(default)]
     pub heatmap_size: Option<String>,
+    /// Raw frames (`application/octet-stream` body): `rgb8`, `bgr8`, `rgba8`, `bgra8` or
+    /// `mono8`; with `width` and `height`.
+    #[serde(default)]
+    pub pixel_format: Option<String>,
+    /// Raw frame width in pixels.
+    #[serde(default, deserialize_with = "loose")]
+    pub width: Option<u32>,
+    /// Raw frame height in pixels.
+    #[serde(default, deserialize_with = "loose")]
+    pub height: Option<u32>,
+    /// Raw frame bytes per row (default: packed, width × channels).
+    #[serde(default, deserialize_with = "loose")]
+    pub row_stride: Option<u32>,
 }
 
 /// The JSON body form of `POST /v1/affordance` (read by [`parse_json_body`]).
@@ -124,7 +138,7 @@ pub fn parse_options(
     })?;
     match unknown.first() {
         Some(key) => Err(SeaError::BadOptions(format!(
-            "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, heatmap_size, deadline_ms)"
+            "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, heatmap_size, deadline_ms, and for raw frames pixel_format, width, height, row_stride)"
         ))),
         None => Ok(options),
     }
@@ -186,7 +200,39 @@ impl AffordanceOptions {
             heatmaps: later.heatmaps.or(self.heatmaps),
             deadline_ms: later.deadline_ms.or(self.deadline_ms),
             heatmap_size: later.heatmap_size.or(self.heatmap_size),
+            pixel_format: later.pixel_format.or(self.pixel_format),
+            width: later.width.or(self.width),
+            height: later.height.or(self.height),
+            row_stride: later.row_stride.or(self.row_stride),
         }
+    }
+
+    /// Whether the options describe a raw frame (any of its keys is set).
+    pub fn describes_raw_frame(&self) -> bool {
+        self.pixel_format.is_some()
+            || self.width.is_some()
+            || self.height.is_some()
+            || self.row_stride.is_some()
+    }
+
+    /// The raw frame these options describe over `data` (sizes are checked by imaging).
+    pub fn raw_frame(&self, data: bytes::Bytes) -> Result<RawImage, SeaError> {
+        let missing = |k: &str| {
+            SeaError::BadOptions(format!(
+                "{k}: a raw frame needs pixel_format, width and height"
+            ))
+        };
+        Ok(RawImage {
+            format: self
+                .pixel_format
+                .as_deref()
+                .ok_or_else(|| missing("pixel_format"))?
+                .parse()?,
+            width: self.width.ok_or_else(|| missing("width"))?,
+            height: self.height.ok_or_else(|| missing("height"))?,
+            row_stride: self.row_stride.unwrap_or(0),
+            data,
+        })
     }
 
     /// The engine's view (ranges are checked there).

@@ -12,6 +12,7 @@ use super::Param;
 use crate::api::edge::grpc::{client_budget, status_of};
 use crate::api::state::AppState;
 use crate::error::SeaError;
+use crate::imaging::ImageInput;
 
 /// Code generated from proto/inference/grpc_predict_v2.proto.
 #[allow(clippy::all)]
@@ -43,13 +44,34 @@ fn param(p: &pb::InferParameter) -> Param {
     }
 }
 
-fn images_of(r: &mut pb::ModelInferRequest) -> Result<Vec<Bytes>, SeaError> {
+fn images_of(r: &mut pb::ModelInferRequest) -> Result<Vec<ImageInput>, SeaError> {
     let [input] = r.inputs.as_slice() else {
         return Err(SeaError::BadRequest(format!(
             "the model takes exactly one input, \"image\"; the request has {}",
             r.inputs.len()
         )));
     };
+    if input.datatype == "UINT8" {
+        let data = match (r.raw_input_contents.pop(), &input.contents) {
+            (Some(raw), _) => Bytes::from(raw),
+            (None, Some(c)) => c
+                .uint_contents
+                .iter()
+                .map(|&v| {
+                    u8::try_from(v).map_err(|_| {
+                        SeaError::BadRequest(format!("UINT8 value {v} is not in 0..=255"))
+                    })
+                })
+                .collect::<Result<Vec<u8>, _>>()?
+                .into(),
+            (None, None) => {
+                return Err(SeaError::BadRequest(
+                    "input \"image\" carries no data".into(),
+                ));
+            }
+        };
+        return super::raw_frames(&input.name, &input.shape, data);
+    }
     let images = match (r.raw_input_contents.pop(), &input.contents) {
         (Some(raw), _) => super::split_elements(&Bytes::from(raw))?,
         (None, Some(c)) => c
@@ -64,7 +86,7 @@ fn images_of(r: &mut pb::ModelInferRequest) -> Result<Vec<Bytes>, SeaError> {
         }
     };
     super::check_input(&input.name, &input.datatype, &input.shape, images.len())?;
-    Ok(images)
+    Ok(images.into_iter().map(ImageInput::from).collect())
 }
 
 impl InferenceService {

@@ -4,7 +4,8 @@
 //! [`Engine::predict`] like a native request, so rows join the same dynamic batches.
 //!
 //! Model interface (see docs/oip.md):
-//! - input `image` BYTES `[B]`: one encoded image (JPEG, PNG, ...) per row;
+//! - input `image` BYTES `[B]`: one encoded image (JPEG, PNG, ...) per row, or UINT8
+//!   `[B, H, W, C]`: raw frames (C = 3 RGB, 4 RGBA, 1 mono);
 //! - request parameters `top_k` (int), `threshold` (β, number), `heatmap_size` (`model`,
 //!   the default, `grid` or `WxH`) and Triton's `timeout` (microseconds; the request's
 //!   deadline, as `grpc-timeout` or `x-sea-deadline-ms`);
@@ -23,6 +24,7 @@ use crate::engine::{
     PredictRequest,
 };
 use crate::error::{Result, SeaError};
+use crate::imaging::{ImageInput, PixelFormat, RawImage};
 
 /// The only input.
 pub const INPUT: &str = "image";
@@ -178,6 +180,55 @@ pub fn split_elements(raw: &Bytes) -> Result<Vec<Bytes>> {
     Ok(out)
 }
 
+/// Raw frames of the `image` input given as UINT8 `[B, H, W, C]` (C = 3: rgb8, 4: rgba8,
+/// 1: mono8; rows packed), one [`ImageInput::Raw`] per row of the batch.
+pub fn raw_frames(name: &str, shape: &[i64], data: Bytes) -> Result<Vec<ImageInput>> {
+    if name != INPUT {
+        return Err(SeaError::BadRequest(format!(
+            "unknown input {name:?}: the model takes one input, {INPUT:?}"
+        )));
+    }
+    let dims: Option<Vec<u32>> = shape.iter().map(|&d| u32::try_from(d).ok()).collect();
+    let (b, h, w, c) = match dims.as_deref() {
+        Some(&[b, h, w, c]) if b > 0 => (b, h, w, c),
+        _ => {
+            return Err(SeaError::BadRequest(format!(
+                "UINT8 input {INPUT:?} has shape {shape:?}; expected [B, H, W, C] with B ≥ 1"
+            )));
+        }
+    };
+    let format = match c {
+        3 => PixelFormat::Rgb8,
+        4 => PixelFormat::Rgba8,
+        1 => PixelFormat::Mono8,
+        _ => {
+            return Err(SeaError::BadRequest(format!(
+                "UINT8 input {INPUT:?}: C = {c} channels; expected 3 (RGB), 4 (RGBA) or 1 (mono)"
+            )));
+        }
+    };
+    let per_image = u64::from(h) * u64::from(w) * u64::from(c);
+    if data.len() as u64 != per_image * u64::from(b) {
+        return Err(SeaError::BadRequest(format!(
+            "UINT8 input {INPUT:?} of shape {shape:?} needs {} bytes, got {}",
+            per_image * u64::from(b),
+            data.len()
+        )));
+    }
+    let per_image = per_image as usize;
+    Ok((0..b as usize)
+        .map(|i| {
+            ImageInput::Raw(RawImage {
+                width: w,
+                height: h,
+                format,
+                row_stride: 0,
+                data: data.slice(i * per_image..(i + 1) * per_image),
+            })
+        })
+        .collect())
+}
+
 /// Checks the `image` input's declaration against the elements it carries.
 pub fn check_input(name: &str, datatype: &str, shape: &[i64], elements: usize) -> Result<()> {
     if name != INPUT {
@@ -187,7 +238,7 @@ pub fn check_input(name: &str, datatype: &str, shape: &[i64], elements: usize) -
     }
     if datatype != "BYTES" {
         return Err(SeaError::BadRequest(format!(
-            "input {INPUT:?} must be BYTES (encoded images), got {datatype}"
+            "input {INPUT:?} must be BYTES (encoded images) or UINT8 [B, H, W, C] (raw frames), got {datatype}"
         )));
     }
     let declared = shape
@@ -258,7 +309,7 @@ pub fn wanted_outputs(names: &[String]) -> Result<Vec<&'static str>> {
 /// requested outputs.
 pub async fn infer(
     engine: &Engine,
-    images: Vec<Bytes>,
+    images: Vec<ImageInput>,
     mut options: PredictOptions,
     deadline: Option<Instant>,
     wanted: &[&'static str],
@@ -279,7 +330,7 @@ pub async fn infer(
     if !wanted.contains(&"heatmap") {
         options.heatmap = HeatmapFormat::None;
     }
-    let rows = images.into_iter().map(|image| {
+    let rows = images.into_iter().map(|image: ImageInput| {
         engine.predict(PredictRequest {
             image,
             options: options.clone(),

@@ -23,6 +23,7 @@ use crate::api::edge::http::{read_body, retry_after, status_of};
 use crate::api::native::http::DEADLINE_HEADER;
 use crate::api::state::AppState;
 use crate::error::SeaError;
+use crate::imaging::ImageInput;
 
 const HEADER_LENGTH: &str = "inference-header-content-length";
 
@@ -229,14 +230,36 @@ fn split_body(headers: &HeaderMap, body: &Bytes) -> Result<(Bytes, Bytes), SeaEr
     Ok((body.slice(..n), body.slice(n..)))
 }
 
-fn images_of(req: &InferRequest, mut binary: Bytes) -> Result<Vec<Bytes>, SeaError> {
+/// JSON `data` of a UINT8 input: (nested) arrays of integers in 0..=255.
+fn json_bytes(data: &Value, out: &mut Vec<u8>) -> Result<(), SeaError> {
+    match data {
+        Value::Array(items) => items.iter().try_for_each(|v| json_bytes(v, out)),
+        Value::Number(n) => {
+            let v = n
+                .as_u64()
+                .and_then(|v| u8::try_from(v).ok())
+                .ok_or_else(|| {
+                    SeaError::BadRequest(format!(
+                        "input \"image\": UINT8 value {n} is not in 0..=255"
+                    ))
+                })?;
+            out.push(v);
+            Ok(())
+        }
+        _ => Err(SeaError::BadRequest(
+            "input \"image\": UINT8 data must be integers".into(),
+        )),
+    }
+}
+
+fn images_of(req: &InferRequest, mut binary: Bytes) -> Result<Vec<ImageInput>, SeaError> {
     let [input] = req.inputs.as_slice() else {
         return Err(SeaError::BadRequest(format!(
             "the model takes exactly one input, \"image\"; the request has {}",
             req.inputs.len()
         )));
     };
-    let images = match input.parameters.get("binary_data_size") {
+    let binary_part = match input.parameters.get("binary_data_size") {
         Some(size) => {
             let n = size.as_u64().ok_or_else(|| {
                 SeaError::BadRequest("binary_data_size must be a byte count".into())
@@ -247,8 +270,28 @@ fn images_of(req: &InferRequest, mut binary: Bytes) -> Result<Vec<Bytes>, SeaErr
                     binary.len()
                 )));
             }
-            super::split_elements(&binary.split_to(n))?
+            Some(binary.split_to(n))
         }
+        None => None,
+    };
+    if input.datatype == "UINT8" {
+        let data = match (binary_part, &input.data) {
+            (Some(b), _) => b,
+            (None, Some(d)) => {
+                let mut out = Vec::new();
+                json_bytes(d, &mut out)?;
+                out.into()
+            }
+            (None, None) => {
+                return Err(SeaError::BadRequest(
+                    "input \"image\" has neither data nor binary_data_size".into(),
+                ));
+            }
+        };
+        return super::raw_frames(&input.name, &input.shape, data);
+    }
+    let images = match binary_part {
+        Some(part) => super::split_elements(&part)?,
         None => {
             let mut out = Vec::new();
             let data = input.data.as_ref().ok_or_else(|| {
@@ -259,7 +302,7 @@ fn images_of(req: &InferRequest, mut binary: Bytes) -> Result<Vec<Bytes>, SeaErr
         }
     };
     super::check_input(&input.name, &input.datatype, &input.shape, images.len())?;
-    Ok(images)
+    Ok(images.into_iter().map(ImageInput::from).collect())
 }
 
 async fn infer(
