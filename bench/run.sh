@@ -72,6 +72,14 @@ if [[ " $MODELS " == *" tiny "* ]]; then
     $BIN/sea-bench load --url http://127.0.0.1:18080/v1/affordance --protocol http --image "$photo" --concurrency 1,16 \
       --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "tiny/$name" >> "$OUT/photos-load.csv"
   done
+  # The same 640x480 photo as a raw rgb8 frame (no JPEG decode).
+  RAW=$(mktemp --suffix .rgb)
+  $PY -c "import sys; from PIL import Image; open(sys.argv[2], 'wb').write(Image.open(sys.argv[1]).convert('RGB').tobytes())" \
+    "$PHOTOS/cups-640x480.jpg" "$RAW"
+  $BIN/sea-bench load --url 'http://127.0.0.1:18080/v1/affordance?pixel_format=rgb8&width=640&height=480' --protocol http \
+    --content-type application/octet-stream --image "$RAW" --concurrency 1,16 \
+    --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "tiny/cups-640x480-raw-rgb8" >> "$OUT/photos-load.csv"
+  rm -f "$RAW"
   $PY bench/stages.py http://127.0.0.1:18080/v1/affordance "$PHOTOS"/*.jpg --label default >> "$OUT/photos-stages.csv"
   $PY bench/stages.py http://127.0.0.1:18080/v1/affordance "$PHOTOS"/*.jpg --label heatmap_size=grid \
     --query '?heatmap_size=grid' | tail -n +2 >> "$OUT/photos-stages.csv"

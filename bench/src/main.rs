@@ -84,6 +84,10 @@ struct LoadArgs {
     /// Model label for the CSV.
     #[arg(long, default_value = "sea-tiny")]
     model_label: String,
+    /// Content type of HTTP bodies (`application/octet-stream` for raw frames, whose
+    /// pixel_format, width and height go in the URL's query).
+    #[arg(long, default_value = "image/jpeg")]
+    content_type: String,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -166,17 +170,18 @@ fn proc_stats(pid: u32) -> Option<(f64, u64)> {
 }
 
 enum Target {
-    Http(reqwest::Client, String),
+    /// Client, URL, the body's content type.
+    Http(reqwest::Client, String, String),
     Grpc(pb::affordance_client::AffordanceClient<tonic::transport::Channel>),
 }
 
 impl Target {
     async fn send(&mut self, image: &Arc<Vec<u8>>) -> bool {
         match self {
-            Target::Http(c, url) => {
+            Target::Http(c, url, ctype) => {
                 match c
                     .post(url.as_str())
-                    .header("content-type", "image/jpeg")
+                    .header("content-type", ctype.as_str())
                     .body(image.as_ref().clone())
                     .send()
                     .await
@@ -204,7 +209,7 @@ fn loopback_only(url: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-async fn target(protocol: &str, url: &str) -> anyhow::Result<Target> {
+async fn target(protocol: &str, url: &str, ctype: &str) -> anyhow::Result<Target> {
     loopback_only(url)?;
     Ok(match protocol {
         "http" => Target::Http(
@@ -212,6 +217,7 @@ async fn target(protocol: &str, url: &str) -> anyhow::Result<Target> {
                 .pool_max_idle_per_host(64)
                 .build()?,
             url.to_string(),
+            ctype.to_string(),
         ),
         "grpc" => Target::Grpc(
             pb::affordance_client::AffordanceClient::connect(url.to_string())
@@ -232,6 +238,7 @@ async fn load(args: LoadArgs) -> anyhow::Result<()> {
         pid,
         label,
         model_label,
+        content_type,
     } = args;
     let img = Arc::new(std::fs::read(&image).with_context(|| image.display().to_string())?);
     println!(
@@ -242,7 +249,7 @@ async fn load(args: LoadArgs) -> anyhow::Result<()> {
         let measuring = Arc::new(AtomicBool::new(false));
         let mut tasks = Vec::new();
         for _ in 0..n {
-            let mut t = target(&protocol, &url).await?;
+            let mut t = target(&protocol, &url, &content_type).await?;
             let (img, stop, measuring) = (img.clone(), stop.clone(), measuring.clone());
             tasks.push(tokio::spawn(async move {
                 let (mut lat, mut errors) = (Vec::new(), 0usize);
