@@ -28,6 +28,12 @@ pub enum SeaError {
     /// The request's deadline passed before it could be computed.
     #[error("deadline exceeded after {waited_ms} ms (queued, not computed)")]
     DeadlineExceeded { waited_ms: u64 },
+    /// The frame was older than its `max_age_ms` when a model thread took it.
+    #[error("stale frame: {age_ms} ms old, older than its max_age_ms {max_age_ms}")]
+    Stale { age_ms: u64, max_age_ms: u64 },
+    /// A newer frame of the same stream (`latest_only`) replaced this one in the queue.
+    #[error("superseded by a newer frame of this stream (latest_only)")]
+    Superseded,
     /// The client did not send its request (body) within the read timeout.
     #[error("{0}")]
     ReadTimeout(String),
@@ -60,6 +66,8 @@ impl SeaError {
             SeaError::Overloaded { .. } => "overloaded",
             SeaError::NotReady(_) => "not_ready",
             SeaError::DeadlineExceeded { .. } => "deadline_exceeded",
+            SeaError::Stale { .. } => "stale",
+            SeaError::Superseded => "superseded",
             SeaError::ReadTimeout(_) => "request_timeout",
             SeaError::NotFound(_) => "not_found",
             SeaError::Unauthorized(_) => "unauthorized",

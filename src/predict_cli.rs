@@ -30,6 +30,7 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
             image: bytes.clone().into(),
             options,
             deadline: None,
+            freshness: Default::default(),
         };
         let pred = engine
             .predict(req)

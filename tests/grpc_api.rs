@@ -320,3 +320,109 @@ async fn reflection_lists_every_service_on_v1_and_v1alpha() {
     assert!(list.service.iter().any(|s| s.name == "sea.v1.Affordance"));
     common::stop(server).await;
 }
+
+fn unix_us() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_micros() as u64
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn streams_stay_fresh_stale_and_superseded_frames_are_not_computed() {
+    // A batch waits 1.5 s for company, so frames of one stream sit in the queue together.
+    let (server, base) = common::start(&[
+        "--max-batch-size",
+        "8",
+        "--max-queue-delay-us",
+        "1500000",
+        "--stream-max-inflight",
+        "4",
+    ])
+    .await;
+    let img = common::golden_image();
+    let f = |id: u64, latest_only: bool| pb::PredictRequest {
+        latest_only,
+        ..frame(img.clone(), id)
+    };
+    let answers = |frames: Vec<pb::PredictRequest>| {
+        let server_addr = server.grpc_addr;
+        async move {
+            let mut c = AffordanceClient::connect(format!("http://{server_addr}"))
+                .await
+                .unwrap();
+            let mut s = c
+                .predict_stream(tokio_stream::iter(frames))
+                .await
+                .unwrap()
+                .into_inner();
+            let mut out = Vec::new();
+            while let Some(r) = s.next().await {
+                out.push(r.unwrap());
+            }
+            out
+        }
+    };
+    let code = |r: &pb::PredictResponse| r.error.as_ref().map(|e| e.code.clone());
+
+    // latest_only: the third frame supersedes the two still queued.
+    let out = answers(vec![f(1, true), f(2, true), f(3, true)]).await;
+    let codes: Vec<_> = out.iter().map(code).collect();
+    assert_eq!(
+        codes,
+        [Some("superseded".into()), Some("superseded".into()), None],
+        "{out:?}"
+    );
+    assert_eq!(out[2].predictions.len(), 3);
+    // Without it, the same frames are all computed (in one batch).
+    let out = answers(vec![f(1, false), f(2, false), f(3, false)]).await;
+    assert!(out.iter().all(|r| r.error.is_none()), "{out:?}");
+    assert_eq!(out[2].batch_size, 3);
+
+    // max_age_ms: a frame captured 5 s ago with a 1 s budget is stale; a fresh one with a
+    // 10 s budget is computed; capture time is echoed with the server's times.
+    let now = unix_us();
+    let old = pb::PredictRequest {
+        capture_time_us: now - 5_000_000,
+        max_age_ms: 1000,
+        ..frame(img.clone(), 7)
+    };
+    let fresh = pb::PredictRequest {
+        capture_time_us: now,
+        max_age_ms: 10_000,
+        ..frame(img.clone(), 8)
+    };
+    let out = answers(vec![old, fresh]).await;
+    assert_eq!(code(&out[0]).as_deref(), Some("stale"), "{out:?}");
+    assert!(
+        out[0]
+            .error
+            .as_ref()
+            .unwrap()
+            .message
+            .contains("older than")
+    );
+    assert!(out[1].error.is_none(), "{out:?}");
+    assert_eq!(out[1].capture_time_us, now);
+    assert!(out[1].received_time_us >= now && out[1].reply_time_us >= out[1].received_time_us);
+    assert!(out[1].reply_time_us - out[1].received_time_us < 30_000_000);
+    // A frame that waits past its age in the queue is answered stale by the model thread.
+    let waits = pb::PredictRequest {
+        max_age_ms: 300,
+        ..frame(img.clone(), 9)
+    };
+    let out = answers(vec![waits]).await;
+    assert_eq!(code(&out[0]).as_deref(), Some("stale"), "{out:?}");
+
+    let c = reqwest::Client::new();
+    let text = common::metrics_text(&c, &base).await;
+    assert_eq!(
+        common::metric(&text, r#"sea_rejected_total{reason="superseded"}"#),
+        2.0
+    );
+    assert_eq!(
+        common::metric(&text, r#"sea_rejected_total{reason="stale"}"#),
+        2.0
+    );
+    common::stop(server).await;
+}

@@ -23,6 +23,11 @@ fn every_error() -> Vec<SeaError> {
         SeaError::Overloaded { retry_after_s: 1 },
         SeaError::NotReady(s()),
         SeaError::DeadlineExceeded { waited_ms: 1 },
+        SeaError::Stale {
+            age_ms: 2,
+            max_age_ms: 1,
+        },
+        SeaError::Superseded,
         SeaError::ReadTimeout(s()),
         SeaError::Unauthorized(s()),
         SeaError::NotFound(s()),
@@ -40,6 +45,8 @@ fn every_error() -> Vec<SeaError> {
             | SeaError::Overloaded { .. }
             | SeaError::NotReady(_)
             | SeaError::DeadlineExceeded { .. }
+            | SeaError::Stale { .. }
+            | SeaError::Superseded
             | SeaError::ReadTimeout(_)
             | SeaError::Unauthorized(_)
             | SeaError::NotFound(_)

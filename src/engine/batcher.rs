@@ -5,14 +5,15 @@
 //! Each model instance runs on its own OS thread (never on the async workers). The threads
 //! share the queue's receiver behind a mutex: while one instance computes, another forms
 //! the next batch. Before compute, requests whose caller has gone (reply channel closed)
-//! are dropped and requests past their deadline are answered with `DeadlineExceeded`.
+//! are dropped, requests past their deadline are answered with `DeadlineExceeded`, and
+//! stream frames past their [`Freshness`] with `Stale` or `Superseded`.
 //!
 //! Admission happens before any work: a request takes a queue [`Slot`] before its image is
 //! decoded and gives it back when its job leaves the queue for a batch. So the queue bound
 //! covers images being preprocessed too, and a request shed under overload costs almost
 //! nothing (decoding it first would take the CPU the model needs).
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -39,6 +40,41 @@ pub struct Slot {
     _permit: tokio::sync::OwnedSemaphorePermit,
 }
 
+/// When a queued frame is no longer worth computing (robot streams).
+#[derive(Debug, Clone, Default)]
+pub struct Freshness {
+    /// Stale after this instant (from the frame's capture time and `max_age_ms`).
+    pub stale_after: Option<(Instant, Duration)>,
+    /// Superseded once the stream's latest frame number passes this frame's.
+    pub superseded: Option<(Arc<AtomicU64>, u64)>,
+}
+
+impl Freshness {
+    /// The `sea_rejected_total` reason of a [`Freshness::check`] error.
+    pub fn reason(e: &SeaError) -> &'static str {
+        match e {
+            SeaError::Superseded => "superseded",
+            _ => "stale",
+        }
+    }
+
+    /// Why the frame should not be computed at `now`, if it should not.
+    pub fn check(&self, now: Instant) -> Option<SeaError> {
+        if let Some((latest, seq)) = &self.superseded
+            && latest.load(Ordering::SeqCst) > *seq
+        {
+            return Some(SeaError::Superseded);
+        }
+        match self.stale_after {
+            Some((at, max_age)) if now > at => Some(SeaError::Stale {
+                age_ms: (max_age + (now - at)).as_millis() as u64,
+                max_age_ms: max_age.as_millis() as u64,
+            }),
+            _ => None,
+        }
+    }
+}
+
 /// One queued image.
 pub struct Job<O> {
     /// Released when the job leaves the queue.
@@ -46,6 +82,7 @@ pub struct Job<O> {
     pub input: Vec<f32>,
     pub enqueued: Instant,
     pub deadline: Option<Instant>,
+    pub freshness: Freshness,
     pub reply: oneshot::Sender<Result<Inference<O>>>,
     pub span: tracing::Span,
 }
@@ -206,6 +243,12 @@ impl<R: Runner> Worker<R> {
             return None;
         }
         let now = Instant::now();
+        if let Some(e) = job.freshness.check(now) {
+            let reason = Freshness::reason(&e);
+            self.metrics.rejected.with_label_values(&[reason]).inc();
+            let _ = job.reply.send(Err(e));
+            return None;
+        }
         if job.deadline.is_some_and(|d| d <= now) {
             self.metrics.rejected.with_label_values(&["deadline"]).inc();
             let waited_ms = now.duration_since(job.enqueued).as_millis() as u64;

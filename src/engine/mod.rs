@@ -22,6 +22,7 @@ use crate::model::runtime::{Runtime, RuntimeOptions};
 use crate::model::session::VisionSession;
 use crate::model::{self, LoadOptions, ModelSpec};
 use crate::telemetry::Metrics;
+pub use batcher::Freshness;
 use batcher::{Batcher, BatcherConfig, Inference, Job};
 pub use info::{ModelInfo, PairInfo};
 
@@ -155,6 +156,8 @@ pub struct PredictRequest {
     pub options: PredictOptions,
     /// From [`Engine::deadline`].
     pub deadline: Option<Instant>,
+    /// When the frame stops being worth computing (streams).
+    pub freshness: Freshness,
 }
 
 /// A heatmap's pixels.
@@ -366,7 +369,7 @@ impl Engine {
     /// Answers one image.
     pub async fn predict(&self, req: PredictRequest) -> Result<Prediction> {
         let (k, beta) = self.resolve(&req.options)?;
-        let raw = self.infer(req.image, req.deadline).await?;
+        let raw = self.infer(req.image, req.deadline, req.freshness).await?;
         let spec = self.spec.clone();
         let options = req.options;
         let t1 = Instant::now();
@@ -385,7 +388,18 @@ impl Engine {
     /// Runs one image through admission, preprocessing, the queue and the model: the
     /// network's raw outputs, before any postprocessing (`predict` and `sea-serve eval`
     /// build on it).
-    pub async fn infer(&self, image: ImageInput, deadline: Option<Instant>) -> Result<RawOutput> {
+    pub async fn infer(
+        &self,
+        image: ImageInput,
+        deadline: Option<Instant>,
+        freshness: Freshness,
+    ) -> Result<RawOutput> {
+        if let Some(e) = freshness.check(Instant::now()) {
+            // Stale or superseded on arrival: not worth a queue slot.
+            let reason = Freshness::reason(&e);
+            self.metrics.rejected.with_label_values(&[reason]).inc();
+            return Err(e);
+        }
         // Admission first: under overload a request is shed before it costs a decode.
         let slot = self.batcher.reserve()?;
         let spec = self.spec.clone();
@@ -408,6 +422,7 @@ impl Engine {
             input: pre.tensor,
             enqueued: Instant::now(),
             deadline,
+            freshness,
             reply: tx,
             span: tracing::Span::current(),
         };

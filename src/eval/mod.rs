@@ -130,7 +130,7 @@ async fn infer_file(engine: &Engine, path: &Path) -> anyhow::Result<RawOutput> {
         .await
         .with_context(|| format!("cannot read {}", path.display()))?;
     engine
-        .infer(bytes.into(), None)
+        .infer(bytes.into(), None, Default::default())
         .await
         .with_context(|| format!("{}", path.display()))
 }

@@ -32,7 +32,7 @@ pub struct Metrics {
     pub batch_size: Histogram,
     /// `sea_queue_depth`: images waiting now.
     pub queue_depth: IntGauge,
-    /// `sea_rejected_total{reason}`: overloaded, deadline, cancelled.
+    /// `sea_rejected_total{reason}`: overloaded, deadline, cancelled, stale, superseded.
     pub rejected: IntCounterVec,
     /// `sea_model_info{name,version}` = 1 for the model being served.
     pub model_info: IntGaugeVec,
@@ -173,7 +173,7 @@ impl Metrics {
             m.connections.with_label_values(&[listener]);
             m.connections_rejected.with_label_values(&[listener]);
         }
-        for reason in ["overloaded", "deadline", "cancelled"] {
+        for reason in ["overloaded", "deadline", "cancelled", "stale", "superseded"] {
             m.rejected.with_label_values(&[reason]);
         }
         m

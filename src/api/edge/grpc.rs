@@ -20,9 +20,10 @@ pub fn status_of(e: SeaError) -> Status {
         | SeaError::UnsupportedMediaType(_) => Status::invalid_argument(msg),
         SeaError::TooLarge(_) => Status::resource_exhausted(msg),
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => Status::unavailable(msg),
-        SeaError::DeadlineExceeded { .. } | SeaError::ReadTimeout(_) => {
+        SeaError::DeadlineExceeded { .. } | SeaError::Stale { .. } | SeaError::ReadTimeout(_) => {
             Status::deadline_exceeded(msg)
         }
+        SeaError::Superseded => Status::aborted(msg),
         SeaError::NotFound(_) => Status::not_found(msg),
         SeaError::Unauthorized(_) => Status::unauthenticated(msg),
         SeaError::Bundle(_) => Status::failed_precondition(msg),

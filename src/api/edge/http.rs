@@ -22,7 +22,8 @@ pub fn status_of(e: &SeaError) -> StatusCode {
         SeaError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         SeaError::BadOptions(_) => StatusCode::UNPROCESSABLE_ENTITY,
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
-        SeaError::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
+        SeaError::DeadlineExceeded { .. } | SeaError::Stale { .. } => StatusCode::GATEWAY_TIMEOUT,
+        SeaError::Superseded => StatusCode::CONFLICT,
         SeaError::ReadTimeout(_) => StatusCode::REQUEST_TIMEOUT,
         SeaError::NotFound(_) => StatusCode::NOT_FOUND,
         SeaError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
@@ -70,7 +71,8 @@ pub struct ErrorBody {
 pub struct ErrorDetail {
     /// Stable machine code: `undecodable_image`, `bad_request`, `too_large`,
     /// `unsupported_media_type`, `invalid_options`, `overloaded`, `not_ready`,
-    /// `deadline_exceeded`, `request_timeout`, `unauthorized`, `not_found`, `bad_bundle`,
+    /// `deadline_exceeded`, `stale`, `superseded`, `request_timeout`, `unauthorized`,
+    /// `not_found`, `bad_bundle`,
     /// `runtime_unavailable`, `internal`.
     pub code: String,
     /// For the person reading it.

@@ -4,7 +4,8 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Instant;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
@@ -13,7 +14,7 @@ use crate::api::edge::f32_le_bytes;
 use crate::api::edge::grpc::{client_budget, code_label, status_of};
 use crate::api::state::AppState;
 use crate::engine::{
-    HeatmapData, HeatmapFormat, HeatmapScope, PredictOptions, PredictRequest, Prediction,
+    Freshness, HeatmapData, HeatmapFormat, HeatmapScope, PredictOptions, PredictRequest, Prediction,
 };
 use crate::error::SeaError;
 use crate::imaging::{ImageInput, PixelFormat, RawImage};
@@ -112,27 +113,91 @@ fn image_input(image: Vec<u8>, raw: Option<pb::RawImage>) -> Result<ImageInput, 
 
 /// Answers one message; the deadline is the engine's rule over the call's budget, no
 /// later than `call_deadline` (a stream's own deadline bounds each of its frames).
+/// How one message arrived: the call's budget and deadline (a stream's own deadline bounds
+/// each of its frames), when it was read, and its place in its stream.
+struct Arrival {
+    call_budget: Option<Duration>,
+    call_deadline: Option<Instant>,
+    received: (SystemTime, Instant),
+    /// The stream's latest frame number and this frame's.
+    stream_seq: Option<(Arc<AtomicU64>, u64)>,
+}
+
+impl Arrival {
+    fn now(call_budget: Option<Duration>) -> Self {
+        Arrival {
+            call_budget,
+            call_deadline: None,
+            received: (SystemTime::now(), Instant::now()),
+            stream_seq: None,
+        }
+    }
+
+    /// The frame's freshness: stale `max_age_ms` after its capture time (or its arrival).
+    fn freshness(&self, r: &pb::PredictRequest) -> Freshness {
+        let (wall, at) = self.received;
+        let stale_after = (r.max_age_ms > 0).then(|| {
+            let max_age = Duration::from_millis(u64::from(r.max_age_ms));
+            let captured = UNIX_EPOCH + Duration::from_micros(r.capture_time_us);
+            let age = match r.capture_time_us {
+                0 => Duration::ZERO,
+                _ => wall.duration_since(captured).unwrap_or(Duration::ZERO),
+            };
+            let limit = if age <= max_age {
+                at + (max_age - age)
+            } else {
+                at.checked_sub(age - max_age).unwrap_or(at)
+            };
+            (limit, max_age)
+        });
+        Freshness {
+            stale_after,
+            superseded: self.stream_seq.clone(),
+        }
+    }
+}
+
+fn unix_us(t: SystemTime) -> u64 {
+    t.duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
+}
+
+/// Answers one message; the deadline is the engine's rule over the call's budget, no
+/// later than the call's own deadline.
 async fn predict_one(
     state: &AppState,
     r: pb::PredictRequest,
-    call_budget: Option<std::time::Duration>,
-    call_deadline: Option<Instant>,
+    arrival: &Arrival,
 ) -> Result<pb::PredictResponse, SeaError> {
     let engine = state.engine()?;
     let options = request_options(&r)?;
-    let deadline = match (engine.deadline(call_budget), call_deadline) {
+    let deadline = match (engine.deadline(arrival.call_budget), arrival.call_deadline) {
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
     };
+    let freshness = arrival.freshness(&r);
     let frame_id = r.frame_id;
     let p = engine
         .predict(PredictRequest {
             image: image_input(r.image, r.raw)?,
             options,
             deadline,
+            freshness,
         })
         .await?;
     Ok(response(frame_id, p))
+}
+
+/// The frame's times on an answer (or an error frame).
+fn stamp(
+    mut resp: pb::PredictResponse,
+    capture_time_us: u64,
+    arrival: &Arrival,
+) -> pb::PredictResponse {
+    resp.capture_time_us = capture_time_us;
+    resp.received_time_us = unix_us(arrival.received.0);
+    resp.reply_time_us = unix_us(SystemTime::now());
+    resp
 }
 
 fn heatmap_data(data: HeatmapData) -> (pb::HeatmapEncoding, Vec<u8>) {
@@ -150,6 +215,10 @@ fn response(frame_id: u64, p: Prediction) -> pb::PredictResponse {
         width: p.width,
         height: p.height,
         batch_size: p.batch_size as u32,
+        // Set by `stamp`.
+        capture_time_us: 0,
+        received_time_us: 0,
+        reply_time_us: 0,
         timing: Some(pb::Timing {
             queue_ms: p.timing.queue,
             preprocess_ms: p.timing.preprocess,
@@ -211,10 +280,12 @@ impl Affordance for AffordanceService {
         &self,
         request: Request<pb::PredictRequest>,
     ) -> Result<Response<pb::PredictResponse>, Status> {
-        let budget = client_budget(request.metadata());
-        predict_one(&self.state, request.into_inner(), budget, None)
+        let arrival = Arrival::now(client_budget(request.metadata()));
+        let r = request.into_inner();
+        let capture = r.capture_time_us;
+        predict_one(&self.state, r, &arrival)
             .await
-            .map(Response::new)
+            .map(|resp| Response::new(stamp(resp, capture, &arrival)))
             .map_err(status_of)
     }
 
@@ -229,18 +300,34 @@ impl Affordance for AffordanceService {
         // server's default budget from when it is read.
         let call_deadline = client_budget(request.metadata())
             .and_then(|b| state.engine().ok().and_then(|e| e.deadline(Some(b))));
+        // Frames are numbered as they are read; a `latest_only` frame raises the stream's
+        // latest number, which supersedes its frames still queued.
+        let latest = Arc::new(AtomicU64::new(0));
+        let mut seq = 0u64;
         let frames = request.into_inner().map(move |frame| {
+            seq += 1;
+            let arrival = Arrival {
+                call_deadline,
+                stream_seq: Some((latest.clone(), seq)),
+                ..Arrival::now(None)
+            };
+            if let Ok(f) = &frame
+                && f.latest_only
+            {
+                latest.fetch_max(seq, Ordering::SeqCst);
+            }
             let state = state.clone();
             async move {
                 let frame = frame?;
-                let id = frame.frame_id;
-                let result = predict_one(&state, frame, None, call_deadline).await;
+                let (id, capture) = (frame.frame_id, frame.capture_time_us);
+                let result = predict_one(&state, frame, &arrival).await;
                 state
                     .metrics
                     .stream_frames
                     .with_label_values(&[&code_label(&result)])
                     .inc();
-                Ok(result.unwrap_or_else(|e| error_frame(id, &e)))
+                let resp = result.unwrap_or_else(|e| error_frame(id, &e));
+                Ok(stamp(resp, capture, &arrival))
             }
         });
         // `buffered` keeps order and stops pulling frames while `max_inflight` are computing.

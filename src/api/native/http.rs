@@ -72,6 +72,7 @@ pub async fn affordance(
             image,
             options: options.to_engine()?,
             deadline,
+            freshness: Default::default(),
         })
         .await?;
     Ok(Json(prediction.into()))

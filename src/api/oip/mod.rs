@@ -335,6 +335,7 @@ pub async fn infer(
             image,
             options: options.clone(),
             deadline,
+            freshness: Default::default(),
         })
     });
     let predictions = futures::future::try_join_all(rows).await?;
