@@ -3,6 +3,8 @@
 # Writes docs/benchmarks/flamegraph-<model>-http.svg and prints the CPU share per library
 # and the top symbols. Installs linux-perf (apt) and inferno (cargo) when missing.
 #   bench/profile.sh [models/sea-tiny] [concurrency]
+#   SEA_PROFILE_IMAGE=target/bench-photos/autumn-1920x1080.jpg bench/profile.sh   # a photo
+#     (bench/photos.sh); the flamegraph is then flamegraph-<model>-http-<photo>.svg
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MODEL=${1:-models/sea-tiny}
@@ -13,11 +15,17 @@ command -v inferno-flamegraph >/dev/null || cargo install inferno --locked
 cargo build --profile perf -p sea-serve -p sea-bench --bins
 name=$(basename "$MODEL")
 IMG=$(mktemp --suffix .jpg)
-.venv/bin/python - "$IMG" <<'PYEOF'
+if [[ -n ${SEA_PROFILE_IMAGE:-} ]]; then
+  cp "$SEA_PROFILE_IMAGE" "$IMG"
+  name="$name-http-$(basename "$SEA_PROFILE_IMAGE" .jpg)"
+else
+  name="$name-http"
+  .venv/bin/python - "$IMG" <<'PYEOF'
 import sys
 from PIL import Image
 Image.open("models/sea-tiny/golden/case0.jpg").convert("RGB").resize((640, 480), Image.BICUBIC).save(sys.argv[1], quality=90)
 PYEOF
+fi
 target/perf/sea-serve serve --model "$MODEL" --http-addr 127.0.0.1:18081 --grpc-addr 127.0.0.1:15052 --max-batch-size 16 2>/dev/null &
 pid=$!
 for _ in $(seq 300); do curl -sf http://127.0.0.1:18081/readyz >/dev/null && break; sleep 0.1; done
@@ -35,6 +43,6 @@ echo
 perf report -i "$data" --no-children --sort dso,symbol --stdio -g none > "$report" 2>/dev/null
 grep -E '^ +[0-9]' "$report" | head -25 || true
 rm -f "$report"
-perf script -i "$data" 2>/dev/null | inferno-collapse-perf | inferno-flamegraph --title "sea-serve $name, HTTP, $CONC clients" > "docs/benchmarks/flamegraph-$name-http.svg"
+perf script -i "$data" 2>/dev/null | inferno-collapse-perf | inferno-flamegraph --title "sea-serve $name, HTTP, $CONC clients" > "docs/benchmarks/flamegraph-$name.svg"
 rm -f "$data" "$IMG"
-echo "wrote docs/benchmarks/flamegraph-$name-http.svg"
+echo "wrote docs/benchmarks/flamegraph-$name.svg"

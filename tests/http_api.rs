@@ -9,17 +9,7 @@ use base64::engine::general_purpose::STANDARD as B64;
 use image::{DynamicImage, ImageFormat};
 use serde_json::Value;
 
-async fn post(client: &reqwest::Client, url: &str, ctype: &str, body: Vec<u8>) -> (u16, Value) {
-    let r = client
-        .post(url)
-        .header("content-type", ctype)
-        .body(body)
-        .send()
-        .await
-        .unwrap();
-    let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
-}
+use common::post;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn answers_every_body_form_with_captions_and_heatmaps() {

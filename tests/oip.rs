@@ -43,17 +43,8 @@ async fn json_and_binary_infer_agree_and_bad_requests_get_4xx() {
     let raw = prefixed(&[&img]);
     let head = json!({"parameters": {"top_k": 2, "binary_data_output": true},
         "inputs": [{"name": "image", "shape": [1], "datatype": "BYTES", "parameters": {"binary_data_size": raw.len()}}],
-        "outputs": [{"name": "captions"}, {"name": "scores"}]})
-    .to_string();
-    let mut body = head.clone().into_bytes();
-    body.extend_from_slice(&raw);
-    let r = c
-        .post(&url)
-        .header("inference-header-content-length", head.len())
-        .body(body)
-        .send()
-        .await
-        .unwrap();
+        "outputs": [{"name": "captions"}, {"name": "scores"}]});
+    let r = common::post_oip_binary(&c, &url, &head, &raw).await;
     assert_eq!(r.status(), 200);
     let n: usize = r.headers()["inference-header-content-length"]
         .to_str()

@@ -19,17 +19,6 @@ fn scene() -> (Vec<u8>, Vec<u8>, u32, u32) {
     (png, rgb.into_raw(), w, h)
 }
 
-async fn post(c: &reqwest::Client, url: String, ctype: &str, body: Vec<u8>) -> (u16, Value) {
-    let r = c
-        .post(url)
-        .header("content-type", ctype)
-        .body(body)
-        .send()
-        .await
-        .unwrap();
-    (r.status().as_u16(), r.json().await.unwrap())
-}
-
 /// (caption, score) of every prediction, and the top heatmap's peak.
 fn answer(v: &Value) -> (Vec<(String, f64)>, Value) {
     let p = v["predictions"].as_array().unwrap();
@@ -51,7 +40,7 @@ async fn raw_frames_answer_exactly_as_the_same_pixels_in_a_png() {
     let c = reqwest::Client::new();
     let (png, rgb, w, h) = scene();
     let url = |q: &str| format!("{base}/v1/affordance?top_k=3&{q}");
-    let (s, v) = post(&c, url(""), "image/png", png.clone()).await;
+    let (s, v) = common::post(&c, &url(""), "image/png", png.clone()).await;
     assert_eq!(s, 200, "{v}");
     let want = answer(&v);
     assert_eq!(v["image"], json!({"width": w, "height": h}));
@@ -77,7 +66,7 @@ async fn raw_frames_answer_exactly_as_the_same_pixels_in_a_png() {
             rgba,
         ),
     ] {
-        let (s, v) = post(&c, url(&query), "application/octet-stream", body).await;
+        let (s, v) = common::post(&c, &url(&query), "application/octet-stream", body).await;
         assert_eq!(s, 200, "{query}: {v}");
         assert_eq!(answer(&v), want, "{query}");
         assert_eq!(v["image"], json!({"width": w, "height": h}));
@@ -88,10 +77,10 @@ async fn raw_frames_answer_exactly_as_the_same_pixels_in_a_png() {
         .unwrap()
         .to_luma8();
     let gray_png = common::encode(&DynamicImage::ImageLuma8(gray.clone()), ImageFormat::Png);
-    let (_, v) = post(&c, url(""), "image/png", gray_png).await;
-    let (s, m) = post(
+    let (_, v) = common::post(&c, &url(""), "image/png", gray_png).await;
+    let (s, m) = common::post(
         &c,
-        url(&format!("pixel_format=mono8&width={w}&height={h}")),
+        &url(&format!("pixel_format=mono8&width={w}&height={h}")),
         "application/octet-stream",
         gray.into_raw(),
     )
@@ -132,14 +121,14 @@ async fn raw_frames_answer_exactly_as_the_same_pixels_in_a_png() {
             "zero size",
         ),
     ] {
-        let (s, v) = post(&c, url(&query), "application/octet-stream", body).await;
+        let (s, v) = common::post(&c, &url(&query), "application/octet-stream", body).await;
         assert_eq!(s, status, "{query}: {v}");
         let message = v["error"]["message"].as_str().unwrap();
         assert!(message.contains(says), "{query}: {message}");
     }
-    let (s, _) = post(
+    let (s, _) = common::post(
         &c,
-        url("pixel_format=rgb8&width=2&height=2"),
+        &url("pixel_format=rgb8&width=2&height=2"),
         "image/jpeg",
         png.clone(),
     )
@@ -206,17 +195,8 @@ async fn raw_frames_answer_exactly_as_the_same_pixels_in_a_png() {
     let head = json!({"parameters": {"top_k": 3},
         "inputs": [{"name": "image", "shape": [2, h, w, 3], "datatype": "UINT8",
                     "parameters": {"binary_data_size": two.len()}}],
-        "outputs": [{"name": "captions"}, {"name": "scores"}]})
-    .to_string();
-    let mut body = head.clone().into_bytes();
-    body.extend_from_slice(&two);
-    let r = c
-        .post(&oip)
-        .header("inference-header-content-length", head.len())
-        .body(body)
-        .send()
-        .await
-        .unwrap();
+        "outputs": [{"name": "captions"}, {"name": "scores"}]});
+    let r = common::post_oip_binary(&c, &oip, &head, &two).await;
     assert_eq!(r.status(), 200);
     let j: Value = r.json().await.unwrap();
     let captions: Vec<&str> = j["outputs"][0]["data"]

@@ -179,6 +179,42 @@ pub fn metric(text: &str, series: &str) -> f64 {
 }
 
 /// GET `url` and its JSON body.
+/// POSTs `body` with a content type: (status, JSON body or null).
+pub async fn post(
+    c: &reqwest::Client,
+    url: &str,
+    ctype: &str,
+    body: Vec<u8>,
+) -> (u16, serde_json::Value) {
+    let r = c
+        .post(url)
+        .header("content-type", ctype)
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(serde_json::Value::Null))
+}
+
+/// An OIP infer request in the binary-data form: the JSON `head`, then `tail`.
+pub async fn post_oip_binary(
+    c: &reqwest::Client,
+    url: &str,
+    head: &serde_json::Value,
+    tail: &[u8],
+) -> reqwest::Response {
+    let head = head.to_string();
+    let mut body = head.clone().into_bytes();
+    body.extend_from_slice(tail);
+    c.post(url)
+        .header("inference-header-content-length", head.len())
+        .body(body)
+        .send()
+        .await
+        .unwrap()
+}
+
 pub async fn get_json(c: &reqwest::Client, url: String) -> serde_json::Value {
     c.get(url).send().await.unwrap().json().await.unwrap()
 }
