@@ -158,7 +158,7 @@ async fn client_deadlines_reach_the_engine_on_oip() {
     .await
     .unwrap();
     let mut req = tonic::Request::new(oip_grpc_request(&img));
-    req.set_timeout(Duration::from_millis(100));
+    req.set_timeout(Duration::from_millis(300));
     let e = o.model_infer(req).await.unwrap_err();
     assert_eq!(e.code(), Code::DeadlineExceeded, "grpc-timeout on OIP: {e}");
     common::stop(server).await;

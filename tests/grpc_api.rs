@@ -178,7 +178,7 @@ async fn errors_map_to_grpc_codes_and_deadlines_are_honoured() {
     .await;
     let mut c = client(&server).await;
     let mut req = tonic::Request::new(frame(common::golden_image(), 1));
-    req.set_timeout(Duration::from_millis(100));
+    req.set_timeout(Duration::from_millis(300));
     let e = c.predict(req).await.unwrap_err();
     assert_eq!(e.code(), Code::DeadlineExceeded, "{e}");
 

@@ -261,9 +261,11 @@ fn ms(d: Duration) -> f64 {
 }
 
 /// The margin by which the engine gives up before a client's deadline, so the client gets
-/// the engine's `DeadlineExceeded` rather than a transport cancellation (5 %, at most 5 ms).
+/// the engine's `DeadlineExceeded` rather than a transport cancellation (10 %, at most
+/// 25 ms: the answer must still cross a loaded machine before the client's own timer fires;
+/// 5 ms was measured too little with the test suite's parallel load on 2 cores).
 fn margin(budget: Duration) -> Duration {
-    (budget / 20).min(Duration::from_millis(5))
+    (budget / 10).min(Duration::from_millis(25))
 }
 
 impl Engine {
