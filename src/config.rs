@@ -86,6 +86,12 @@ pub struct ModelArgs {
     /// Default number of predictions returned.
     #[arg(long, env = "SEA_DEFAULT_TOP_K", default_value_t = 5)]
     pub default_top_k: usize,
+    /// Text embeddings kept for intent queries (`text`, `ranking=heads`); 0: no cache.
+    #[arg(long, env = "SEA_TEXT_CACHE_SIZE", default_value_t = 1024)]
+    pub text_cache_size: usize,
+    /// Longest `text` query accepted, in bytes.
+    #[arg(long, env = "SEA_MAX_TEXT_BYTES", default_value_t = 512)]
+    pub max_text_bytes: usize,
 }
 
 /// Log output format.
@@ -268,6 +274,8 @@ impl ModelArgs {
                 default_top_k: self.default_top_k,
                 max_top_k: self.max_top_k,
                 default_deadline: None,
+                text_cache_size: self.text_cache_size,
+                max_text_bytes: self.max_text_bytes,
             },
         }
     }

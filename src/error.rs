@@ -19,6 +19,21 @@ pub enum SeaError {
     /// Options out of range (top_k, threshold, encodings).
     #[error("{0}")]
     BadOptions(String),
+    /// An intent names an action or object the model does not know.
+    #[error("{0}")]
+    UnknownLabel(String),
+    /// An intent names an (action, object) pair the bundle does not list (joint ranking).
+    #[error("{0}")]
+    UnknownPair(String),
+    /// A text query that is empty or over the length limit.
+    #[error("{0}")]
+    BadText(String),
+    /// A text query with words the model's tokenizer cannot represent.
+    #[error("{0}")]
+    UnknownWords(String),
+    /// A text query to a bundle without a text encoder.
+    #[error("{0}")]
+    NoTextEncoder(String),
     /// The queue is full; retry after the given number of seconds.
     #[error("server overloaded: the request queue is full; retry after {retry_after_s}s")]
     Overloaded { retry_after_s: u32 },
@@ -63,6 +78,11 @@ impl SeaError {
             SeaError::TooLarge(_) => "too_large",
             SeaError::UnsupportedMediaType(_) => "unsupported_media_type",
             SeaError::BadOptions(_) => "invalid_options",
+            SeaError::UnknownLabel(_) => "unknown_label",
+            SeaError::UnknownPair(_) => "unknown_pair",
+            SeaError::BadText(_) => "invalid_text",
+            SeaError::UnknownWords(_) => "unknown_words",
+            SeaError::NoTextEncoder(_) => "no_text_encoder",
             SeaError::Overloaded { .. } => "overloaded",
             SeaError::NotReady(_) => "not_ready",
             SeaError::DeadlineExceeded { .. } => "deadline_exceeded",

@@ -49,7 +49,8 @@ fn load() -> (ModelSpec, Vec<model::session::VisionSession>, Value) {
         vision_file: "vision".into(),
         warmup_runs: 1,
     };
-    let (spec, sessions) = model::load(&runtime, &common::bundle(), &opts).expect("bundle loads");
+    let model::Loaded { spec, sessions, .. } =
+        model::load(&runtime, &common::bundle(), &opts).expect("bundle loads");
     let index: Value = serde_json::from_str(
         &std::fs::read_to_string(common::bundle().join("golden/index.json")).unwrap(),
     )

@@ -20,6 +20,11 @@ fn every_error() -> Vec<SeaError> {
         SeaError::TooLarge(s()),
         SeaError::UnsupportedMediaType(s()),
         SeaError::BadOptions(s()),
+        SeaError::UnknownLabel(s()),
+        SeaError::UnknownPair(s()),
+        SeaError::BadText(s()),
+        SeaError::UnknownWords(s()),
+        SeaError::NoTextEncoder(s()),
         SeaError::Overloaded { retry_after_s: 1 },
         SeaError::NotReady(s()),
         SeaError::DeadlineExceeded { waited_ms: 1 },
@@ -42,6 +47,11 @@ fn every_error() -> Vec<SeaError> {
             | SeaError::TooLarge(_)
             | SeaError::UnsupportedMediaType(_)
             | SeaError::BadOptions(_)
+            | SeaError::UnknownLabel(_)
+            | SeaError::UnknownPair(_)
+            | SeaError::BadText(_)
+            | SeaError::UnknownWords(_)
+            | SeaError::NoTextEncoder(_)
             | SeaError::Overloaded { .. }
             | SeaError::NotReady(_)
             | SeaError::DeadlineExceeded { .. }

@@ -115,7 +115,9 @@ fn ceiling(args: CeilingArgs) -> anyhow::Result<()> {
         vision_file,
         warmup_runs: 3,
     };
-    let (spec, mut sessions) = model::load(&runtime, &model_dir, &opts)?;
+    let model::Loaded {
+        spec, mut sessions, ..
+    } = model::load(&runtime, &model_dir, &opts)?;
     let s = &mut sessions[0];
     let beta = spec.manifest.heatmap.beta;
     println!("system,model,batch,latency_ms_p50,latency_ms_p99,images_per_s");

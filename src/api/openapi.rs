@@ -10,7 +10,8 @@ use super::edge::http::{ErrorBody, ErrorDetail};
 use super::native::http;
 use super::native::types::{
     AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, HeatmapEncoding,
-    HeatmapJson, HeatmapsParam, ModelRef, Point, PredictionJson, Size, TimingMs,
+    HeatmapJson, HeatmapsParam, ModelRef, NearestJson, Point, PredictionJson, QueryJson, Size,
+    TimingMs,
 };
 
 #[derive(OpenApi)]
@@ -29,7 +30,8 @@ use super::native::types::{
         admin::metrics
     ),
     components(schemas(
-        AffordanceResponse, ModelRef, Size, PredictionJson, HeatmapJson, Point, TimingMs,
+        AffordanceResponse, ModelRef, Size, PredictionJson, HeatmapJson, Point, TimingMs, QueryJson,
+        NearestJson,
         HeatmapEncoding, HeatmapsParam, ErrorBody, ErrorDetail, ProbeStatus, AffordanceJson,
         AffordanceForm, AffordanceOptions, ReloadRequest
     )),

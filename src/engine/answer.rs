@@ -1,69 +1,101 @@
 //! Postprocessing of one image's raw outputs into a [`Prediction`] (runs on the blocking
-//! pool): ranking, captions, heatmaps in the requested form.
+//! pool): captions and heatmaps of the ranked candidates, and the text query's answer.
 
+use super::intent::{self, Candidate};
+use super::texts::Embedding;
 use super::{
-    Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, PairPrediction, PredictOptions, Prediction,
-    RawOutput, Timing, ms,
+    Heatmap, HeatmapData, HeatmapFormat, Nearest, PairPrediction, PredictOptions, Prediction,
+    QueryAnswer, RawOutput, Timing, ms,
 };
-use crate::model::ModelSpec;
+use crate::model::{ModelSpec, Scores};
 use crate::postprocess::{self as pp, MapPixels};
 
-/// The top `k` intentions of one image, with heatmaps at β as `options` ask.
-pub fn answer(
-    spec: &ModelSpec,
-    raw: &RawOutput,
-    k: usize,
-    beta: f32,
-    options: &PredictOptions,
-) -> Prediction {
+/// Captions nearest to a text query.
+const NEAREST: usize = 5;
+
+/// What postprocessing works from: the image's outputs and the ranked candidates.
+pub struct Ranked {
+    pub raw: RawOutput,
+    pub scores: Scores,
+    pub candidates: Vec<Candidate>,
+    /// Per candidate, the caption embedding of a pair the bundle does not list (encoded
+    /// when its heatmap is wanted; without a text encoder it has none).
+    pub unlisted: Vec<Option<Embedding>>,
+    /// The text query and its embedding.
+    pub query: Option<(String, Embedding)>,
+}
+
+/// The prediction of one image, with heatmaps at β as `options` ask.
+pub fn answer(spec: &ModelSpec, r: &Ranked, beta: f32, options: &PredictOptions) -> Prediction {
     let m = &spec.manifest;
+    let raw = &r.raw;
     let out = &raw.inference.output;
-    let scores = spec.scores(&out.action_logits, &out.object_logits);
     let (w, h) = options.heatmap_size.resolve((raw.width, raw.height), spec);
     let scale = (raw.width as f32 / w as f32, raw.height as f32 / h as f32);
-    let predictions = pp::top_k(&scores.pairs, k)
-        .into_iter()
+    let render = |text: &[f32]| {
+        let png = options.heatmap == HeatmapFormat::Png;
+        let (pixels, s) = spec.render_heatmap(&out.patch_embeds, text, (w, h), beta, png);
+        Heatmap {
+            width: w,
+            height: h,
+            threshold: beta,
+            scale,
+            data: match pixels {
+                MapPixels::Gray8(px) => HeatmapData::Png(pp::png_gray8(&px, w, h)),
+                MapPixels::Values(v) => HeatmapData::Values(v),
+            },
+            peak: s.peak,
+            bbox: s.bbox,
+            coverage: s.coverage,
+        }
+    };
+    let predictions = r
+        .candidates
+        .iter()
+        .zip(&r.unlisted)
         .enumerate()
-        .map(|(rank, i)| {
-            let pair = &spec.pairs[i];
-            let wants_map = options.heatmap != HeatmapFormat::None
-                && (rank == 0 || options.heatmaps == HeatmapScope::All);
-            let heatmap = wants_map.then(|| {
-                let png = options.heatmap == HeatmapFormat::Png;
-                let text = &pair.text_embed;
-                let (pixels, s) = spec.render_heatmap(&out.patch_embeds, text, (w, h), beta, png);
-                Heatmap {
-                    width: w,
-                    height: h,
-                    threshold: beta,
-                    scale,
-                    data: match pixels {
-                        MapPixels::Gray8(px) => HeatmapData::Png(pp::png_gray8(&px, w, h)),
-                        MapPixels::Values(v) => HeatmapData::Values(v),
-                    },
-                    peak: s.peak,
-                    bbox: s.bbox,
-                    coverage: s.coverage,
-                }
-            });
-            PairPrediction {
-                rank: rank + 1,
-                action: m.actions[pair.action].label.clone(),
-                object: m.objects[pair.object].label.clone(),
-                caption: pair.caption.clone(),
-                score: scores.pairs[i],
-                action_score: scores.action[pair.action],
-                object_score: scores.object[pair.object],
-                heatmap,
-            }
+        .map(|(rank, (c, unlisted))| PairPrediction {
+            rank: rank + 1,
+            action: m.actions[c.action].label.clone(),
+            object: m.objects[c.object].label.clone(),
+            caption: c.pair.map_or_else(
+                || m.caption(c.action, c.object),
+                |i| spec.pairs[i].caption.clone(),
+            ),
+            score: c.score,
+            action_score: r.scores.action[c.action],
+            object_score: r.scores.object[c.object],
+            known_pair: c.pair.is_some(),
+            heatmap: match c.pair {
+                _ if !options.wants_heatmap(rank) => None,
+                Some(i) => Some(render(&spec.pairs[i].text_embed)),
+                None => unlisted.as_deref().map(render),
+            },
         })
         .collect();
+    let query = r.query.as_ref().map(|(text, embed)| QueryAnswer {
+        text: text.clone(),
+        heatmap: (options.heatmap != HeatmapFormat::None).then(|| render(embed)),
+        nearest: intent::nearest(spec, embed, NEAREST)
+            .into_iter()
+            .map(|(i, similarity)| {
+                let p = &spec.pairs[i];
+                Nearest {
+                    action: m.actions[p.action].label.clone(),
+                    object: m.objects[p.object].label.clone(),
+                    caption: p.caption.clone(),
+                    similarity,
+                }
+            })
+            .collect(),
+    });
     Prediction {
         model_name: m.name.clone(),
         model_version: m.version.clone(),
         width: raw.width,
         height: raw.height,
         predictions,
+        query,
         batch_size: raw.inference.batch_size,
         timing: Timing {
             queue: ms(raw.inference.queue),

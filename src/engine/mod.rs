@@ -8,6 +8,8 @@
 mod answer;
 pub mod batcher;
 mod info;
+pub mod intent;
+mod texts;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -25,6 +27,8 @@ use crate::telemetry::Metrics;
 pub use batcher::Freshness;
 use batcher::{Batcher, BatcherConfig, Inference, Job};
 pub use info::{ModelInfo, PairInfo};
+pub use intent::{Intent, Ranking};
+use texts::TextQueries;
 
 /// Which form heatmaps come back in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -147,6 +151,15 @@ pub struct PredictOptions {
     pub heatmaps: HeatmapScope,
     /// The size heatmaps are rendered at.
     pub heatmap_size: HeatmapSize,
+    /// What the client asks about (action, object, text, ranking).
+    pub intent: Intent,
+}
+
+impl PredictOptions {
+    /// Whether the prediction at `rank` (0-based) gets a heatmap.
+    pub fn wants_heatmap(&self, rank: usize) -> bool {
+        self.heatmap != HeatmapFormat::None && (rank == 0 || self.heatmaps == HeatmapScope::All)
+    }
 }
 
 /// One image to answer.
@@ -194,7 +207,29 @@ pub struct PairPrediction {
     pub score: f64,
     pub action_score: f64,
     pub object_score: f64,
+    /// Whether the bundle lists this pair (`ranking=heads` may compose others).
+    pub known_pair: bool,
     pub heatmap: Option<Heatmap>,
+}
+
+/// A known caption near a text query.
+#[derive(Debug, Clone)]
+pub struct Nearest {
+    pub action: String,
+    pub object: String,
+    pub caption: String,
+    /// Cosine of the two text embeddings.
+    pub similarity: f32,
+}
+
+/// The answer to a free-text query.
+#[derive(Debug, Clone)]
+pub struct QueryAnswer {
+    pub text: String,
+    /// Where the text happens in the image (as for captions; absent with `heatmap=none`).
+    pub heatmap: Option<Heatmap>,
+    /// The known captions closest to the text, best first.
+    pub nearest: Vec<Nearest>,
 }
 
 /// Time spent per stage, milliseconds.
@@ -214,6 +249,8 @@ pub struct Prediction {
     pub width: u32,
     pub height: u32,
     pub predictions: Vec<PairPrediction>,
+    /// The answer to the request's `text`, if it had one.
+    pub query: Option<QueryAnswer>,
     pub batch_size: usize,
     pub timing: Timing,
 }
@@ -236,6 +273,10 @@ pub struct EngineConfig {
     pub max_top_k: usize,
     /// Deadline of requests that bring none.
     pub default_deadline: Option<Duration>,
+    /// Text embeddings kept (intent queries; 0: no cache).
+    pub text_cache_size: usize,
+    /// Longest `text` accepted, in bytes.
+    pub max_text_bytes: usize,
 }
 
 /// Everything needed to load a bundle into an engine (built once from the flags).
@@ -251,6 +292,7 @@ pub struct Engine {
     pub spec: Arc<ModelSpec>,
     info: Arc<ModelInfo>,
     batcher: Batcher<VisionSession>,
+    texts: TextQueries,
     instances: usize,
     metrics: Arc<Metrics>,
     cfg: EngineConfig,
@@ -278,7 +320,17 @@ impl Engine {
         cfg: EngineConfig,
         metrics: Arc<Metrics>,
     ) -> Result<Engine> {
-        let (spec, sessions) = model::load(runtime, dir, opts)?;
+        let model::Loaded {
+            spec,
+            sessions,
+            text,
+        } = model::load(runtime, dir, opts)?;
+        let texts = TextQueries::start(
+            text,
+            cfg.text_cache_size,
+            cfg.batcher.max_queue_size,
+            metrics.clone(),
+        )?;
         let info = Arc::new(ModelInfo::of(&spec));
         metrics.model_info.reset(); // one series: the model being served (hot reload swaps it)
         metrics
@@ -291,6 +343,7 @@ impl Engine {
             spec: Arc::new(spec),
             info,
             batcher,
+            texts,
             instances,
             metrics,
             cfg,
@@ -341,8 +394,8 @@ impl Engine {
         self.batcher.depth()
     }
 
-    /// Checks options against the limits and the model; returns (top_k, β).
-    fn resolve(&self, o: &PredictOptions) -> Result<(usize, f32)> {
+    /// Checks options against the limits and the model; returns (top_k, β, intent).
+    fn resolve(&self, o: &PredictOptions) -> Result<(usize, f32, intent::Resolved)> {
         let k = o.top_k.unwrap_or(self.cfg.default_top_k);
         if k == 0 || k > self.cfg.max_top_k {
             return Err(SeaError::BadOptions(format!(
@@ -365,19 +418,54 @@ impl Engine {
                 )));
             }
         }
-        Ok((k.min(self.spec.pairs.len()), beta))
+        let intent = intent::resolve(&self.spec, &o.intent, self.cfg.max_text_bytes)?;
+        Ok((k, beta, intent))
     }
 
     /// Answers one image.
     pub async fn predict(&self, req: PredictRequest) -> Result<Prediction> {
-        let (k, beta) = self.resolve(&req.options)?;
-        let raw = self.infer(req.image, req.deadline, req.freshness).await?;
+        let (k, beta, intent) = self.resolve(&req.options)?;
+        let deadline = req.deadline;
+        // The image and the text query's embedding are computed side by side.
+        let query = async {
+            match &intent.text {
+                Some(q) => Ok(Some((
+                    q.text.clone(),
+                    self.texts.embed(q.ids.clone(), deadline).await?,
+                ))),
+                None => Ok(None),
+            }
+        };
+        let (raw, query) = tokio::try_join!(self.infer(req.image, deadline, req.freshness), query)?;
+        let out = &raw.inference.output;
+        let scores = self.spec.scores(&out.action_logits, &out.object_logits);
+        let candidates = intent::rank(&self.spec, &scores, &intent, k);
+        let mut unlisted = vec![None; candidates.len()];
+        for (rank, c) in candidates.iter().enumerate() {
+            if c.pair.is_none() && req.options.wants_heatmap(rank) {
+                let caption = self.spec.manifest.caption(c.action, c.object);
+                if !self.spec.has_text_encoder {
+                    return Err(SeaError::NoTextEncoder(format!(
+                        "the heatmap of {caption:?}, a pair the model does not list, needs a text encoder, and this model ships none (ask heatmap=none, or ranking=joint)"
+                    )));
+                }
+                let ids = self.spec.tokenizer.ids(&caption)?;
+                unlisted[rank] = Some(self.texts.embed(ids, deadline).await?);
+            }
+        }
+        let ranked = answer::Ranked {
+            raw,
+            scores,
+            candidates,
+            unlisted,
+            query,
+        };
         let spec = self.spec.clone();
         let options = req.options;
         let t1 = Instant::now();
-        let preprocess = raw.preprocess;
+        let preprocess = ranked.raw.preprocess;
         let mut prediction =
-            tokio::task::spawn_blocking(move || answer::answer(&spec, &raw, k, beta, &options))
+            tokio::task::spawn_blocking(move || answer::answer(&spec, &ranked, beta, &options))
                 .await
                 .map_err(SeaError::internal)?;
         let post = t1.elapsed();

@@ -65,6 +65,10 @@ pub struct HeatmapSpec {
 pub struct TextSpec {
     pub tokenizer: String,
     pub context_length: usize,
+    /// A bundle without `files.text` ships its captions' embeddings here instead: float32
+    /// little-endian, one row per pair in `pairs` order (free-text queries then refused).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub caption_embeds: Option<String>,
 }
 
 /// One ONNX file and its declared signature.
@@ -174,10 +178,13 @@ impl Manifest {
         {
             return Err(bad("captions.template must contain {action} and {object}"));
         }
-        for key in ["vision", "text"] {
-            if !self.files.contains_key(key) {
-                return Err(bad(format!("files.{key} is missing")));
-            }
+        if !self.files.contains_key("vision") {
+            return Err(bad("files.vision is missing"));
+        }
+        if !self.files.contains_key("text") && self.text.caption_embeds.is_none() {
+            return Err(bad(
+                "files.text is missing (a bundle without a text encoder needs text.caption_embeds)",
+            ));
         }
         Ok(())
     }

@@ -18,6 +18,7 @@ use manifest::Manifest;
 use outputs::OutputSizes;
 use runtime::{Device, Runtime};
 use session::VisionSession;
+use text::{TextEncoder, Tokenizer};
 
 use crate::error::{Result, SeaError};
 use crate::postprocess as pp;
@@ -42,7 +43,6 @@ pub struct Pair {
 }
 
 /// The immutable part of a model, shared by every request.
-#[derive(Debug)]
 pub struct ModelSpec {
     pub dir: PathBuf,
     pub manifest: Manifest,
@@ -55,6 +55,10 @@ pub struct ModelSpec {
     pub vision_file: String,
     /// Where the sessions run.
     pub device: Device,
+    /// The bundle's tokenizer (intent queries are tokenized on arrival).
+    pub tokenizer: Tokenizer,
+    /// Whether the bundle ships `text.onnx` (free-text queries need it).
+    pub has_text_encoder: bool,
 }
 
 /// How many sessions to open and with which threads.
@@ -68,13 +72,19 @@ pub struct LoadOptions {
     pub warmup_runs: usize,
 }
 
-/// Loads and validates a bundle: returns the shared spec and `instances` vision sessions,
-/// warmed up with `warmup_runs` single-image batches each.
-pub fn load(
-    runtime: &Runtime,
-    dir: &Path,
-    opts: &LoadOptions,
-) -> Result<(ModelSpec, Vec<VisionSession>)> {
+/// A validated bundle, ready to serve.
+pub struct Loaded {
+    pub spec: ModelSpec,
+    /// `instances` warmed-up vision sessions.
+    pub sessions: Vec<VisionSession>,
+    /// The text encoder for intent queries (`None`: the bundle ships caption embeddings
+    /// instead of `text.onnx`).
+    pub text: Option<TextEncoder>,
+}
+
+/// Loads and validates a bundle: the shared spec, `instances` vision sessions warmed up
+/// with `warmup_runs` single-image batches each, and the text encoder.
+pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded> {
     let manifest = Manifest::load(dir)?;
     let vision_spec = manifest.files.get(&opts.vision_file).ok_or_else(|| {
         SeaError::Bundle(format!(
@@ -114,7 +124,12 @@ pub fn load(
         )));
     }
 
-    let pairs = embed_pairs(runtime, dir, &manifest)?;
+    let tokenizer = Tokenizer::open(dir, &manifest)?;
+    let mut text = TextEncoder::open(runtime, dir, &manifest)?;
+    let pairs = match &mut text {
+        Some(encoder) => embed_pairs(encoder, &tokenizer, &manifest)?,
+        None => read_pairs(dir, &manifest, declared.and_then(|t| t.fixed(2)))?,
+    };
     let embed_dim = pairs[0].text_embed.len();
     if declared.and_then(|t| t.fixed(2)) != Some(embed_dim as i64) {
         return Err(SeaError::Bundle(format!(
@@ -150,23 +165,71 @@ pub fn load(
         patches,
         vision_file: opts.vision_file.clone(),
         device: runtime.device(),
+        tokenizer,
+        has_text_encoder: text.is_some(),
     };
-    Ok((spec, sessions))
+    Ok(Loaded {
+        spec,
+        sessions,
+        text,
+    })
+}
+
+/// (action, object) indices and caption of every valid pair, in manifest order.
+fn pair_captions(m: &Manifest) -> Vec<((usize, usize), String)> {
+    m.pairs
+        .iter()
+        .map(|(a, o)| {
+            let ids = (
+                m.action_index(a).unwrap_or(0),
+                m.object_index(o).unwrap_or(0),
+            );
+            (ids, m.caption(ids.0, ids.1))
+        })
+        .collect()
 }
 
 /// Every valid pair with its caption, embedded by the bundle's text encoder in one run.
-fn embed_pairs(runtime: &Runtime, dir: &Path, m: &Manifest) -> Result<Vec<Pair>> {
-    let index = |(a, o): &(String, String)| {
-        (
-            m.action_index(a).unwrap_or(0),
-            m.object_index(o).unwrap_or(0),
-        )
+fn embed_pairs(
+    encoder: &mut TextEncoder,
+    tokenizer: &Tokenizer,
+    m: &Manifest,
+) -> Result<Vec<Pair>> {
+    let (ids, captions): (Vec<_>, Vec<_>) = pair_captions(m).into_iter().unzip();
+    let embeds = encoder.embed(tokenizer, &captions)?;
+    Ok(zip_pairs(ids, captions, embeds))
+}
+
+/// A bundle without `text.onnx`: the caption embeddings it ships (`text.caption_embeds`,
+/// float32 little-endian, one row of `dim` per pair in manifest order).
+fn read_pairs(dir: &Path, m: &Manifest, dim: Option<i64>) -> Result<Vec<Pair>> {
+    let Some(file) = &m.text.caption_embeds else {
+        return Err(SeaError::Bundle(
+            "manifest.json: neither files.text nor text.caption_embeds is given".into(),
+        ));
     };
-    let ids: Vec<(usize, usize)> = m.pairs.iter().map(index).collect();
-    let captions: Vec<String> = ids.iter().map(|&(a, o)| m.caption(a, o)).collect();
-    let embeds = text::TextEncoder::open(runtime, dir, m)?.embed(&captions)?;
-    Ok(ids
-        .into_iter()
+    let bytes = std::fs::read(dir.join(file))
+        .map_err(|e| SeaError::Bundle(format!("{file}: cannot read: {e}")))?;
+    let dim = dim.unwrap_or(0).max(0) as usize;
+    let want = m.pairs.len() * dim * 4;
+    if dim == 0 || bytes.len() != want {
+        return Err(SeaError::Bundle(format!(
+            "{file}: {} bytes; {} pairs of {dim} float32 need {want}",
+            bytes.len(),
+            m.pairs.len()
+        )));
+    }
+    let values: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let embeds = values.chunks_exact(dim).map(pp::unit).collect();
+    let (ids, captions): (Vec<_>, Vec<_>) = pair_captions(m).into_iter().unzip();
+    Ok(zip_pairs(ids, captions, embeds))
+}
+
+fn zip_pairs(ids: Vec<(usize, usize)>, captions: Vec<String>, embeds: Vec<Vec<f32>>) -> Vec<Pair> {
+    ids.into_iter()
         .zip(captions)
         .zip(embeds)
         .map(|(((action, object), caption), text_embed)| Pair {
@@ -175,7 +238,7 @@ fn embed_pairs(runtime: &Runtime, dir: &Path, m: &Manifest) -> Result<Vec<Pair>>
             caption,
             text_embed,
         })
-        .collect())
+        .collect()
 }
 
 /// Class and pair probabilities of one image.
@@ -234,6 +297,13 @@ impl ModelSpec {
             object,
             pairs,
         }
+    }
+
+    /// The index in [`ModelSpec::pairs`] of (action, object), if the bundle lists it.
+    pub fn pair_index(&self, action: usize, object: usize) -> Option<usize> {
+        self.pairs
+            .iter()
+            .position(|p| p.action == action && p.object == object)
     }
 
     /// Preprocessing target size (width, height).

@@ -6,8 +6,8 @@
 pub mod logging;
 
 use prometheus::{
-    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts,
-    Registry,
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge,
+    IntGaugeVec, Opts, Registry,
 };
 
 /// The server's metrics.
@@ -34,6 +34,12 @@ pub struct Metrics {
     pub queue_depth: IntGauge,
     /// `sea_rejected_total{reason}`: overloaded, deadline, cancelled, stale, superseded.
     pub rejected: IntCounterVec,
+    /// `sea_text_cache_total{result}`: text embeddings looked up in the cache (hit, miss).
+    pub text_cache: IntCounterVec,
+    /// `sea_text_encoded_total`: texts run through the text encoder.
+    pub text_encoded: IntCounter,
+    /// `sea_text_encode_duration_seconds`: one run of the text encoder.
+    pub text_encode_seconds: Histogram,
     /// `sea_model_info{name,version}` = 1 for the model being served.
     pub model_info: IntGaugeVec,
     /// `sea_ready`: 1 when the model is warm and the server is not draining.
@@ -97,6 +103,14 @@ impl Metrics {
             &["reason"],
         )
         .expect("valid counter");
+        let text_cache = IntCounterVec::new(
+            Opts::new(
+                "sea_text_cache_total",
+                "Text embedding cache lookups, by result (hit, miss)",
+            ),
+            &["result"],
+        )
+        .expect("valid counter");
         let model_info = IntGaugeVec::new(
             Opts::new("sea_model_info", "The model being served"),
             &["name", "version"],
@@ -141,6 +155,16 @@ impl Metrics {
             queue_depth: IntGauge::new("sea_queue_depth", "Images waiting in the batcher queue")
                 .expect("valid gauge"),
             rejected,
+            text_cache,
+            text_encoded: IntCounter::new(
+                "sea_text_encoded_total",
+                "Texts run through the text encoder",
+            )
+            .expect("valid counter"),
+            text_encode_seconds: histogram(
+                "sea_text_encode_duration_seconds",
+                "One run of the text encoder",
+            ),
             model_info,
             ready: IntGauge::new("sea_ready", "1 when ready to serve").expect("valid gauge"),
             registry,
@@ -156,6 +180,9 @@ impl Metrics {
             Box::new(m.batch_size.clone()),
             Box::new(m.queue_depth.clone()),
             Box::new(m.rejected.clone()),
+            Box::new(m.text_cache.clone()),
+            Box::new(m.text_encoded.clone()),
+            Box::new(m.text_encode_seconds.clone()),
             Box::new(m.model_info.clone()),
             Box::new(m.ready.clone()),
             Box::new(m.connections.clone()),
@@ -169,6 +196,9 @@ impl Metrics {
             m.request_seconds.with_label_values(&[route]);
         }
         m.stream_frames.with_label_values(&["OK"]);
+        for result in ["hit", "miss"] {
+            m.text_cache.with_label_values(&[result]);
+        }
         for listener in ["http", "grpc"] {
             m.connections.with_label_values(&[listener]);
             m.connections_rejected.with_label_values(&[listener]);

@@ -17,7 +17,12 @@ pub fn status_of(e: SeaError) -> Status {
         SeaError::BadImage(_)
         | SeaError::BadRequest(_)
         | SeaError::BadOptions(_)
+        | SeaError::UnknownLabel(_)
+        | SeaError::UnknownPair(_)
+        | SeaError::BadText(_)
+        | SeaError::UnknownWords(_)
         | SeaError::UnsupportedMediaType(_) => Status::invalid_argument(msg),
+        SeaError::NoTextEncoder(_) => Status::failed_precondition(msg),
         SeaError::TooLarge(_) => Status::resource_exhausted(msg),
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => Status::unavailable(msg),
         SeaError::DeadlineExceeded { .. } | SeaError::Stale { .. } | SeaError::ReadTimeout(_) => {

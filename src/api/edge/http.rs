@@ -20,7 +20,12 @@ pub fn status_of(e: &SeaError) -> StatusCode {
         SeaError::BadImage(_) | SeaError::BadRequest(_) => StatusCode::BAD_REQUEST,
         SeaError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
         SeaError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-        SeaError::BadOptions(_) => StatusCode::UNPROCESSABLE_ENTITY,
+        SeaError::BadOptions(_)
+        | SeaError::UnknownLabel(_)
+        | SeaError::UnknownPair(_)
+        | SeaError::BadText(_)
+        | SeaError::UnknownWords(_)
+        | SeaError::NoTextEncoder(_) => StatusCode::UNPROCESSABLE_ENTITY,
         SeaError::Overloaded { .. } | SeaError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
         SeaError::DeadlineExceeded { .. } | SeaError::Stale { .. } => StatusCode::GATEWAY_TIMEOUT,
         SeaError::Superseded => StatusCode::CONFLICT,

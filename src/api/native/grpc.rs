@@ -14,7 +14,8 @@ use crate::api::edge::f32_le_bytes;
 use crate::api::edge::grpc::{client_budget, code_label, status_of};
 use crate::api::state::AppState;
 use crate::engine::{
-    Freshness, HeatmapData, HeatmapFormat, HeatmapScope, PredictOptions, PredictRequest, Prediction,
+    Freshness, Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, Intent, PredictOptions,
+    PredictRequest, Prediction, QueryAnswer, Ranking,
 };
 use crate::error::SeaError;
 use crate::imaging::{ImageInput, PixelFormat, RawImage};
@@ -76,6 +77,32 @@ pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaErro
         heatmap,
         heatmaps,
         heatmap_size: r.heatmap_size.parse()?,
+        intent: r
+            .intent
+            .as_ref()
+            .map(intent)
+            .transpose()?
+            .unwrap_or_default(),
+    })
+}
+
+/// The engine's view of an `Intent` (empty strings: not given).
+fn intent(i: &pb::Intent) -> Result<Intent, SeaError> {
+    let given = |s: &str| (!s.is_empty()).then(|| s.to_string());
+    Ok(Intent {
+        action: given(&i.action),
+        object: given(&i.object),
+        text: given(&i.text),
+        ranking: match pb::Ranking::try_from(i.ranking) {
+            Ok(pb::Ranking::Joint) => Ranking::Joint,
+            Ok(pb::Ranking::Heads) => Ranking::Heads,
+            Err(_) => {
+                return Err(SeaError::BadOptions(format!(
+                    "intent.ranking {} is not defined",
+                    i.ranking
+                )));
+            }
+        },
     })
 }
 
@@ -207,6 +234,42 @@ fn heatmap_data(data: HeatmapData) -> (pb::HeatmapEncoding, Vec<u8>) {
     }
 }
 
+fn heatmap(h: Heatmap) -> pb::Heatmap {
+    let (encoding, data) = heatmap_data(h.data);
+    pb::Heatmap {
+        width: h.width,
+        height: h.height,
+        threshold: h.threshold,
+        encoding: encoding as i32,
+        data,
+        peak: Some(pb::Point {
+            x: h.peak.0,
+            y: h.peak.1,
+        }),
+        bbox: h.bbox.map(|b| b.to_vec()).unwrap_or_default(),
+        coverage: h.coverage,
+        scale_x: h.scale.0,
+        scale_y: h.scale.1,
+    }
+}
+
+fn query(q: QueryAnswer) -> pb::Query {
+    pb::Query {
+        text: q.text,
+        heatmap: q.heatmap.map(heatmap),
+        nearest: q
+            .nearest
+            .into_iter()
+            .map(|n| pb::NearestCaption {
+                action: n.action,
+                object: n.object,
+                caption: n.caption,
+                similarity: n.similarity,
+            })
+            .collect(),
+    }
+}
+
 fn response(frame_id: u64, p: Prediction) -> pb::PredictResponse {
     pb::PredictResponse {
         frame_id,
@@ -237,26 +300,11 @@ fn response(frame_id: u64, p: Prediction) -> pb::PredictResponse {
                 score: q.score,
                 action_score: q.action_score,
                 object_score: q.object_score,
-                heatmap: q.heatmap.map(|h| {
-                    let (encoding, data) = heatmap_data(h.data);
-                    pb::Heatmap {
-                        width: h.width,
-                        height: h.height,
-                        threshold: h.threshold,
-                        encoding: encoding as i32,
-                        data,
-                        peak: Some(pb::Point {
-                            x: h.peak.0,
-                            y: h.peak.1,
-                        }),
-                        bbox: h.bbox.map(|b| b.to_vec()).unwrap_or_default(),
-                        coverage: h.coverage,
-                        scale_x: h.scale.0,
-                        scale_y: h.scale.1,
-                    }
-                }),
+                known_pair: q.known_pair,
+                heatmap: q.heatmap.map(heatmap),
             })
             .collect(),
+        query: p.query.map(query),
     }
 }
 

@@ -11,7 +11,8 @@ use utoipa::ToSchema;
 use crate::api::edge::f32_le_bytes;
 use crate::api::edge::http::at;
 use crate::engine::{
-    HeatmapData, HeatmapFormat, HeatmapScope, PairPrediction, PredictOptions, Prediction, Timing,
+    Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, Intent, PairPrediction, PredictOptions,
+    Prediction, QueryAnswer, Timing,
 };
 use crate::error::SeaError;
 use crate::imaging::RawImage;
@@ -79,6 +80,19 @@ pub struct AffordanceOptions {
     /// Raw frame bytes per row (default: packed, width × channels).
     #[serde(default, deserialize_with = "loose")]
     pub row_stride: Option<u32>,
+    /// Only pairs with this action (label `cut_with` or phrase `cut with`).
+    #[serde(default)]
+    pub action: Option<String>,
+    /// Only pairs with this object.
+    #[serde(default)]
+    pub object: Option<String>,
+    /// Free text to locate: `query.heatmap` and the nearest known captions.
+    #[serde(default)]
+    pub text: Option<String>,
+    /// `joint` (default: valid pairs by p(action)·p(object)) or `heads` (each head's
+    /// argmax, composed even into pairs the model does not list).
+    #[serde(default)]
+    pub ranking: Option<String>,
 }
 
 /// The JSON body form of `POST /v1/affordance` (read by [`parse_json_body`]).
@@ -138,7 +152,7 @@ pub fn parse_options(
     })?;
     match unknown.first() {
         Some(key) => Err(SeaError::BadOptions(format!(
-            "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, heatmap_size, deadline_ms, and for raw frames pixel_format, width, height, row_stride)"
+            "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, heatmap_size, deadline_ms, action, object, text, ranking, and for raw frames pixel_format, width, height, row_stride)"
         ))),
         None => Ok(options),
     }
@@ -204,6 +218,10 @@ impl AffordanceOptions {
             width: later.width.or(self.width),
             height: later.height.or(self.height),
             row_stride: later.row_stride.or(self.row_stride),
+            action: later.action.or(self.action),
+            object: later.object.or(self.object),
+            text: later.text.or(self.text),
+            ranking: later.ranking.or(self.ranking),
         }
     }
 
@@ -257,6 +275,12 @@ impl AffordanceOptions {
                 HeatmapsParam::All => HeatmapScope::All,
             },
             heatmap_size: self.heatmap_size.as_deref().unwrap_or("image").parse()?,
+            intent: Intent {
+                action: self.action.clone(),
+                object: self.object.clone(),
+                text: self.text.clone(),
+                ranking: self.ranking.as_deref().unwrap_or("joint").parse()?,
+            },
         })
     }
 }
@@ -267,6 +291,9 @@ pub struct AffordanceResponse {
     pub model: ModelRef,
     pub image: Size,
     pub predictions: Vec<PredictionJson>,
+    /// The answer to `text` (absent without it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub query: Option<QueryJson>,
     pub batch_size: usize,
     pub timing_ms: TimingMs,
 }
@@ -304,8 +331,30 @@ pub struct PredictionJson {
     pub score: f64,
     pub action_score: f64,
     pub object_score: f64,
+    /// Whether the model lists this pair (`ranking=heads` may compose others).
+    pub known_pair: bool,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub heatmap: Option<HeatmapJson>,
+}
+
+/// The answer to a free-text query.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct QueryJson {
+    pub text: String,
+    /// Where the text happens in the image (absent with `heatmap=none`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heatmap: Option<HeatmapJson>,
+    /// Known captions nearest to the text (text-embedding cosine), best first.
+    pub nearest: Vec<NearestJson>,
+}
+
+/// A known caption near the query.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct NearestJson {
+    pub action: String,
+    pub object: String,
+    pub caption: String,
+    pub similarity: f32,
 }
 
 /// A heatmap, its data base64-encoded. Peak and bbox are in heatmap pixels; `scale` maps
@@ -352,26 +401,50 @@ impl From<PairPrediction> for PredictionJson {
             score: q.score,
             action_score: q.action_score,
             object_score: q.object_score,
-            heatmap: q.heatmap.map(|h| {
-                let (encoding, data) = match &h.data {
-                    HeatmapData::Png(png) => (HeatmapEncoding::Png, B64.encode(png)),
-                    HeatmapData::Values(v) => (HeatmapEncoding::Raw, B64.encode(f32_le_bytes(v))),
-                };
-                HeatmapJson {
-                    width: h.width,
-                    height: h.height,
-                    scale: [h.scale.0, h.scale.1],
-                    threshold: h.threshold,
-                    encoding,
-                    data,
-                    peak: Point {
-                        x: h.peak.0,
-                        y: h.peak.1,
-                    },
-                    bbox: h.bbox,
-                    coverage: h.coverage,
-                }
-            }),
+            known_pair: q.known_pair,
+            heatmap: q.heatmap.map(Into::into),
+        }
+    }
+}
+
+impl From<Heatmap> for HeatmapJson {
+    fn from(h: Heatmap) -> Self {
+        let (encoding, data) = match &h.data {
+            HeatmapData::Png(png) => (HeatmapEncoding::Png, B64.encode(png)),
+            HeatmapData::Values(v) => (HeatmapEncoding::Raw, B64.encode(f32_le_bytes(v))),
+        };
+        HeatmapJson {
+            width: h.width,
+            height: h.height,
+            scale: [h.scale.0, h.scale.1],
+            threshold: h.threshold,
+            encoding,
+            data,
+            peak: Point {
+                x: h.peak.0,
+                y: h.peak.1,
+            },
+            bbox: h.bbox,
+            coverage: h.coverage,
+        }
+    }
+}
+
+impl From<QueryAnswer> for QueryJson {
+    fn from(q: QueryAnswer) -> Self {
+        QueryJson {
+            text: q.text,
+            heatmap: q.heatmap.map(Into::into),
+            nearest: q
+                .nearest
+                .into_iter()
+                .map(|n| NearestJson {
+                    action: n.action,
+                    object: n.object,
+                    caption: n.caption,
+                    similarity: n.similarity,
+                })
+                .collect(),
         }
     }
 }
@@ -390,6 +463,7 @@ impl From<Prediction> for AffordanceResponse {
             batch_size: p.batch_size,
             timing_ms: p.timing.into(),
             predictions: p.predictions.into_iter().map(Into::into).collect(),
+            query: p.query.map(Into::into),
         }
     }
 }

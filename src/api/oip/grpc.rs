@@ -106,7 +106,7 @@ impl InferenceService {
         let images = images_of(&mut r)?;
         let params = super::options(r.parameters.iter().map(|(k, v)| (k.as_str(), param(v))))?;
         let names: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
-        let wanted = super::wanted_outputs(&names)?;
+        let wanted = super::wanted_outputs(&names, &params.options)?;
         let deadline = engine.deadline(budget.or(params.timeout));
         let outputs = super::infer(&engine, images, params.options, deadline, &wanted).await?;
         let m = engine.info();

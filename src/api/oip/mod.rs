@@ -7,10 +7,12 @@
 //! - input `image` BYTES `[B]`: one encoded image (JPEG, PNG, ...) per row, or UINT8
 //!   `[B, H, W, C]`: raw frames (C = 3 RGB, 4 RGBA, 1 mono);
 //! - request parameters `top_k` (int), `threshold` (β, number), `heatmap_size` (`model`,
-//!   the default, `grid` or `WxH`) and Triton's `timeout` (microseconds; the request's
+//!   the default, `grid` or `WxH`), the intent `action`, `object`, `text`, `ranking`
+//!   (strings, as on the native API) and Triton's `timeout` (microseconds; the request's
 //!   deadline, as `grpc-timeout` or `x-sea-deadline-ms`);
-//! - outputs `actions`, `objects`, `captions` BYTES `[B, k]`, `scores` FP32 `[B, k]` and
-//!   `heatmap` FP32 `[B, H, W]`: the top-1 heatmap at the model's input size (β applied).
+//! - outputs `actions`, `objects`, `captions` BYTES `[B, k]`, `scores` FP32 `[B, k]`,
+//!   `heatmap` FP32 `[B, H, W]`: the top-1 heatmap at the model's input size (β applied),
+//!   and, when `text` is given, `query_heatmap` FP32 `[B, H, W]`: the text's heatmap.
 
 pub mod grpc;
 pub mod rest;
@@ -29,7 +31,16 @@ use crate::imaging::{ImageInput, PixelFormat, RawImage};
 /// The only input.
 pub const INPUT: &str = "image";
 /// Every output, in the order they are returned.
-pub const OUTPUTS: [&str; 5] = ["actions", "objects", "captions", "scores", "heatmap"];
+pub const OUTPUTS: [&str; 6] = [
+    "actions",
+    "objects",
+    "captions",
+    "scores",
+    "heatmap",
+    QUERY_HEATMAP,
+];
+/// The output only a request with a `text` parameter gets.
+pub const QUERY_HEATMAP: &str = "query_heatmap";
 /// Protocol extensions sea-serve implements.
 pub const EXTENSIONS: [&str; 2] = ["binary_tensor_data", "parameters"];
 
@@ -65,6 +76,11 @@ pub fn outputs(info: &ModelInfo) -> Vec<TensorMeta> {
         ranked("scores", "FP32"),
         TensorMeta {
             name: "heatmap",
+            datatype: "FP32",
+            shape: vec![-1, i64::from(h), i64::from(w)],
+        },
+        TensorMeta {
+            name: QUERY_HEATMAP,
             datatype: "FP32",
             shape: vec![-1, i64::from(h), i64::from(w)],
         },
@@ -135,6 +151,18 @@ pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result
                     return Err(bad("model, grid or WxH"));
                 };
                 o.heatmap_size = text.parse()?;
+            }
+            "action" | "object" | "text" | "ranking" => {
+                let Param::Str(text) = value else {
+                    return Err(bad("a string"));
+                };
+                let i = &mut o.intent;
+                match key {
+                    "action" => i.action = Some(text),
+                    "object" => i.object = Some(text),
+                    "text" => i.text = Some(text),
+                    _ => i.ranking = text.parse()?,
+                }
             }
             "timeout" => {
                 let us = match &value {
@@ -287,20 +315,30 @@ pub struct Output {
     pub data: Data,
 }
 
-/// Resolves requested output names (empty: all).
-pub fn wanted_outputs(names: &[String]) -> Result<Vec<&'static str>> {
+/// Resolves requested output names (empty: all; `query_heatmap` only with `text`).
+pub fn wanted_outputs(names: &[String], options: &PredictOptions) -> Result<Vec<&'static str>> {
+    let has_text = options.intent.text.is_some();
     if names.is_empty() {
-        return Ok(OUTPUTS.to_vec());
+        return Ok(OUTPUTS
+            .into_iter()
+            .filter(|&o| has_text || o != QUERY_HEATMAP)
+            .collect());
     }
     names
         .iter()
         .map(|n| {
-            OUTPUTS.iter().find(|o| *o == n).copied().ok_or_else(|| {
+            let name = OUTPUTS.iter().find(|o| *o == n).copied().ok_or_else(|| {
                 SeaError::BadRequest(format!(
                     "unknown output {n:?} (outputs: {})",
                     OUTPUTS.join(", ")
                 ))
-            })
+            })?;
+            if name == QUERY_HEATMAP && !has_text {
+                return Err(SeaError::BadRequest(format!(
+                    "output {QUERY_HEATMAP:?} needs a \"text\" request parameter"
+                )));
+            }
+            Ok(name)
         })
         .collect()
 }
@@ -327,7 +365,7 @@ pub async fn infer(
         }
         size => size.resolve((0, 0), &engine.spec),
     };
-    if !wanted.contains(&"heatmap") {
+    if !wanted.contains(&"heatmap") && !wanted.contains(&QUERY_HEATMAP) {
         options.heatmap = HeatmapFormat::None;
     }
     let rows = images.into_iter().map(|image: ImageInput| {
@@ -363,10 +401,14 @@ pub async fn infer(
                 ("FP32", vec![b, k], Data::Fp32(v))
             }
             _ => {
+                let query = name == QUERY_HEATMAP;
                 let v = predictions
                     .iter()
                     .flat_map(|p| {
-                        let map = p.predictions.first().and_then(|x| x.heatmap.as_ref());
+                        let map = match query {
+                            true => p.query.as_ref().and_then(|q| q.heatmap.as_ref()),
+                            false => p.predictions.first().and_then(|x| x.heatmap.as_ref()),
+                        };
                         match map.map(|m| &m.data) {
                             Some(HeatmapData::Values(v)) => v.as_slice(),
                             _ => &[],

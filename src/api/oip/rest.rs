@@ -355,7 +355,7 @@ async fn run_infer(
             .map(|(k, v)| (k.as_str(), param(v))),
     )?;
     let names: Vec<String> = request.outputs.iter().map(|o| o.name.clone()).collect();
-    let wanted = super::wanted_outputs(&names)?;
+    let wanted = super::wanted_outputs(&names, &params.options)?;
     let all_binary = request
         .parameters
         .get("binary_data_output")
