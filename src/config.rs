@@ -194,6 +194,14 @@ pub struct PredictArgs {
     pub json: bool,
 }
 
+/// What `sea-serve eval --intent` conditions on.
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+#[value(rename_all = "lower")]
+pub enum EvalIntent {
+    /// The ground-truth action.
+    Action,
+}
+
 /// Test split of an AGD20K-layout dataset.
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
 #[value(rename_all = "lower")]
@@ -227,6 +235,10 @@ pub struct EvalArgs {
     /// Also score the map of the ground-truth (action, object) pair (LOCATE's protocol).
     #[arg(long)]
     pub gt_intent: bool,
+    /// Also score the map of the best pair given the ground-truth action (`action`: the
+    /// robot knows what it wants to do; the server's `action=` intent query).
+    #[arg(long, value_enum)]
+    pub intent: Option<EvalIntent>,
     /// Print the full report (overall, per action, per image) as JSON instead of tables.
     #[arg(long)]
     pub json: bool,

@@ -14,8 +14,8 @@ use anyhow::Context;
 use futures::StreamExt;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::config::EvalArgs;
-use crate::engine::{Engine, RawOutput};
+use crate::config::{EvalArgs, EvalIntent};
+use crate::engine::{Engine, RawOutput, intent};
 use crate::model::ModelSpec;
 use crate::postprocess as pp;
 use crate::telemetry::Metrics;
@@ -43,14 +43,22 @@ pub async fn run(args: EvalArgs) -> anyhow::Result<()> {
     let engine =
         Arc::new(Engine::start(&settings, &args.model.model, Arc::new(Metrics::new())).await?);
     let started = Instant::now();
-    let rows = score_all(&engine, &samples, args.gt_intent).await?;
+    let asks = Asks {
+        gt_pair: args.gt_intent,
+        action: args.intent == Some(EvalIntent::Action),
+    };
+    let rows = score_all(&engine, &samples, asks).await?;
     let seconds = started.elapsed().as_secs_f64();
     let m = &engine.spec.manifest;
-    let protocol = if args.gt_intent {
-        "maps of the model's top-1 (action, object) (SEA) and of the ground-truth pair (LOCATE, `gt_*`), before β"
-    } else {
-        "map of the model's top-1 (action, object) prediction (SEA's protocol), before β"
-    };
+    let mut protocol =
+        String::from("map of the model's top-1 (action, object) prediction (SEA's protocol)");
+    if asks.gt_pair {
+        protocol += ", of the ground-truth pair (LOCATE, `gt_*`)";
+    }
+    if asks.action {
+        protocol += ", of the best pair given the ground-truth action (`action_*`)";
+    }
+    protocol += ", before β";
     let head = ReportHead {
         split: name_of(&split.dir),
         data: args.data.display().to_string(),
@@ -58,7 +66,7 @@ pub async fn run(args: EvalArgs) -> anyhow::Result<()> {
         model: m.name.clone(),
         version: m.version.clone(),
         vision_file: args.model.vision_file.clone(),
-        protocol: protocol.into(),
+        protocol,
         unscored,
         seconds,
     };
@@ -96,11 +104,20 @@ fn progress(len: usize) -> ProgressBar {
     bar
 }
 
+/// Which maps besides the top-1 prediction's are scored.
+#[derive(Debug, Clone, Copy)]
+struct Asks {
+    /// The ground-truth pair's (`gt_*`).
+    gt_pair: bool,
+    /// The best pair given the ground-truth action (`action_*`).
+    action: bool,
+}
+
 /// Scores every sample, keeping enough images in flight to fill the batches.
 async fn score_all(
     engine: &Arc<Engine>,
     samples: &[Sample],
-    gt_intent: bool,
+    asks: Asks,
 ) -> anyhow::Result<Vec<Row>> {
     let inflight = engine.inflight_capacity();
     let centre = Arc::new(metrics::centre_gaussian());
@@ -112,7 +129,7 @@ async fn score_all(
                 let raw = infer_file(&engine, &s.image).await?;
                 let spec = engine.spec.clone();
                 let row =
-                    tokio::task::spawn_blocking(move || score(&spec, &raw, &s, &centre, gt_intent))
+                    tokio::task::spawn_blocking(move || score(&spec, &raw, &s, &centre, asks))
                         .await??;
                 bar.inc(1);
                 Ok(row)
@@ -173,14 +190,14 @@ fn score(
     raw: &RawOutput,
     s: &Sample,
     centre: &[f64],
-    gt_intent: bool,
+    asks: Asks,
 ) -> anyhow::Result<Row> {
     let gt_path = s.gt.as_deref().expect("only samples with GT are scored");
     let gray = read_gt(gt_path)?;
     let gt = metrics::gt_map(gray.as_raw(), gray.width(), gray.height());
     let out = &raw.inference.output;
-    let scores = spec.scores(&out.action_logits, &out.object_logits);
-    let best = pp::top_k(&scores.pairs, 1)[0];
+    let probs = spec.scores(&out.action_logits, &out.object_logits);
+    let best = pp::top_k(&probs.pairs, 1)[0];
     let m = &spec.manifest;
     let mut scores = BTreeMap::new();
     let mut put = |prefix: &'static [&'static str; 3], v: metrics::MapScores| {
@@ -197,11 +214,31 @@ fn score(
         metrics::score(centre, &gt),
     );
     // The GT pair's map exists only where the bundle knows that pair.
-    if gt_intent && let Some(p) = pair_of(spec, &s.action, &s.object) {
+    if asks.gt_pair
+        && let Some(p) = pair_of(spec, &s.action, &s.object)
+    {
         put(
             &["gt_KLD", "gt_SIM", "gt_NSS"],
             metrics::score(&grid_map(spec, raw, p), &gt),
         );
+    }
+    // The engine's own `action=` ranking picks the pair.
+    if asks.action
+        && let Some(a) = m.action_index(&s.action)
+    {
+        let given = intent::Resolved {
+            action: Some(a),
+            ..Default::default()
+        };
+        if let Some(pair) = intent::rank(spec, &probs, &given, 1)
+            .first()
+            .and_then(|c| c.pair)
+        {
+            put(
+                &["action_KLD", "action_SIM", "action_NSS"],
+                metrics::score(&grid_map(spec, raw, pair), &gt),
+            );
+        }
     }
     let hit =
         |ranked: &[usize], labels: &[crate::model::manifest::Label], truth: &str, k: usize| {

@@ -6,14 +6,18 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 
 /// Every averaged quantity: maps of the top-1 prediction, of the ground-truth pair
-/// (`--gt-intent`) and of the centre baseline; caption hit rates.
-pub const KEYS: [&str; 13] = [
+/// (`--gt-intent`), of the best pair given the ground-truth action (`--intent action`) and
+/// of the centre baseline; caption hit rates.
+pub const KEYS: [&str; 16] = [
     "top1_KLD",
     "top1_SIM",
     "top1_NSS",
     "gt_KLD",
     "gt_SIM",
     "gt_NSS",
+    "action_KLD",
+    "action_SIM",
+    "action_NSS",
     "centre_KLD",
     "centre_SIM",
     "centre_NSS",
@@ -126,6 +130,7 @@ impl Report {
         for (label, p) in [
             ("top-1 prediction", "top1"),
             ("ground-truth pair", "gt"),
+            ("best pair of GT action", "action"),
             ("centre Gaussian", "centre"),
         ] {
             if let (Some(k), Some(s), Some(n)) = (

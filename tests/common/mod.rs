@@ -18,7 +18,11 @@ pub fn bundle() -> PathBuf {
 
 /// `serve` arguments as the CLI would parse them, on 127.0.0.1:0, plus `extra` flags.
 pub fn serve_args(extra: &[&str]) -> ServeArgs {
-    let model = bundle();
+    serve_args_for(&bundle(), extra)
+}
+
+/// [`serve_args`] for the bundle at `model`.
+pub fn serve_args_for(model: &std::path::Path, extra: &[&str]) -> ServeArgs {
     let mut argv = vec![
         "sea-serve",
         "serve",
@@ -38,9 +42,12 @@ pub fn serve_args(extra: &[&str]) -> ServeArgs {
 
 /// Starts a server and waits until the model is warm.
 pub async fn start(extra: &[&str]) -> (Server, String) {
-    let mut server = Server::start(&serve_args(extra))
-        .await
-        .expect("server starts");
+    start_with(serve_args(extra)).await
+}
+
+/// Starts a server with these arguments and waits until the model is warm.
+pub async fn start_with(args: ServeArgs) -> (Server, String) {
+    let mut server = Server::start(&args).await.expect("server starts");
     server.wait_loaded().await.expect("model loads");
     let base = format!("http://{}", server.http_addr);
     (server, base)
