@@ -1,7 +1,8 @@
 //! A robot controller loop: streams every image of a folder to sea-serve over gRPC (as a
-//! camera would send frames) and prints each frame's intentions and heatmap peak.
+//! camera would send frames) and prints each frame's intentions and heatmap peak. With an
+//! ACTION the controller states its goal and asks which object, and where (an intent query).
 //!
-//!     cargo run --example robot_client -- [FOLDER] [http://127.0.0.1:50051]
+//!     cargo run --example robot_client -- [FOLDER] [http://127.0.0.1:50051] [ACTION]
 
 use std::time::Duration;
 
@@ -17,6 +18,11 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     let addr = args
         .next()
         .unwrap_or_else(|| "http://127.0.0.1:50051".into());
+    // e.g. "pour": every frame answers "which object would I pour, and where on it?"
+    let intent = args.next().map(|action| pb::Intent {
+        action,
+        ..Default::default()
+    });
     let mut paths: Vec<_> = std::fs::read_dir(&folder)?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
@@ -37,6 +43,7 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
                 image,
                 frame_id: i as u64,
                 top_k: 3,
+                intent: intent.clone(),
                 ..Default::default()
             }
         })

@@ -2,6 +2,8 @@
 
     pip install -r examples/python/requirements.txt
     python examples/python/client.py --addr 127.0.0.1:50051 IMAGE [IMAGE...] [--stream]
+    python examples/python/client.py IMAGE --action pour          # which object, and where?
+    python examples/python/client.py IMAGE --text "I will hold the cup"
 
 Stubs are generated at start-up from proto/sea/v1/affordance.proto (grpc_tools.protoc), so
 they always match the server's schema.
@@ -56,8 +58,13 @@ class Client:
         self.channel = grpc.insecure_channel(addr)
         self.stub = self.rpc.AffordanceStub(self.channel)
 
-    def predict(self, image: bytes, top_k: int = 5, timeout: float | None = 10.0):
-        return self.stub.Predict(self.pb.PredictRequest(image=image, top_k=top_k), timeout=timeout)
+    def predict(self, image: bytes, top_k: int = 5, timeout: float | None = 10.0, **intent):
+        """One image; `intent` may set action, object, text and ranking ("joint" | "heads")."""
+        return self.stub.Predict(self.pb.PredictRequest(image=image, top_k=top_k, intent=self.intent(**intent)), timeout=timeout)
+
+    def intent(self, action: str = "", object: str = "", text: str = "", ranking: str = "joint"):
+        rank = {"joint": self.pb.RANKING_JOINT, "heads": self.pb.RANKING_HEADS}[ranking]
+        return self.pb.Intent(action=action, object=object, text=text, ranking=rank)
 
     def stream(self, images: list[bytes], top_k: int = 5):
         frames = (self.pb.PredictRequest(image=img, top_k=top_k, frame_id=i) for i, img in enumerate(images))
@@ -74,7 +81,14 @@ def show(name: str, r) -> None:
     print(f"{name} ({r.width}x{r.height})")
     for p in r.predictions:
         peak = f" peak ({p.heatmap.peak.x}, {p.heatmap.peak.y})" if p.HasField("heatmap") else ""
-        print(f"  {p.rank}. {p.caption}  {p.score:.3f}{peak}")
+        unlisted = "" if p.known_pair else "  (a pair the model does not list)"
+        print(f"  {p.rank}. {p.caption}  {p.score:.3f}{peak}{unlisted}")
+    if r.HasField("query"):
+        q = r.query
+        peak = f" peak ({q.heatmap.peak.x}, {q.heatmap.peak.y})" if q.HasField("heatmap") else ""
+        print(f"  text {q.text!r}{peak}; nearest captions:")
+        for n in q.nearest:
+            print(f"    {n.caption}  {n.similarity:.3f}")
 
 
 def main(argv=None) -> None:
@@ -83,6 +97,10 @@ def main(argv=None) -> None:
     ap.add_argument("--addr", default="127.0.0.1:50051")
     ap.add_argument("--top-k", type=int, default=3)
     ap.add_argument("--stream", action="store_true", help="send all images on one PredictStream call")
+    ap.add_argument("--action", default="", help="rank only this action's pairs (e.g. pour)")
+    ap.add_argument("--object", default="", help="rank only this object's pairs (e.g. cup)")
+    ap.add_argument("--text", default="", help="free text to locate, e.g. 'I will hold the cup'")
+    ap.add_argument("--ranking", default="joint", choices=["joint", "heads"])
     a = ap.parse_args(argv)
     c = Client(a.addr)
     data = [p.read_bytes() for p in a.images]
@@ -91,7 +109,7 @@ def main(argv=None) -> None:
             show(str(a.images[r.frame_id]), r)
     else:
         for p, d in zip(a.images, data):
-            show(str(p), c.predict(d, a.top_k))
+            show(str(p), c.predict(d, a.top_k, action=a.action, object=a.object, text=a.text, ranking=a.ranking))
 
 
 if __name__ == "__main__":

@@ -52,6 +52,11 @@ def problems(bundle: Path, manifest: dict) -> list[str]:
             errs.append(f"manifest.json: pairs/{i}: ({a}, {o}) not in the action/object vocabularies")
     if not (bundle / manifest["text"]["tokenizer"]).is_file():
         errs.append(f"{manifest['text']['tokenizer']}: missing")
+    embeds = manifest["text"].get("caption_embeds")
+    if "text" not in manifest["files"] and embeds is None:
+        errs.append("manifest.json: files/text is missing (a bundle without a text encoder needs text/caption_embeds)")
+    if embeds is not None and not (bundle / embeds).is_file():
+        errs.append(f"{embeds}: missing (text/caption_embeds)")
     expect = {
         "vision": {"image": ("float32", None), "action_logits": ("float32", len(actions)),
                    "object_logits": ("float32", len(objects)), "patch_embeds": ("float32", None)},

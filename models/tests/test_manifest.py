@@ -41,3 +41,20 @@ def test_corrupt_onnx_and_checksum(bundle_copy):
     with pytest.raises(BundleError) as e:
         validate(bundle_copy)
     assert "text.onnx: sha256 does not match" in str(e.value)
+
+
+def test_strip_text_keeps_the_captions_embeddings(bundle_copy, tmp_path):
+    import numpy as np
+
+    from sea.bundle import Bundle, strip_text
+
+    full = Bundle(bundle_copy)
+    out = strip_text(bundle_copy, tmp_path / "no-text")
+    assert not (out / "text.onnx").exists()
+    m = validate(out)
+    assert "text" not in m["files"] and m["text"]["caption_embeds"] == "caption_embeds.f32"
+    stripped = Bundle(out)
+    assert stripped.text is None
+    np.testing.assert_array_equal(stripped.text_embeds, full.text_embeds.astype(np.float32))
+    with pytest.raises(ValueError, match="no text encoder"):
+        stripped.embed_texts(["I will hold the cup"])

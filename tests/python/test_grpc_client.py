@@ -40,6 +40,14 @@ def test_unary_stream_and_graceful_shutdown(server):
     with pytest.raises(grpc.RpcError) as e:
         c.predict(b"not an image")
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    # An intent query: where would I pour, and where is "the bottle I would hold"?
+    r = c.predict(img, top_k=5, action="pour", text="I will hold the bottle")
+    assert {p.action for p in r.predictions} == {"pour"}
+    assert r.query.nearest[0].caption == "I will hold the bottle"
+    assert r.query.nearest[0].similarity >= 0.999
+    with pytest.raises(grpc.RpcError) as e:
+        c.predict(img, action="fly")
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "unknown action" in e.value.details()
 
     half_sent, draining = threading.Event(), threading.Event()
 
