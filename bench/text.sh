@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# The extra latency of an intent query with `text` (docs/benchmarks.md): one client at a
+# time (concurrency 1), the same 640x480 JPEG, per model: no text; text served from the
+# cache (the same text every request); text encoded every request (`--text-cache-size 0`,
+# i.e. cold). Also the text encoder's own time per run, from /metrics.
+#   bench/text.sh                      # sea-tiny and sea-base (CLIP text encoder)
+#   SEA_BENCH_MODELS=tiny bench/text.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup-ort.sh
+SECONDS_PER=${SEA_BENCH_SECONDS:-8}
+THREADS=${SEA_BENCH_THREADS:-$(nproc)}
+OUT=docs/benchmarks
+mkdir -p "$OUT"
+cargo build --profile perf -p sea-serve -p sea-bench --bins
+BIN=target/perf
+IMG=$(mktemp --suffix .jpg)
+trap 'rm -f "$IMG"' EXIT
+./.venv/bin/python - "$IMG" <<'PYEOF'
+import sys
+from PIL import Image
+Image.open("models/sea-tiny/golden/case0.jpg").convert("RGB").resize((640, 480), Image.BICUBIC).save(sys.argv[1], quality=90)
+PYEOF
+declare -A DIRS=([tiny]=models/sea-tiny [base]=models/build/sea-base)
+MODELS=${SEA_BENCH_MODELS:-tiny base}
+TEXT="I%20will%20hold%20the%20knife"   # words sea-tiny's vocabulary knows
+URL=http://127.0.0.1:18080/v1/affordance
+wait_ready() { for _ in $(seq 600); do curl -sf "$1" >/dev/null && return 0; sleep 0.1; done; echo "not ready: $1" >&2; return 1; }
+metric() { curl -s http://127.0.0.1:18080/metrics | awk -v k="$1" '$1 == k {print $2}'; }
+CSV=$OUT/text-query.csv
+echo "model,case,errors,latency_ms_p50,latency_ms_p99,req_per_s,encoder_ms_per_run" > "$CSV"
+for m in $MODELS; do
+  dir=${DIRS[$m]}
+  for cache in 1024 0; do
+    $BIN/sea-serve serve --model "$dir" --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
+      --intra-threads "$THREADS" --text-cache-size $cache 2>/dev/null &
+    pid=$!
+    wait_ready http://127.0.0.1:18080/readyz
+    cases=("no-text|$URL")
+    if [[ $cache == 0 ]]; then cases=("text-cold|$URL?text=$TEXT"); else cases+=("text-cached|$URL?text=$TEXT"); fi
+    for c in "${cases[@]}"; do
+      name=${c%%|*}; url=${c#*|}
+      row=$($BIN/sea-bench load --url "$url" --protocol http --image "$IMG" --concurrency 1 \
+        --seconds "$SECONDS_PER" --label "$name" --model-label "$m" | tail -1)
+      # sea-bench's CSV: system,model,protocol,concurrency,requests,errors,rps,p50,p90,p99,...
+      enc=""
+      if [[ $name == text-cold ]]; then
+        enc=$(awk -v s="$(metric sea_text_encode_duration_seconds_sum)" -v n="$(metric sea_text_encode_duration_seconds_count)" 'BEGIN {printf "%.2f", 1000 * s / n}')
+      fi
+      echo "$row" | awk -F, -v m="$m" -v c="$name" -v e="$enc" 'NR == 1 {printf "%s,%s,%s,%s,%s,%s,%s\n", m, c, $6, $8, $10, $7, e}' >> "$CSV"
+    done
+    kill -TERM $pid; wait $pid || true
+  done
+done
+cat "$CSV"
