@@ -494,6 +494,10 @@ async fn a_bundle_without_a_text_encoder_serves_all_but_free_text() {
     let (full, full_base) = common::start(&[]).await;
     let c = reqwest::Client::new();
     let img = common::golden_image();
+    let info = common::get_json(&c, format!("{base}/v1/model")).await;
+    assert_eq!(info["text_queries"], false);
+    let info = common::get_json(&c, format!("{full_base}/v1/model")).await;
+    assert_eq!(info["text_queries"], true);
     let raw: &[(&str, &str)] = &[("heatmap", "raw"), ("heatmaps", "all"), ("action", "open")];
     let (status, v) = ask(&c, &base, &img, raw).await;
     assert_eq!(status, 200, "{v}");

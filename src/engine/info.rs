@@ -33,6 +33,8 @@ pub struct ModelInfo {
     pub vision_file: String,
     /// The execution provider in use (`cpu`).
     pub device: String,
+    /// Whether free-text intent queries can be answered (the bundle ships `text.onnx`).
+    pub text_queries: bool,
 }
 
 impl ModelInfo {
@@ -60,6 +62,7 @@ impl ModelInfo {
             provenance: m.provenance.clone(),
             vision_file: spec.vision_file.clone(),
             device: spec.device.name().to_string(),
+            text_queries: spec.has_text_encoder,
         }
     }
 

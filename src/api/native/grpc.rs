@@ -411,6 +411,7 @@ impl Affordance for AffordanceService {
             input_height,
             default_threshold: m.heatmap.beta,
             provenance_json: m.provenance.to_string(),
+            text_queries: m.text_queries,
         }))
     }
 }
