@@ -133,6 +133,9 @@ pub struct ServeArgs {
     /// Also require the API key on /metrics (probes /healthz and /readyz always stay open).
     #[arg(long, env = "SEA_PROTECT_METRICS", default_value_t = false)]
     pub protect_metrics: bool,
+    /// Serve the web page at `/` and the API docs (Swagger UI) at `/docs`.
+    #[arg(long, env = "SEA_UI", default_value_t = true, action = clap::ArgAction::Set)]
+    pub ui: bool,
     /// Origins allowed by CORS on the HTTP API (comma-separated, `*` for any). Unset: CORS off.
     #[arg(long, env = "SEA_CORS_ORIGINS", value_delimiter = ',')]
     pub cors_origins: Vec<String>,
@@ -310,6 +313,7 @@ impl ServeArgs {
             api_key: ApiKey::new(self.api_key.as_deref()),
             protect_metrics: self.protect_metrics,
             cors_origins: self.cors_origins.clone(),
+            ui: self.ui,
         }
     }
 }

@@ -25,5 +25,6 @@ pub mod postprocess;
 pub mod predict_cli;
 pub mod server;
 pub mod telemetry;
+pub mod ui;
 
 pub use error::{Result, SeaError};

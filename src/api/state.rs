@@ -24,6 +24,8 @@ pub struct EdgeConfig {
     pub protect_metrics: bool,
     /// CORS origins (empty: CORS off).
     pub cors_origins: Vec<String>,
+    /// Whether the web page and the API docs are served.
+    pub ui: bool,
 }
 
 /// Shared server state.

@@ -16,6 +16,7 @@ use tower_http::cors::{AllowOrigin, Any, CorsLayer};
 use crate::api::native::http::DEADLINE_HEADER;
 use crate::api::state::AppState;
 use crate::api::{admin, native, oip, openapi};
+use crate::ui;
 
 /// Which routes a listener serves.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -47,6 +48,9 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
         .route("/readyz", get(admin::readyz));
     if surface != Surface::Admin {
         open = open.merge(oip::rest::open_routes());
+    }
+    if state.edge.ui && surface != Surface::Admin {
+        open = open.merge(ui::routes());
     }
     if state.edge.protect_metrics {
         protected = protected.route("/metrics", get(admin::metrics));

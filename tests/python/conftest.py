@@ -26,13 +26,12 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def sea_server(sea_serve_binary):
-    """A real `sea-serve serve` on free loopback ports with models/sea-tiny, ready:
-    yields (process, HTTP address, gRPC address); killed at the end if still running."""
+def start_server(binary: Path, *extra: str):
+    """Starts `sea-serve serve` with models/sea-tiny on free loopback ports plus `extra`
+    flags and waits until it is ready: (process, HTTP address, gRPC address)."""
     http, grpc_port = _port(), _port()
-    proc = subprocess.Popen([str(sea_serve_binary), "serve", "--http-addr", f"127.0.0.1:{http}",
-                             "--grpc-addr", f"127.0.0.1:{grpc_port}", "--model", str(BUNDLE)], cwd=REPO)
+    proc = subprocess.Popen([str(binary), "serve", "--http-addr", f"127.0.0.1:{http}",
+                             "--grpc-addr", f"127.0.0.1:{grpc_port}", "--model", str(BUNDLE), *extra], cwd=REPO)
     for _ in range(300):
         try:
             if urllib.request.urlopen(f"http://127.0.0.1:{http}/readyz", timeout=1).status == 200:
@@ -42,7 +41,19 @@ def sea_server(sea_serve_binary):
     else:
         proc.kill()
         pytest.fail("sea-serve did not become ready")
-    yield proc, f"127.0.0.1:{http}", f"127.0.0.1:{grpc_port}"
+    return proc, f"127.0.0.1:{http}", f"127.0.0.1:{grpc_port}"
+
+
+def stop_server(proc) -> None:
     if proc.poll() is None:
         proc.kill()
         proc.wait()
+
+
+@pytest.fixture(scope="module")
+def sea_server(sea_serve_binary):
+    """A real `sea-serve serve` on free loopback ports with models/sea-tiny, ready:
+    yields (process, HTTP address, gRPC address); killed at the end if still running."""
+    server = start_server(sea_serve_binary)
+    yield server
+    stop_server(server[0])

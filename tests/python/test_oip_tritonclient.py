@@ -57,7 +57,7 @@ def test_http_client(server):
     assert c.get_server_metadata()["name"] == "sea-serve"
     meta = c.get_model_metadata(MODEL)
     assert [i["name"] for i in meta["inputs"]] == ["image"] and meta["inputs"][0]["datatype"] == "BYTES"
-    assert {o["name"] for o in meta["outputs"]} == {"actions", "objects", "captions", "scores", "heatmap"}
+    assert {o["name"] for o in meta["outputs"]} == {"actions", "objects", "captions", "scores", "heatmap", "query_heatmap"}
     assert next(o for o in meta["outputs"] if o["name"] == "heatmap")["shape"] == [-1, 128, 128]
 
     for binary in (True, False):
@@ -84,12 +84,22 @@ def test_grpc_client(server):
     assert c.get_server_metadata().name == "sea-serve"
     meta = c.get_model_metadata(MODEL)
     assert [i.name for i in meta.inputs] == ["image"]
-    assert {o.name for o in meta.outputs} == {"actions", "objects", "captions", "scores", "heatmap"}
+    assert {o.name for o in meta.outputs} == {"actions", "objects", "captions", "scores", "heatmap", "query_heatmap"}
 
     inp = tgrpc.InferInput("image", [2], "BYTES")
     inp.set_data_from_numpy(np.array(images(), dtype=np.object_))
     outs = [tgrpc.InferRequestedOutput(n) for n in ("actions", "captions", "scores", "heatmap")]
     check_result(c.infer(MODEL, [inp], outputs=outs, parameters={"top_k": 3}, request_id="r2"), http)
+
+    # An intent query through the unmodified client: request parameters and query_heatmap.
+    outs = [tgrpc.InferRequestedOutput(n) for n in ("actions", "query_heatmap")]
+    r = c.infer(MODEL, [inp], outputs=outs, parameters={"action": "open", "text": "I will open the bottle", "top_k": 3})
+    assert {a.decode() if isinstance(a, bytes) else a for a in r.as_numpy("actions").ravel()} == {"open"}
+    q = r.as_numpy("query_heatmap")
+    assert q.shape == (2, 128, 128) and q.max() == pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(InferenceServerException) as e:
+        c.infer(MODEL, [inp], parameters={"action": "juggle"})
+    assert e.value.status() == "StatusCode.INVALID_ARGUMENT" and "unknown action" in e.value.message()
 
     bad = tgrpc.InferInput("image", [1], "BYTES")
     bad.set_data_from_numpy(np.array([b"not an image"], dtype=np.object_))
