@@ -32,7 +32,9 @@ WAIT = 30
 def browser():
     opts = webdriver.ChromeOptions()
     opts.binary_location = "/usr/bin/chromium"
-    for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1280,1000"):
+    # A fake camera (Chromium's test pattern) that needs no permission prompt.
+    for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1280,1000",
+              "--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream"):
         opts.add_argument(a)
     opts.set_capability("goog:loggingPrefs", {"performance": "ALL"})
     driver = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
@@ -171,6 +173,27 @@ def test_an_intent_query_filters_the_list(browser, server):
     assert all(c.startswith("I will hold") for c in expected[1:])
     nearest = browser.find_elements(By.CSS_SELECTOR, "#nearest li")
     assert nearest[0].text.startswith(want["query"]["nearest"][0]["caption"])
+
+
+def test_the_camera_captures_and_goes_live_one_frame_at_a_time(browser, server):
+    open_page(browser, server)
+    browser.find_element(By.ID, "camera-start").click()
+    WebDriverWait(browser, WAIT).until(lambda d: d.find_element(By.ID, "camera-capture").is_enabled())
+    WebDriverWait(browser, WAIT).until(lambda d: d.execute_script("return document.getElementById('video').videoWidth") > 0)
+    browser.find_element(By.ID, "camera-capture").click()
+    WebDriverWait(browser, WAIT).until(lambda d: len(captions(d)) == 5)
+    # The fake camera's frame size is the answer's image size.
+    size = browser.execute_script("const v = document.getElementById('video'); return [v.videoWidth, v.videoHeight];")
+    canvas = browser.execute_script("const c = document.getElementById('overlay'); return [c.width, c.height];")
+    assert canvas == size
+    # Live: frames follow answers; the page counts the most it ever had in flight.
+    before = predicts(server)
+    browser.find_element(By.ID, "camera-live").click()
+    time.sleep(3)
+    browser.find_element(By.ID, "camera-live").click()
+    time.sleep(0.5)
+    assert predicts(server) - before >= 3
+    assert browser.execute_script("return window.seaMaxInFlight") == 1
 
 
 def test_bad_files_and_a_busy_server_get_plain_words(browser, server, sea_serve_binary, tmp_path):

@@ -42,12 +42,20 @@ function explain(status, body, retryAfter) {
 
 class ApiError extends Error {}
 
+// Requests in flight now, and the most there ever were (the UI test reads it).
+let pending = 0;
+window.seaMaxInFlight = 0;
+
 async function call(url, init = {}) {
   let r;
+  pending++;
+  window.seaMaxInFlight = Math.max(window.seaMaxInFlight, pending);
   try {
     r = await fetch(url, { ...init, headers: { ...headers(), ...(init.headers || {}) } });
   } catch (err) {
     throw new ApiError("The server cannot be reached (or it closed the connection: an image over its size limit is refused that way).");
+  } finally {
+    pending--;
   }
   const body = await r.json().catch(() => null);
   if (r.status === 401) showKeyForm();
