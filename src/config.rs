@@ -16,6 +16,7 @@ use crate::engine::{EngineConfig, ModelSettings};
 use crate::imaging::ImageLimits;
 use crate::model::LoadOptions;
 use crate::model::runtime::{Device, RuntimeOptions};
+use crate::telemetry::traces::{OtlpProtocol, TraceSettings};
 
 /// sea-serve: Self-Explainable Affordance inference server.
 #[derive(Debug, Parser)]
@@ -176,6 +177,25 @@ pub struct ServeArgs {
     /// Log format.
     #[arg(long, env = "SEA_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
     pub log_format: LogFormat,
+    /// One log line per request (target `sea_serve::access`, level info).
+    #[arg(long, env = "SEA_ACCESS_LOG", default_value_t = true, action = clap::ArgAction::Set)]
+    pub access_log: bool,
+    /// Also log health, readiness and metrics probes in the access log.
+    #[arg(long, env = "SEA_ACCESS_LOG_PROBES", default_value_t = false)]
+    pub access_log_probes: bool,
+    /// OpenTelemetry collector to export traces to (e.g. http://127.0.0.1:4317 for gRPC,
+    /// http://127.0.0.1:4318/v1/traces for HTTP). Unset: no tracing.
+    #[arg(long, env = "SEA_OTLP_ENDPOINT")]
+    pub otlp_endpoint: Option<String>,
+    /// OTLP transport.
+    #[arg(long, env = "SEA_OTLP_PROTOCOL", value_enum, default_value_t = OtlpProtocol::Grpc)]
+    pub otlp_protocol: OtlpProtocol,
+    /// `service.name` of the exported spans.
+    #[arg(long, env = "SEA_OTLP_SERVICE_NAME", default_value = "sea-serve")]
+    pub otlp_service_name: String,
+    /// Fraction of new traces sampled, 0..=1 (a client's sampled `traceparent` is followed).
+    #[arg(long, env = "SEA_TRACE_SAMPLE_RATIO", default_value_t = 1.0)]
+    pub trace_sample_ratio: f64,
 }
 
 /// `sea-serve predict`.
@@ -305,6 +325,16 @@ impl ServeArgs {
         s
     }
 
+    /// Where traces go (nowhere without `--otlp-endpoint`).
+    pub fn traces(&self) -> TraceSettings {
+        TraceSettings {
+            endpoint: self.otlp_endpoint.clone(),
+            protocol: self.otlp_protocol,
+            service_name: self.otlp_service_name.clone(),
+            sample_ratio: self.trace_sample_ratio,
+        }
+    }
+
     /// What every HTTP and gRPC edge applies before the engine.
     pub fn edge(&self) -> EdgeConfig {
         EdgeConfig {
@@ -314,6 +344,8 @@ impl ServeArgs {
             protect_metrics: self.protect_metrics,
             cors_origins: self.cors_origins.clone(),
             ui: self.ui,
+            access_log: self.access_log,
+            access_log_probes: self.access_log_probes,
         }
     }
 }

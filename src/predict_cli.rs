@@ -12,7 +12,7 @@ use crate::telemetry::Metrics;
 
 /// Runs the command.
 pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
-    crate::telemetry::logging::init(false);
+    crate::telemetry::logging::init(false, None);
     let settings = args.model.settings();
     let engine = Engine::start(&settings, &args.model.model, Arc::new(Metrics::new())).await?;
     if let Some(dir) = &args.overlay {

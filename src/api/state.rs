@@ -26,6 +26,9 @@ pub struct EdgeConfig {
     pub cors_origins: Vec<String>,
     /// Whether the web page and the API docs are served.
     pub ui: bool,
+    /// Whether each request gets an access-log line, and probes too.
+    pub access_log: bool,
+    pub access_log_probes: bool,
 }
 
 /// Shared server state.

@@ -23,7 +23,7 @@ use tokio::sync::oneshot;
 
 use crate::error::{Result, SeaError};
 use crate::model::Runner;
-use crate::telemetry::Metrics;
+use crate::telemetry::{Metrics, traces};
 
 /// What a request gets back from the batcher: the runner's output for its image, and how
 /// the batch went.
@@ -85,6 +85,8 @@ pub struct Job<O> {
     pub freshness: Freshness,
     pub reply: oneshot::Sender<Result<Inference<O>>>,
     pub span: tracing::Span,
+    /// The request's time in the queue (a child of `span`), closed when its batch starts.
+    pub waiting: tracing::Span,
 }
 
 /// Batching knobs.
@@ -114,6 +116,7 @@ impl<R: Runner> Batcher<R> {
         let mut workers = Vec::with_capacity(runners.len());
         for (i, runner) in runners.into_iter().enumerate() {
             let worker = Worker {
+                index: i,
                 rx: rx.clone(),
                 depth: depth.clone(),
                 metrics: metrics.clone(),
@@ -190,6 +193,8 @@ impl<R: Runner> Batcher<R> {
 }
 
 struct Worker<R: Runner> {
+    /// The model instance this thread drives.
+    index: usize,
     rx: Arc<Mutex<Receiver<Job<R::Output>>>>,
     depth: Arc<AtomicUsize>,
     metrics: Arc<Metrics>,
@@ -262,11 +267,24 @@ impl<R: Runner> Worker<R> {
 
     fn execute(&mut self, batch: Vec<Job<R::Output>>, buffer: &mut Vec<f32>) {
         // Callers may have left, or deadlines passed, while the batch was forming.
-        let batch: Vec<_> = batch.into_iter().filter_map(|j| self.admit(j)).collect();
+        let mut batch: Vec<_> = batch.into_iter().filter_map(|j| self.admit(j)).collect();
         if batch.is_empty() {
             return;
         }
         let n = batch.len();
+        // One span per batch, linked to (not parented by) every request it carries.
+        let span = tracing::info_span!(
+            parent: None,
+            "batch",
+            batch_size = n,
+            instance = self.index,
+            inference_ms = tracing::field::Empty,
+        );
+        for job in &mut batch {
+            traces::link(&span, &job.span);
+            job.waiting = tracing::Span::none();
+        }
+        let _entered = span.enter();
         buffer.clear();
         for job in &batch {
             buffer.extend_from_slice(&job.input);
@@ -283,6 +301,7 @@ impl<R: Runner> Worker<R> {
             }
         });
         let compute = started.elapsed();
+        span.record("inference_ms", compute.as_secs_f64() * 1e3);
         self.metrics
             .inference_seconds
             .observe(compute.as_secs_f64());

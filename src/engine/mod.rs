@@ -23,12 +23,13 @@ use crate::model::outputs::ImageOutput;
 use crate::model::runtime::{Runtime, RuntimeOptions};
 use crate::model::session::VisionSession;
 use crate::model::{self, LoadOptions, ModelSpec};
-use crate::telemetry::Metrics;
+use crate::telemetry::{self, Metrics};
 pub use batcher::Freshness;
 use batcher::{Batcher, BatcherConfig, Inference, Job};
 pub use info::{ModelInfo, PairInfo};
 pub use intent::{Intent, Ranking};
 use texts::TextQueries;
+use tracing::Instrument as _;
 
 /// Which form heatmaps come back in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -425,34 +426,32 @@ impl Engine {
     /// Answers one image.
     pub async fn predict(&self, req: PredictRequest) -> Result<Prediction> {
         let (k, beta, intent) = self.resolve(&req.options)?;
+        let span = tracing::Span::current();
+        span.record("top_k", k);
+        span.record("model", self.info.name.as_str());
         let deadline = req.deadline;
         // The image and the text query's embedding are computed side by side.
         let query = async {
             match &intent.text {
                 Some(q) => Ok(Some((
                     q.text.clone(),
-                    self.texts.embed(q.ids.clone(), deadline).await?,
+                    self.texts
+                        .embed(q.ids.clone(), deadline)
+                        .instrument(tracing::info_span!("text_encode"))
+                        .await?,
                 ))),
                 None => Ok(None),
             }
         };
         let (raw, query) = tokio::try_join!(self.infer(req.image, deadline, req.freshness), query)?;
+        span.record("image.width", raw.width);
+        span.record("image.height", raw.height);
         let out = &raw.inference.output;
         let scores = self.spec.scores(&out.action_logits, &out.object_logits);
         let candidates = intent::rank(&self.spec, &scores, &intent, k);
-        let mut unlisted = vec![None; candidates.len()];
-        for (rank, c) in candidates.iter().enumerate() {
-            if c.pair.is_none() && req.options.wants_heatmap(rank) {
-                let caption = self.spec.manifest.caption(c.action, c.object);
-                if !self.spec.has_text_encoder {
-                    return Err(SeaError::NoTextEncoder(format!(
-                        "the heatmap of {caption:?}, a pair the model does not list, needs a text encoder, and this model ships none (ask heatmap=none, or ranking=joint)"
-                    )));
-                }
-                let ids = self.spec.tokenizer.ids(&caption)?;
-                unlisted[rank] = Some(self.texts.embed(ids, deadline).await?);
-            }
-        }
+        let unlisted = self
+            .unlisted_embeddings(&candidates, &req.options, deadline)
+            .await?;
         let ranked = answer::Ranked {
             raw,
             scores,
@@ -466,13 +465,46 @@ impl Engine {
         let preprocess = ranked.raw.preprocess;
         let mut prediction =
             tokio::task::spawn_blocking(move || answer::answer(&spec, &ranked, beta, &options))
+                .instrument(tracing::info_span!("postprocess"))
                 .await
                 .map_err(SeaError::internal)?;
         let post = t1.elapsed();
         self.metrics.postprocess_seconds.observe(post.as_secs_f64());
         prediction.timing.preprocess = ms(preprocess);
         prediction.timing.postprocess = ms(post);
+        telemetry::request::record_served(
+            &prediction.model_name,
+            prediction.timing.queue,
+            prediction.timing.inference,
+            prediction.batch_size,
+        );
         Ok(prediction)
+    }
+
+    /// The caption embeddings of candidates the bundle does not list (`ranking=heads`) whose
+    /// heatmap is wanted, encoded (or cached) like text queries.
+    async fn unlisted_embeddings(
+        &self,
+        candidates: &[intent::Candidate],
+        options: &PredictOptions,
+        deadline: Option<Instant>,
+    ) -> Result<Vec<Option<texts::Embedding>>> {
+        let mut unlisted = vec![None; candidates.len()];
+        for (rank, c) in candidates.iter().enumerate() {
+            if c.pair.is_some() || !options.wants_heatmap(rank) {
+                continue;
+            }
+            let caption = self.spec.manifest.caption(c.action, c.object);
+            if !self.spec.has_text_encoder {
+                return Err(SeaError::NoTextEncoder(format!(
+                    "the heatmap of {caption:?}, a pair the model does not list, needs a text encoder, and this model ships none (ask heatmap=none, or ranking=joint)"
+                )));
+            }
+            let ids = self.spec.tokenizer.ids(&caption)?;
+            let embed = self.texts.embed(ids, deadline);
+            unlisted[rank] = Some(embed.instrument(tracing::info_span!("text_encode")).await?);
+        }
+        Ok(unlisted)
     }
 
     /// Runs one image through admission, preprocessing, the queue and the model: the
@@ -491,13 +523,14 @@ impl Engine {
             return Err(e);
         }
         // Admission first: under overload a request is shed before it costs a decode.
-        let slot = self.batcher.reserve()?;
+        let slot = tracing::info_span!("admission").in_scope(|| self.batcher.reserve())?;
         let spec = self.spec.clone();
         let limits = self.cfg.limits;
         let t0 = Instant::now();
         let pre = tokio::task::spawn_blocking(move || {
             imaging::preprocess_input(&image, limits, &spec.manifest.preprocess)
         })
+        .instrument(tracing::info_span!("preprocess"))
         .await
         .map_err(SeaError::internal)??;
         let preprocess = t0.elapsed();
@@ -515,6 +548,8 @@ impl Engine {
             freshness,
             reply: tx,
             span: tracing::Span::current(),
+            // Closed by the model thread when the job's batch starts.
+            waiting: tracing::info_span!("queue"),
         };
         let enqueued = job.enqueued;
         self.batcher.submit(job)?;

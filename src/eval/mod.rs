@@ -24,7 +24,7 @@ use report::{Report, ReportHead, Row};
 
 /// Runs the command: prints the table (or the JSON report with `--json`).
 pub async fn run(args: EvalArgs) -> anyhow::Result<()> {
-    crate::telemetry::logging::init(false);
+    crate::telemetry::logging::init(false, None);
     let split = dataset::load(&args.data, args.split.folder())?;
     let mut samples: Vec<Sample> = split
         .samples

@@ -1,6 +1,6 @@
 //! The gRPC server: tonic's builder with the model services behind the API key, health for
-//! every service, reflection (`v1` and `v1alpha`, for older tools), and the request metrics
-//! layer keyed by method.
+//! every service, reflection (`v1` and `v1alpha`, for older tools), and the observing layer
+//! (request id, trace span, metrics keyed by method, access log).
 
 use std::future::Future;
 use std::pin::Pin;
@@ -12,8 +12,10 @@ use http_body::{Body, Frame};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 use tonic::service::interceptor::InterceptedService;
+use tonic::transport::server::TcpConnectInfo;
 use tonic_health::server::HealthReporter;
 use tower::{Layer, Service};
+use tracing::Instrument as _;
 
 use super::listener::Conn;
 use crate::api::edge::grpc::require_key;
@@ -21,6 +23,8 @@ use crate::api::native::grpc::{AffordanceService, pb};
 use crate::api::oip::grpc::{InferenceService, pb as oip_pb};
 use crate::api::state::AppState;
 use crate::telemetry::Metrics;
+use crate::telemetry::request::{self, Access, REQUEST_ID_HEADER, RequestScope};
+use crate::telemetry::traces;
 
 /// Services whose methods get their own metric label (anything else is `grpc:unknown`).
 const SERVICES: [&str; 5] = [
@@ -94,8 +98,9 @@ pub async fn serve(
         .timeout(cfg.call_timeout)
         .http2_keepalive_interval(cfg.keepalive_interval)
         .http2_keepalive_timeout(Some(cfg.keepalive_timeout))
-        .layer(MetricsLayer {
+        .layer(ObserveLayer {
             metrics: state.metrics.clone(),
+            access_log: (state.edge.access_log, state.edge.access_log_probes),
         })
         .add_service(health_service)
         .add_service(reflection().build_v1()?)
@@ -127,32 +132,36 @@ fn status_label(code: &[u8]) -> String {
     }
 }
 
-/// Counts every call by method and final status (from the headers of a trailers-only
-/// answer, or from the trailers), with its latency until the answer is complete; a stream
-/// counts once, when it ends.
+/// Every call: its request id (the client's `x-request-id` metadata or a new one, returned
+/// in the response headers), its trace span (continuing the client's `traceparent`), its
+/// count and latency by method and final status (from the headers of a trailers-only
+/// answer, or from the trailers) until the answer is complete, and its access-log line; a
+/// stream counts once, when it ends.
 #[derive(Clone)]
-struct MetricsLayer {
+struct ObserveLayer {
     metrics: Arc<Metrics>,
+    /// Access-log lines for calls, and for health checks too.
+    access_log: (bool, bool),
 }
 
-impl<S> Layer<S> for MetricsLayer {
-    type Service = MetricsService<S>;
+impl<S> Layer<S> for ObserveLayer {
+    type Service = ObserveService<S>;
 
     fn layer(&self, inner: S) -> Self::Service {
-        MetricsService {
+        ObserveService {
             inner,
-            metrics: self.metrics.clone(),
+            layer: self.clone(),
         }
     }
 }
 
 #[derive(Clone)]
-struct MetricsService<S> {
+struct ObserveService<S> {
     inner: S,
-    metrics: Arc<Metrics>,
+    layer: ObserveLayer,
 }
 
-impl<S, B, R> Service<axum::http::Request<B>> for MetricsService<S>
+impl<S, B, R> Service<axum::http::Request<B>> for ObserveService<S>
 where
     S: Service<axum::http::Request<B>, Response = axum::http::Response<R>>,
     S::Future: Send + 'static,
@@ -168,10 +177,35 @@ where
     fn call(&mut self, req: axum::http::Request<B>) -> Self::Future {
         let route = route_label(req.uri().path());
         let started = Instant::now();
-        let metrics = self.metrics.clone();
-        let answer = self.inner.call(req);
+        let layer = self.layer.clone();
+        let headers = req.headers();
+        let scope = RequestScope::new(headers.get(REQUEST_ID_HEADER).map(|v| v.as_bytes()));
+        let span = tracing::info_span!(
+            "request",
+            otel.name = %req.uri().path().trim_start_matches('/'),
+            otel.kind = "server",
+            rpc.system = "grpc",
+            rpc.method = %route,
+            request_id = %scope.id,
+            rpc.grpc.status = tracing::field::Empty,
+            model = tracing::field::Empty,
+            image.width = tracing::field::Empty,
+            image.height = tracing::field::Empty,
+            top_k = tracing::field::Empty,
+        );
+        traces::continue_trace(&span, headers);
+        let client = req
+            .extensions()
+            .get::<TcpConnectInfo>()
+            .and_then(|c| c.remote_addr());
+        let answer = scope
+            .clone()
+            .run(self.inner.call(req).instrument(span.clone()));
         Box::pin(async move {
-            let resp = answer.await?;
+            let mut resp = answer.await?;
+            if let Ok(v) = axum::http::HeaderValue::from_str(&scope.id) {
+                resp.headers_mut().insert(REQUEST_ID_HEADER, v);
+            }
             let status = resp
                 .headers()
                 .get("grpc-status")
@@ -179,10 +213,13 @@ where
             Ok(resp.map(|inner| MeteredBody {
                 inner,
                 call: Some(Call {
-                    metrics,
+                    layer,
                     route,
                     started,
                     status,
+                    scope,
+                    span,
+                    client,
                 }),
             }))
         })
@@ -190,17 +227,36 @@ where
 }
 
 struct Call {
-    metrics: Arc<Metrics>,
+    layer: ObserveLayer,
     route: String,
     started: Instant,
     status: Option<String>,
+    scope: Arc<RequestScope>,
+    span: tracing::Span,
+    client: Option<std::net::SocketAddr>,
 }
 
 impl Call {
     fn record(self, fallback: &str) {
         let status = self.status.as_deref().unwrap_or(fallback);
-        self.metrics
+        self.span.record("rpc.grpc.status", status);
+        self.layer
+            .metrics
             .record_request(&self.route, status, self.started);
+        let (on, probes) = self.layer.access_log;
+        if on && (probes || !request::is_probe(&self.route)) {
+            let access = Access {
+                transport: "grpc",
+                route: &self.route,
+                status,
+                latency: self.started.elapsed(),
+                client: self.client,
+                bytes_in: None,
+                bytes_out: None,
+            };
+            self.span
+                .in_scope(|| request::log_access(&self.scope, &access));
+        }
     }
 }
 

@@ -1,21 +1,26 @@
 //! The HTTP router of one listener and its middleware, in the order a request meets them:
-//! CORS → `Connection: close` while draining → request metrics (by matched route) → API key
-//! (protected routes) → handler.
+//! CORS → `Connection: close` while draining → `observe` (request id, trace span, metrics
+//! by matched route, access log) → API key (protected routes) → handler.
 
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
 
-use axum::extract::{MatchedPath, Request, State};
+use axum::body::HttpBody as _;
+use axum::extract::{ConnectInfo, MatchedPath, Request, State};
 use axum::http::{HeaderName, HeaderValue, Method, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use tower_http::cors::{AllowOrigin, Any, CorsLayer};
+use tracing::Instrument as _;
 
 use crate::api::native::http::DEADLINE_HEADER;
 use crate::api::state::AppState;
 use crate::api::{admin, native, oip, openapi};
+use crate::telemetry::request::{self, Access, REQUEST_ID_HEADER, RequestScope};
+use crate::telemetry::traces;
 use crate::ui;
 
 /// Which routes a listener serves.
@@ -62,7 +67,7 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
     let app = protected
         .merge(open)
         // A route layer: only matched routes are counted (no label per unknown path).
-        .route_layer(middleware::from_fn_with_state(state.clone(), count_request))
+        .route_layer(middleware::from_fn_with_state(state.clone(), observe))
         .layer(middleware::map_response_with_state(
             state.clone(),
             close_when_draining,
@@ -74,18 +79,67 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
     }
 }
 
-/// Counts every answered request by its matched route and status, with its latency.
-async fn count_request(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+/// Every matched request: its id (the client's `x-request-id` or a new one, returned on
+/// the answer), its trace span (continuing the client's `traceparent`), its count and
+/// latency by route and status, and its access-log line.
+async fn observe(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
     let started = Instant::now();
     let route = req
         .extensions()
         .get::<MatchedPath>()
         .map(|p| p.as_str().to_owned())
         .unwrap_or_default();
-    let resp = next.run(req).await;
+    let headers = req.headers();
+    let scope = RequestScope::new(headers.get(REQUEST_ID_HEADER).map(|v| v.as_bytes()));
+    let bytes_in = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok()?.parse::<u64>().ok());
+    let span = tracing::info_span!(
+        "request",
+        otel.name = %format!("{} {route}", req.method()),
+        otel.kind = "server",
+        http.request.method = %req.method(),
+        http.route = %route,
+        request_id = %scope.id,
+        http.response.status_code = tracing::field::Empty,
+        model = tracing::field::Empty,
+        image.width = tracing::field::Empty,
+        image.height = tracing::field::Empty,
+        top_k = tracing::field::Empty,
+        bytes_in,
+        bytes_out = tracing::field::Empty,
+    );
+    traces::continue_trace(&span, headers);
+    let client = req
+        .extensions()
+        .get::<ConnectInfo<SocketAddr>>()
+        .map(|c| c.0);
+    let mut resp = scope
+        .clone()
+        .run(next.run(req).instrument(span.clone()))
+        .await;
+    if let Ok(v) = HeaderValue::from_str(&scope.id) {
+        resp.headers_mut().insert(REQUEST_ID_HEADER, v);
+    }
+    let status = resp.status();
+    let bytes_out = resp.body().size_hint().exact();
+    span.record("http.response.status_code", status.as_u16());
+    span.record("bytes_out", bytes_out);
     state
         .metrics
-        .record_request(&route, resp.status().as_str(), started);
+        .record_request(&route, status.as_str(), started);
+    if state.edge.access_log && (state.edge.access_log_probes || !request::is_probe(&route)) {
+        let access = Access {
+            transport: "http",
+            route: &route,
+            status: status.as_str(),
+            latency: started.elapsed(),
+            client,
+            bytes_in,
+            bytes_out,
+        };
+        span.in_scope(|| request::log_access(&scope, &access));
+    }
     resp
 }
 
@@ -122,7 +176,11 @@ fn cors(origins: &[String]) -> Option<CorsLayer> {
             header::CONTENT_TYPE,
             header::AUTHORIZATION,
             HeaderName::from_static(DEADLINE_HEADER),
-        ]);
+            HeaderName::from_static(REQUEST_ID_HEADER),
+            HeaderName::from_static("traceparent"),
+            HeaderName::from_static("tracestate"),
+        ])
+        .expose_headers([HeaderName::from_static(REQUEST_ID_HEADER)]);
     Some(if origins.iter().any(|o| o == "*") {
         layer.allow_origin(Any)
     } else {

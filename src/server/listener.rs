@@ -264,7 +264,16 @@ pub async fn serve_http(
                 None => break,
             },
         };
-        let service = TowerToHyperService::new(app.clone());
+        // The client's address, for the access log.
+        let peer = conn.peer;
+        let app =
+            tower::ServiceExt::map_request(app.clone(), move |mut r: axum::extract::Request<_>| {
+                if let Some(peer) = peer {
+                    r.extensions_mut().insert(axum::extract::ConnectInfo(peer));
+                }
+                r
+            });
+        let service = TowerToHyperService::new(app);
         let served = builder
             .serve_connection_with_upgrades(TokioIo::new(conn), service)
             .into_owned();

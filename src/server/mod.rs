@@ -210,8 +210,18 @@ async fn serve_http(
 
 /// `sea-serve serve`: runs until SIGTERM / SIGINT, then drains and returns.
 pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
-    crate::telemetry::logging::init(args.log_format == LogFormat::Json);
-    let mut server = Server::start(&args).await?;
+    let traces = crate::telemetry::traces::provider(&args.traces())?;
+    crate::telemetry::logging::init(args.log_format == LogFormat::Json, traces.as_ref());
+    let result = serve(&args).await;
+    if let Some(p) = traces {
+        // Flushes what is queued (bounded by the export timeout).
+        let _ = tokio::task::spawn_blocking(move || p.shutdown()).await;
+    }
+    result
+}
+
+async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
+    let mut server = Server::start(args).await?;
     tokio::select! {
         r = server.wait_loaded() => {
             if let Err(e) = r {

@@ -4,6 +4,8 @@
 //! `server::grpc`), keyed by the matched route or gRPC method. Log output: `logging`.
 
 pub mod logging;
+pub mod request;
+pub mod traces;
 
 use prometheus::{
     Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge,
@@ -187,6 +189,7 @@ impl Metrics {
             Box::new(m.ready.clone()),
             Box::new(m.connections.clone()),
             Box::new(m.connections_rejected.clone()),
+            Box::new(traces::SPANS_DROPPED.clone()),
         ];
         for c in collectors {
             m.registry.register(c).expect("unique metric names");

@@ -54,6 +54,7 @@ impl IntoResponse for SeaError {
             error: ErrorDetail {
                 code: self.code().into(),
                 message: self.to_string(),
+                request_id: crate::telemetry::request::current_id(),
             },
         });
         let mut resp = (status, body).into_response();
@@ -82,6 +83,9 @@ pub struct ErrorDetail {
     pub code: String,
     /// For the person reading it.
     pub message: String,
+    /// The request's id (also in the `x-request-id` header): quote it when reporting.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub request_id: Option<String>,
 }
 
 /// The whole body, within the size limit and the body-read timeout.

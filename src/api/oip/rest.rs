@@ -41,7 +41,10 @@ impl IntoResponse for OipError {
     fn into_response(self) -> Response {
         let mut resp = (
             status_of(&self.0),
-            Json(json!({"error": self.0.to_string()})),
+            Json(match crate::telemetry::request::current_id() {
+                Some(id) => json!({"error": self.0.to_string(), "request_id": id}),
+                None => json!({"error": self.0.to_string()}),
+            }),
         )
             .into_response();
         if let Some(s) = retry_after(&self.0) {
