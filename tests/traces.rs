@@ -184,6 +184,14 @@ async fn a_request_is_traced_through_its_batch_and_a_dead_collector_costs_nothin
         );
     }
 
+    if let Ok(path) = std::env::var("SEA_TRACE_TREE") {
+        let request = spans
+            .iter()
+            .find(|s| hex(&s.trace_id) == clients[0].0 && s.name == "POST /v1/affordance")
+            .unwrap();
+        std::fs::write(path, span_tree(&spans, request, batch)).unwrap();
+    }
+
     // The collector goes away: requests keep their latency, lost spans are counted.
     let up = p50(&c, &base, 15).await;
     stop.cancel();
@@ -211,4 +219,35 @@ fn names(spans: &[Span]) -> Vec<(String, Option<String>)> {
         .iter()
         .map(|s| (s.name.clone(), attr(s, "batch_size")))
         .collect()
+}
+
+/// One request's trace as text: its spans by start time, indented by depth, with offsets and
+/// durations, then the batch span that links it (docs/observability.md shows one).
+fn span_tree(spans: &[Span], request: &Span, batch: &Span) -> String {
+    let t0 = request.start_time_unix_nano;
+    let ms = |ns: u64| ns as f64 / 1e6;
+    let line = |depth: usize, s: &Span| {
+        let attrs: Vec<String> = ["http.route", "http.response.status_code", "model", "image.width", "image.height", "top_k", "batch_size", "instance", "inference_ms"]
+            .iter()
+            .filter_map(|k| attr(s, k).map(|v| format!("{k}={v}")))
+            .collect();
+        format!(
+            "{:>8.2} ms {:>8.2} ms  {}{} {}\n",
+            ms(s.start_time_unix_nano.saturating_sub(t0)),
+            ms(s.end_time_unix_nano - s.start_time_unix_nano),
+            "  ".repeat(depth),
+            s.name,
+            attrs.join(" ")
+        )
+    };
+    let mut out = format!("trace {}\n   start   duration  span\n", hex(&request.trace_id));
+    out += &line(0, request);
+    let mut children: Vec<&Span> = spans.iter().filter(|s| s.parent_span_id == request.span_id).collect();
+    children.sort_by_key(|s| s.start_time_unix_nano);
+    for c in children {
+        out += &line(1, c);
+    }
+    out += &format!("linked from trace {} ({} links):\n", hex(&batch.trace_id), batch.links.len());
+    out += &line(1, batch);
+    out
 }
