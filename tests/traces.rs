@@ -16,6 +16,8 @@ use opentelemetry_proto::tonic::collector::trace::v1::{
     ExportTraceServiceRequest, ExportTraceServiceResponse,
 };
 use opentelemetry_proto::tonic::trace::v1::Span;
+use sea_serve::api::native::grpc::pb;
+use sea_serve::api::native::grpc::pb::affordance_client::AffordanceClient;
 use sea_serve::telemetry::traces::{self, OtlpProtocol, TraceSettings};
 use tokio_util::sync::CancellationToken;
 
@@ -125,6 +127,19 @@ async fn a_request_is_traced_through_its_batch_and_a_dead_collector_costs_nothin
         .collect();
     let answers = futures::future::join_all(tps.iter().map(|tp| post(&c, &base, Some(tp)))).await;
     assert!(answers.iter().all(|(s, _)| *s == 200));
+    // gRPC: the trace context comes in metadata.
+    let grpc_trace = format!("{:032x}", 0xdef1u32);
+    let mut grpc = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap();
+    let mut req = tonic::Request::new(pb::PredictRequest {
+        image: common::golden_image(),
+        ..Default::default()
+    });
+    let tp = format!("00-{grpc_trace}-00000000000000aa-01");
+    req.metadata_mut()
+        .insert("traceparent", tp.parse().unwrap());
+    grpc.predict(req).await.unwrap();
     provider.force_flush().unwrap();
 
     let spans = collector.0.lock().unwrap().clone();
@@ -184,6 +199,14 @@ async fn a_request_is_traced_through_its_batch_and_a_dead_collector_costs_nothin
         );
     }
 
+    let g = spans
+        .iter()
+        .find(|s| hex(&s.trace_id) == grpc_trace && hex(&s.parent_span_id) == "00000000000000aa")
+        .unwrap_or_else(|| panic!("no span continues the gRPC trace: {:?}", names(&spans)));
+    assert_eq!(g.name, "sea.v1.Affordance/Predict");
+    assert_eq!(hex(&g.parent_span_id), "00000000000000aa");
+    assert_eq!(attr(g, "rpc.grpc.status").as_deref(), Some("OK"));
+
     if let Ok(path) = std::env::var("SEA_TRACE_TREE") {
         let request = spans
             .iter()
@@ -227,10 +250,20 @@ fn span_tree(spans: &[Span], request: &Span, batch: &Span) -> String {
     let t0 = request.start_time_unix_nano;
     let ms = |ns: u64| ns as f64 / 1e6;
     let line = |depth: usize, s: &Span| {
-        let attrs: Vec<String> = ["http.route", "http.response.status_code", "model", "image.width", "image.height", "top_k", "batch_size", "instance", "inference_ms"]
-            .iter()
-            .filter_map(|k| attr(s, k).map(|v| format!("{k}={v}")))
-            .collect();
+        let attrs: Vec<String> = [
+            "http.route",
+            "http.response.status_code",
+            "model",
+            "image.width",
+            "image.height",
+            "top_k",
+            "batch_size",
+            "instance",
+            "inference_ms",
+        ]
+        .iter()
+        .filter_map(|k| attr(s, k).map(|v| format!("{k}={v}")))
+        .collect();
         format!(
             "{:>8.2} ms {:>8.2} ms  {}{} {}\n",
             ms(s.start_time_unix_nano.saturating_sub(t0)),
@@ -240,14 +273,24 @@ fn span_tree(spans: &[Span], request: &Span, batch: &Span) -> String {
             attrs.join(" ")
         )
     };
-    let mut out = format!("trace {}\n   start   duration  span\n", hex(&request.trace_id));
+    let mut out = format!(
+        "trace {}\n   start   duration  span\n",
+        hex(&request.trace_id)
+    );
     out += &line(0, request);
-    let mut children: Vec<&Span> = spans.iter().filter(|s| s.parent_span_id == request.span_id).collect();
+    let mut children: Vec<&Span> = spans
+        .iter()
+        .filter(|s| s.parent_span_id == request.span_id)
+        .collect();
     children.sort_by_key(|s| s.start_time_unix_nano);
     for c in children {
         out += &line(1, c);
     }
-    out += &format!("linked from trace {} ({} links):\n", hex(&batch.trace_id), batch.links.len());
+    out += &format!(
+        "linked from trace {} ({} links):\n",
+        hex(&batch.trace_id),
+        batch.links.len()
+    );
     out += &line(1, batch);
     out
 }
