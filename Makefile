@@ -6,7 +6,7 @@ PY := .venv/bin/python
 TEST_PY := .venv-test/bin/python
 CARGO_ARGS ?=
 
-.PHONY: serve test test-rust test-dist test-server-python test-python lint deny deny-advisories fuzz load setup-ort setup-venv setup-test-venv setup-browser model clean
+.PHONY: serve test test-gpu test-rust test-dist test-server-python test-python lint deny deny-advisories fuzz load setup-ort setup-venv setup-test-venv setup-browser model clean
 
 serve: setup-ort
 	cargo run $(CARGO_ARGS) --bin sea-serve -- serve
@@ -15,6 +15,10 @@ test: setup-ort setup-test-venv lint deny test-rust test-dist test-server-python
 
 setup-ort:
 	./scripts/setup-ort.sh
+
+# GPU-only checks: fails (never skips) on a machine without an NVIDIA GPU.
+test-gpu:
+	./tests/gpu.sh
 
 # The model toolchain (PyTorch: large).
 setup-venv:

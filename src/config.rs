@@ -15,7 +15,7 @@ use crate::engine::batcher::BatcherConfig;
 use crate::engine::{EngineConfig, ModelSettings};
 use crate::imaging::ImageLimits;
 use crate::model::LoadOptions;
-use crate::model::runtime::{Device, RuntimeOptions};
+use crate::model::runtime::{DeviceChoice, RuntimeOptions};
 use crate::telemetry::traces::{OtlpProtocol, TraceSettings};
 
 /// sea-serve: Self-Explainable Affordance inference server.
@@ -56,6 +56,10 @@ pub struct ModelArgs {
     /// Path to libonnxruntime.so (otherwise ./.ort, then next to the executable).
     #[arg(long, env = "SEA_ORT_LIB")]
     pub ort_lib: Option<PathBuf>,
+    /// Execution provider: `cpu`, `cuda[:N]`, `tensorrt[:N]` (start-up fails when it cannot
+    /// be used) or `auto` (CUDA on GPU 0 if possible, else the CPU, logged).
+    #[arg(long, env = "SEA_DEVICE", default_value = "cpu")]
+    pub device: DeviceChoice,
     /// Model instances (ONNX Runtime sessions), each running one batch at a time.
     #[arg(long, env = "SEA_INSTANCES", default_value_t = 1)]
     pub instances: usize,
@@ -288,7 +292,7 @@ impl ModelArgs {
         ModelSettings {
             runtime: RuntimeOptions {
                 library: self.ort_lib.clone(),
-                device: Device::Cpu,
+                device: self.device,
             },
             load: LoadOptions {
                 instances: self.instances.max(1),

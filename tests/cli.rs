@@ -95,6 +95,68 @@ fn a_missing_runtime_library_is_its_own_error() {
     );
 }
 
+#[test]
+fn a_gpu_device_the_runtime_cannot_provide_fails_start_up_naming_what_is_missing() {
+    // This machine's library is the CPU build (scripts/setup-ort.sh): no CUDA, no TensorRT.
+    for (device, provider) in [("cuda", "CUDA"), ("tensorrt:1", "TensorRT")] {
+        let out = Command::new(BIN)
+            .current_dir(repo())
+            .args(["predict", "--device", device, &golden()])
+            .output()
+            .unwrap();
+        assert!(
+            !out.status.success(),
+            "--device {device} must not fall back"
+        );
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(&format!("has no {provider} execution provider"))
+                && err.contains("libonnxruntime.so")
+                && err.contains("setup-ort.sh --gpu"),
+            "{err}"
+        );
+    }
+    let out = Command::new(BIN)
+        .current_dir(repo())
+        .args(["predict", "--device", "gpu", &golden()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr)
+            .contains("expected cpu, cuda[:N], tensorrt[:N] or auto")
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn device_auto_falls_back_to_the_cpu_and_says_so() {
+    let (server, base) = common::start(&["--device", "auto"]).await;
+    let c = reqwest::Client::new();
+    let m = common::get_json(&c, format!("{base}/v1/model")).await;
+    assert_eq!(m["device"], "cpu");
+    assert!(
+        m["device_fallback"].as_str().unwrap().contains("CUDA"),
+        "{m}"
+    );
+    let metrics = common::metrics_text(&c, &base).await;
+    assert_eq!(
+        common::metric(
+            &metrics,
+            "sea_model_info{device=\"cpu\",name=\"sea-tiny\",version=\"0.1.0\"}"
+        ),
+        1.0
+    );
+    let (server2, base2) = common::start(&[]).await;
+    let m = common::get_json(&c, format!("{base2}/v1/model")).await;
+    assert_eq!(m["device"], "cpu");
+    assert!(
+        m.get("device_fallback").is_none(),
+        "--device cpu is not a fall back"
+    );
+    common::stop(server).await;
+    common::stop(server2).await;
+}
+
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()

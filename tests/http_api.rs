@@ -374,7 +374,10 @@ async fn probes_and_metrics_from_start_up() {
         );
     }
     assert_eq!(
-        common::metric(&text, "sea_model_info{name=\"sea-tiny\",version=\"0.1.0\"}"),
+        common::metric(
+            &text,
+            "sea_model_info{device=\"cpu\",name=\"sea-tiny\",version=\"0.1.0\"}"
+        ),
         1.0
     );
     common::stop(server).await;

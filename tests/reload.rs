@@ -127,7 +127,10 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
     assert_eq!(model["version"], "0.2.0");
     let text = common::metrics_text(&c, &base).await;
     assert_eq!(
-        common::metric(&text, "sea_model_info{name=\"sea-tiny\",version=\"0.2.0\"}"),
+        common::metric(
+            &text,
+            "sea_model_info{device=\"cpu\",name=\"sea-tiny\",version=\"0.2.0\"}"
+        ),
         1.0
     );
     let stale: Vec<&str> = text

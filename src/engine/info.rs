@@ -31,8 +31,11 @@ pub struct ModelInfo {
     pub provenance: serde_json::Value,
     /// The manifest's vision file in use (`vision`, `vision_int8`, ...).
     pub vision_file: String,
-    /// The execution provider in use (`cpu`).
+    /// The execution provider in use (`cpu`, `cuda:0`, `tensorrt:0`).
     pub device: String,
+    /// Why `--device auto` fell back to the CPU, when it did.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub device_fallback: Option<String>,
     /// Whether free-text intent queries can be answered (the bundle ships `text.onnx`).
     pub text_queries: bool,
 }
@@ -61,7 +64,8 @@ impl ModelInfo {
             heatmap: m.heatmap.clone(),
             provenance: m.provenance.clone(),
             vision_file: spec.vision_file.clone(),
-            device: spec.device.name().to_string(),
+            device: spec.device.name(),
+            device_fallback: spec.device_fallback.clone(),
             text_queries: spec.has_text_encoder,
         }
     }

@@ -336,7 +336,11 @@ impl Engine {
         metrics.model_info.reset(); // one series: the model being served (hot reload swaps it)
         metrics
             .model_info
-            .with_label_values(&[info.name.as_str(), info.version.as_str()])
+            .with_label_values(&[
+                info.name.as_str(),
+                info.version.as_str(),
+                info.device.as_str(),
+            ])
             .set(1);
         let instances = sessions.len();
         let batcher = Batcher::start(sessions, cfg.batcher, metrics.clone())?;

@@ -55,6 +55,8 @@ pub struct ModelSpec {
     pub vision_file: String,
     /// Where the sessions run.
     pub device: Device,
+    /// Why `--device auto` chose the CPU, when it did.
+    pub device_fallback: Option<String>,
     /// The bundle's tokenizer (intent queries are tokenized on arrival).
     pub tokenizer: Tokenizer,
     /// Whether the bundle ships `text.onnx` (free-text queries need it).
@@ -165,6 +167,7 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
         patches,
         vision_file: opts.vision_file.clone(),
         device: runtime.device(),
+        device_fallback: runtime.fallback().map(str::to_string),
         tokenizer,
         has_text_encoder: text.is_some(),
     };

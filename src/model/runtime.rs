@@ -1,7 +1,9 @@
 //! ONNX Runtime as an explicit value: the shared library (`ort` with `load-dynamic`), its
-//! process-wide environment and the execution provider sessions are built with. A new
-//! provider (CUDA, TensorRT) is one new [`Device`] variant and one arm in
-//! [`Runtime::session`].
+//! process-wide environment and the execution provider sessions are built with (CPU, CUDA
+//! or TensorRT; a new provider is one [`Device`] variant and one arm in
+//! [`Runtime::providers`]). A requested GPU provider the library lacks is an error naming
+//! the library and the providers it has — never a silent fall back to the CPU; only
+//! `--device auto` falls back, and says so.
 //!
 //! Library search order: `--ort-lib` / `SEA_ORT_LIB`; the project-local `.ort/` (made by
 //! `scripts/setup-ort.sh`) in the working directory or any ancestor of the executable;
@@ -11,8 +13,9 @@ use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 
 use ort::environment::Environment;
+use ort::ep::{self, ExecutionProvider as _, ExecutionProviderDispatch};
 use ort::session::Session;
-use ort::session::builder::GraphOptimizationLevel;
+use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 
 use crate::error::{Result, SeaError};
 
@@ -24,23 +27,71 @@ pub enum Device {
     /// ONNX Runtime's CPU execution provider.
     #[default]
     Cpu,
+    /// The CUDA execution provider on GPU N.
+    Cuda(u32),
+    /// The TensorRT execution provider on GPU N (CUDA for what TensorRT does not take).
+    TensorRt(u32),
 }
 
 impl Device {
-    /// The name reported in model metadata and logs.
-    pub fn name(self) -> &'static str {
+    /// The name reported in model metadata, metrics and logs (`cpu`, `cuda:0`, ...).
+    pub fn name(self) -> String {
         match self {
-            Device::Cpu => "cpu",
+            Device::Cpu => "cpu".into(),
+            Device::Cuda(n) => format!("cuda:{n}"),
+            Device::TensorRt(n) => format!("tensorrt:{n}"),
         }
     }
 }
 
+/// What `--device` asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DeviceChoice {
+    /// Exactly this provider; start-up fails if it cannot be used.
+    Exact(Device),
+    /// CUDA on GPU 0 when the library and a device allow it, else the CPU (logged).
+    #[default]
+    Auto,
+}
+
+impl std::str::FromStr for DeviceChoice {
+    type Err = String;
+
+    /// `cpu`, `cuda`, `cuda:N`, `tensorrt`, `tensorrt:N` or `auto`.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let (kind, index) = s.trim().split_once(':').unwrap_or((s.trim(), "0"));
+        let n: u32 = index
+            .parse()
+            .map_err(|_| format!("{s:?}: the GPU index must be a number"))?;
+        Ok(match kind {
+            "cpu" if !s.contains(':') => DeviceChoice::Exact(Device::Cpu),
+            "cuda" => DeviceChoice::Exact(Device::Cuda(n)),
+            "tensorrt" => DeviceChoice::Exact(Device::TensorRt(n)),
+            "auto" if !s.contains(':') => DeviceChoice::Auto,
+            _ => {
+                return Err(format!(
+                    "{s:?}: expected cpu, cuda[:N], tensorrt[:N] or auto"
+                ));
+            }
+        })
+    }
+}
+
 /// How to find and configure the runtime.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct RuntimeOptions {
     /// An explicit `libonnxruntime.so` (otherwise the search order above).
     pub library: Option<PathBuf>,
-    pub device: Device,
+    pub device: DeviceChoice,
+}
+
+impl Default for RuntimeOptions {
+    fn default() -> Self {
+        RuntimeOptions {
+            library: None,
+            device: DeviceChoice::Exact(Device::Cpu),
+        }
+    }
 }
 
 /// The loaded ONNX Runtime library and the provider choice; cheap to clone.
@@ -49,6 +100,8 @@ pub struct Runtime {
     env: Environment,
     library: PathBuf,
     device: Device,
+    /// Why `--device auto` chose the CPU, when it did.
+    fallback: Option<String>,
 }
 
 /// The library is loaded once per process (ONNX Runtime allows one environment).
@@ -66,11 +119,30 @@ impl Runtime {
                 LOADED.get_or_init(|| loaded).clone()
             }
         };
+        let (device, fallback) = match opts.device {
+            DeviceChoice::Exact(d) => {
+                check_provider(d, &env, &library)?;
+                (d, None)
+            }
+            DeviceChoice::Auto => match check_provider(Device::Cuda(0), &env, &library) {
+                Ok(()) => (Device::Cuda(0), None),
+                Err(e) => {
+                    tracing::warn!(reason = %e, "--device auto: using the CPU");
+                    (Device::Cpu, Some(e.to_string()))
+                }
+            },
+        };
         Ok(Runtime {
             env,
             library,
-            device: opts.device,
+            device,
+            fallback,
         })
+    }
+
+    /// Why `--device auto` fell back to the CPU (`None`: it did not, or was not asked).
+    pub fn fallback(&self) -> Option<&str> {
+        self.fallback.as_deref()
     }
 
     /// The execution provider sessions use.
@@ -83,16 +155,89 @@ impl Runtime {
         &self.library
     }
 
-    /// A session over the ONNX file at `path` on this runtime's device.
-    pub fn session(&self, path: &Path, intra_threads: usize) -> ort::Result<Session> {
-        let builder = Session::builder(&self.env)?
+    /// A session over the ONNX file at `path` on this runtime's device. A provider that
+    /// cannot be registered (a CUDA library or the device missing) is [`SeaError::Runtime`].
+    pub fn session(&self, path: &Path, intra_threads: usize) -> Result<Session> {
+        let shown = path.display();
+        let bundle =
+            |e: ort::Error| SeaError::Bundle(format!("{shown}: cannot load ONNX model: {e}"));
+        let builder = self.builder(intra_threads).map_err(bundle)?;
+        let mut builder = register(builder, self.device, &self.library)?;
+        builder.commit_from_file(path).map_err(bundle)
+    }
+
+    fn builder(&self, intra_threads: usize) -> ort::Result<SessionBuilder> {
+        Ok(Session::builder(&self.env)?
             .with_optimization_level(GraphOptimizationLevel::Level3)?
             .with_intra_threads(intra_threads)?
-            .with_inter_threads(1)?;
-        let mut builder = match self.device {
-            Device::Cpu => builder,
-        };
-        builder.commit_from_file(path)
+            .with_inter_threads(1)?)
+    }
+}
+
+/// Registers `device`'s providers (before the CPU's) on `builder`.
+fn register(builder: SessionBuilder, device: Device, library: &Path) -> Result<SessionBuilder> {
+    let providers = providers(device);
+    if providers.is_empty() {
+        return Ok(builder);
+    }
+    builder.with_execution_providers(providers).map_err(|e| {
+        SeaError::Runtime(format!(
+            "--device {}: ONNX Runtime ({}) cannot register the provider: {e} (the CUDA 13 runtime, cuBLAS, cuFFT and cuDNN 9 must be findable, and the GPU present)",
+            device.name(),
+            library.display()
+        ))
+    })
+}
+
+/// The execution providers of `device` (none for the CPU).
+fn providers(device: Device) -> Vec<ExecutionProviderDispatch> {
+    let cuda = |n: u32| {
+        ep::CUDA::default()
+            .with_device_id(n as i32)
+            .build()
+            .error_on_failure()
+    };
+    match device {
+        Device::Cpu => vec![],
+        Device::Cuda(n) => vec![cuda(n)],
+        // TensorRT first; CUDA for the nodes TensorRT does not take.
+        Device::TensorRt(n) => vec![
+            ep::TensorRT::default()
+                .with_device_id(n as i32)
+                .build()
+                .error_on_failure(),
+            cuda(n),
+        ],
+    }
+}
+
+/// Checks that `device`'s provider can be used: the library has it (the CPU build has none),
+/// and it registers (its CUDA libraries load, the device exists).
+fn check_provider(device: Device, env: &Environment, library: &Path) -> Result<()> {
+    let available = match device {
+        Device::Cpu => return Ok(()),
+        Device::Cuda(_) => ep::CUDA::is_available(),
+        Device::TensorRt(_) => ep::TensorRT::is_available(),
+    };
+    match available {
+        Ok(true) => {
+            let builder = Session::builder(env).map_err(|e| SeaError::Runtime(e.to_string()))?;
+            register(builder, device, library).map(drop)
+        }
+        Ok(false) => Err(SeaError::Runtime(format!(
+            "--device {}: the ONNX Runtime library {} has no {} execution provider (it is the CPU build); install the GPU build with scripts/setup-ort.sh --gpu and pass --ort-lib .ort-gpu/libonnxruntime.so",
+            device.name(),
+            library.display(),
+            match device {
+                Device::TensorRt(_) => "TensorRT",
+                _ => "CUDA",
+            }
+        ))),
+        Err(e) => Err(SeaError::Runtime(format!(
+            "--device {}: cannot list the providers of {}: {e}",
+            device.name(),
+            library.display()
+        ))),
     }
 }
 

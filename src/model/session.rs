@@ -27,9 +27,7 @@ pub fn open(
             "{shown}: missing from the bundle"
         )));
     }
-    let session = runtime
-        .session(&path, intra_threads)
-        .map_err(|e| SeaError::Bundle(format!("{shown}: cannot load ONNX model: {e}")))?;
+    let session = runtime.session(&path, intra_threads)?;
     check_signature(&session, spec)?;
     Ok(session)
 }

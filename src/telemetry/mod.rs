@@ -42,7 +42,7 @@ pub struct Metrics {
     pub text_encoded: IntCounter,
     /// `sea_text_encode_duration_seconds`: one run of the text encoder.
     pub text_encode_seconds: Histogram,
-    /// `sea_model_info{name,version}` = 1 for the model being served.
+    /// `sea_model_info{name,version,device}` = 1 for the model being served.
     pub model_info: IntGaugeVec,
     /// `sea_ready`: 1 when the model is warm and the server is not draining.
     pub ready: IntGauge,
@@ -115,7 +115,7 @@ impl Metrics {
         .expect("valid counter");
         let model_info = IntGaugeVec::new(
             Opts::new("sea_model_info", "The model being served"),
-            &["name", "version"],
+            &["name", "version", "device"],
         )
         .expect("valid gauge");
         let connections = IntGaugeVec::new(

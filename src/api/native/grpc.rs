@@ -412,6 +412,7 @@ impl Affordance for AffordanceService {
             default_threshold: m.heatmap.beta,
             provenance_json: m.provenance.to_string(),
             text_queries: m.text_queries,
+            device: m.device.clone(),
         }))
     }
 }
