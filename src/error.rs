@@ -64,6 +64,10 @@ pub enum SeaError {
     /// The ONNX Runtime library (or an execution provider) cannot be found or loaded.
     #[error("{0}")]
     Runtime(String),
+    /// The model failed on a batch (ONNX Runtime returned an error, or the runner panicked);
+    /// every request of that batch gets it, and the instance goes on with the next batch.
+    #[error("inference failed: {0}")]
+    InferenceFailed(String),
     /// A bug or a runtime failure inside the server.
     #[error("internal error: {0}")]
     Internal(String),
@@ -93,6 +97,7 @@ impl SeaError {
             SeaError::Unauthorized(_) => "unauthorized",
             SeaError::Bundle(_) => "bad_bundle",
             SeaError::Runtime(_) => "runtime_unavailable",
+            SeaError::InferenceFailed(_) => "inference_failed",
             SeaError::Internal(_) => "internal",
         }
     }

@@ -38,6 +38,7 @@ fn every_error() -> Vec<SeaError> {
         SeaError::NotFound(s()),
         SeaError::Bundle(s()),
         SeaError::Runtime(s()),
+        SeaError::InferenceFailed(s()),
         SeaError::Internal(s()),
     ];
     for e in &all {
@@ -62,6 +63,7 @@ fn every_error() -> Vec<SeaError> {
             | SeaError::NotFound(_)
             | SeaError::Bundle(_)
             | SeaError::Runtime(_)
+            | SeaError::InferenceFailed(_)
             | SeaError::Internal(_) => {}
         }
     }

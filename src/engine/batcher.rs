@@ -265,6 +265,40 @@ impl<R: Runner> Worker<R> {
         Some(job)
     }
 
+    /// Runs one batch; a failure, or a panic of the runner (contained here, so the instance
+    /// and its thread go on with the next batch), is [`SeaError::InferenceFailed`] for the
+    /// whole batch.
+    fn run_batch(&mut self, buffer: &[f32], n: usize) -> Result<Vec<R::Output>> {
+        let runner = &mut self.runner;
+        let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| runner.run(buffer, n)));
+        let failed = |kind: &str, cause: String| {
+            self.metrics
+                .inference_failures
+                .with_label_values(&[kind])
+                .inc();
+            SeaError::InferenceFailed(cause)
+        };
+        match ran {
+            Ok(Ok(outputs)) if outputs.len() == n => Ok(outputs),
+            Ok(Ok(outputs)) => Err(failed(
+                "error",
+                format!(
+                    "the model returned {} outputs for a batch of {n}",
+                    outputs.len()
+                ),
+            )),
+            Ok(Err(e)) => Err(failed("error", e.to_string())),
+            Err(panic) => {
+                let cause = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown cause".into());
+                Err(failed("panic", format!("the model panicked: {cause}")))
+            }
+        }
+    }
+
     fn execute(&mut self, batch: Vec<Job<R::Output>>, buffer: &mut Vec<f32>) {
         // Callers may have left, or deadlines passed, while the batch was forming.
         let mut batch: Vec<_> = batch.into_iter().filter_map(|j| self.admit(j)).collect();
@@ -290,16 +324,7 @@ impl<R: Runner> Worker<R> {
             buffer.extend_from_slice(&job.input);
         }
         let started = Instant::now();
-        let result = self.runner.run(buffer, n).and_then(|outputs| {
-            if outputs.len() == n {
-                Ok(outputs)
-            } else {
-                Err(SeaError::Internal(format!(
-                    "the model returned {} outputs for a batch of {n}",
-                    outputs.len()
-                )))
-            }
-        });
+        let result = self.run_batch(buffer, n);
         let compute = started.elapsed();
         span.record("inference_ms", compute.as_secs_f64() * 1e3);
         self.metrics
@@ -323,11 +348,88 @@ impl<R: Runner> Worker<R> {
                 }
             }
             Err(e) => {
-                tracing::error!(error = %e, batch = n, "inference failed");
+                tracing::error!(error = %e, batch = n, instance = self.index, "inference failed");
                 for job in batch {
                     let _ = job.reply.send(Err(e.clone()));
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::telemetry::Metrics;
+
+    /// Echoes each image's first value; fails or panics on a batch holding a marker.
+    struct Faulty;
+
+    const FAIL: f32 = -1.0;
+    const PANIC: f32 = -2.0;
+
+    impl Runner for Faulty {
+        type Output = f32;
+
+        fn input_len(&self) -> usize {
+            1
+        }
+
+        fn run(&mut self, input: &[f32], _batch: usize) -> Result<Vec<f32>> {
+            if input.contains(&PANIC) {
+                panic!("injected panic");
+            }
+            if input.contains(&FAIL) {
+                return Err(SeaError::Internal("injected failure".into()));
+            }
+            Ok(input.to_vec())
+        }
+    }
+
+    fn submit(b: &Batcher<Faulty>, value: f32) -> oneshot::Receiver<Result<Inference<f32>>> {
+        let (reply, rx) = oneshot::channel();
+        b.submit(Job {
+            slot: Some(b.reserve().unwrap()),
+            input: vec![value],
+            enqueued: Instant::now(),
+            deadline: None,
+            freshness: Freshness::default(),
+            reply,
+            span: tracing::Span::none(),
+            waiting: tracing::Span::none(),
+        })
+        .unwrap();
+        rx
+    }
+
+    #[tokio::test]
+    async fn a_failing_or_panicking_batch_fails_alone_and_the_instance_goes_on() {
+        let metrics = Arc::new(Metrics::new());
+        let cfg = BatcherConfig {
+            max_batch_size: 4,
+            max_queue_delay: Duration::from_millis(200),
+            max_queue_size: 16,
+        };
+        let b = Batcher::start(vec![Faulty], cfg, metrics.clone()).unwrap();
+        for marker in [PANIC, FAIL] {
+            // Three jobs in one batch (the batch waits 200 ms for more), one of them bad.
+            let rxs = [submit(&b, 1.0), submit(&b, marker), submit(&b, 3.0)];
+            for rx in rxs {
+                match rx.await.unwrap() {
+                    Err(SeaError::InferenceFailed(cause)) => {
+                        assert!(cause.contains("injected"), "{cause}")
+                    }
+                    other => panic!("expected inference_failed, got {other:?}"),
+                }
+            }
+            // The same (only) instance answers the next batch.
+            let ok = submit(&b, 7.0).await.unwrap().unwrap();
+            assert_eq!(ok.output, 7.0);
+        }
+        for kind in ["panic", "error"] {
+            let n = metrics.inference_failures.with_label_values(&[kind]).get();
+            assert_eq!(n, 1, "{kind}");
+        }
+        b.shutdown();
     }
 }

@@ -42,6 +42,9 @@ pub struct Metrics {
     pub text_encoded: IntCounter,
     /// `sea_text_encode_duration_seconds`: one run of the text encoder.
     pub text_encode_seconds: Histogram,
+    /// `sea_inference_failures_total{kind}`: batches the model failed on (`error`: ONNX
+    /// Runtime returned one, `panic`: the runner panicked and was contained).
+    pub inference_failures: IntCounterVec,
     /// `sea_model_info{name,version,device}` = 1 for the model being served.
     pub model_info: IntGaugeVec,
     /// `sea_ready`: 1 when the model is warm and the server is not draining.
@@ -113,6 +116,14 @@ impl Metrics {
             &["result"],
         )
         .expect("valid counter");
+        let inference_failures = IntCounterVec::new(
+            Opts::new(
+                "sea_inference_failures_total",
+                "Batches the model failed on, by kind (error, panic)",
+            ),
+            &["kind"],
+        )
+        .expect("valid counter");
         let model_info = IntGaugeVec::new(
             Opts::new("sea_model_info", "The model being served"),
             &["name", "version", "device"],
@@ -158,6 +169,7 @@ impl Metrics {
                 .expect("valid gauge"),
             rejected,
             text_cache,
+            inference_failures,
             text_encoded: IntCounter::new(
                 "sea_text_encoded_total",
                 "Texts run through the text encoder",
@@ -183,6 +195,7 @@ impl Metrics {
             Box::new(m.queue_depth.clone()),
             Box::new(m.rejected.clone()),
             Box::new(m.text_cache.clone()),
+            Box::new(m.inference_failures.clone()),
             Box::new(m.text_encoded.clone()),
             Box::new(m.text_encode_seconds.clone()),
             Box::new(m.model_info.clone()),
@@ -199,6 +212,9 @@ impl Metrics {
             m.request_seconds.with_label_values(&[route]);
         }
         m.stream_frames.with_label_values(&["OK"]);
+        for kind in ["error", "panic"] {
+            m.inference_failures.with_label_values(&[kind]);
+        }
         for result in ["hit", "miss"] {
             m.text_cache.with_label_values(&[result]);
         }

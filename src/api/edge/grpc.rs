@@ -32,7 +32,9 @@ pub fn status_of(e: SeaError) -> Status {
         SeaError::NotFound(_) => Status::not_found(msg),
         SeaError::Unauthorized(_) => Status::unauthenticated(msg),
         SeaError::Bundle(_) => Status::failed_precondition(msg),
-        SeaError::Runtime(_) | SeaError::Internal(_) => Status::internal(msg),
+        SeaError::Runtime(_) | SeaError::InferenceFailed(_) | SeaError::Internal(_) => {
+            Status::internal(msg)
+        }
     }
 }
 

@@ -33,7 +33,9 @@ pub fn status_of(e: &SeaError) -> StatusCode {
         SeaError::NotFound(_) => StatusCode::NOT_FOUND,
         SeaError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
         SeaError::Bundle(_) => StatusCode::UNPROCESSABLE_ENTITY,
-        SeaError::Runtime(_) | SeaError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        SeaError::Runtime(_) | SeaError::InferenceFailed(_) | SeaError::Internal(_) => {
+            StatusCode::INTERNAL_SERVER_ERROR
+        }
     }
 }
 
@@ -79,7 +81,8 @@ pub struct ErrorDetail {
     /// `unsupported_media_type`, `invalid_options`, `overloaded`, `not_ready`,
     /// `deadline_exceeded`, `stale`, `superseded`, `request_timeout`, `unauthorized`,
     /// `not_found`, `bad_bundle`,
-    /// `runtime_unavailable`, `internal`.
+    /// `runtime_unavailable`, `inference_failed`, `internal` (and the intent codes
+    /// `unknown_label`, `unknown_pair`, `invalid_text`, `unknown_words`, `no_text_encoder`).
     pub code: String,
     /// For the person reading it.
     pub message: String,
