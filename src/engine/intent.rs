@@ -44,16 +44,6 @@ pub struct Intent {
     pub ranking: Ranking,
 }
 
-impl Intent {
-    /// Whether anything beyond the default ranking is asked.
-    pub fn is_plain(&self) -> bool {
-        self.action.is_none()
-            && self.object.is_none()
-            && self.text.is_none()
-            && self.ranking == Ranking::Joint
-    }
-}
-
 /// A free-text query, tokenized.
 #[derive(Debug, Clone)]
 pub struct TextQuery {

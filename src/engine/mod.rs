@@ -1,7 +1,8 @@
 //! The engine: the one place that knows the order of work for a request —
-//! admission → preprocess (blocking pool) → enqueue (batcher) → await → postprocess
-//! (blocking pool) — and the rules every transport shares: option limits, deadlines and
-//! the model's metadata ([`ModelInfo`]). Every edge, `sea-serve predict` and `sea-serve
+//! intent checks → admission → preprocess (blocking pool) → enqueue (batcher), beside it a
+//! text query's embedding (`texts`) → await → ranking under the intent → postprocess
+//! (blocking pool) — and the rules every transport shares: option limits, intents
+//! (`intent`), deadlines and the model's metadata ([`ModelInfo`]). Every edge, `sea-serve predict` and `sea-serve
 //! eval` call [`Engine::predict`] or [`Engine::infer`]. Answers are values: wire encodings
 //! (base64, little-endian floats, schemas) belong to the edges.
 

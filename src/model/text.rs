@@ -74,11 +74,6 @@ impl Tokenizer {
         ids.resize(len, 0);
         Ok((ids, unknown))
     }
-
-    /// Ids per text.
-    pub fn context_length(&self) -> usize {
-        self.context_length
-    }
 }
 
 /// The text encoder (`files.text`).

@@ -115,8 +115,9 @@ pub struct RequestParams {
     pub timeout: Option<Duration>,
 }
 
-/// Engine options from request parameters: `top_k`, `threshold`, `timeout` (µs); other
-/// names (Triton's `binary_data_output`, `priority`, ...) are left to the protocol layer.
+/// Engine options from request parameters: `top_k`, `threshold`, `heatmap_size`, the
+/// intent (`action`, `object`, `text`, `ranking`) and `timeout` (µs); other names (Triton's
+/// `binary_data_output`, `priority`, ...) are left to the protocol layer.
 pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result<RequestParams> {
     let mut o = PredictOptions {
         heatmap: HeatmapFormat::Values,
