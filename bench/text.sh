@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The extra latency of an intent query with `text` (docs/benchmarks.md): one client at a
-# time (concurrency 1), the same 640x480 JPEG, per model: no text; text served from the
-# cache (the same text every request); text encoded every request (`--text-cache-size 0`,
-# i.e. cold). Also the text encoder's own time per run, from /metrics.
+# time (concurrency 1), a 1280x720 photograph (bench/photos.sh), per model: no text; text
+# served from the cache (the same text every request); text encoded every request
+# (`--text-cache-size 0`, i.e. cold). Also the text encoder's own time per run, from /metrics.
 #   bench/text.sh                      # sea-tiny and sea-base (CLIP text encoder)
 #   SEA_BENCH_MODELS=tiny bench/text.sh
 set -euo pipefail
@@ -14,13 +14,8 @@ OUT=docs/benchmarks
 mkdir -p "$OUT"
 cargo build --profile perf -p sea-serve -p sea-bench --bins
 BIN=target/perf
-IMG=$(mktemp --suffix .jpg)
-trap 'rm -f "$IMG"' EXIT
-./.venv/bin/python - "$IMG" <<'PYEOF'
-import sys
-from PIL import Image
-Image.open("models/sea-tiny/golden/case0.jpg").convert("RGB").resize((640, 480), Image.BICUBIC).save(sys.argv[1], quality=90)
-PYEOF
+# A real photograph at a camera resolution (bench/photos.sh), not a synthetic scene.
+IMG=$(./bench/photos.sh)/cups-1280x720.jpg
 declare -A DIRS=([tiny]=models/sea-tiny [base]=models/build/sea-base)
 MODELS=${SEA_BENCH_MODELS:-tiny base}
 TEXT="I%20will%20hold%20the%20knife"   # words sea-tiny's vocabulary knows
