@@ -229,7 +229,7 @@ impl Metrics {
     }
 
     /// Counts one finished request of `route` with its status and latency since `started`
-    /// (called by the transports' metrics layers only).
+    /// (called by the transports' observe layers only).
     pub fn record_request(&self, route: &str, status: &str, started: std::time::Instant) {
         self.requests.with_label_values(&[route, status]).inc();
         self.request_seconds
