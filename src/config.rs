@@ -16,6 +16,7 @@ use crate::engine::{EngineConfig, ModelSettings};
 use crate::imaging::ImageLimits;
 use crate::model::LoadOptions;
 use crate::model::runtime::{DeviceChoice, RuntimeOptions};
+use crate::repository::{ModelControl, RepositorySettings, Source};
 use crate::telemetry::traces::{OtlpProtocol, TraceSettings};
 
 /// sea-serve: Self-Explainable Affordance inference server.
@@ -113,6 +114,27 @@ pub enum LogFormat {
 pub struct ServeArgs {
     #[command(flatten)]
     pub model: ModelArgs,
+    /// A model repository in Triton's layout, `DIR/<name>/<version>/` bundle folders (with an
+    /// optional `DIR/<name>/config.json`); served instead of the lone bundle of --model.
+    #[arg(long, env = "SEA_MODEL_REPOSITORY")]
+    pub model_repository: Option<PathBuf>,
+    /// Model control: `none` (load everything at start-up), `explicit` (--load-model at
+    /// start-up, then the load/unload API), `poll` (follow the repository folder).
+    #[arg(long, env = "SEA_MODEL_CONTROL", value_enum, default_value_t = ModelControl::None)]
+    pub model_control: ModelControl,
+    /// `explicit`: a model to load at start-up (repeatable, or comma-separated; `*`: all).
+    #[arg(long = "load-model", env = "SEA_LOAD_MODEL", value_delimiter = ',')]
+    pub load_models: Vec<String>,
+    /// The model of the routes that name none (`/v1/affordance`, gRPC requests with an empty
+    /// `model_name`). Unset: the only model, when there is one.
+    #[arg(long, env = "SEA_DEFAULT_MODEL")]
+    pub default_model: Option<String>,
+    /// Models readiness waits for (comma-separated). Unset: those loaded at start-up.
+    #[arg(long, env = "SEA_REQUIRE_MODELS", value_delimiter = ',')]
+    pub require_models: Option<Vec<String>>,
+    /// `poll`: seconds between reads of the repository folder.
+    #[arg(long, env = "SEA_REPOSITORY_POLL_SECS", default_value_t = 15)]
+    pub repository_poll_secs: u64,
     /// HTTP listen address.
     #[arg(long, env = "SEA_HTTP_ADDR", default_value = "0.0.0.0:8080")]
     pub http_addr: SocketAddr,
@@ -329,6 +351,30 @@ impl ServeArgs {
         s
     }
 
+    /// The served models: the repository folder, or the lone bundle of `--model`.
+    pub fn repository(&self) -> RepositorySettings {
+        RepositorySettings {
+            source: match &self.model_repository {
+                Some(dir) => Source::Folder(dir.clone()),
+                None => Source::Bundle(self.model.model.clone()),
+            },
+            control: self.model_control,
+            startup_models: self.load_models.clone(),
+            default_model: self.default_model.clone(),
+            required: self.require_models.clone(),
+            poll_interval: Duration::from_secs(self.repository_poll_secs.max(1)),
+            unload_timeout: Duration::from_secs(self.drain_timeout_s),
+            model: self.model_settings(),
+        }
+    }
+
+    /// What is served, for log lines and errors.
+    pub fn models_path(&self) -> &std::path::Path {
+        self.model_repository
+            .as_deref()
+            .unwrap_or(&self.model.model)
+    }
+
     /// Where traces go (nowhere without `--otlp-endpoint`).
     pub fn traces(&self) -> TraceSettings {
         TraceSettings {
@@ -350,6 +396,7 @@ impl ServeArgs {
             ui: self.ui,
             access_log: self.access_log,
             access_log_probes: self.access_log_probes,
+            admin_separate: self.admin_addr.is_some(),
         }
     }
 }

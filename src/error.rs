@@ -55,9 +55,12 @@ pub enum SeaError {
     /// Missing or wrong API key.
     #[error("{0}")]
     Unauthorized(String),
-    /// A named model that is not the one served.
+    /// A named model or version that is not served here.
     #[error("{0}")]
     NotFound(String),
+    /// Model load or unload under a model control mode that does not allow it.
+    #[error("{0}")]
+    ModelControl(String),
     /// The model bundle is unusable; the message names the file and the problem.
     #[error("{0}")]
     Bundle(String),
@@ -94,6 +97,7 @@ impl SeaError {
             SeaError::Superseded => "superseded",
             SeaError::ReadTimeout(_) => "request_timeout",
             SeaError::NotFound(_) => "not_found",
+            SeaError::ModelControl(_) => "model_control_disabled",
             SeaError::Unauthorized(_) => "unauthorized",
             SeaError::Bundle(_) => "bad_bundle",
             SeaError::Runtime(_) => "runtime_unavailable",

@@ -23,6 +23,7 @@ pub mod model;
 pub mod overlay;
 pub mod postprocess;
 pub mod predict_cli;
+pub mod repository;
 pub mod server;
 pub mod telemetry;
 pub mod ui;

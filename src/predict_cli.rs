@@ -14,7 +14,8 @@ use crate::telemetry::Metrics;
 pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
     crate::telemetry::logging::init(false, None);
     let settings = args.model.settings();
-    let engine = Engine::start(&settings, &args.model.model, Arc::new(Metrics::new())).await?;
+    let engine =
+        Engine::start(&settings, &args.model.model, None, Arc::new(Metrics::new())).await?;
     if let Some(dir) = &args.overlay {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }

@@ -133,9 +133,12 @@ async fn api_key_guards_predictions_and_admin_but_not_probes() {
     let mut g = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
         .await
         .unwrap();
-    let e = g.get_model(pb::GetModelRequest {}).await.unwrap_err();
+    let e = g
+        .get_model(pb::GetModelRequest::default())
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), Code::Unauthenticated);
-    let mut req = tonic::Request::new(pb::GetModelRequest {});
+    let mut req = tonic::Request::new(pb::GetModelRequest::default());
     req.metadata_mut()
         .insert("authorization", "Bearer s3cret".parse().unwrap());
     assert_eq!(

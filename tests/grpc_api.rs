@@ -109,7 +109,7 @@ async fn unary_matches_http_for_the_same_image() {
 
     let info = client(&server)
         .await
-        .get_model(pb::GetModelRequest {})
+        .get_model(pb::GetModelRequest::default())
         .await
         .unwrap()
         .into_inner();

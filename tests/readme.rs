@@ -36,6 +36,7 @@ fn every_error() -> Vec<SeaError> {
         SeaError::ReadTimeout(s()),
         SeaError::Unauthorized(s()),
         SeaError::NotFound(s()),
+        SeaError::ModelControl(s()),
         SeaError::Bundle(s()),
         SeaError::Runtime(s()),
         SeaError::InferenceFailed(s()),
@@ -61,6 +62,7 @@ fn every_error() -> Vec<SeaError> {
             | SeaError::ReadTimeout(_)
             | SeaError::Unauthorized(_)
             | SeaError::NotFound(_)
+            | SeaError::ModelControl(_)
             | SeaError::Bundle(_)
             | SeaError::Runtime(_)
             | SeaError::InferenceFailed(_)

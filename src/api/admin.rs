@@ -20,8 +20,11 @@ use crate::error::SeaError;
 #[derive(Debug, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ReloadRequest {
-    /// Bundle directory to load (default: the current one, re-read from disk).
+    /// Bundle directory to serve instead of the current one (a lone `--model` bundle only;
+    /// default: the current folders, re-read from disk).
     pub model: Option<String>,
+    /// The model to reload (default: every served model).
+    pub name: Option<String>,
 }
 
 /// A probe's answer.
@@ -40,7 +43,8 @@ pub async fn healthz() -> Json<ProbeStatus> {
     })
 }
 
-/// Readiness: 200 only when the model is loaded and warm and the server is not draining.
+/// Readiness: 200 only when every required model is loaded and warm and the server is not
+/// draining.
 #[utoipa::path(get, path = "/readyz", tag = "probes", responses(
     (status = 200, description = "Ready", body = ProbeStatus),
     (status = 503, description = "Loading or draining", body = ProbeStatus)))]
@@ -68,13 +72,14 @@ pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
         .into_response()
 }
 
-/// `POST /admin/reload` with an optional JSON body `{"model": "<bundle dir>"}`: loads,
-/// validates and warms the bundle, then swaps it in; a broken bundle is refused (422) and
-/// the serving model stays.
+/// `POST /admin/reload` with an optional JSON body `{"name": "<model>"}` (default: every
+/// served model) or, for a lone bundle, `{"model": "<bundle dir>"}`: loads, validates and
+/// warms the bundles again, then swaps them in; a broken bundle is refused (422) and the
+/// serving version stays.
 #[utoipa::path(post, path = "/admin/reload", tag = "admin",
     request_body(content = ReloadRequest, description = "Optional; empty body reloads the current bundle", content_type = "application/json"),
     responses(
-        (status = 200, description = "Swapped in: the new and the previous model", body = Object),
+        (status = 200, description = "Swapped in: `models` reloaded; `model` and `previous`, the default model after and before", body = Object),
         (status = 400, description = "Malformed body", body = ErrorBody),
         (status = 401, description = "Missing or wrong API key", body = ErrorBody),
         (status = 422, description = "Broken bundle, or an unknown key or wrong type in the body; the old model keeps serving", body = ErrorBody),
@@ -89,17 +94,20 @@ pub async fn reload(
     } else {
         parse_json(&body, "body")?
     };
-    let previous = state
-        .model_info()
-        .ok()
-        .map(|m| json!({"name": m.name, "version": m.version}));
-    let engine = state
-        .reload(request.model.map(std::path::PathBuf::from))
+    let id = |m: &crate::engine::ModelInfo| json!({"name": m.name, "version": m.version});
+    let previous = state.model_info("", "").ok().map(|m| id(&m));
+    let reloaded = state
+        .reload(
+            request.name.as_deref(),
+            request.model.map(std::path::PathBuf::from),
+        )
         .await
         .inspect_err(|e| tracing::error!(error = %e, "reload refused"))?;
-    let m = engine.info();
-    tracing::info!(model = %m.name, version = %m.version, "reloaded");
+    let models: Vec<serde_json::Value> = reloaded.iter().map(|m| id(m)).collect();
+    tracing::info!(models = ?models, "reloaded");
+    // `model` and `previous`: the default model after and before (when there is one).
+    let model = state.model_info("", "").ok().map(|m| id(&m));
     Ok(Json(
-        json!({"model": {"name": m.name, "version": m.version, "dir": engine.spec.dir}, "previous": previous}),
+        json!({"model": model, "previous": previous, "models": models}),
     ))
 }

@@ -23,7 +23,10 @@ use super::native::types::{
     ),
     paths(
         http::affordance,
+        http::model_affordance,
         http::model_info,
+        http::named_model_info,
+        http::list_models,
         admin::reload,
         admin::healthz,
         admin::readyz,
@@ -33,11 +36,12 @@ use super::native::types::{
         AffordanceResponse, ModelRef, Size, PredictionJson, HeatmapJson, Point, TimingMs, QueryJson,
         NearestJson,
         HeatmapEncoding, HeatmapsParam, ErrorBody, ErrorDetail, ProbeStatus, AffordanceJson,
-        AffordanceForm, AffordanceOptions, ReloadRequest
+        AffordanceForm, AffordanceOptions, ReloadRequest, http::ModelList,
+        crate::repository::IndexEntry
     )),
     tags(
         (name = "affordance", description = "Predictions"),
-        (name = "model", description = "The served model"),
+        (name = "model", description = "The served models"),
         (name = "admin", description = "Hot reload (may live on --admin-addr)"),
         (name = "probes", description = "Health, readiness and metrics")
     )

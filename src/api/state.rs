@@ -1,14 +1,15 @@
-//! What every edge shares: the current engine (absent until the model is warm), the
-//! draining flag and the metrics.
+//! What every edge shares: the served models (the repository), the draining flag and the
+//! metrics.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
 use super::auth::ApiKey;
-use crate::engine::{Engine, ModelInfo, ModelSettings};
+use crate::engine::{Engine, ModelInfo};
 use crate::error::{Result, SeaError};
+use crate::repository::{Repository, RepositorySettings};
 use crate::telemetry::Metrics;
 
 /// Settings every edge applies to a request before the engine sees it.
@@ -29,111 +30,94 @@ pub struct EdgeConfig {
     /// Whether each request gets an access-log line, and probes too.
     pub access_log: bool,
     pub access_log_probes: bool,
+    /// Whether the admin routes have their own address (`--admin-addr`).
+    pub admin_separate: bool,
 }
 
 /// Shared server state.
 pub struct AppState {
-    engine: RwLock<Option<Arc<Engine>>>,
+    /// The served models.
+    pub models: Repository,
+    /// Set once the start-up models are warm.
+    started: AtomicBool,
     draining: AtomicBool,
     pub metrics: Arc<Metrics>,
     /// Settings the edges apply.
     pub edge: EdgeConfig,
-    /// How to load a model again (hot reload); the lock also serialises reloads.
-    source: tokio::sync::Mutex<Option<ModelSource>>,
-}
-
-/// Where the served bundle came from and how it was loaded.
-#[derive(Debug, Clone)]
-pub struct ModelSource {
-    pub dir: PathBuf,
-    pub settings: ModelSettings,
+    /// Readiness, for those who follow it (gRPC health).
+    ready: tokio::sync::watch::Sender<bool>,
 }
 
 impl AppState {
-    /// State with no model yet.
-    pub fn new(metrics: Arc<Metrics>, edge: EdgeConfig, source: Option<ModelSource>) -> Self {
+    /// State with no model loaded yet.
+    pub fn new(metrics: Arc<Metrics>, edge: EdgeConfig, models: RepositorySettings) -> Self {
         AppState {
-            engine: RwLock::new(None),
+            models: Repository::new(models, metrics.clone()),
+            started: AtomicBool::new(false),
             draining: AtomicBool::new(false),
             metrics,
             edge,
-            source: tokio::sync::Mutex::new(source),
+            ready: tokio::sync::watch::Sender::new(false),
         }
     }
 
-    /// Loads the configured bundle and installs it (start-up).
-    pub async fn load(&self) -> Result<Arc<Engine>> {
-        self.reload(None).await
+    /// Follows readiness (changes after loads, unloads, polls and draining).
+    pub fn watch_ready(&self) -> tokio::sync::watch::Receiver<bool> {
+        self.ready.subscribe()
     }
 
-    /// Hot reload: loads, validates and warms the bundle at `dir` (default: the current
-    /// one) beside the serving model, then swaps it in. Requests already holding the old
-    /// engine finish on it; its queue drains and its threads exit when the last one is
-    /// done. On error nothing changes.
-    pub async fn reload(&self, dir: Option<PathBuf>) -> Result<Arc<Engine>> {
-        let mut source = self.source.lock().await;
-        let Some(source) = source.as_mut() else {
-            return Err(SeaError::NotReady(
-                "this server was started without reload support".into(),
-            ));
-        };
-        let dir = dir.unwrap_or_else(|| source.dir.clone());
-        let engine = Engine::start(&source.settings, &dir, self.metrics.clone()).await?;
-        let engine = Arc::new(engine);
-        source.dir = dir;
-        self.set_engine(engine.clone());
-        Ok(engine)
+    /// Loads the start-up models; the server becomes ready when the required ones are warm.
+    pub async fn load(&self) -> Result<Vec<Arc<ModelInfo>>> {
+        let loaded = self.models.load_initial().await?;
+        self.started.store(true, Ordering::SeqCst);
+        self.changed();
+        Ok(loaded)
     }
 
-    /// Installs a warm engine; the server becomes ready.
-    pub fn set_engine(&self, engine: Arc<Engine>) {
-        *self.engine.write().unwrap_or_else(|p| p.into_inner()) = Some(engine);
-        self.metrics.ready.set(i64::from(self.is_ready()));
+    /// Hot reload of `name` (default: every model), or of a lone bundle from `dir`; see
+    /// [`Repository::reload`].
+    pub async fn reload(
+        &self,
+        name: Option<&str>,
+        dir: Option<PathBuf>,
+    ) -> Result<Vec<Arc<ModelInfo>>> {
+        let r = self.models.reload(name, dir).await;
+        self.changed();
+        r
     }
 
-    /// Removes the engine (for shutdown), returning it.
-    pub fn take_engine(&self) -> Option<Arc<Engine>> {
-        let e = self
-            .engine
-            .write()
-            .unwrap_or_else(|p| p.into_inner())
-            .take();
-        self.metrics.ready.set(0);
-        e
+    /// Recomputes readiness (`sea_ready`, gRPC health) after the models changed.
+    pub fn changed(&self) {
+        let ready = self.is_ready();
+        self.metrics.ready.set(i64::from(ready));
+        self.ready.send_replace(ready);
     }
 
-    /// The engine, or `NotReady`.
-    pub fn engine(&self) -> Result<Arc<Engine>> {
+    /// The engine answering `name` (empty: the default model) at `version` (empty: the
+    /// latest ready), or `NotReady` while loading or draining.
+    pub fn engine(&self, name: &str, version: &str) -> Result<Arc<Engine>> {
         if self.draining.load(Ordering::SeqCst) {
             return Err(SeaError::NotReady("server is shutting down".into()));
         }
-        self.engine
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
-            .ok_or_else(|| SeaError::NotReady("model is still loading".into()))
+        if !self.started.load(Ordering::SeqCst) {
+            return Err(SeaError::NotReady("model is still loading".into()));
+        }
+        self.models.engine(name, version)
     }
 
-    /// The engine regardless of draining (for model metadata).
-    pub fn current_engine(&self) -> Option<Arc<Engine>> {
-        self.engine
-            .read()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
-    }
-
-    /// The served model's metadata, for every transport: available whenever a model is
-    /// loaded (while draining too: it is still true); `NotReady` while loading.
-    pub fn model_info(&self) -> Result<Arc<ModelInfo>> {
-        self.current_engine()
-            .map(|e| e.info().clone())
-            .ok_or_else(|| SeaError::NotReady("model is still loading".into()))
+    /// A served model's metadata, for every transport: available whenever it is loaded
+    /// (while draining too: it is still true); `NotReady` while loading.
+    pub fn model_info(&self, name: &str, version: &str) -> Result<Arc<ModelInfo>> {
+        if !self.started.load(Ordering::SeqCst) {
+            return Err(SeaError::NotReady("model is still loading".into()));
+        }
+        self.models.info(name, version)
     }
 
     /// Marks the server as draining: readiness goes false, new predictions are refused.
     pub fn start_draining(&self) {
         self.draining.store(true, Ordering::SeqCst);
-        self.metrics.ready.set(0);
+        self.changed();
     }
 
     /// Shutting down: no new predictions.
@@ -141,9 +125,11 @@ impl AppState {
         self.draining.load(Ordering::SeqCst)
     }
 
-    /// Model warm and not draining.
+    /// The start-up models are warm, every required model has a ready version, and the
+    /// server is not draining.
     pub fn is_ready(&self) -> bool {
         !self.draining.load(Ordering::SeqCst)
-            && self.engine.read().map(|e| e.is_some()).unwrap_or(false)
+            && self.started.load(Ordering::SeqCst)
+            && self.models.is_ready()
     }
 }

@@ -1,6 +1,7 @@
 //! Postprocessing of one image's raw outputs into a [`Prediction`] (runs on the blocking
 //! pool): captions and heatmaps of the ranked candidates, and the text query's answer.
 
+use super::ModelInfo;
 use super::intent::{self, Candidate};
 use super::texts::Embedding;
 use super::{
@@ -26,7 +27,13 @@ pub struct Ranked {
 }
 
 /// The prediction of one image, with heatmaps at β as `options` ask.
-pub fn answer(spec: &ModelSpec, r: &Ranked, beta: f32, options: &PredictOptions) -> Prediction {
+pub fn answer(
+    spec: &ModelSpec,
+    info: &ModelInfo,
+    r: &Ranked,
+    beta: f32,
+    options: &PredictOptions,
+) -> Prediction {
     let m = &spec.manifest;
     let raw = &r.raw;
     let out = &raw.inference.output;
@@ -90,8 +97,8 @@ pub fn answer(spec: &ModelSpec, r: &Ranked, beta: f32, options: &PredictOptions)
             .collect(),
     });
     Prediction {
-        model_name: m.name.clone(),
-        model_version: m.version.clone(),
+        model_name: info.name.clone(),
+        model_version: info.version.clone(),
         width: raw.width,
         height: raw.height,
         predictions,

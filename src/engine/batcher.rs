@@ -23,7 +23,7 @@ use tokio::sync::oneshot;
 
 use crate::error::{Result, SeaError};
 use crate::model::Runner;
-use crate::telemetry::{Metrics, traces};
+use crate::telemetry::{ModelMetrics, traces};
 
 /// What a request gets back from the batcher: the runner's output for its image, and how
 /// the batch went.
@@ -103,13 +103,13 @@ pub struct Batcher<R: Runner> {
     slots: Arc<tokio::sync::Semaphore>,
     depth: Arc<AtomicUsize>,
     workers: Vec<JoinHandle<()>>,
-    metrics: Arc<Metrics>,
+    metrics: ModelMetrics,
     max_queue_delay: Duration,
 }
 
 impl<R: Runner> Batcher<R> {
     /// Starts one thread per runner (model instance).
-    pub fn start(runners: Vec<R>, cfg: BatcherConfig, metrics: Arc<Metrics>) -> Result<Self> {
+    pub fn start(runners: Vec<R>, cfg: BatcherConfig, metrics: ModelMetrics) -> Result<Self> {
         let (tx, rx) = std::sync::mpsc::sync_channel(cfg.max_queue_size.max(1));
         let rx = Arc::new(Mutex::new(rx));
         let depth = Arc::new(AtomicUsize::new(0));
@@ -148,10 +148,7 @@ impl<R: Runner> Batcher<R> {
     }
 
     fn overloaded(&self) -> SeaError {
-        self.metrics
-            .rejected
-            .with_label_values(&["overloaded"])
-            .inc();
+        self.metrics.rejected("overloaded").inc();
         let retry_after_s = (self.max_queue_delay.as_secs_f64().ceil() as u32).max(1);
         SeaError::Overloaded { retry_after_s }
     }
@@ -197,7 +194,7 @@ struct Worker<R: Runner> {
     index: usize,
     rx: Arc<Mutex<Receiver<Job<R::Output>>>>,
     depth: Arc<AtomicUsize>,
-    metrics: Arc<Metrics>,
+    metrics: ModelMetrics,
     cfg: BatcherConfig,
     runner: R,
 }
@@ -241,21 +238,18 @@ impl<R: Runner> Worker<R> {
     /// Drops jobs whose caller left and answers those past their deadline.
     fn admit(&self, job: Job<R::Output>) -> Option<Job<R::Output>> {
         if job.reply.is_closed() {
-            self.metrics
-                .rejected
-                .with_label_values(&["cancelled"])
-                .inc();
+            self.metrics.rejected("cancelled").inc();
             return None;
         }
         let now = Instant::now();
         if let Some(e) = job.freshness.check(now) {
             let reason = Freshness::reason(&e);
-            self.metrics.rejected.with_label_values(&[reason]).inc();
+            self.metrics.rejected(reason).inc();
             let _ = job.reply.send(Err(e));
             return None;
         }
         if job.deadline.is_some_and(|d| d <= now) {
-            self.metrics.rejected.with_label_values(&["deadline"]).inc();
+            self.metrics.rejected("deadline").inc();
             let waited_ms = now.duration_since(job.enqueued).as_millis() as u64;
             let _ = job
                 .reply
@@ -272,10 +266,7 @@ impl<R: Runner> Worker<R> {
         let runner = &mut self.runner;
         let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| runner.run(buffer, n)));
         let failed = |kind: &str, cause: String| {
-            self.metrics
-                .inference_failures
-                .with_label_values(&[kind])
-                .inc();
+            self.metrics.inference_failures(kind).inc();
             SeaError::InferenceFailed(cause)
         };
         match ran {
@@ -360,7 +351,6 @@ impl<R: Runner> Worker<R> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::telemetry::Metrics;
 
     /// Echoes each image's first value; fails or panics on a batch holding a marker.
     struct Faulty;
@@ -404,7 +394,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_failing_or_panicking_batch_fails_alone_and_the_instance_goes_on() {
-        let metrics = Arc::new(Metrics::new());
+        let metrics = ModelMetrics::detached();
         let cfg = BatcherConfig {
             max_batch_size: 4,
             max_queue_delay: Duration::from_millis(200),
@@ -427,7 +417,7 @@ mod tests {
             assert_eq!(ok.output, 7.0);
         }
         for kind in ["panic", "error"] {
-            let n = metrics.inference_failures.with_label_values(&[kind]).get();
+            let n = metrics.inference_failures(kind).get();
             assert_eq!(n, 1, "{kind}");
         }
         b.shutdown();

@@ -38,6 +38,18 @@ pub struct ModelInfo {
     pub device_fallback: Option<String>,
     /// Whether free-text intent queries can be answered (the bundle ships `text.onnx`).
     pub text_queries: bool,
+    /// How it is batched and how many instances run it.
+    pub serving: Serving,
+}
+
+/// The batcher's settings and the instances of a loaded model (the flags, with the model's
+/// `config.json` overrides).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Serving {
+    pub max_batch_size: usize,
+    pub max_queue_delay_us: u64,
+    pub max_queue_size: usize,
+    pub instances: usize,
 }
 
 impl ModelInfo {
@@ -67,16 +79,12 @@ impl ModelInfo {
             device: spec.device.name(),
             device_fallback: spec.device_fallback.clone(),
             text_queries: spec.has_text_encoder,
+            serving: Serving::default(),
         }
     }
 
     /// The model's input size (width, height).
     pub fn input_size(&self) -> (u32, u32) {
         (self.preprocess.width, self.preprocess.height)
-    }
-
-    /// Whether a request for `name` (and `version`, when non-empty) addresses this model.
-    pub fn answers_to(&self, name: &str, version: &str) -> bool {
-        name == self.name && (version.is_empty() || version == self.version)
     }
 }

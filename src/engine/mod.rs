@@ -24,10 +24,10 @@ use crate::model::outputs::ImageOutput;
 use crate::model::runtime::{Runtime, RuntimeOptions};
 use crate::model::session::VisionSession;
 use crate::model::{self, LoadOptions, ModelSpec};
-use crate::telemetry::{self, Metrics};
+use crate::telemetry::{self, Metrics, ModelMetrics};
 pub use batcher::Freshness;
 use batcher::{Batcher, BatcherConfig, Inference, Job};
-pub use info::{ModelInfo, PairInfo};
+pub use info::{ModelInfo, PairInfo, Serving};
 pub use intent::{Intent, Ranking};
 use texts::TextQueries;
 use tracing::Instrument as _;
@@ -289,6 +289,20 @@ pub struct ModelSettings {
     pub engine: EngineConfig,
 }
 
+/// The name and version a model is served under (a repository's folder names; for a
+/// bundle served on its own, the manifest's).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ModelId {
+    pub name: String,
+    pub version: String,
+}
+
+impl std::fmt::Display for ModelId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} version {}", self.name, self.version)
+    }
+}
+
 /// A loaded model with its batcher.
 pub struct Engine {
     pub spec: Arc<ModelSpec>,
@@ -296,7 +310,7 @@ pub struct Engine {
     batcher: Batcher<VisionSession>,
     texts: TextQueries,
     instances: usize,
-    metrics: Arc<Metrics>,
+    metrics: ModelMetrics,
     cfg: EngineConfig,
 }
 
@@ -312,37 +326,46 @@ fn margin(budget: Duration) -> Duration {
     (budget / 10).min(Duration::from_millis(25))
 }
 
+/// The deadline of a time budget starting now, less the margin (see [`Engine::deadline`]).
+pub fn deadline_for(budget: Duration) -> Instant {
+    Instant::now() + budget - margin(budget)
+}
+
 impl Engine {
     /// Loads, validates and warms the bundle, then starts the batcher (blocking: call it
-    /// from a blocking context).
+    /// from a blocking context); `id` names it (default: the manifest's name and version).
     pub fn load(
         runtime: &Runtime,
         dir: &Path,
         opts: &LoadOptions,
         cfg: EngineConfig,
-        metrics: Arc<Metrics>,
+        id: Option<&ModelId>,
+        metrics: &Metrics,
     ) -> Result<Engine> {
         let model::Loaded {
             spec,
             sessions,
             text,
         } = model::load(runtime, dir, opts)?;
+        let mut info = ModelInfo::of(&spec);
+        info.serving = Serving {
+            max_batch_size: cfg.batcher.max_batch_size,
+            max_queue_delay_us: cfg.batcher.max_queue_delay.as_micros() as u64,
+            max_queue_size: cfg.batcher.max_queue_size,
+            instances: sessions.len(),
+        };
+        if let Some(id) = id {
+            info.name.clone_from(&id.name);
+            info.version.clone_from(&id.version);
+        }
+        let metrics = metrics.model(&info.name, &info.version, &info.device);
         let texts = TextQueries::start(
             text,
             cfg.text_cache_size,
             cfg.batcher.max_queue_size,
             metrics.clone(),
         )?;
-        let info = Arc::new(ModelInfo::of(&spec));
-        metrics.model_info.reset(); // one series: the model being served (hot reload swaps it)
-        metrics
-            .model_info
-            .with_label_values(&[
-                info.name.as_str(),
-                info.version.as_str(),
-                info.device.as_str(),
-            ])
-            .set(1);
+        let info = Arc::new(info);
         let instances = sessions.len();
         let batcher = Batcher::start(sessions, cfg.batcher, metrics.clone())?;
         Ok(Engine {
@@ -361,13 +384,21 @@ impl Engine {
     pub async fn start(
         settings: &ModelSettings,
         dir: &Path,
+        id: Option<ModelId>,
         metrics: Arc<Metrics>,
     ) -> Result<Engine> {
         let runtime = Runtime::init(&settings.runtime)?;
         let (dir, load, cfg) = (dir.to_path_buf(), settings.load.clone(), settings.engine);
-        tokio::task::spawn_blocking(move || Engine::load(&runtime, &dir, &load, cfg, metrics))
-            .await
-            .map_err(SeaError::internal)?
+        tokio::task::spawn_blocking(move || {
+            Engine::load(&runtime, &dir, &load, cfg, id.as_ref(), &metrics)
+        })
+        .await
+        .map_err(SeaError::internal)?
+    }
+
+    /// The series this engine records into (removed by the repository on unload).
+    pub fn metrics(&self) -> &ModelMetrics {
+        &self.metrics
     }
 
     /// The served model's metadata, the same for every transport.
@@ -384,9 +415,7 @@ impl Engine {
     /// brings none) from now, less a small margin so the engine answers
     /// `DeadlineExceeded` before a transport gives up on the call.
     pub fn deadline(&self, client: Option<Duration>) -> Option<Instant> {
-        client
-            .or(self.cfg.default_deadline)
-            .map(|d| Instant::now() + d - margin(d))
+        client.or(self.cfg.default_deadline).map(deadline_for)
     }
 
     /// Images a bulk client (`sea-serve eval`) should keep in flight: two full batches per
@@ -464,15 +493,16 @@ impl Engine {
             unlisted,
             query,
         };
-        let spec = self.spec.clone();
+        let (spec, info) = (self.spec.clone(), self.info.clone());
         let options = req.options;
         let t1 = Instant::now();
         let preprocess = ranked.raw.preprocess;
-        let mut prediction =
-            tokio::task::spawn_blocking(move || answer::answer(&spec, &ranked, beta, &options))
-                .instrument(tracing::info_span!("postprocess"))
-                .await
-                .map_err(SeaError::internal)?;
+        let mut prediction = tokio::task::spawn_blocking(move || {
+            answer::answer(&spec, &info, &ranked, beta, &options)
+        })
+        .instrument(tracing::info_span!("postprocess"))
+        .await
+        .map_err(SeaError::internal)?;
         let post = t1.elapsed();
         self.metrics.postprocess_seconds.observe(post.as_secs_f64());
         prediction.timing.preprocess = ms(preprocess);
@@ -524,7 +554,7 @@ impl Engine {
         if let Some(e) = freshness.check(Instant::now()) {
             // Stale or superseded on arrival: not worth a queue slot.
             let reason = Freshness::reason(&e);
-            self.metrics.rejected.with_label_values(&[reason]).inc();
+            self.metrics.rejected(reason).inc();
             return Err(e);
         }
         // Admission first: under overload a request is shed before it costs a decode.
@@ -560,7 +590,7 @@ impl Engine {
         self.batcher.submit(job)?;
         let inference = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), rx).await.map_err(|_| {
-                self.metrics.rejected.with_label_values(&["deadline"]).inc();
+                self.metrics.rejected("deadline").inc();
                 SeaError::DeadlineExceeded {
                     waited_ms: enqueued.elapsed().as_millis() as u64,
                 }

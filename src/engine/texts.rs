@@ -13,7 +13,7 @@ use tokio::sync::oneshot;
 
 use crate::error::{Result, SeaError};
 use crate::model::text::TextEncoder;
-use crate::telemetry::Metrics;
+use crate::telemetry::ModelMetrics;
 
 /// A unit-length text embedding, shared between the cache and requests.
 pub type Embedding = Arc<[f32]>;
@@ -31,7 +31,7 @@ pub struct TextQueries {
     /// `None` when the bundle has no text encoder.
     tx: Option<SyncSender<TextJob>>,
     cache: Option<Mutex<LruCache<Vec<i64>, Embedding>>>,
-    metrics: Arc<Metrics>,
+    metrics: ModelMetrics,
 }
 
 impl TextQueries {
@@ -41,7 +41,7 @@ impl TextQueries {
         encoder: Option<TextEncoder>,
         cache_size: usize,
         queue_size: usize,
-        metrics: Arc<Metrics>,
+        metrics: ModelMetrics,
     ) -> Result<TextQueries> {
         let tx = match encoder {
             Some(encoder) => {
@@ -66,10 +66,10 @@ impl TextQueries {
     /// most until `deadline`).
     pub async fn embed(&self, ids: Vec<i64>, deadline: Option<Instant>) -> Result<Embedding> {
         if let Some(hit) = self.cached(&ids) {
-            self.metrics.text_cache.with_label_values(&["hit"]).inc();
+            self.metrics.text_cache("hit").inc();
             return Ok(hit);
         }
-        self.metrics.text_cache.with_label_values(&["miss"]).inc();
+        self.metrics.text_cache("miss").inc();
         let tx = self
             .tx
             .as_ref()
@@ -81,10 +81,7 @@ impl TextQueries {
         };
         tx.try_send(job).map_err(|e| match e {
             TrySendError::Full(_) => {
-                self.metrics
-                    .rejected
-                    .with_label_values(&["overloaded"])
-                    .inc();
+                self.metrics.rejected("overloaded").inc();
                 SeaError::Overloaded { retry_after_s: 1 }
             }
             TrySendError::Disconnected(_) => SeaError::Internal("the text encoder stopped".into()),
@@ -92,7 +89,7 @@ impl TextQueries {
         let started = Instant::now();
         let answer = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), rx).await.map_err(|_| {
-                self.metrics.rejected.with_label_values(&["deadline"]).inc();
+                self.metrics.rejected("deadline").inc();
                 SeaError::DeadlineExceeded {
                     waited_ms: started.elapsed().as_millis() as u64,
                 }
@@ -117,7 +114,7 @@ impl TextQueries {
 
 /// The encoder thread: takes the queued texts (up to [`MAX_RUN`]) and encodes them in one
 /// run, until the engine is dropped.
-fn encode_loop(mut encoder: TextEncoder, rx: Receiver<TextJob>, metrics: &Metrics) {
+fn encode_loop(mut encoder: TextEncoder, rx: Receiver<TextJob>, metrics: &ModelMetrics) {
     while let Ok(first) = rx.recv() {
         let mut jobs = vec![first];
         while jobs.len() < MAX_RUN

@@ -40,8 +40,9 @@ pub async fn run(args: EvalArgs) -> anyhow::Result<()> {
         anyhow::bail!("{}: no test images with a GT heatmap", split.dir.display());
     }
     let settings = args.model.settings();
-    let engine =
-        Arc::new(Engine::start(&settings, &args.model.model, Arc::new(Metrics::new())).await?);
+    let engine = Arc::new(
+        Engine::start(&settings, &args.model.model, None, Arc::new(Metrics::new())).await?,
+    );
     let started = Instant::now();
     let asks = Asks {
         gt_pair: args.gt_intent,

@@ -42,10 +42,26 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
         protected = protected
             .route("/v1/affordance", post(native::http::affordance))
             .route("/v1/model", get(native::http::model_info))
+            .route("/v1/models", get(native::http::list_models))
+            .route("/v1/models/{name}", get(native::http::named_model_info))
+            .route(
+                "/v1/models/{name}/versions/{version}",
+                get(native::http::named_model_info),
+            )
+            .route(
+                "/v1/models/{name}/affordance",
+                post(native::http::model_affordance),
+            )
+            .route(
+                "/v1/models/{name}/versions/{version}/affordance",
+                post(native::http::model_affordance),
+            )
             .merge(oip::rest::protected_routes());
     }
     if surface != Surface::Public {
-        protected = protected.route("/admin/reload", post(admin::reload));
+        protected = protected
+            .route("/admin/reload", post(admin::reload))
+            .merge(oip::rest::repository_routes());
     }
     let mut open = Router::new()
         .route("/healthz", get(admin::healthz))

@@ -16,8 +16,9 @@ use anyhow::Context;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
-use crate::api::state::{AppState, ModelSource};
+use crate::api::state::AppState;
 use crate::config::{LogFormat, ServeArgs};
+use crate::repository::ModelControl;
 use crate::telemetry::Metrics;
 use grpc::GrpcConfig;
 use http::Surface;
@@ -43,11 +44,11 @@ impl Server {
     /// model loads) and loads the model in the background.
     pub async fn start(args: &ServeArgs) -> anyhow::Result<Server> {
         let metrics = Arc::new(Metrics::new());
-        let source = ModelSource {
-            dir: args.model.model.clone(),
-            settings: args.model_settings(),
-        };
-        let state = Arc::new(AppState::new(metrics.clone(), args.edge(), Some(source)));
+        let state = Arc::new(AppState::new(
+            metrics.clone(),
+            args.edge(),
+            args.repository(),
+        ));
         let tls = match (&args.tls_cert, &args.tls_key) {
             (Some(cert), Some(key)) => Some(tls::load(cert, key)?),
             _ => None,
@@ -90,16 +91,23 @@ impl Server {
         let incoming = listener::incoming(tcp, cfg, metrics.clone(), stop.clone());
         let (health, grpc) =
             grpc::serve(grpc_config(args), state.clone(), incoming, stop.clone()).await?;
-        let (st, reporter) = (state.clone(), health.clone());
-        let dir = args.model.model.clone();
+        tokio::spawn(follow_readiness(state.watch_ready(), health.clone()));
+        let st = state.clone();
+        let dir = args.models_path().to_path_buf();
+        let poll = stop.clone();
         let loader = tokio::spawn(async move {
-            let engine = st
+            let loaded = st
                 .load()
                 .await
-                .with_context(|| format!("cannot load model bundle {}", dir.display()))?;
-            let m = engine.info();
-            tracing::info!(model = %m.name, version = %m.version, device = %m.device, pairs = m.pairs.len(), "model warm, ready");
-            grpc::set_health(&reporter, st.is_ready()).await;
+                .with_context(|| format!("cannot load the models of {}", dir.display()))?;
+            let names: Vec<String> = loaded
+                .iter()
+                .map(|m| format!("{} {}", m.name, m.version))
+                .collect();
+            tracing::info!(models = ?names, required = ?st.models.required(), "models warm, ready");
+            if st.models.control() == ModelControl::Poll {
+                tokio::spawn(poll_repository(st, poll));
+            }
             Ok(())
         });
         tracing::info!(%http_addr, %grpc_addr, admin = ?admin_addr, tls = tls.is_some(), "listening (HTTP, gRPC)");
@@ -139,9 +147,11 @@ impl Server {
             (http, self.grpc.await)
         };
         let finished = tokio::time::timeout(drain, servers).await;
-        // After the HTTP drain no request holds the engine; queued work completes here.
-        if let Some(Ok(engine)) = self.state.take_engine().map(Arc::try_unwrap) {
-            tokio::task::spawn_blocking(move || engine.shutdown()).await?;
+        // After the HTTP drain no request holds an engine; queued work completes here.
+        for engine in self.state.models.take_all() {
+            if let Ok(engine) = Arc::try_unwrap(engine) {
+                tokio::task::spawn_blocking(move || engine.shutdown()).await?;
+            }
         }
         match finished {
             Ok((http, grpc)) => {
@@ -152,6 +162,33 @@ impl Server {
             Err(_) => {
                 anyhow::bail!("drain timeout of {drain:?} passed with requests still in flight")
             }
+        }
+    }
+}
+
+/// `--model-control poll`: applies the folder's changes every poll interval until shutdown.
+async fn poll_repository(state: Arc<AppState>, stop: CancellationToken) {
+    let every = state.models.poll_interval();
+    loop {
+        tokio::select! {
+            _ = stop.cancelled() => return,
+            _ = tokio::time::sleep(every) => {}
+        }
+        state.models.poll().await;
+        state.changed();
+    }
+}
+
+/// Keeps gRPC health in step with readiness.
+async fn follow_readiness(
+    mut ready: tokio::sync::watch::Receiver<bool>,
+    health: tonic_health::server::HealthReporter,
+) {
+    loop {
+        let now = *ready.borrow_and_update();
+        grpc::set_health(&health, now).await;
+        if ready.changed().await.is_err() {
+            return;
         }
     }
 }

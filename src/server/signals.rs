@@ -1,8 +1,8 @@
-//! Process signals: SIGTERM / SIGINT drain and stop the server, SIGHUP reloads the model.
+//! Process signals: SIGTERM / SIGINT drain and stop the server, SIGHUP reloads the models.
 
 use crate::api::state::AppState;
 
-/// Serves SIGHUP as "reload the model from disk" until SIGTERM / SIGINT arrives.
+/// Serves SIGHUP as "reload the models from disk" until SIGTERM / SIGINT arrives.
 pub async fn reload_on_sighup_until_shutdown(state: &AppState) {
     #[cfg(unix)]
     if let Ok(mut hup) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()) {
@@ -11,9 +11,12 @@ pub async fn reload_on_sighup_until_shutdown(state: &AppState) {
         loop {
             tokio::select! {
                 _ = &mut stop => return,
-                _ = hup.recv() => match state.reload(None).await {
-                    Ok(e) => tracing::info!(model = %e.info().name, version = %e.info().version, "SIGHUP: reloaded"),
-                    Err(e) => tracing::error!(error = %e, "SIGHUP: reload failed; the previous model keeps serving"),
+                _ = hup.recv() => match state.reload(None, None).await {
+                    Ok(models) => {
+                        let names: Vec<String> = models.iter().map(|m| format!("{} {}", m.name, m.version)).collect();
+                        tracing::info!(models = ?names, "SIGHUP: reloaded");
+                    }
+                    Err(e) => tracing::error!(error = %e, "SIGHUP: reload failed; the previous versions keep serving"),
                 },
             }
         }

@@ -22,32 +22,33 @@ pub struct Metrics {
     pub stream_frames: IntCounterVec,
     /// `sea_request_duration_seconds{route}`: whole request, as the edge sees it.
     pub request_seconds: HistogramVec,
+    /// The per-model families below, labelled `{model,version}` (see [`ModelMetrics`]).
     /// `sea_queue_duration_seconds`: enqueue → batch start.
-    pub queue_seconds: Histogram,
+    queue_seconds: HistogramVec,
     /// `sea_preprocess_duration_seconds`: decode + resize + normalise.
-    pub preprocess_seconds: Histogram,
+    preprocess_seconds: HistogramVec,
     /// `sea_inference_duration_seconds`: one batch in ONNX Runtime.
-    pub inference_seconds: Histogram,
+    inference_seconds: HistogramVec,
     /// `sea_postprocess_duration_seconds`: scores, captions, heatmaps.
-    pub postprocess_seconds: Histogram,
+    postprocess_seconds: HistogramVec,
     /// `sea_batch_size`: images per executed batch.
-    pub batch_size: Histogram,
+    batch_size: HistogramVec,
     /// `sea_queue_depth`: images waiting now.
-    pub queue_depth: IntGauge,
+    queue_depth: IntGaugeVec,
     /// `sea_rejected_total{reason}`: overloaded, deadline, cancelled, stale, superseded.
-    pub rejected: IntCounterVec,
+    rejected: IntCounterVec,
     /// `sea_text_cache_total{result}`: text embeddings looked up in the cache (hit, miss).
-    pub text_cache: IntCounterVec,
+    text_cache: IntCounterVec,
     /// `sea_text_encoded_total`: texts run through the text encoder.
-    pub text_encoded: IntCounter,
+    text_encoded: IntCounterVec,
     /// `sea_text_encode_duration_seconds`: one run of the text encoder.
-    pub text_encode_seconds: Histogram,
+    text_encode_seconds: HistogramVec,
     /// `sea_inference_failures_total{kind}`: batches the model failed on (`error`: ONNX
     /// Runtime returned one, `panic`: the runner panicked and was contained).
-    pub inference_failures: IntCounterVec,
-    /// `sea_model_info{name,version,device}` = 1 for the model being served.
-    pub model_info: IntGaugeVec,
-    /// `sea_ready`: 1 when the model is warm and the server is not draining.
+    inference_failures: IntCounterVec,
+    /// `sea_model_info{name,version,device}` = 1 for each model version being served.
+    model_info: IntGaugeVec,
+    /// `sea_ready`: 1 when every required model is warm and the server is not draining.
     pub ready: IntGauge,
     /// `sea_connections{listener}`: open connections.
     pub connections: IntGaugeVec,
@@ -60,9 +61,19 @@ const LATENCY_BUCKETS: [f64; 16] = [
     10.0,
 ];
 
-fn histogram(name: &str, help: &str) -> Histogram {
-    Histogram::with_opts(HistogramOpts::new(name, help).buckets(LATENCY_BUCKETS.to_vec()))
-        .expect("valid histogram")
+/// The labels of every per-model family.
+const MODEL: &[&str] = &["model", "version"];
+const REJECT_REASONS: [&str; 5] = ["overloaded", "deadline", "cancelled", "stale", "superseded"];
+const FAILURE_KINDS: [&str; 2] = ["error", "panic"];
+const CACHE_RESULTS: [&str; 2] = ["hit", "miss"];
+
+/// A latency histogram of one model version.
+fn histogram(name: &str, help: &str) -> HistogramVec {
+    HistogramVec::new(
+        HistogramOpts::new(name, help).buckets(LATENCY_BUCKETS.to_vec()),
+        MODEL,
+    )
+    .expect("valid histogram")
 }
 
 /// (route, success status) pairs pre-created in the request counters.
@@ -97,15 +108,16 @@ impl Metrics {
             &["status"],
         )
         .expect("valid counter");
-        let batch_size = Histogram::with_opts(
+        let batch_size = HistogramVec::new(
             HistogramOpts::new("sea_batch_size", "Images per executed batch").buckets(vec![
                 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0,
             ]),
+            MODEL,
         )
         .expect("valid histogram");
         let rejected = IntCounterVec::new(
             Opts::new("sea_rejected_total", "Requests not computed, by reason"),
-            &["reason"],
+            &["model", "version", "reason"],
         )
         .expect("valid counter");
         let text_cache = IntCounterVec::new(
@@ -113,7 +125,7 @@ impl Metrics {
                 "sea_text_cache_total",
                 "Text embedding cache lookups, by result (hit, miss)",
             ),
-            &["result"],
+            &["model", "version", "result"],
         )
         .expect("valid counter");
         let inference_failures = IntCounterVec::new(
@@ -121,11 +133,11 @@ impl Metrics {
                 "sea_inference_failures_total",
                 "Batches the model failed on, by kind (error, panic)",
             ),
-            &["kind"],
+            &["model", "version", "kind"],
         )
         .expect("valid counter");
         let model_info = IntGaugeVec::new(
-            Opts::new("sea_model_info", "The model being served"),
+            Opts::new("sea_model_info", "The model versions being served"),
             &["name", "version", "device"],
         )
         .expect("valid gauge");
@@ -165,14 +177,20 @@ impl Metrics {
                 "Scores, captions and heatmaps",
             ),
             batch_size,
-            queue_depth: IntGauge::new("sea_queue_depth", "Images waiting in the batcher queue")
-                .expect("valid gauge"),
+            queue_depth: IntGaugeVec::new(
+                Opts::new("sea_queue_depth", "Images waiting in the batcher queue"),
+                MODEL,
+            )
+            .expect("valid gauge"),
             rejected,
             text_cache,
             inference_failures,
-            text_encoded: IntCounter::new(
-                "sea_text_encoded_total",
-                "Texts run through the text encoder",
+            text_encoded: IntCounterVec::new(
+                Opts::new(
+                    "sea_text_encoded_total",
+                    "Texts run through the text encoder",
+                ),
+                MODEL,
             )
             .expect("valid counter"),
             text_encode_seconds: histogram(
@@ -212,20 +230,75 @@ impl Metrics {
             m.request_seconds.with_label_values(&[route]);
         }
         m.stream_frames.with_label_values(&["OK"]);
-        for kind in ["error", "panic"] {
-            m.inference_failures.with_label_values(&[kind]);
-        }
-        for result in ["hit", "miss"] {
-            m.text_cache.with_label_values(&[result]);
-        }
         for listener in ["http", "grpc"] {
             m.connections.with_label_values(&[listener]);
             m.connections_rejected.with_label_values(&[listener]);
         }
-        for reason in ["overloaded", "deadline", "cancelled", "stale", "superseded"] {
-            m.rejected.with_label_values(&[reason]);
-        }
         m
+    }
+
+    /// The series of one loaded model version, created now (so scrapers see them before its
+    /// first request); [`Metrics::forget_model`] removes them on unload.
+    pub fn model(&self, model: &str, version: &str, device: &str) -> ModelMetrics {
+        let l = [model, version];
+        for r in REJECT_REASONS {
+            self.rejected.with_label_values(&[model, version, r]);
+        }
+        for k in FAILURE_KINDS {
+            self.inference_failures
+                .with_label_values(&[model, version, k]);
+        }
+        for r in CACHE_RESULTS {
+            self.text_cache.with_label_values(&[model, version, r]);
+        }
+        self.model_info
+            .with_label_values(&[model, version, device])
+            .set(1);
+        ModelMetrics {
+            labels: [model.to_string(), version.to_string()],
+            device: device.to_string(),
+            queue_seconds: self.queue_seconds.with_label_values(&l),
+            preprocess_seconds: self.preprocess_seconds.with_label_values(&l),
+            inference_seconds: self.inference_seconds.with_label_values(&l),
+            postprocess_seconds: self.postprocess_seconds.with_label_values(&l),
+            batch_size: self.batch_size.with_label_values(&l),
+            queue_depth: self.queue_depth.with_label_values(&l),
+            text_encoded: self.text_encoded.with_label_values(&l),
+            text_encode_seconds: self.text_encode_seconds.with_label_values(&l),
+            rejected: self.rejected.clone(),
+            text_cache: self.text_cache.clone(),
+            inference_failures: self.inference_failures.clone(),
+        }
+    }
+
+    /// Removes every series of an unloaded model version.
+    pub fn forget_model(&self, m: &ModelMetrics) {
+        let [model, version] = [m.labels[0].as_str(), m.labels[1].as_str()];
+        let l = [model, version];
+        let _ = self
+            .model_info
+            .remove_label_values(&[model, version, &m.device]);
+        for h in [
+            &self.queue_seconds,
+            &self.preprocess_seconds,
+            &self.inference_seconds,
+            &self.postprocess_seconds,
+            &self.batch_size,
+            &self.text_encode_seconds,
+        ] {
+            let _ = h.remove_label_values(&l);
+        }
+        let _ = self.queue_depth.remove_label_values(&l);
+        let _ = self.text_encoded.remove_label_values(&l);
+        for (vec, extras) in [
+            (&self.rejected, &REJECT_REASONS[..]),
+            (&self.inference_failures, &FAILURE_KINDS[..]),
+            (&self.text_cache, &CACHE_RESULTS[..]),
+        ] {
+            for e in extras {
+                let _ = vec.remove_label_values(&[model, version, e]);
+            }
+        }
     }
 
     /// Counts one finished request of `route` with its status and latency since `started`
@@ -242,6 +315,50 @@ impl Metrics {
         let mut buf = Vec::new();
         let _ = prometheus::TextEncoder::new().encode(&self.registry.gather(), &mut buf);
         String::from_utf8(buf).unwrap_or_default()
+    }
+}
+
+/// The series of one model version, handed to its engine, batcher and text encoder.
+#[derive(Clone)]
+pub struct ModelMetrics {
+    labels: [String; 2],
+    device: String,
+    pub queue_seconds: Histogram,
+    pub preprocess_seconds: Histogram,
+    pub inference_seconds: Histogram,
+    pub postprocess_seconds: Histogram,
+    pub batch_size: Histogram,
+    pub queue_depth: IntGauge,
+    pub text_encoded: IntCounter,
+    pub text_encode_seconds: Histogram,
+    rejected: IntCounterVec,
+    text_cache: IntCounterVec,
+    inference_failures: IntCounterVec,
+}
+
+impl ModelMetrics {
+    fn child(&self, vec: &IntCounterVec, extra: &str) -> IntCounter {
+        vec.with_label_values(&[self.labels[0].as_str(), self.labels[1].as_str(), extra])
+    }
+
+    /// `sea_rejected_total{reason}` of this model version.
+    pub fn rejected(&self, reason: &str) -> IntCounter {
+        self.child(&self.rejected, reason)
+    }
+
+    /// `sea_text_cache_total{result}` of this model version.
+    pub fn text_cache(&self, result: &str) -> IntCounter {
+        self.child(&self.text_cache, result)
+    }
+
+    /// `sea_inference_failures_total{kind}` of this model version.
+    pub fn inference_failures(&self, kind: &str) -> IntCounter {
+        self.child(&self.inference_failures, kind)
+    }
+
+    /// Series of a model outside any server (`sea-serve predict`, `eval`, unit tests).
+    pub fn detached() -> ModelMetrics {
+        Metrics::new().model("detached", "0", "cpu")
     }
 }
 

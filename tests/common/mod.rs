@@ -175,14 +175,34 @@ fn crc32(data: &[u8]) -> u32 {
     !crc
 }
 
-/// Reads one metric's value from Prometheus text (exact series name, labels included).
+/// Reads a metric from Prometheus text: the sum over the series of that exact name whose
+/// labels include the given ones (`sea_rejected_total{reason="stale"}` sums every model).
 pub fn metric(text: &str, series: &str) -> f64 {
+    let (name, wanted) = split_series(series);
     text.lines()
-        .find_map(|l| {
-            l.strip_prefix(series)
-                .and_then(|rest| rest.trim().parse().ok())
+        .filter(|l| !l.starts_with('#'))
+        .filter_map(|l| {
+            let (s, value) = l.rsplit_once(' ')?;
+            let (n, labels) = split_series(s);
+            (n == name && wanted.iter().all(|w| labels.contains(w)))
+                .then(|| value.trim().parse::<f64>().ok())
+                .flatten()
         })
-        .unwrap_or(0.0)
+        .sum()
+}
+
+/// `name{a="1",b="2"}` → (name, [a="1", b="2"]).
+fn split_series(s: &str) -> (&str, Vec<&str>) {
+    match s.split_once('{') {
+        Some((name, rest)) => (
+            name,
+            rest.trim_end_matches('}')
+                .split(',')
+                .filter(|l| !l.is_empty())
+                .collect(),
+        ),
+        None => (s.trim(), Vec::new()),
+    }
 }
 
 /// GET `url` and its JSON body.
@@ -254,4 +274,53 @@ pub fn copy_bundle(name: &str) -> PathBuf {
         }
     }
     dst
+}
+
+/// An empty model repository folder (removed first if a previous run left it).
+pub fn repository(name: &str) -> PathBuf {
+    let root = std::env::temp_dir().join(format!("sea-repo-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    root
+}
+
+/// Copies `models/sea-tiny` into `root/<model>/<version>/`, written beside it and moved in
+/// (as docs/repository.md advises, so a polling server never sees half a bundle).
+pub fn add_version(root: &std::path::Path, model: &str, version: &str) -> PathBuf {
+    let stage = root.join(format!(".stage-{model}-{version}"));
+    std::fs::create_dir_all(&stage).unwrap();
+    for entry in std::fs::read_dir(bundle()).unwrap() {
+        let p = entry.unwrap().path();
+        if p.is_file() {
+            std::fs::copy(&p, stage.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    let dst = root.join(model).join(version);
+    std::fs::create_dir_all(root.join(model)).unwrap();
+    std::fs::rename(&stage, &dst).unwrap();
+    dst
+}
+
+/// Starts a server on the repository at `root` with `extra` flags; waits for start-up.
+pub async fn start_repository(root: &std::path::Path, extra: &[&str]) -> (Server, String) {
+    let mut flags = vec!["--model-repository", root.to_str().unwrap()];
+    flags.extend_from_slice(extra);
+    start(&flags).await
+}
+
+/// The repository index: (name, version) → (state, reason).
+pub async fn index(
+    c: &reqwest::Client,
+    base: &str,
+) -> std::collections::BTreeMap<(String, String), (String, String)> {
+    let v = get_json(c, format!("{base}/v1/models")).await;
+    v["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| {
+            let s = |k: &str| m[k].as_str().unwrap().to_string();
+            ((s("name"), s("version")), (s("state"), s("reason")))
+        })
+        .collect()
 }

@@ -30,6 +30,7 @@ pub fn status_of(e: SeaError) -> Status {
         }
         SeaError::Superseded => Status::aborted(msg),
         SeaError::NotFound(_) => Status::not_found(msg),
+        SeaError::ModelControl(_) => Status::failed_precondition(msg),
         SeaError::Unauthorized(_) => Status::unauthenticated(msg),
         SeaError::Bundle(_) => Status::failed_precondition(msg),
         SeaError::Runtime(_) | SeaError::InferenceFailed(_) | SeaError::Internal(_) => {

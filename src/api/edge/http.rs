@@ -31,6 +31,7 @@ pub fn status_of(e: &SeaError) -> StatusCode {
         SeaError::Superseded => StatusCode::CONFLICT,
         SeaError::ReadTimeout(_) => StatusCode::REQUEST_TIMEOUT,
         SeaError::NotFound(_) => StatusCode::NOT_FOUND,
+        SeaError::ModelControl(_) => StatusCode::CONFLICT,
         SeaError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
         SeaError::Bundle(_) => StatusCode::UNPROCESSABLE_ENTITY,
         SeaError::Runtime(_) | SeaError::InferenceFailed(_) | SeaError::Internal(_) => {

@@ -196,7 +196,7 @@ async fn predict_one(
     r: pb::PredictRequest,
     arrival: &Arrival,
 ) -> Result<pb::PredictResponse, SeaError> {
-    let engine = state.engine()?;
+    let engine = state.engine(&r.model_name, &r.model_version)?;
     let options = request_options(&r)?;
     let deadline = match (engine.deadline(arrival.call_budget), arrival.call_deadline) {
         (Some(a), Some(b)) => Some(a.min(b)),
@@ -346,8 +346,7 @@ impl Affordance for AffordanceService {
         let state = self.state.clone();
         // The call's own deadline (if any) bounds every frame; each frame also gets the
         // server's default budget from when it is read.
-        let call_deadline = client_budget(request.metadata())
-            .and_then(|b| state.engine().ok().and_then(|e| e.deadline(Some(b))));
+        let call_deadline = client_budget(request.metadata()).map(crate::engine::deadline_for);
         // Frames are numbered as they are read; a `latest_only` frame raises the stream's
         // latest number, which supersedes its frames still queued.
         let latest = Arc::new(AtomicU64::new(0));
@@ -384,9 +383,13 @@ impl Affordance for AffordanceService {
 
     async fn get_model(
         &self,
-        _: Request<pb::GetModelRequest>,
+        request: Request<pb::GetModelRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
-        let m = self.state.model_info().map_err(status_of)?;
+        let r = request.into_inner();
+        let m = self
+            .state
+            .model_info(&r.model_name, &r.model_version)
+            .map_err(status_of)?;
         let label = |l: &crate::model::manifest::Label| pb::Label {
             label: l.label.clone(),
             phrase: l.phrase.clone(),

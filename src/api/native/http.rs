@@ -1,14 +1,18 @@
-//! The native HTTP API: `POST /v1/affordance` (raw image, multipart or JSON + base64) and
-//! `GET /v1/model`. Errors are [`SeaError`]'s one HTTP mapping (`api::edge::http`).
+//! The native HTTP API: `POST /v1/affordance` (raw image, multipart or JSON + base64) of
+//! the default model and `POST /v1/models/{name}[/versions/{version}]/affordance` of a named
+//! one; `GET /v1/model`, `GET /v1/models/{name}[/versions/{version}]` and `GET /v1/models`.
+//! Errors are [`SeaError`]'s one HTTP mapping (`api::edge::http`).
 
 use std::sync::Arc;
 use std::time::Duration;
 
 use axum::Json;
 use axum::body::Body;
-use axum::extract::{FromRequest, Multipart, Request, State};
+use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use base64::Engine as _;
 use base64::engine::general_purpose::STANDARD as B64;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use super::types::{
     AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, parse_json_body,
@@ -19,6 +23,7 @@ use crate::api::state::{AppState, EdgeConfig};
 use crate::engine::{ModelInfo, PredictRequest};
 use crate::error::SeaError;
 use crate::imaging::ImageInput;
+use crate::repository::IndexEntry;
 
 /// Header carrying a per-request deadline in milliseconds.
 pub const DEADLINE_HEADER: &str = "x-sea-deadline-ms";
@@ -30,7 +35,53 @@ pub const DEADLINE_HEADER: &str = "x-sea-deadline-ms";
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
     (status = 503, description = "Still loading", body = ErrorBody)))]
 pub async fn model_info(State(state): State<Arc<AppState>>) -> Result<Json<ModelInfo>, SeaError> {
-    Ok(Json(state.model_info()?.as_ref().clone()))
+    Ok(Json(state.model_info("", "")?.as_ref().clone()))
+}
+
+/// A model named in the path, `/v1/models/{name}[/versions/{version}]/...` (no version:
+/// the highest ready one).
+#[derive(Debug, Default, Deserialize)]
+pub struct ModelPath {
+    pub name: String,
+    #[serde(default)]
+    pub version: String,
+}
+
+/// A named model's metadata (the fields of `GET /v1/model`).
+#[utoipa::path(get, path = "/v1/models/{name}", tag = "model",
+    params(("name" = String, Path, description = "Model name (a repository folder)")),
+    responses(
+    (status = 200, description = "The model", body = Object),
+    (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 404, description = "No such model (the message names those there are)", body = ErrorBody),
+    (status = 503, description = "Loading or unloading", body = ErrorBody)))]
+pub async fn named_model_info(
+    State(state): State<Arc<AppState>>,
+    Path(m): Path<ModelPath>,
+) -> Result<Json<ModelInfo>, SeaError> {
+    Ok(Json(
+        state.model_info(&m.name, &m.version)?.as_ref().clone(),
+    ))
+}
+
+/// `GET /v1/models`: every model version in the repository and its state.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ModelList {
+    /// The model of `/v1/affordance`, when there is one.
+    pub default: Option<String>,
+    pub models: Vec<IndexEntry>,
+}
+
+/// Every model version on disk or served, with its state (`READY`, `LOADING`,
+/// `UNLOADING`, `UNAVAILABLE` and why).
+#[utoipa::path(get, path = "/v1/models", tag = "model", responses(
+    (status = 200, description = "The repository's models", body = ModelList),
+    (status = 401, description = "Missing or wrong API key", body = ErrorBody)))]
+pub async fn list_models(State(state): State<Arc<AppState>>) -> Json<ModelList> {
+    Json(ModelList {
+        default: state.models.default_name().ok(),
+        models: state.models.index(false),
+    })
 }
 
 #[utoipa::path(post, path = "/v1/affordance", tag = "affordance",
@@ -64,7 +115,39 @@ pub async fn affordance(
     State(state): State<Arc<AppState>>,
     req: Request,
 ) -> Result<Json<AffordanceResponse>, SeaError> {
-    let engine = state.engine()?;
+    predict(&state, &ModelPath::default(), req).await
+}
+
+/// `POST /v1/affordance` for a named model (and version): the same parameters, bodies and
+/// answers.
+#[utoipa::path(post, path = "/v1/models/{name}/affordance", tag = "affordance",
+    params(("name" = String, Path, description = "Model name; `/v1/models/{name}/versions/{version}/affordance` names a version")),
+    request_body(description = "As for /v1/affordance", content(
+        (Vec<u8> = "image/jpeg"), (AffordanceJson = "application/json"))),
+    responses(
+        (status = 200, description = "Ranked intentions with heatmaps", body = AffordanceResponse),
+        (status = 400, description = "Not a decodable image or a malformed body", body = ErrorBody),
+        (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+        (status = 404, description = "No such model or version", body = ErrorBody),
+        (status = 413, description = "Body or image too large", body = ErrorBody),
+        (status = 415, description = "Unsupported content type", body = ErrorBody),
+        (status = 422, description = "Options out of range, of the wrong type, or unknown", body = ErrorBody),
+        (status = 503, description = "Overloaded, loading or unloading", body = ErrorBody),
+        (status = 504, description = "Deadline exceeded", body = ErrorBody)))]
+pub async fn model_affordance(
+    State(state): State<Arc<AppState>>,
+    Path(model): Path<ModelPath>,
+    req: Request,
+) -> Result<Json<AffordanceResponse>, SeaError> {
+    predict(&state, &model, req).await
+}
+
+async fn predict(
+    state: &AppState,
+    model: &ModelPath,
+    req: Request,
+) -> Result<Json<AffordanceResponse>, SeaError> {
+    let engine = state.engine(&model.name, &model.version)?;
     let (image, options) = parse_request(&state.edge, req).await?;
     let deadline = engine.deadline(options.deadline_ms.map(Duration::from_millis));
     let prediction = engine

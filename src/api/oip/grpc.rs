@@ -1,5 +1,6 @@
 //! OIP v2 over gRPC: `inference.GRPCInferenceService` (ServerLive, ServerReady, ModelReady,
-//! ServerMetadata, ModelMetadata, ModelInfer). BYTES and FP32 tensors travel as raw
+//! ServerMetadata, ModelMetadata, ModelInfer, and Triton's ModelConfig, RepositoryIndex,
+//! RepositoryModelLoad, RepositoryModelUnload). BYTES and FP32 tensors travel as raw
 //! contents (as tritonclient sends and expects them); typed `bytes_contents` input is
 //! accepted too. Errors map through `api::edge::grpc::status_of`.
 
@@ -13,6 +14,7 @@ use crate::api::edge::grpc::{client_budget, status_of};
 use crate::api::state::AppState;
 use crate::error::SeaError;
 use crate::imaging::ImageInput;
+use crate::repository::VersionPolicy;
 
 /// Code generated from proto/inference/grpc_predict_v2.proto.
 #[allow(clippy::all)]
@@ -96,8 +98,7 @@ impl InferenceService {
     ) -> Result<pb::ModelInferResponse, SeaError> {
         let budget = client_budget(request.metadata());
         let mut r = request.into_inner();
-        let engine = self.state.engine()?;
-        super::check_model(engine.info(), &r.model_name, &r.model_version)?;
+        let engine = self.state.engine(&r.model_name, &r.model_version)?;
         if r.raw_input_contents.len() > 1 {
             return Err(SeaError::BadRequest(
                 "raw_input_contents has more entries than inputs".into(),
@@ -153,11 +154,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         r: Request<pb::ModelReadyRequest>,
     ) -> Result<Response<pb::ModelReadyResponse>, Status> {
         let r = r.into_inner();
-        let ready = self.state.is_ready()
-            && self
-                .state
-                .model_info()
-                .is_ok_and(|m| m.answers_to(&r.name, &r.version));
+        let ready = self.state.engine(&r.name, &r.version).is_ok();
         Ok(Response::new(pb::ModelReadyResponse { ready }))
     }
 
@@ -177,8 +174,10 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         r: Request<pb::ModelMetadataRequest>,
     ) -> Result<Response<pb::ModelMetadataResponse>, Status> {
         let r = r.into_inner();
-        let m = self.state.model_info().map_err(status_of)?;
-        super::check_model(&m, &r.name, &r.version).map_err(status_of)?;
+        let m = self
+            .state
+            .model_info(&r.name, &r.version)
+            .map_err(status_of)?;
         let tensors = |ts: Vec<super::TensorMeta>| {
             ts.into_iter()
                 .map(|t| pb::model_metadata_response::TensorMetadata {
@@ -190,7 +189,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         };
         Ok(Response::new(pb::ModelMetadataResponse {
             name: m.name.clone(),
-            versions: vec![m.version.clone()],
+            versions: self.state.models.ready_versions(&m.name),
             platform: "sea-serve".into(),
             inputs: tensors(super::inputs()),
             outputs: tensors(super::outputs(&m)),
@@ -205,5 +204,138 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
             .await
             .map(Response::new)
             .map_err(status_of)
+    }
+
+    async fn model_config(
+        &self,
+        r: Request<pb::ModelConfigRequest>,
+    ) -> Result<Response<pb::ModelConfigResponse>, Status> {
+        let r = r.into_inner();
+        let m = self
+            .state
+            .model_info(&r.name, &r.version)
+            .map_err(status_of)?;
+        let c = super::model_config(&m, self.state.models.version_policy(&m.name));
+        Ok(Response::new(pb::ModelConfigResponse {
+            config: Some(config(c)),
+        }))
+    }
+
+    async fn repository_index(
+        &self,
+        r: Request<pb::RepositoryIndexRequest>,
+    ) -> Result<Response<pb::RepositoryIndexResponse>, Status> {
+        let models = self
+            .state
+            .models
+            .index(r.into_inner().ready)
+            .into_iter()
+            .map(|e| pb::repository_index_response::ModelIndex {
+                name: e.name,
+                version: e.version,
+                state: e.state,
+                reason: e.reason,
+            })
+            .collect();
+        Ok(Response::new(pb::RepositoryIndexResponse { models }))
+    }
+
+    async fn repository_model_load(
+        &self,
+        r: Request<pb::RepositoryModelLoadRequest>,
+    ) -> Result<Response<pb::RepositoryModelLoadResponse>, Status> {
+        self.control_here().map_err(status_of)?;
+        let r = r.into_inner();
+        if r.parameters
+            .keys()
+            .any(|k| k == "config" || k.starts_with("file:"))
+        {
+            return Err(status_of(SeaError::BadRequest(
+                "load parameters `config` and `file:` are not supported: put the bundle and its \
+                 config.json in the repository folder"
+                    .into(),
+            )));
+        }
+        let loaded = self.state.models.load(&r.model_name).await;
+        self.state.changed();
+        loaded.map_err(status_of)?;
+        Ok(Response::new(pb::RepositoryModelLoadResponse {}))
+    }
+
+    async fn repository_model_unload(
+        &self,
+        r: Request<pb::RepositoryModelUnloadRequest>,
+    ) -> Result<Response<pb::RepositoryModelUnloadResponse>, Status> {
+        self.control_here().map_err(status_of)?;
+        let unloaded = self.state.models.unload(&r.into_inner().model_name).await;
+        self.state.changed();
+        unloaded.map_err(status_of)?;
+        Ok(Response::new(pb::RepositoryModelUnloadResponse {}))
+    }
+}
+
+impl InferenceService {
+    /// With a separate admin address, model control is served there only.
+    fn control_here(&self) -> Result<(), SeaError> {
+        if self.state.edge.admin_separate {
+            return Err(SeaError::ModelControl(
+                "model load and unload are served on the admin address (--admin-addr) only".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Triton's `ModelConfig` message of a model's configuration.
+fn config(c: super::ModelConfigView) -> pb::ModelConfig {
+    use pb::model_version_policy::{All, Latest, PolicyChoice, Specific};
+    let data_type =
+        |t: &str| pb::DataType::from_str_name(t).unwrap_or(pb::DataType::TypeInvalid) as i32;
+    let policy = match c.version_policy {
+        VersionPolicy::Latest { num_versions } => PolicyChoice::Latest(Latest {
+            num_versions: num_versions as u32,
+        }),
+        VersionPolicy::All {} => PolicyChoice::All(All {}),
+        VersionPolicy::Specific { versions } => PolicyChoice::Specific(Specific {
+            versions: versions.into_iter().map(|v| v as i64).collect(),
+        }),
+    };
+    let kind = pb::model_instance_group::Kind::from_str_name(c.kind)
+        .unwrap_or(pb::model_instance_group::Kind::Auto);
+    pb::ModelConfig {
+        name: c.name.clone(),
+        platform: "sea-serve".into(),
+        backend: "sea-serve".into(),
+        version_policy: Some(pb::ModelVersionPolicy {
+            policy_choice: Some(policy),
+        }),
+        max_batch_size: c.max_batch_size as i32,
+        input: c
+            .inputs
+            .iter()
+            .map(|t| pb::ModelInput {
+                name: t.name.into(),
+                data_type: data_type(t.data_type),
+                dims: t.dims.clone(),
+            })
+            .collect(),
+        output: c
+            .outputs
+            .iter()
+            .map(|t| pb::ModelOutput {
+                name: t.name.into(),
+                data_type: data_type(t.data_type),
+                dims: t.dims.clone(),
+            })
+            .collect(),
+        instance_group: vec![pb::ModelInstanceGroup {
+            name: c.name,
+            count: c.instances as i32,
+            kind: kind as i32,
+        }],
+        dynamic_batching: Some(pb::ModelDynamicBatching {
+            preferred_batch_size: vec![c.max_batch_size as i32],
+            max_queue_delay_microseconds: c.max_queue_delay_us,
+        }),
     }
 }

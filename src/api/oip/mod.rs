@@ -27,6 +27,7 @@ use crate::engine::{
 };
 use crate::error::{Result, SeaError};
 use crate::imaging::{ImageInput, PixelFormat, RawImage};
+use crate::repository::VersionPolicy;
 
 /// The only input.
 pub const INPUT: &str = "image";
@@ -42,7 +43,12 @@ pub const OUTPUTS: [&str; 6] = [
 /// The output only a request with a `text` parameter gets.
 pub const QUERY_HEATMAP: &str = "query_heatmap";
 /// Protocol extensions sea-serve implements.
-pub const EXTENSIONS: [&str; 2] = ["binary_tensor_data", "parameters"];
+pub const EXTENSIONS: [&str; 4] = [
+    "binary_tensor_data",
+    "parameters",
+    "model_repository",
+    "model_configuration",
+];
 
 /// Name, datatype and shape of one tensor (-1: variable).
 #[derive(Debug, Clone)]
@@ -87,15 +93,61 @@ pub fn outputs(info: &ModelInfo) -> Vec<TensorMeta> {
     ]
 }
 
-/// Checks the model name (and version, when given) a request addresses.
-pub fn check_model(m: &ModelInfo, name: &str, version: &str) -> Result<()> {
-    if !m.answers_to(name, version) {
-        return Err(SeaError::NotFound(format!(
-            "model {name:?} version {version:?} is not served (this server has {:?} version {:?})",
-            m.name, m.version
-        )));
+/// A model's configuration as Triton's `ModelConfig` reports it (what tritonclient's
+/// `get_model_config` and `perf_analyzer` read), for both transports.
+pub struct ModelConfigView {
+    pub name: String,
+    pub max_batch_size: usize,
+    /// Per row: the metadata's shapes without the batch dimension (`image`: one element).
+    pub inputs: Vec<ConfigTensor>,
+    pub outputs: Vec<ConfigTensor>,
+    pub max_queue_delay_us: u64,
+    pub instances: usize,
+    /// `KIND_CPU` or `KIND_GPU`.
+    pub kind: &'static str,
+    pub version_policy: VersionPolicy,
+}
+
+/// One tensor of a [`ModelConfigView`].
+pub struct ConfigTensor {
+    pub name: &'static str,
+    /// Triton's `TYPE_*` name.
+    pub data_type: &'static str,
+    pub dims: Vec<i64>,
+}
+
+/// The configuration of a served model version.
+pub fn model_config(info: &ModelInfo, version_policy: VersionPolicy) -> ModelConfigView {
+    let per_row = |ts: Vec<TensorMeta>| -> Vec<ConfigTensor> {
+        ts.into_iter()
+            .map(|t| ConfigTensor {
+                name: t.name,
+                data_type: match t.datatype {
+                    "BYTES" => "TYPE_STRING",
+                    "UINT8" => "TYPE_UINT8",
+                    _ => "TYPE_FP32",
+                },
+                dims: match &t.shape[1..] {
+                    [] => vec![1],
+                    rest => rest.to_vec(),
+                },
+            })
+            .collect()
+    };
+    ModelConfigView {
+        name: info.name.clone(),
+        max_batch_size: info.serving.max_batch_size,
+        inputs: per_row(inputs()),
+        outputs: per_row(outputs(info)),
+        max_queue_delay_us: info.serving.max_queue_delay_us,
+        instances: info.serving.instances,
+        kind: if info.device.starts_with("cpu") {
+            "KIND_CPU"
+        } else {
+            "KIND_GPU"
+        },
+        version_policy,
     }
-    Ok(())
 }
 
 /// A parameter value as either transport carries it.

@@ -81,6 +81,126 @@ pub fn protected_routes() -> Router<Arc<AppState>> {
         )
         .route("/v2/models/{name}/infer", post(infer))
         .route("/v2/models/{name}/versions/{version}/infer", post(infer_v))
+        .route("/v2/models/{name}/config", get(model_config))
+        .route(
+            "/v2/models/{name}/versions/{version}/config",
+            get(model_config_v),
+        )
+}
+
+/// The model repository extension: index, load, unload (with the admin routes: on the
+/// admin address when there is one, behind the API key).
+pub fn repository_routes() -> Router<Arc<AppState>> {
+    Router::new()
+        .route("/v2/repository/index", post(repository_index))
+        .route("/v2/repository/models/{name}/load", post(repository_load))
+        .route(
+            "/v2/repository/models/{name}/unload",
+            post(repository_unload),
+        )
+}
+
+fn config(state: &AppState, name: &str, version: &str) -> Result<Json<Value>, OipError> {
+    let m = state.model_info(name, version)?;
+    let c = super::model_config(&m, state.models.version_policy(&m.name));
+    let tensors = |ts: &[super::ConfigTensor]| -> Vec<Value> {
+        ts.iter()
+            .map(|t| json!({"name": t.name, "data_type": t.data_type, "dims": t.dims}))
+            .collect()
+    };
+    Ok(Json(json!({
+        "name": c.name,
+        "platform": "sea-serve",
+        "backend": "sea-serve",
+        "version_policy": c.version_policy,
+        "max_batch_size": c.max_batch_size,
+        "input": tensors(&c.inputs),
+        "output": tensors(&c.outputs),
+        "dynamic_batching": {
+            "preferred_batch_size": [c.max_batch_size],
+            "max_queue_delay_microseconds": c.max_queue_delay_us,
+        },
+        "instance_group": [{"name": c.name, "kind": c.kind, "count": c.instances}],
+    })))
+}
+
+async fn model_config(
+    State(s): State<Arc<AppState>>,
+    Path(name): Path<String>,
+) -> Result<Json<Value>, OipError> {
+    config(&s, &name, "")
+}
+
+async fn model_config_v(
+    State(s): State<Arc<AppState>>,
+    Path((name, version)): Path<(String, String)>,
+) -> Result<Json<Value>, OipError> {
+    config(&s, &name, &version)
+}
+
+/// `{"ready": bool}` (optional) of `POST /v2/repository/index`.
+#[derive(Deserialize, Default)]
+struct IndexRequest {
+    #[serde(default)]
+    ready: bool,
+}
+
+async fn repository_index(
+    State(s): State<Arc<AppState>>,
+    body: Body,
+) -> Result<Json<Value>, OipError> {
+    let body = read_body(&s.edge, body).await?;
+    let r: IndexRequest = if body.is_empty() {
+        IndexRequest::default()
+    } else {
+        serde_json::from_slice(&body)
+            .map_err(|e| SeaError::BadRequest(format!("invalid index request JSON: {e}")))?
+    };
+    Ok(Json(json!(s.models.index(r.ready))))
+}
+
+/// Triton's load may carry a config or model files to use instead of the repository's;
+/// sea-serve loads only what is on disk, and says so rather than ignore them.
+fn no_overrides(body: &[u8]) -> Result<(), SeaError> {
+    if body.is_empty() {
+        return Ok(());
+    }
+    let v: Value = serde_json::from_slice(body)
+        .map_err(|e| SeaError::BadRequest(format!("invalid load request JSON: {e}")))?;
+    match v.get("parameters").and_then(Value::as_object) {
+        Some(p) if p.keys().any(|k| k == "config" || k.starts_with("file:")) => {
+            Err(SeaError::BadRequest(
+                "load parameters `config` and `file:` are not supported: put the bundle and its \
+                 config.json in the repository folder"
+                    .into(),
+            ))
+        }
+        _ => Ok(()),
+    }
+}
+
+async fn repository_load(
+    State(s): State<Arc<AppState>>,
+    Path(name): Path<String>,
+    body: Body,
+) -> Result<Json<Value>, OipError> {
+    no_overrides(&read_body(&s.edge, body).await?)?;
+    let r = s.models.load(&name).await;
+    s.changed();
+    r?;
+    Ok(Json(json!({})))
+}
+
+async fn repository_unload(
+    State(s): State<Arc<AppState>>,
+    Path(name): Path<String>,
+    body: Body,
+) -> Result<Json<Value>, OipError> {
+    read_body(&s.edge, body).await?; // `unload_dependents`: there are none
+    let r = s.models.unload(&name).await;
+    s.changed();
+    r?;
+    Ok(Json(json!({})))
 }
 
 async fn server_metadata() -> Json<Value> {
@@ -100,8 +220,7 @@ async fn server_ready(State(state): State<Arc<AppState>>) -> Response {
 }
 
 fn metadata(state: &AppState, name: &str, version: &str) -> Result<Json<Value>, OipError> {
-    let m = state.model_info()?;
-    super::check_model(&m, name, version)?;
+    let m = state.model_info(name, version)?;
     let tensors = |ts: Vec<super::TensorMeta>| -> Vec<Value> {
         ts.into_iter()
             .map(|t| json!({"name": t.name, "datatype": t.datatype, "shape": t.shape}))
@@ -109,7 +228,7 @@ fn metadata(state: &AppState, name: &str, version: &str) -> Result<Json<Value>, 
     };
     Ok(Json(json!({
         "name": m.name,
-        "versions": [m.version],
+        "versions": state.models.ready_versions(&m.name),
         "platform": "sea-serve",
         "inputs": tensors(super::inputs()),
         "outputs": tensors(super::outputs(&m)),
@@ -131,10 +250,7 @@ async fn model_metadata_v(
 }
 
 fn ready(state: &AppState, name: &str, version: &str) -> Response {
-    let ok = state.is_ready()
-        && state
-            .model_info()
-            .is_ok_and(|m| m.answers_to(name, version));
+    let ok = state.engine(name, version).is_ok();
     let status = if ok {
         StatusCode::OK
     } else {
@@ -342,8 +458,7 @@ async fn run_infer(
     version: &str,
     req: Request,
 ) -> Result<Response, OipError> {
-    let engine = state.engine()?;
-    super::check_model(engine.info(), name, version)?;
+    let engine = state.engine(name, version)?;
     let (parts, body) = req.into_parts();
     let header_budget = header_budget(&parts.headers)?;
     let body = read_body(&state.edge, Body::new(body)).await?;
