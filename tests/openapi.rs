@@ -28,21 +28,18 @@ async fn served_document_matches_the_router() {
     )
     .unwrap();
     assert_eq!(doc, committed, "the served document is the committed one");
-    // Every documented operation is routed: the router's own 404 (no route) and 405 (wrong
-    // method) never answer it.
+    // Every documented operation is routed: the router's own 404 (no route, empty body) and
+    // 405 (wrong method) never answer it; a handler's 404 (`{name}` is no model) does.
     let paths = doc["paths"].as_object().unwrap();
     for (path, ops) in paths {
         for method in ops.as_object().unwrap().keys() {
             let m = reqwest::Method::from_bytes(method.to_uppercase().as_bytes()).unwrap();
-            let status = c
-                .request(m, format!("{base}{path}"))
-                .send()
-                .await
-                .unwrap()
-                .status()
-                .as_u16();
+            let r = c.request(m, format!("{base}{path}")).send().await.unwrap();
+            let status = r.status().as_u16();
+            let body = r.text().await.unwrap();
+            let handler_404 = status == 404 && body.contains("\"not_found\"");
             assert!(
-                status != 404 && status != 405,
+                (status != 404 || handler_404) && status != 405,
                 "{method} {path} is documented but not routed ({status})"
             );
         }

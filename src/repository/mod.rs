@@ -190,7 +190,6 @@ impl Repository {
             }
         }
         let disk = layout::scan(&source)?;
-        *self.source.write().unwrap_or_else(|p| p.into_inner()) = source.clone();
         let names: Vec<String> = match (name, &source) {
             (Some(n), Source::Folder(_)) => vec![n.to_string()],
             // A lone bundle may have been renamed: its model is whatever the folder holds now.
@@ -199,6 +198,7 @@ impl Repository {
         for n in &names {
             self.refresh(n, disk.get(n), Refresh::Reload).await?;
         }
+        *self.source.write().unwrap_or_else(|p| p.into_inner()) = source.clone();
         if matches!(source, Source::Bundle(_)) {
             let gone: Vec<String> = self
                 .read()
@@ -351,7 +351,15 @@ impl Repository {
             return Ok(d.clone());
         }
         let table = self.read();
-        match table.keys().collect::<Vec<_>>()[..] {
+        let served: Vec<&String> = table
+            .iter()
+            .filter(|(_, vs)| {
+                vs.values()
+                    .any(|s| matches!(s, Slot::Ready(_) | Slot::Unloading(_)))
+            })
+            .map(|(n, _)| n)
+            .collect();
+        match served[..] {
             [only] => Ok(only.clone()),
             [] => Err(SeaError::NotReady("no model is loaded".into())),
             _ => Err(SeaError::NotFound(format!(
@@ -558,9 +566,12 @@ impl Repository {
                         reason: e.to_string(),
                         stamp: *stamp,
                     };
-                    // A reload that fails keeps the serving engine.
-                    if !matches!(previous, Some(Slot::Ready(_))) {
-                        self.set(name, v, Some(failed));
+                    // A reload that fails changes nothing: the serving engine stays, and a
+                    // version it brought is not recorded.
+                    match (&previous, how) {
+                        (Some(Slot::Ready(_)), _) => {}
+                        (_, Refresh::Reload) => self.set(name, v, previous.clone()),
+                        _ => self.set(name, v, Some(failed)),
                     }
                 }
             }
@@ -569,21 +580,23 @@ impl Repository {
             .iter()
             .any(|v| matches!(self.slot(name, v), Some(Slot::Ready(_))));
         if selected_ready || wanted.is_empty() {
-            let stale: Vec<(Version, Slot)> = self
+            // (Versions and whether each is served; no engine handle is kept here, so an
+            // unload sees only the requests in flight.)
+            let stale: Vec<(Version, bool)> = self
                 .read()
                 .get(name)
                 .map(|vs| {
                     vs.iter()
                         .filter(|(v, _)| !wanted.contains(v))
-                        .map(|(v, s)| (v.clone(), s.clone()))
+                        .map(|(v, s)| (v.clone(), matches!(s, Slot::Ready(_))))
                         .collect()
                 })
                 .unwrap_or_default();
-            for (v, slot) in stale {
-                match slot {
-                    Slot::Ready(_) => self.unload_version(name, &v).await,
-                    Slot::Failed { .. } => self.set(name, &v, None),
-                    _ => {}
+            for (v, served) in stale {
+                if served {
+                    self.unload_version(name, &v).await;
+                } else if matches!(self.slot(name, &v), Some(Slot::Failed { .. })) {
+                    self.set(name, &v, None);
                 }
             }
         }

@@ -1,8 +1,10 @@
 """Open Inference Protocol v2 against the real sea-serve binary, with the unmodified Triton
 client (`tritonclient`, HTTP and gRPC): health, metadata, inference with binary data and
-with JSON, bad input, and agreement with the native API on the same image."""
+with JSON, bad input, agreement with the native API on the same image, and the model
+repository and configuration extensions on a two-model repository."""
 
 import json
+import shutil
 import urllib.request
 from pathlib import Path
 
@@ -11,6 +13,8 @@ import pytest
 import tritonclient.grpc as tgrpc
 import tritonclient.http as thttp
 from tritonclient.utils import InferenceServerException
+
+from conftest import start_server, stop_server
 
 REPO = Path(__file__).resolve().parents[2]
 GOLDEN = REPO / "models" / "sea-tiny" / "golden"
@@ -110,3 +114,64 @@ def test_grpc_client(server):
         c.infer("no-such-model", [inp])
     assert e.value.status() == "StatusCode.NOT_FOUND"
     assert c.is_server_ready()
+
+
+@pytest.fixture(scope="module")
+def repository_server(sea_serve_binary, tmp_path_factory):
+    """`--model-control explicit` over a repository of two copies of sea-tiny, alpha loaded."""
+    root = tmp_path_factory.mktemp("repository")
+    for name in ("alpha", "beta"):
+        shutil.copytree(REPO / "models" / "sea-tiny", root / name / "1", ignore=shutil.ignore_patterns("golden"))
+    proc, http, grpc_addr = start_server(sea_serve_binary, "--model-repository", str(root),
+                                         "--model-control", "explicit", "--load-model", "alpha")
+    yield http, grpc_addr
+    stop_server(proc)
+
+
+def one_image(module):
+    inp = module.InferInput("image", [1], "BYTES")
+    inp.set_data_from_numpy(np.array(images()[:1], dtype=np.object_))
+    return [inp]
+
+
+def test_http_repository_and_config(repository_server):
+    http, _ = repository_server
+    c = thttp.InferenceServerClient(url=http)
+    states = {(m["name"], m["version"]): m["state"] for m in c.get_model_repository_index()}
+    assert states == {("alpha", "1"): "READY", ("beta", "1"): "UNAVAILABLE"}
+    assert c.is_model_ready("alpha") and not c.is_model_ready("beta")
+    c.load_model("beta")
+    assert c.is_model_ready("beta") and c.is_model_ready("beta", "1")
+    config = c.get_model_config("beta")
+    assert config["name"] == "beta" and config["max_batch_size"] == 8
+    assert config["input"] == [{"name": "image", "data_type": "TYPE_STRING", "dims": [1]}]
+    assert {"name": "heatmap", "data_type": "TYPE_FP32", "dims": [128, 128]} in config["output"]
+    assert config["dynamic_batching"]["max_queue_delay_microseconds"] == 0
+    assert c.infer("beta", one_image(thttp)).as_numpy("captions").shape == (1, 5)
+    c.unload_model("beta")
+    assert not c.is_model_ready("beta") and c.is_model_ready("alpha")
+    with pytest.raises(InferenceServerException) as e:
+        c.infer("beta", one_image(thttp))
+    assert "404" in str(e.value.status()) and "alpha" in e.value.message()
+
+
+def test_grpc_repository_and_config(repository_server):
+    _, grpc_addr = repository_server
+    c = tgrpc.InferenceServerClient(url=grpc_addr)
+    index = c.get_model_repository_index()
+    assert {(m.name, m.version, m.state) for m in index.models} == {("alpha", "1", "READY"), ("beta", "1", "UNAVAILABLE")}
+    c.load_model("beta")
+    assert c.is_model_ready("beta")
+    config = c.get_model_config("beta").config
+    assert config.name == "beta" and config.max_batch_size == 8
+    assert [(i.name, list(i.dims)) for i in config.input] == [("image", [1])]
+    assert config.instance_group[0].count == 1
+    assert c.infer("beta", one_image(tgrpc)).as_numpy("scores").shape == (1, 5)
+    c.unload_model("beta")
+    assert not c.is_model_ready("beta")
+    with pytest.raises(InferenceServerException) as e:
+        c.get_model_config("beta")
+    assert e.value.status() == "StatusCode.NOT_FOUND"
+    with pytest.raises(InferenceServerException) as e:
+        c.load_model("gamma")
+    assert e.value.status() == "StatusCode.NOT_FOUND"
