@@ -313,3 +313,105 @@ async fn poll_follows_the_folder_and_refuses_broken_versions() {
     common::stop(server).await;
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn model_control_lives_on_the_admin_address_behind_the_key() {
+    let root = common::repository("admin");
+    common::add_version(&root, "alpha", "1");
+    common::add_version(&root, "beta", "1");
+    let (server, base) = common::start_repository(
+        &root,
+        &[
+            "--model-control",
+            "explicit",
+            "--load-model",
+            "*",
+            "--require-models",
+            "alpha,beta",
+            "--admin-addr",
+            "127.0.0.1:0",
+            "--api-key",
+            "k",
+        ],
+    )
+    .await;
+    let admin = format!("http://{}", server.admin_addr.unwrap());
+    let c = reqwest::Client::new();
+    let post = |url: String, key: bool| {
+        let c = c.clone();
+        async move {
+            let mut r = c.post(url);
+            if key {
+                r = r.header("authorization", "Bearer k");
+            }
+            r.send().await.unwrap().status().as_u16()
+        }
+    };
+    // `*` loaded both; the main address has no model control, the admin one wants the key.
+    assert_eq!(post(format!("{base}/v2/repository/index"), true).await, 404);
+    assert_eq!(
+        post(format!("{admin}/v2/repository/index"), false).await,
+        401
+    );
+    assert_eq!(
+        post(format!("{admin}/v2/repository/index"), true).await,
+        200
+    );
+    assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
+    // beta is required: unloading it makes the server not ready; loading it back, ready.
+    let unload = format!("{admin}/v2/repository/models/beta/unload");
+    assert_eq!(post(unload, true).await, 200);
+    assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 503);
+    assert_eq!(
+        common::get_status(&c, format!("{base}/v2/health/ready")).await,
+        503
+    );
+    let load = format!("{admin}/v2/repository/models/beta/load");
+    assert_eq!(post(load, true).await, 200);
+    assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
+    // Hot reload of one model of a repository swaps that model's engine only.
+    let (a, b) = (
+        server.state.models.engine("alpha", "").unwrap(),
+        server.state.models.engine("beta", "").unwrap(),
+    );
+    let r = c
+        .post(format!("{admin}/admin/reload"))
+        .header("authorization", "Bearer k")
+        .json(&serde_json::json!({"name": "beta"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(
+        body["models"],
+        serde_json::json!([{"name": "beta", "version": "1"}])
+    );
+    assert!(Arc::ptr_eq(
+        &a,
+        &server.state.models.engine("alpha", "").unwrap()
+    ));
+    assert!(!Arc::ptr_eq(
+        &b,
+        &server.state.models.engine("beta", "").unwrap()
+    ));
+    drop((a, b));
+    // gRPC model control is refused when the admin routes have their own address.
+    let mut g = sea_serve::api::oip::grpc::pb::grpc_inference_service_client::GrpcInferenceServiceClient::connect(
+        format!("http://{}", server.grpc_addr),
+    )
+    .await
+    .unwrap();
+    let mut req = tonic::Request::new(
+        sea_serve::api::oip::grpc::pb::RepositoryModelUnloadRequest {
+            model_name: "beta".into(),
+            ..Default::default()
+        },
+    );
+    req.metadata_mut()
+        .insert("authorization", "Bearer k".parse().unwrap());
+    let e = g.repository_model_unload(req).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+    common::stop(server).await;
+    let _ = std::fs::remove_dir_all(&root);
+}

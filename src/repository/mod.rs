@@ -200,15 +200,7 @@ impl Repository {
         }
         *self.source.write().unwrap_or_else(|p| p.into_inner()) = source.clone();
         if matches!(source, Source::Bundle(_)) {
-            let gone: Vec<String> = self
-                .read()
-                .keys()
-                .filter(|n| !disk.contains_key(*n))
-                .cloned()
-                .collect();
-            for n in gone {
-                self.unload_model(&n).await;
-            }
+            self.unload_missing(&disk).await;
         }
         let table = self.read();
         Ok(names
@@ -231,6 +223,11 @@ impl Repository {
                 tracing::warn!(model = %name, error = %e, "model version refused");
             }
         }
+        self.unload_missing(&disk).await;
+    }
+
+    /// Unloads the served models that are no longer on disk.
+    async fn unload_missing<T>(&self, disk: &BTreeMap<String, T>) {
         let gone: Vec<String> = self
             .read()
             .keys()
@@ -238,7 +235,7 @@ impl Repository {
             .cloned()
             .collect();
         for name in gone {
-            tracing::info!(model = %name, "model removed from the repository: unloading");
+            tracing::info!(model = %name, "model no longer in the repository: unloading");
             self.unload_model(&name).await;
         }
     }
