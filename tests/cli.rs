@@ -1,5 +1,6 @@
 //! The binary as a user runs it: `sea-serve predict` (the README's quick start) and
-//! `sea-serve serve` reloading its bundle on SIGHUP.
+//! `sea-serve serve` reloading its bundle on SIGHUP (one, and a storm of them while the bundle
+//! is rewritten and requests flow).
 
 mod common;
 
@@ -220,6 +221,103 @@ fn sighup_reloads_the_bundle_from_disk() {
         model_version(&url).as_deref() == Some("0.3.0")
     });
 
+    signal(child.id(), "-TERM");
+    let status = child.wait().unwrap();
+    assert!(status.success(), "exit after SIGTERM: {status}");
+    let _ = std::fs::remove_dir_all(&bundle);
+}
+
+/// Sends predictions until `stop`; returns (answered 200, the other answers).
+fn predict_until(
+    url: String,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> (usize, Vec<String>) {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async move {
+        let c = reqwest::Client::new();
+        let img = common::golden_image();
+        let (mut ok, mut other) = (0, Vec::new());
+        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+            match c
+                .post(&url)
+                .header("content-type", "image/jpeg")
+                .body(img.clone())
+                .send()
+                .await
+            {
+                Ok(r) if r.status() == 200 => ok += 1,
+                Ok(r) => other.push(format!(
+                    "{}: {}",
+                    r.status(),
+                    r.text().await.unwrap_or_default()
+                )),
+                Err(e) => other.push(e.to_string()),
+            }
+        }
+        (ok, other)
+    })
+}
+
+#[test]
+fn a_sighup_storm_while_the_bundle_is_rewritten_loses_no_request() {
+    let bundle = common::copy_bundle("sighup-storm");
+    let (http, grpc) = (free_port(), free_port());
+    let mut child = Command::new(BIN)
+        .current_dir(repo())
+        .args(["serve", "--http-addr", &format!("127.0.0.1:{http}")])
+        .args(["--grpc-addr", &format!("127.0.0.1:{grpc}"), "--model"])
+        .arg(&bundle)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let url = format!("http://127.0.0.1:{http}/v1/model");
+    wait_for("the server", || model_version(&url).is_some());
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let clients: Vec<_> = (0..2)
+        .map(|_| {
+            let (u, s) = (
+                format!("http://127.0.0.1:{http}/v1/affordance?heatmap=none"),
+                stop.clone(),
+            );
+            std::thread::spawn(move || predict_until(u, s))
+        })
+        .collect();
+    let path = bundle.join("manifest.json");
+    let good = std::fs::read_to_string(&path).unwrap();
+    let with_version = |v: &str| {
+        let mut m: serde_json::Value = serde_json::from_str(&good).unwrap();
+        m["version"] = v.into();
+        serde_json::to_string(&m).unwrap()
+    };
+    // 30 signals 20 ms apart; the manifest is rewritten between them, broken every third
+    // time (those reloads are refused and the serving version stays).
+    for i in 0..30 {
+        let text = if i % 3 == 2 {
+            "{ broken".to_string()
+        } else {
+            with_version(&format!("0.{}.0", 4 + i % 3))
+        };
+        std::fs::write(&path, text).unwrap();
+        signal(child.id(), "-HUP");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::fs::write(&path, with_version("0.9.0")).unwrap();
+    signal(child.id(), "-HUP");
+    wait_for("the last reload", || {
+        model_version(&url).as_deref() == Some("0.9.0")
+    });
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for c in clients {
+        let (ok, other) = c.join().unwrap();
+        assert!(ok > 0);
+        assert!(
+            other.is_empty(),
+            "requests failed during the storm: {other:?}"
+        );
+    }
     signal(child.id(), "-TERM");
     let status = child.wait().unwrap();
     assert!(status.success(), "exit after SIGTERM: {status}");

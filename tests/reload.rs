@@ -145,3 +145,15 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
     common::stop(server).await;
     let _ = std::fs::remove_dir_all(&v2);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reload_while_draining_is_refused_and_the_model_stays() {
+    let (server, base) = common::start(&[]).await;
+    server.state.start_draining();
+    let e = server.state.reload(None, None).await.unwrap_err();
+    assert_eq!(e.code(), "not_ready", "{e}");
+    let c = reqwest::Client::new();
+    let model = common::get_json(&c, format!("{base}/v1/model")).await;
+    assert_eq!(model["version"], "0.1.0");
+    common::stop(server).await;
+}

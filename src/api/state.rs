@@ -81,6 +81,11 @@ impl AppState {
         name: Option<&str>,
         dir: Option<PathBuf>,
     ) -> Result<Vec<Arc<ModelInfo>>> {
+        if self.is_draining() {
+            return Err(SeaError::NotReady(
+                "server is shutting down: reload refused".into(),
+            ));
+        }
         let r = self.models.reload(name, dir).await;
         self.changed();
         r
@@ -103,6 +108,12 @@ impl AppState {
             return Err(SeaError::NotReady("model is still loading".into()));
         }
         self.models.engine(name, version)
+    }
+
+    /// Whether `name` (empty: the default) at `version` (empty: the latest) answers
+    /// requests now: loaded, an instance in service, not draining.
+    pub fn is_model_ready(&self, name: &str, version: &str) -> bool {
+        self.engine(name, version).is_ok() && self.models.is_model_ready(name, version)
     }
 
     /// A served model's metadata, for every transport: available whenever it is loaded

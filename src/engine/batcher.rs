@@ -97,11 +97,29 @@ pub struct BatcherConfig {
     pub max_queue_size: usize,
 }
 
+/// Which instances take batches: one that fails a batch is down while it is rebuilt; one
+/// whose rebuild fails is out of service for good, and the reason is kept.
+#[derive(Default)]
+struct Instances {
+    total: usize,
+    up: AtomicUsize,
+    out_of_service: AtomicUsize,
+    down_because: Mutex<Option<String>>,
+}
+
+/// Tries of a rebuild after a failed batch, with the wait before each.
+const REBUILD_WAITS: [Duration; 3] = [
+    Duration::ZERO,
+    Duration::from_millis(500),
+    Duration::from_secs(2),
+];
+
 /// Handle to the queue; dropping it lets the instance threads finish the queue and exit.
 pub struct Batcher<R: Runner> {
     tx: SyncSender<Job<R::Output>>,
     slots: Arc<tokio::sync::Semaphore>,
     depth: Arc<AtomicUsize>,
+    instances: Arc<Instances>,
     workers: Vec<JoinHandle<()>>,
     metrics: ModelMetrics,
     max_queue_delay: Duration,
@@ -113,12 +131,19 @@ impl<R: Runner> Batcher<R> {
         let (tx, rx) = std::sync::mpsc::sync_channel(cfg.max_queue_size.max(1));
         let rx = Arc::new(Mutex::new(rx));
         let depth = Arc::new(AtomicUsize::new(0));
+        let instances = Arc::new(Instances {
+            total: runners.len(),
+            up: AtomicUsize::new(runners.len()),
+            ..Default::default()
+        });
+        metrics.instances_up.set(runners.len() as i64);
         let mut workers = Vec::with_capacity(runners.len());
         for (i, runner) in runners.into_iter().enumerate() {
             let worker = Worker {
                 index: i,
                 rx: rx.clone(),
                 depth: depth.clone(),
+                instances: instances.clone(),
                 metrics: metrics.clone(),
                 cfg,
                 runner,
@@ -133,14 +158,30 @@ impl<R: Runner> Batcher<R> {
             tx,
             slots: Arc::new(tokio::sync::Semaphore::new(cfg.max_queue_size.max(1))),
             depth,
+            instances,
             workers,
             metrics,
             max_queue_delay: cfg.max_queue_delay,
         })
     }
 
-    /// Reserves a place in the queue, or rejects the request at once when there is none.
+    /// Instances taking batches now (not rebuilding, not out of service).
+    pub fn instances_up(&self) -> usize {
+        self.instances.up.load(Ordering::SeqCst)
+    }
+
+    /// Reserves a place in the queue, or rejects the request at once when there is none,
+    /// or when every instance is out of service for good (a rebuilding one comes back, so
+    /// its requests wait in the queue).
     pub fn reserve(&self) -> Result<Slot> {
+        let i = &self.instances;
+        if i.out_of_service.load(Ordering::SeqCst) >= i.total {
+            let why = i.down_because.lock().unwrap_or_else(|p| p.into_inner());
+            return Err(SeaError::NotReady(format!(
+                "every instance of this model is out of service: {}",
+                why.as_deref().unwrap_or("unknown")
+            )));
+        }
         match self.slots.clone().try_acquire_owned() {
             Ok(permit) => Ok(Slot { _permit: permit }),
             Err(_) => Err(self.overloaded()),
@@ -194,6 +235,7 @@ struct Worker<R: Runner> {
     index: usize,
     rx: Arc<Mutex<Receiver<Job<R::Output>>>>,
     depth: Arc<AtomicUsize>,
+    instances: Arc<Instances>,
     metrics: ModelMetrics,
     cfg: BatcherConfig,
     runner: R,
@@ -203,8 +245,52 @@ impl<R: Runner> Worker<R> {
     fn run(mut self) {
         let mut buffer = Vec::new();
         while let Some(batch) = self.next_batch() {
-            self.execute(batch, &mut buffer);
+            if self.execute(batch, &mut buffer).is_err() && !self.rebuild() {
+                return; // out of service; the other instances take the queue
+            }
         }
+    }
+
+    /// Rebuilds the runner after a failed batch (out of service meanwhile); false when
+    /// every try failed.
+    fn rebuild(&mut self) -> bool {
+        self.set_up(false);
+        let mut last = String::new();
+        for wait in REBUILD_WAITS {
+            std::thread::sleep(wait);
+            let runner = &mut self.runner;
+            match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| runner.rebuild())) {
+                Ok(Ok(())) => {
+                    self.metrics.instance_rebuilds("ok").inc();
+                    tracing::info!(
+                        instance = self.index,
+                        "instance rebuilt after a failed batch"
+                    );
+                    self.set_up(true);
+                    return true;
+                }
+                Ok(Err(e)) => last = e.to_string(),
+                Err(_) => last = "the rebuild panicked".into(),
+            }
+            self.metrics.instance_rebuilds("failed").inc();
+        }
+        tracing::error!(instance = self.index, error = %last, "instance out of service: its rebuild failed");
+        *self
+            .instances
+            .down_because
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()) = Some(format!("its rebuild failed: {last}"));
+        self.instances.out_of_service.fetch_add(1, Ordering::SeqCst);
+        false
+    }
+
+    fn set_up(&self, up: bool) {
+        let n = if up {
+            self.instances.up.fetch_add(1, Ordering::SeqCst) + 1
+        } else {
+            self.instances.up.fetch_sub(1, Ordering::SeqCst) - 1
+        };
+        self.metrics.instances_up.set(n as i64);
     }
 
     /// Blocks for a first job, then gathers until the batch is full or its delay is over.
@@ -290,11 +376,12 @@ impl<R: Runner> Worker<R> {
         }
     }
 
-    fn execute(&mut self, batch: Vec<Job<R::Output>>, buffer: &mut Vec<f32>) {
+    /// Runs one batch and answers its requests; Err when the model failed on it.
+    fn execute(&mut self, batch: Vec<Job<R::Output>>, buffer: &mut Vec<f32>) -> Result<(), ()> {
         // Callers may have left, or deadlines passed, while the batch was forming.
         let mut batch: Vec<_> = batch.into_iter().filter_map(|j| self.admit(j)).collect();
         if batch.is_empty() {
-            return;
+            return Ok(());
         }
         let n = batch.len();
         // One span per batch, linked to (not parented by) every request it carries.
@@ -337,12 +424,14 @@ impl<R: Runner> Worker<R> {
                         batch_size: n,
                     }));
                 }
+                Ok(())
             }
             Err(e) => {
                 tracing::error!(error = %e, batch = n, instance = self.index, "inference failed");
                 for job in batch {
                     let _ = job.reply.send(Err(e.clone()));
                 }
+                Err(())
             }
         }
     }
@@ -420,6 +509,72 @@ mod tests {
             let n = metrics.inference_failures(kind).get();
             assert_eq!(n, 1, "{kind}");
         }
+        // Each failure rebuilt the instance, which is back in service.
+        assert_eq!(metrics.instance_rebuilds("ok").get(), 2);
+        assert_eq!((b.instances_up(), metrics.instances_up.get()), (1, 1));
+        b.shutdown();
+    }
+
+    /// Fails every batch, and cannot be rebuilt.
+    struct Broken;
+
+    impl Runner for Broken {
+        type Output = f32;
+
+        fn input_len(&self) -> usize {
+            1
+        }
+
+        fn run(&mut self, _: &[f32], _: usize) -> Result<Vec<f32>> {
+            Err(SeaError::Internal("broken".into()))
+        }
+
+        fn rebuild(&mut self) -> Result<()> {
+            Err(SeaError::Bundle(
+                "vision.onnx: missing from the bundle".into(),
+            ))
+        }
+    }
+
+    #[tokio::test]
+    async fn an_instance_that_cannot_be_rebuilt_goes_out_of_service() {
+        let metrics = ModelMetrics::detached();
+        let cfg = BatcherConfig {
+            max_batch_size: 1,
+            max_queue_delay: Duration::ZERO,
+            max_queue_size: 4,
+        };
+        let b = Batcher::start(vec![Broken], cfg, metrics.clone()).unwrap();
+        let (reply, rx) = oneshot::channel();
+        b.submit(Job {
+            slot: Some(b.reserve().unwrap()),
+            input: vec![1.0],
+            enqueued: Instant::now(),
+            deadline: None,
+            freshness: Freshness::default(),
+            reply,
+            span: tracing::Span::none(),
+            waiting: tracing::Span::none(),
+        })
+        .unwrap();
+        assert!(matches!(
+            rx.await.unwrap(),
+            Err(SeaError::InferenceFailed(_))
+        ));
+        // After three tries over 2.5 s, out of service for good, with why.
+        let until = Instant::now() + Duration::from_secs(10);
+        loop {
+            match b.reserve() {
+                Err(SeaError::NotReady(why)) if why.contains("missing from the bundle") => break,
+                // (Still rebuilding: its requests would wait.)
+                Ok(_) => {}
+                Err(e) => panic!("{e}"),
+            }
+            assert!(Instant::now() < until, "never out of service");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        assert_eq!(metrics.instance_rebuilds("failed").get(), 3);
+        assert_eq!(metrics.instances_up.get(), 0);
         b.shutdown();
     }
 }

@@ -424,6 +424,12 @@ impl Engine {
         (2 * self.cfg.batcher.max_batch_size * self.instances).min(self.cfg.batcher.max_queue_size)
     }
 
+    /// Whether at least one instance takes batches (one whose rebuild after a failed batch
+    /// failed does not).
+    pub fn is_serving(&self) -> bool {
+        self.batcher.instances_up() > 0
+    }
+
     /// Images waiting in the queue.
     pub fn queue_depth(&self) -> usize {
         self.batcher.depth()

@@ -31,6 +31,11 @@ pub trait Runner: Send + 'static {
     fn input_len(&self) -> usize;
     /// Runs `batch` images packed in `input`; one output per image, in order.
     fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<Self::Output>>;
+    /// After a failed batch: replaces the instance with a fresh one from the same files
+    /// (the batcher retries, and takes the instance out of service if it cannot).
+    fn rebuild(&mut self) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// One valid (action, object) pair with its caption and unit-length text embedding.
@@ -148,8 +153,12 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
     };
     let mut sessions = Vec::with_capacity(opts.instances);
     for _ in 0..opts.instances.max(1) {
-        let session = session::open(runtime, dir, vision_spec, opts.intra_threads)?;
-        let mut s = VisionSession::new(session, shape);
+        let reopen = {
+            let (runtime, dir, spec) = (runtime.clone(), dir.to_path_buf(), vision_spec.clone());
+            let threads = opts.intra_threads;
+            move || session::open(&runtime, &dir, &spec, threads)
+        };
+        let mut s = VisionSession::new(reopen, shape)?;
         let zeros = vec![0.0; s.input_len()];
         s.run_batch(&zeros, 1)?
             .check(sizes)

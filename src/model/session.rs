@@ -82,22 +82,30 @@ fn check_signature(session: &Session, spec: &FileSpec) -> Result<()> {
     Ok(())
 }
 
+/// Opens a checked vision session (the same file and options every time).
+type Reopen = Box<dyn FnMut() -> Result<Session> + Send>;
+
 /// One vision session (not thread-safe: one batch at a time, `&mut self`).
 pub struct VisionSession {
     session: Session,
+    reopen: Reopen,
     /// Floats per image in the input tensor (3·H·W).
     input_len: usize,
     shape: [usize; 3],
 }
 
 impl VisionSession {
-    /// Wraps a checked session; `shape` is [3, H, W].
-    pub fn new(session: Session, shape: [usize; 3]) -> Self {
-        VisionSession {
-            session,
+    /// Opens a session with `reopen` (kept to rebuild it); `shape` is [3, H, W].
+    pub fn new(
+        mut reopen: impl FnMut() -> Result<Session> + Send + 'static,
+        shape: [usize; 3],
+    ) -> Result<Self> {
+        Ok(VisionSession {
+            session: reopen()?,
+            reopen: Box::new(reopen),
             input_len: shape.iter().product(),
             shape,
-        }
+        })
     }
 
     /// Runs `batch` images packed in `input` (batch × 3 × H × W floats).
@@ -132,5 +140,18 @@ impl Runner for VisionSession {
 
     fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<ImageOutput>> {
         Ok(self.run_batch(input, batch)?.split())
+    }
+
+    /// A fresh session from the bundle's file, warmed with one image.
+    fn rebuild(&mut self) -> Result<()> {
+        let mut fresh = VisionSession {
+            session: (self.reopen)()?,
+            reopen: Box::new(|| Err(SeaError::Internal("not reopened".into()))),
+            input_len: self.input_len,
+            shape: self.shape,
+        };
+        fresh.run_batch(&vec![0.0; self.input_len], 1)?;
+        self.session = fresh.session;
+        Ok(())
     }
 }

@@ -251,9 +251,9 @@ impl Repository {
         self.find(name, version, true).map(|e| e.info().clone())
     }
 
-    /// Whether `name` at `version` (empty: any) answers requests now.
+    /// Whether `name` at `version` (empty: the latest) answers requests now.
     pub fn is_model_ready(&self, name: &str, version: &str) -> bool {
-        self.engine(name, version).is_ok()
+        self.engine(name, version).is_ok_and(|e| e.is_serving())
     }
 
     /// The ready versions of `name`, highest last.
@@ -286,9 +286,12 @@ impl Repository {
     pub fn is_ready(&self) -> bool {
         let table = self.read();
         let required = self.required.read().unwrap_or_else(|p| p.into_inner());
-        required
-            .iter()
-            .all(|n| table.get(n).and_then(latest_ready).is_some())
+        required.iter().all(|n| {
+            table
+                .get(n)
+                .and_then(latest_ready)
+                .is_some_and(|e| e.is_serving())
+        })
     }
 
     /// The models readiness waits for.

@@ -46,6 +46,12 @@ pub struct Metrics {
     /// `sea_inference_failures_total{kind}`: batches the model failed on (`error`: ONNX
     /// Runtime returned one, `panic`: the runner panicked and was contained).
     inference_failures: IntCounterVec,
+    /// `sea_instances_up`: model instances taking batches (an instance whose rebuild after a
+    /// failed batch failed is down).
+    instances_up: IntGaugeVec,
+    /// `sea_instance_rebuilds_total{result}`: instances rebuilt after a failed batch (ok,
+    /// failed).
+    instance_rebuilds: IntCounterVec,
     /// `sea_model_info{name,version,device}` = 1 for each model version being served.
     model_info: IntGaugeVec,
     /// `sea_ready`: 1 when every required model is warm and the server is not draining.
@@ -66,6 +72,7 @@ const MODEL: &[&str] = &["model", "version"];
 const REJECT_REASONS: [&str; 5] = ["overloaded", "deadline", "cancelled", "stale", "superseded"];
 const FAILURE_KINDS: [&str; 2] = ["error", "panic"];
 const CACHE_RESULTS: [&str; 2] = ["hit", "miss"];
+const REBUILD_RESULTS: [&str; 2] = ["ok", "failed"];
 
 /// A latency histogram of one model version.
 fn histogram(name: &str, help: &str) -> HistogramVec {
@@ -136,6 +143,19 @@ impl Metrics {
             &["model", "version", "kind"],
         )
         .expect("valid counter");
+        let instances_up = IntGaugeVec::new(
+            Opts::new("sea_instances_up", "Model instances taking batches"),
+            MODEL,
+        )
+        .expect("valid gauge");
+        let instance_rebuilds = IntCounterVec::new(
+            Opts::new(
+                "sea_instance_rebuilds_total",
+                "Instances rebuilt after a failed batch, by result (ok, failed)",
+            ),
+            &["model", "version", "result"],
+        )
+        .expect("valid counter");
         let model_info = IntGaugeVec::new(
             Opts::new("sea_model_info", "The model versions being served"),
             &["name", "version", "device"],
@@ -197,6 +217,8 @@ impl Metrics {
                 "sea_text_encode_duration_seconds",
                 "One run of the text encoder",
             ),
+            instances_up,
+            instance_rebuilds,
             model_info,
             ready: IntGauge::new("sea_ready", "1 when ready to serve").expect("valid gauge"),
             registry,
@@ -216,6 +238,8 @@ impl Metrics {
             Box::new(m.inference_failures.clone()),
             Box::new(m.text_encoded.clone()),
             Box::new(m.text_encode_seconds.clone()),
+            Box::new(m.instances_up.clone()),
+            Box::new(m.instance_rebuilds.clone()),
             Box::new(m.model_info.clone()),
             Box::new(m.ready.clone()),
             Box::new(m.connections.clone()),
@@ -251,6 +275,10 @@ impl Metrics {
         for r in CACHE_RESULTS {
             self.text_cache.with_label_values(&[model, version, r]);
         }
+        for r in REBUILD_RESULTS {
+            self.instance_rebuilds
+                .with_label_values(&[model, version, r]);
+        }
         self.model_info
             .with_label_values(&[model, version, device])
             .set(1);
@@ -264,6 +292,8 @@ impl Metrics {
             batch_size: self.batch_size.with_label_values(&l),
             queue_depth: self.queue_depth.with_label_values(&l),
             text_encoded: self.text_encoded.with_label_values(&l),
+            instances_up: self.instances_up.with_label_values(&l),
+            instance_rebuilds: self.instance_rebuilds.clone(),
             text_encode_seconds: self.text_encode_seconds.with_label_values(&l),
             rejected: self.rejected.clone(),
             text_cache: self.text_cache.clone(),
@@ -289,11 +319,13 @@ impl Metrics {
             let _ = h.remove_label_values(&l);
         }
         let _ = self.queue_depth.remove_label_values(&l);
+        let _ = self.instances_up.remove_label_values(&l);
         let _ = self.text_encoded.remove_label_values(&l);
         for (vec, extras) in [
             (&self.rejected, &REJECT_REASONS[..]),
             (&self.inference_failures, &FAILURE_KINDS[..]),
             (&self.text_cache, &CACHE_RESULTS[..]),
+            (&self.instance_rebuilds, &REBUILD_RESULTS[..]),
         ] {
             for e in extras {
                 let _ = vec.remove_label_values(&[model, version, e]);
@@ -331,6 +363,8 @@ pub struct ModelMetrics {
     pub queue_depth: IntGauge,
     pub text_encoded: IntCounter,
     pub text_encode_seconds: Histogram,
+    pub instances_up: IntGauge,
+    instance_rebuilds: IntCounterVec,
     rejected: IntCounterVec,
     text_cache: IntCounterVec,
     inference_failures: IntCounterVec,
@@ -349,6 +383,11 @@ impl ModelMetrics {
     /// `sea_text_cache_total{result}` of this model version.
     pub fn text_cache(&self, result: &str) -> IntCounter {
         self.child(&self.text_cache, result)
+    }
+
+    /// `sea_instance_rebuilds_total{result}` of this model version.
+    pub fn instance_rebuilds(&self, result: &str) -> IntCounter {
+        self.child(&self.instance_rebuilds, result)
     }
 
     /// `sea_inference_failures_total{kind}` of this model version.

@@ -26,12 +26,12 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(binary: Path, *extra: str):
-    """Starts `sea-serve serve` with models/sea-tiny on free loopback ports plus `extra`
-    flags and waits until it is ready: (process, HTTP address, gRPC address)."""
+def start_server(binary: Path, *extra: str, bundle: Path = BUNDLE):
+    """Starts `sea-serve serve` with `bundle` (models/sea-tiny) on free loopback ports plus
+    `extra` flags and waits until it is ready: (process, HTTP address, gRPC address)."""
     http, grpc_port = _port(), _port()
     proc = subprocess.Popen([str(binary), "serve", "--http-addr", f"127.0.0.1:{http}",
-                             "--grpc-addr", f"127.0.0.1:{grpc_port}", "--model", str(BUNDLE), *extra], cwd=REPO)
+                             "--grpc-addr", f"127.0.0.1:{grpc_port}", "--model", str(bundle), *extra], cwd=REPO)
     for _ in range(300):
         try:
             if urllib.request.urlopen(f"http://127.0.0.1:{http}/readyz", timeout=1).status == 200:

@@ -154,7 +154,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         r: Request<pb::ModelReadyRequest>,
     ) -> Result<Response<pb::ModelReadyResponse>, Status> {
         let r = r.into_inner();
-        let ready = self.state.engine(&r.name, &r.version).is_ok();
+        let ready = self.state.is_model_ready(&r.name, &r.version);
         Ok(Response::new(pb::ModelReadyResponse { ready }))
     }
 

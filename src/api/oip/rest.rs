@@ -250,7 +250,7 @@ async fn model_metadata_v(
 }
 
 fn ready(state: &AppState, name: &str, version: &str) -> Response {
-    let ok = state.engine(name, version).is_ok();
+    let ok = state.is_model_ready(name, version);
     let status = if ok {
         StatusCode::OK
     } else {
