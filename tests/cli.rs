@@ -195,20 +195,27 @@ fn wait_for(what: &str, mut done: impl FnMut() -> bool) {
     }
 }
 
-#[test]
-fn sighup_reloads_the_bundle_from_disk() {
-    let bundle = common::copy_bundle("sighup");
+/// `sea-serve serve` on `bundle` and free ports, once it answers: (process, HTTP port).
+fn serve(bundle: &std::path::Path) -> (std::process::Child, u16) {
     let (http, grpc) = (free_port(), free_port());
-    let mut child = Command::new(BIN)
+    let child = Command::new(BIN)
         .current_dir(repo())
         .args(["serve", "--http-addr", &format!("127.0.0.1:{http}")])
         .args(["--grpc-addr", &format!("127.0.0.1:{grpc}"), "--model"])
-        .arg(&bundle)
+        .arg(bundle)
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
     let url = format!("http://127.0.0.1:{http}/v1/model");
     wait_for("the server", || model_version(&url).is_some());
+    (child, http)
+}
+
+#[test]
+fn sighup_reloads_the_bundle_from_disk() {
+    let bundle = common::copy_bundle("sighup");
+    let (mut child, http) = serve(&bundle);
+    let url = format!("http://127.0.0.1:{http}/v1/model");
     assert_eq!(model_version(&url).as_deref(), Some("0.1.0"));
 
     let path = bundle.join("manifest.json");
@@ -264,17 +271,8 @@ fn predict_until(
 #[test]
 fn a_sighup_storm_while_the_bundle_is_rewritten_loses_no_request() {
     let bundle = common::copy_bundle("sighup-storm");
-    let (http, grpc) = (free_port(), free_port());
-    let mut child = Command::new(BIN)
-        .current_dir(repo())
-        .args(["serve", "--http-addr", &format!("127.0.0.1:{http}")])
-        .args(["--grpc-addr", &format!("127.0.0.1:{grpc}"), "--model"])
-        .arg(&bundle)
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let (mut child, http) = serve(&bundle);
     let url = format!("http://127.0.0.1:{http}/v1/model");
-    wait_for("the server", || model_version(&url).is_some());
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let clients: Vec<_> = (0..2)
         .map(|_| {

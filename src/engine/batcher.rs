@@ -465,7 +465,10 @@ mod tests {
         }
     }
 
-    fn submit(b: &Batcher<Faulty>, value: f32) -> oneshot::Receiver<Result<Inference<f32>>> {
+    fn submit<R: Runner<Output = f32>>(
+        b: &Batcher<R>,
+        value: f32,
+    ) -> oneshot::Receiver<Result<Inference<f32>>> {
         let (reply, rx) = oneshot::channel();
         b.submit(Job {
             slot: Some(b.reserve().unwrap()),
@@ -545,18 +548,7 @@ mod tests {
             max_queue_size: 4,
         };
         let b = Batcher::start(vec![Broken], cfg, metrics.clone()).unwrap();
-        let (reply, rx) = oneshot::channel();
-        b.submit(Job {
-            slot: Some(b.reserve().unwrap()),
-            input: vec![1.0],
-            enqueued: Instant::now(),
-            deadline: None,
-            freshness: Freshness::default(),
-            reply,
-            span: tracing::Span::none(),
-            waiting: tracing::Span::none(),
-        })
-        .unwrap();
+        let rx = submit(&b, 1.0);
         assert!(matches!(
             rx.await.unwrap(),
             Err(SeaError::InferenceFailed(_))
