@@ -5,6 +5,7 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -12,7 +13,8 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use crate::api::auth::ApiKey;
 use crate::api::state::EdgeConfig;
 use crate::engine::batcher::BatcherConfig;
-use crate::engine::{EngineConfig, ModelSettings};
+use crate::engine::budget::{MemoryBudget, request_bytes};
+use crate::engine::{EngineConfig, HeatmapFormat, HeatmapScope, ModelSettings};
 use crate::imaging::ImageLimits;
 use crate::model::LoadOptions;
 use crate::model::runtime::{DeviceChoice, RuntimeOptions};
@@ -98,6 +100,16 @@ pub struct ModelArgs {
     /// Longest `text` query accepted, in bytes.
     #[arg(long, env = "SEA_MAX_TEXT_BYTES", default_value_t = 512)]
     pub max_text_bytes: usize,
+    /// Largest heatmap rendered, in pixels (4 MP: 1920×1080 is not scaled): image-sized
+    /// heatmaps of bigger images are scaled down to it, keeping the aspect (their `scale`
+    /// says so); a larger `WxH` is refused.
+    #[arg(long, env = "SEA_MAX_HEATMAP_PIXELS", default_value_t = 4_194_304)]
+    pub max_heatmap_pixels: u64,
+    /// Memory for request data — decoded images and heatmaps as answered — shared by every
+    /// request and model, MiB; a request that does not fit now is refused (503
+    /// `over_budget`). 0: four images at --max-pixels (docs/reliability.md).
+    #[arg(long, env = "SEA_MEMORY_BUDGET_MB", default_value_t = 0)]
+    pub memory_budget_mb: u64,
 }
 
 /// Log output format.
@@ -337,8 +349,27 @@ impl ModelArgs {
                 default_deadline: None,
                 text_cache_size: self.text_cache_size,
                 max_text_bytes: self.max_text_bytes,
+                max_heatmap_pixels: self.max_heatmap_pixels.max(1),
             },
+            budget: Arc::new(MemoryBudget::new(self.memory_budget_bytes())),
         }
+    }
+
+    /// `--memory-budget-mb`, or by default room for four images of `--max-pixels` decoding
+    /// at once (with their top-1 PNG heatmaps at the heatmap limit).
+    pub fn memory_budget_bytes(&self) -> u64 {
+        if self.memory_budget_mb > 0 {
+            return self.memory_budget_mb << 20;
+        }
+        let one = request_bytes(
+            self.max_pixels,
+            self.max_heatmap_pixels.min(self.max_pixels),
+            HeatmapFormat::Png,
+            HeatmapScope::Top1,
+            1,
+            false,
+        );
+        4 * one
     }
 }
 

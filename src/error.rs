@@ -37,6 +37,11 @@ pub enum SeaError {
     /// The queue is full; retry after the given number of seconds.
     #[error("server overloaded: the request queue is full; retry after {retry_after_s}s")]
     Overloaded { retry_after_s: u32 },
+    /// The request's memory (decoded image, heatmaps) does not fit the memory budget now.
+    #[error(
+        "server over its memory budget: the request's image and heatmaps do not fit now; retry after {retry_after_s}s"
+    )]
+    OverBudget { retry_after_s: u32 },
     /// The model is not loaded and warm yet, or the server is draining.
     #[error("{0}")]
     NotReady(String),
@@ -91,6 +96,7 @@ impl SeaError {
             SeaError::UnknownWords(_) => "unknown_words",
             SeaError::NoTextEncoder(_) => "no_text_encoder",
             SeaError::Overloaded { .. } => "overloaded",
+            SeaError::OverBudget { .. } => "over_budget",
             SeaError::NotReady(_) => "not_ready",
             SeaError::DeadlineExceeded { .. } => "deadline_exceeded",
             SeaError::Stale { .. } => "stale",

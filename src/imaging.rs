@@ -264,6 +264,19 @@ pub fn raw_to_rgb(raw: &RawImage, limits: ImageLimits) -> Result<DynamicImage> {
     Ok(DynamicImage::ImageRgb8(img))
 }
 
+/// The size an input declares (its header, or a raw frame's), read without decoding;
+/// `None` when the header cannot be read (decoding then says why).
+pub fn declared_size(input: &ImageInput) -> Option<(u32, u32)> {
+    match input {
+        ImageInput::Raw(raw) => Some((raw.width, raw.height)),
+        ImageInput::Encoded(bytes) => ImageReader::new(Cursor::new(bytes))
+            .with_guessed_format()
+            .ok()?
+            .into_dimensions()
+            .ok(),
+    }
+}
+
 /// Decoded (or converted) + to_tensor, for either kind of input.
 pub fn preprocess_input(
     input: &ImageInput,

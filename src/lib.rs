@@ -13,6 +13,7 @@
 //!               └─ postprocess  pair scores, top-k, cosine maps, heatmaps, PNG
 //! ```
 
+pub mod alloc;
 pub mod api;
 pub mod config;
 pub mod engine;

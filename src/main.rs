@@ -3,6 +3,7 @@ use sea_serve::config::{Cli, Command};
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    sea_serve::alloc::tune();
     // Blocking-pool threads run decode and postprocessing: a few per core keep the cores
     // busy; hundreds (tokio's default limit) only add malloc arenas and memory.
     let runtime = tokio::runtime::Builder::new_multi_thread()

@@ -26,6 +26,7 @@ fn every_error() -> Vec<SeaError> {
         SeaError::UnknownWords(s()),
         SeaError::NoTextEncoder(s()),
         SeaError::Overloaded { retry_after_s: 1 },
+        SeaError::OverBudget { retry_after_s: 1 },
         SeaError::NotReady(s()),
         SeaError::DeadlineExceeded { waited_ms: 1 },
         SeaError::Stale {
@@ -55,6 +56,7 @@ fn every_error() -> Vec<SeaError> {
             | SeaError::UnknownWords(_)
             | SeaError::NoTextEncoder(_)
             | SeaError::Overloaded { .. }
+            | SeaError::OverBudget { .. }
             | SeaError::NotReady(_)
             | SeaError::DeadlineExceeded { .. }
             | SeaError::Stale { .. }

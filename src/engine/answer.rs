@@ -33,11 +33,14 @@ pub fn answer(
     r: &Ranked,
     beta: f32,
     options: &PredictOptions,
+    max_heatmap_pixels: u64,
 ) -> Prediction {
     let m = &spec.manifest;
     let raw = &r.raw;
     let out = &raw.inference.output;
-    let (w, h) = options.heatmap_size.resolve((raw.width, raw.height), spec);
+    let (w, h) = options
+        .heatmap_size
+        .resolve((raw.width, raw.height), spec, max_heatmap_pixels);
     let scale = (raw.width as f32 / w as f32, raw.height as f32 / h as f32);
     let render = |text: &[f32]| {
         let png = options.heatmap == HeatmapFormat::Png;
@@ -104,6 +107,7 @@ pub fn answer(
         predictions,
         query,
         batch_size: raw.inference.batch_size,
+        reservation: Default::default(),
         timing: Timing {
             queue: ms(raw.inference.queue),
             inference: ms(raw.inference.compute),

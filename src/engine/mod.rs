@@ -8,6 +8,7 @@
 
 mod answer;
 pub mod batcher;
+pub mod budget;
 mod info;
 pub mod intent;
 mod texts;
@@ -27,6 +28,7 @@ use crate::model::{self, LoadOptions, ModelSpec};
 use crate::telemetry::{self, Metrics, ModelMetrics};
 pub use batcher::Freshness;
 use batcher::{Batcher, BatcherConfig, Inference, Job};
+use budget::{MemoryBudget, Reservation};
 pub use info::{ModelInfo, PairInfo, Serving};
 pub use intent::{Intent, Ranking};
 use texts::TextQueries;
@@ -97,8 +99,18 @@ impl std::str::FromStr for HeatmapSize {
 }
 
 impl HeatmapSize {
-    /// (width, height) for an image of `image` size on `spec`'s model.
-    pub fn resolve(self, image: (u32, u32), spec: &ModelSpec) -> (u32, u32) {
+    /// (width, height) for an image of `image` size on `spec`'s model; sizes that follow
+    /// the image keep its aspect within `max_pixels` (`--max-heatmap-pixels`).
+    pub fn resolve(self, image: (u32, u32), spec: &ModelSpec, max_pixels: u64) -> (u32, u32) {
+        let (w, h) = image;
+        let pixels = u64::from(w) * u64::from(h);
+        let image = if pixels > max_pixels {
+            let s = (max_pixels as f64 / pixels as f64).sqrt();
+            let scale = |v: u32| ((f64::from(v) * s) as u32).max(1);
+            (scale(w), scale(h))
+        } else {
+            image
+        };
         match self {
             HeatmapSize::Image => image,
             HeatmapSize::Model => spec.input_size(),
@@ -255,6 +267,9 @@ pub struct Prediction {
     pub query: Option<QueryAnswer>,
     pub batch_size: usize,
     pub timing: Timing,
+    /// The memory budget held for this answer (released when the last clone is dropped,
+    /// after the edge has serialised it).
+    pub reservation: Reservation,
 }
 
 /// The network's outputs for one image, with the image's displayed (upright) size.
@@ -279,6 +294,8 @@ pub struct EngineConfig {
     pub text_cache_size: usize,
     /// Longest `text` accepted, in bytes.
     pub max_text_bytes: usize,
+    /// Largest heatmap rendered, in pixels: image-sized ones are scaled down to it.
+    pub max_heatmap_pixels: u64,
 }
 
 /// Everything needed to load a bundle into an engine (built once from the flags).
@@ -287,6 +304,8 @@ pub struct ModelSettings {
     pub runtime: RuntimeOptions,
     pub load: LoadOptions,
     pub engine: EngineConfig,
+    /// The memory budget every model of the server shares.
+    pub budget: Arc<MemoryBudget>,
 }
 
 /// The name and version a model is served under (a repository's folder names; for a
@@ -312,6 +331,7 @@ pub struct Engine {
     instances: usize,
     metrics: ModelMetrics,
     cfg: EngineConfig,
+    budget: Arc<MemoryBudget>,
 }
 
 fn ms(d: Duration) -> f64 {
@@ -339,6 +359,7 @@ impl Engine {
         dir: &Path,
         opts: &LoadOptions,
         cfg: EngineConfig,
+        budget: Arc<MemoryBudget>,
         id: Option<&ModelId>,
         metrics: &Metrics,
     ) -> Result<Engine> {
@@ -376,6 +397,7 @@ impl Engine {
             instances,
             metrics,
             cfg,
+            budget,
         })
     }
 
@@ -389,8 +411,9 @@ impl Engine {
     ) -> Result<Engine> {
         let runtime = Runtime::init(&settings.runtime)?;
         let (dir, load, cfg) = (dir.to_path_buf(), settings.load.clone(), settings.engine);
+        let budget = settings.budget.clone();
         tokio::task::spawn_blocking(move || {
-            Engine::load(&runtime, &dir, &load, cfg, id.as_ref(), &metrics)
+            Engine::load(&runtime, &dir, &load, cfg, budget, id.as_ref(), &metrics)
         })
         .await
         .map_err(SeaError::internal)?
@@ -458,6 +481,12 @@ impl Engine {
                     "heatmap_size must be within 1..={max} per side, got {w}x{h}"
                 )));
             }
+            let most = self.cfg.max_heatmap_pixels;
+            if u64::from(w) * u64::from(h) > most {
+                return Err(SeaError::BadOptions(format!(
+                    "heatmap_size {w}x{h} is over the server's {most} pixels (--max-heatmap-pixels)"
+                )));
+            }
         }
         let intent = intent::resolve(&self.spec, &o.intent, self.cfg.max_text_bytes)?;
         Ok((k, beta, intent))
@@ -470,6 +499,7 @@ impl Engine {
         span.record("top_k", k);
         span.record("model", self.info.name.as_str());
         let deadline = req.deadline;
+        let reservation = self.reserve_memory(&req, k, intent.text.is_some()).await?;
         // The image and the text query's embedding are computed side by side.
         let query = async {
             match &intent.text {
@@ -500,11 +530,11 @@ impl Engine {
             query,
         };
         let (spec, info) = (self.spec.clone(), self.info.clone());
-        let options = req.options;
+        let (options, max_heatmap) = (req.options, self.cfg.max_heatmap_pixels);
         let t1 = Instant::now();
         let preprocess = ranked.raw.preprocess;
         let mut prediction = tokio::task::spawn_blocking(move || {
-            answer::answer(&spec, &info, &ranked, beta, &options)
+            answer::answer(&spec, &info, &ranked, beta, &options, max_heatmap)
         })
         .instrument(tracing::info_span!("postprocess"))
         .await
@@ -513,6 +543,7 @@ impl Engine {
         self.metrics.postprocess_seconds.observe(post.as_secs_f64());
         prediction.timing.preprocess = ms(preprocess);
         prediction.timing.postprocess = ms(post);
+        prediction.reservation = reservation;
         telemetry::request::record_served(
             &prediction.model_name,
             prediction.timing.queue,
@@ -520,6 +551,39 @@ impl Engine {
             prediction.batch_size,
         );
         Ok(prediction)
+    }
+
+    /// Reserves what the request will hold (its decoded image and its heatmaps as answered)
+    /// from the server's memory budget, from the image's header, before any decoding.
+    async fn reserve_memory(
+        &self,
+        req: &PredictRequest,
+        k: usize,
+        text: bool,
+    ) -> Result<Reservation> {
+        let Some(size) = imaging::declared_size(&req.image) else {
+            return Ok(Reservation::default()); // decoding will say what is wrong
+        };
+        let o = &req.options;
+        let (hw, hh) = o
+            .heatmap_size
+            .resolve(size, &self.spec, self.cfg.max_heatmap_pixels);
+        let bytes = budget::request_bytes(
+            u64::from(size.0) * u64::from(size.1),
+            u64::from(hw) * u64::from(hh),
+            o.heatmap,
+            o.heatmaps,
+            k,
+            text,
+        );
+        self.budget
+            .reserve(bytes, req.deadline)
+            .await
+            .inspect_err(|e| {
+                if matches!(e, SeaError::OverBudget { .. }) {
+                    self.metrics.rejected("over_budget").inc();
+                }
+            })
     }
 
     /// The caption embeddings of candidates the bundle does not list (`ranking=heads`) whose

@@ -641,7 +641,7 @@ impl Repository {
             Ok(engine) => {
                 let _ = tokio::task::spawn_blocking(move || {
                     engine.shutdown();
-                    return_freed_memory();
+                    crate::alloc::return_freed_memory();
                 })
                 .await;
                 tracing::info!(model = %id, "model version unloaded, sessions freed");
@@ -668,14 +668,4 @@ fn latest_ready(versions: &BTreeMap<Version, Slot>) -> Option<Arc<Engine>> {
         Slot::Ready(e) => Some(e.clone()),
         _ => None,
     })
-}
-
-/// glibc keeps freed heap pages for reuse; after an unload they go back to the system, so
-/// RSS drops (the complaint Triton users have most about unloading).
-fn return_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only releases free memory of the allocator's own arenas.
-    unsafe {
-        libc::malloc_trim(0);
-    }
 }

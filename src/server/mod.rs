@@ -43,6 +43,8 @@ impl Server {
     /// Binds the listeners, starts serving at once (probes and metrics answer while the
     /// model loads) and loads the model in the background.
     pub async fn start(args: &ServeArgs) -> anyhow::Result<Server> {
+        let listeners = 2 + u64::from(args.admin_addr.is_some());
+        open_files_limit(listeners * args.max_connections as u64 + 256);
         let metrics = Arc::new(Metrics::new());
         let state = Arc::new(AppState::new(
             metrics.clone(),
@@ -162,6 +164,43 @@ impl Server {
             Err(_) => {
                 anyhow::bail!("drain timeout of {drain:?} passed with requests still in flight")
             }
+        }
+    }
+}
+
+/// Raises the soft open-files limit to the hard one (every connection is a descriptor, as is
+/// every model file), logs it, and warns when the connection limits could exhaust it.
+fn open_files_limit(needed: u64) {
+    #[cfg(unix)]
+    {
+        let mut lim = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        // SAFETY: getrlimit/setrlimit only read and write the struct passed in.
+        let limit = unsafe {
+            if libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) != 0 {
+                return;
+            }
+            if lim.rlim_cur < lim.rlim_max {
+                let raised = libc::rlimit {
+                    rlim_cur: lim.rlim_max,
+                    rlim_max: lim.rlim_max,
+                };
+                if libc::setrlimit(libc::RLIMIT_NOFILE, &raised) == 0 {
+                    lim = raised;
+                }
+            }
+            lim.rlim_cur
+        };
+        if limit < needed {
+            tracing::warn!(
+                limit,
+                needed,
+                "open-files limit below the connection limits: lower --max-connections or raise `ulimit -n`"
+            );
+        } else {
+            tracing::info!(limit, "open-files limit");
         }
     }
 }

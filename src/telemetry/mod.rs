@@ -35,7 +35,8 @@ pub struct Metrics {
     batch_size: HistogramVec,
     /// `sea_queue_depth`: images waiting now.
     queue_depth: IntGaugeVec,
-    /// `sea_rejected_total{reason}`: overloaded, deadline, cancelled, stale, superseded.
+    /// `sea_rejected_total{reason}`: overloaded, over_budget, deadline, cancelled, stale,
+    /// superseded.
     rejected: IntCounterVec,
     /// `sea_text_cache_total{result}`: text embeddings looked up in the cache (hit, miss).
     text_cache: IntCounterVec,
@@ -69,7 +70,14 @@ const LATENCY_BUCKETS: [f64; 16] = [
 
 /// The labels of every per-model family.
 const MODEL: &[&str] = &["model", "version"];
-const REJECT_REASONS: [&str; 5] = ["overloaded", "deadline", "cancelled", "stale", "superseded"];
+const REJECT_REASONS: [&str; 6] = [
+    "overloaded",
+    "over_budget",
+    "deadline",
+    "cancelled",
+    "stale",
+    "superseded",
+];
 const FAILURE_KINDS: [&str; 2] = ["error", "panic"];
 const CACHE_RESULTS: [&str; 2] = ["hit", "miss"];
 const REBUILD_RESULTS: [&str; 2] = ["ok", "failed"];

@@ -3,7 +3,7 @@
 # without LTO) on loopback, bounded in requests and time. Results: tests/load/results/*.csv,
 # summarised in docs/reliability.md.
 #
-#   tests/load/run.sh [capacity|overload|soak|shutdown|all]     (default: all)
+#   tests/load/run.sh [capacity|overload|soak|shutdown|idle|all]     (default: all)
 #   SOAK_SECONDS=600 (default) OVERLOAD_SECONDS=30 (default)
 #   SERVER_ARGS="--max-queue-size 16" SUFFIX=-queue16   extra server flags, results file suffix
 set -euo pipefail
@@ -81,4 +81,9 @@ if [[ $what == shutdown || $what == all ]]; then
   wait "$LOAD"
   echo "server exit status $rc, $(echo "$t1 - $t0 - 4" | bc) s after SIGTERM" | tee -a "$OUT/shutdown$SUFFIX.txt"
   [[ $rc == 0 ]] || { echo "server did not exit 0" >&2; exit 1; }
+fi
+
+if [[ $what == idle || $what == all ]]; then
+  # 10,000 idle connections at the connection limit (tests/load/idle.py).
+  python3 tests/load/idle.py "$BIN" "$OUT/idle$SUFFIX.csv"
 fi

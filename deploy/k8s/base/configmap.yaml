@@ -14,4 +14,8 @@ data:
   SEA_MAX_QUEUE_DELAY_US: "0"
   SEA_MAX_QUEUE_SIZE: "64"
   SEA_DRAIN_TIMEOUT_S: "20"
+  # Request data within the 512Mi limit beside the model (~100 MiB): decoded images and
+  # heatmaps of the requests in flight (docs/reliability.md); 24 MP images decode in 168 MB.
+  SEA_MEMORY_BUDGET_MB: "256"
+  SEA_MAX_PIXELS: "24000000"
   SEA_DRAIN_GRACE_MS: "500"

@@ -24,7 +24,9 @@ pub fn status_of(e: SeaError) -> Status {
         | SeaError::UnsupportedMediaType(_) => Status::invalid_argument(msg),
         SeaError::NoTextEncoder(_) => Status::failed_precondition(msg),
         SeaError::TooLarge(_) => Status::resource_exhausted(msg),
-        SeaError::Overloaded { .. } | SeaError::NotReady(_) => Status::unavailable(msg),
+        SeaError::Overloaded { .. } | SeaError::OverBudget { .. } | SeaError::NotReady(_) => {
+            Status::unavailable(msg)
+        }
         SeaError::DeadlineExceeded { .. } | SeaError::Stale { .. } | SeaError::ReadTimeout(_) => {
             Status::deadline_exceeded(msg)
         }

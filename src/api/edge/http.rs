@@ -26,7 +26,9 @@ pub fn status_of(e: &SeaError) -> StatusCode {
         | SeaError::BadText(_)
         | SeaError::UnknownWords(_)
         | SeaError::NoTextEncoder(_) => StatusCode::UNPROCESSABLE_ENTITY,
-        SeaError::Overloaded { .. } | SeaError::NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
+        SeaError::Overloaded { .. } | SeaError::OverBudget { .. } | SeaError::NotReady(_) => {
+            StatusCode::SERVICE_UNAVAILABLE
+        }
         SeaError::DeadlineExceeded { .. } | SeaError::Stale { .. } => StatusCode::GATEWAY_TIMEOUT,
         SeaError::Superseded => StatusCode::CONFLICT,
         SeaError::ReadTimeout(_) => StatusCode::REQUEST_TIMEOUT,
@@ -43,7 +45,9 @@ pub fn status_of(e: &SeaError) -> StatusCode {
 /// Seconds a client should wait before retrying, when the error says so.
 pub fn retry_after(e: &SeaError) -> Option<u32> {
     match e {
-        SeaError::Overloaded { retry_after_s } => Some(*retry_after_s),
+        SeaError::Overloaded { retry_after_s } | SeaError::OverBudget { retry_after_s } => {
+            Some(*retry_after_s)
+        }
         SeaError::NotReady(_) => Some(1),
         _ => None,
     }
@@ -79,9 +83,9 @@ pub struct ErrorBody {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorDetail {
     /// Stable machine code: `undecodable_image`, `bad_request`, `too_large`,
-    /// `unsupported_media_type`, `invalid_options`, `overloaded`, `not_ready`,
+    /// `unsupported_media_type`, `invalid_options`, `overloaded`, `over_budget`, `not_ready`,
     /// `deadline_exceeded`, `stale`, `superseded`, `request_timeout`, `unauthorized`,
-    /// `not_found`, `bad_bundle`,
+    /// `not_found`, `model_control_disabled`, `bad_bundle`,
     /// `runtime_unavailable`, `inference_failed`, `internal` (and the intent codes
     /// `unknown_label`, `unknown_pair`, `invalid_text`, `unknown_words`, `no_text_encoder`).
     pub code: String,

@@ -296,6 +296,9 @@ pub struct AffordanceResponse {
     pub query: Option<QueryJson>,
     pub batch_size: usize,
     pub timing_ms: TimingMs,
+    /// The memory budget the answer holds until it is serialised.
+    #[serde(skip)]
+    pub reservation: crate::engine::budget::Reservation,
 }
 
 /// Model name and version.
@@ -464,6 +467,7 @@ impl From<Prediction> for AffordanceResponse {
             timing_ms: p.timing.into(),
             predictions: p.predictions.into_iter().map(Into::into).collect(),
             query: p.query.map(Into::into),
+            reservation: p.reservation,
         }
     }
 }

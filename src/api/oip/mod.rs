@@ -416,7 +416,7 @@ pub async fn infer(
                 "heatmap_size: OIP returns one [B, H, W] tensor; use model, grid or WxH".into(),
             ));
         }
-        size => size.resolve((0, 0), &engine.spec),
+        size => size.resolve((0, 0), &engine.spec, u64::MAX),
     };
     if !wanted.contains(&"heatmap") && !wanted.contains(&QUERY_HEATMAP) {
         options.heatmap = HeatmapFormat::None;

@@ -1,0 +1,161 @@
+//! The memory budget: every request reserves what it will hold — its decoded image and its
+//! heatmaps as answered — before its image is decoded, from one budget the whole server
+//! shares (`--memory-budget-mb`). Requests that do not fit wait in arrival order (so a large
+//! one is not starved by a stream of small ones) for at most [`MEMORY_WAIT`] or their
+//! deadline, then get 503 `over_budget`; one that could never fit is 413. The reservation
+//! lives as long as the answer does, so it covers the edge's serialisation too.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+
+use super::{HeatmapFormat, HeatmapScope};
+use crate::error::{Result, SeaError};
+
+/// Bytes per decoded pixel budgeted for: the decoder's 8-bit RGBA output and the upright
+/// RGB copy the engine keeps while resizing.
+pub const DECODE_BYTES_PER_PIXEL: u64 = 7;
+
+/// Longest wait for memory before `over_budget`.
+pub const MEMORY_WAIT: Duration = Duration::from_secs(2);
+
+/// Accounting unit (semaphore permits are counted in KiB).
+const UNIT: u64 = 1024;
+
+/// The server's memory budget for request data.
+#[derive(Debug)]
+pub struct MemoryBudget {
+    total: u64,
+    free: Arc<Semaphore>,
+}
+
+/// Bytes held by one request until its answer is dropped (clones share it).
+#[derive(Debug, Clone, Default)]
+pub struct Reservation {
+    _held: Option<Arc<OwnedSemaphorePermit>>,
+}
+
+impl MemoryBudget {
+    /// A budget of `bytes`.
+    pub fn new(bytes: u64) -> MemoryBudget {
+        let units = (bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS as u64);
+        MemoryBudget {
+            total: units * UNIT,
+            free: Arc::new(Semaphore::new(units as usize)),
+        }
+    }
+
+    /// The budget in bytes.
+    pub fn total(&self) -> u64 {
+        self.total
+    }
+
+    /// Reserves `bytes`, waiting (in arrival order) until they fit, at most [`MEMORY_WAIT`]
+    /// and not past `deadline`; refuses with `TooLarge` when they exceed the whole budget and
+    /// `OverBudget` when the wait ends first.
+    pub async fn reserve(&self, bytes: u64, deadline: Option<Instant>) -> Result<Reservation> {
+        if bytes > self.total {
+            return Err(SeaError::TooLarge(format!(
+                "this request needs about {} MiB of memory (its decoded image and heatmaps), \
+                 more than the server's whole budget of {} MiB (--memory-budget-mb): send a \
+                 smaller image, fewer heatmaps or a smaller heatmap_size",
+                bytes >> 20,
+                self.total >> 20
+            )));
+        }
+        let units = bytes.div_ceil(UNIT).max(1) as u32;
+        let until = deadline.map_or(Instant::now() + MEMORY_WAIT, |d| {
+            d.min(Instant::now() + MEMORY_WAIT)
+        });
+        let acquire = self.free.clone().acquire_many_owned(units);
+        match tokio::time::timeout_at(until.into(), acquire).await {
+            Ok(Ok(permit)) => Ok(Reservation {
+                _held: Some(Arc::new(permit)),
+            }),
+            Ok(Err(closed)) => Err(SeaError::internal(closed)),
+            Err(_) => Err(SeaError::OverBudget { retry_after_s: 1 }),
+        }
+    }
+
+    /// Bytes held by requests now.
+    pub fn in_use(&self) -> u64 {
+        self.total - self.free.available_permits() as u64 * UNIT
+    }
+}
+
+/// Bytes per heatmap pixel as answered: float32 values (4), their little-endian copy (4),
+/// base64 (16/3) and the JSON body holding it, up to twice that while it grows (32/3).
+pub const VALUES_BYTES_PER_PIXEL: u64 = 24;
+/// The same for PNG: the 8-bit map and its PNG (at most 1 + 1), base64 (4/3), JSON (8/3).
+pub const PNG_BYTES_PER_PIXEL: u64 = 6;
+
+/// What one request will hold: its decoded image (`image` pixels) and its heatmaps of
+/// `heatmap` pixels each, as answered.
+pub fn request_bytes(
+    image: u64,
+    heatmap: u64,
+    format: HeatmapFormat,
+    scope: HeatmapScope,
+    top_k: usize,
+    text_query: bool,
+) -> u64 {
+    let per_heatmap = match format {
+        HeatmapFormat::Values => heatmap * VALUES_BYTES_PER_PIXEL,
+        HeatmapFormat::Png => heatmap * PNG_BYTES_PER_PIXEL,
+        HeatmapFormat::None => 0,
+    };
+    let heatmaps = match scope {
+        HeatmapScope::Top1 => 1,
+        HeatmapScope::All => top_k as u64,
+    } + u64::from(text_query);
+    image * DECODE_BYTES_PER_PIXEL + heatmaps * per_heatmap
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn reservations_wait_in_order_are_held_until_dropped_and_refused_beyond() {
+        let b = Arc::new(MemoryBudget::new(10 << 20));
+        let soon = Some(Instant::now() + Duration::from_millis(50));
+        let a = b.reserve(6 << 20, None).await.unwrap();
+        let shared = a.clone();
+        assert!(matches!(
+            b.reserve(6 << 20, soon).await,
+            Err(SeaError::OverBudget { .. })
+        ));
+        // A waiting large request is served before a later small one that would fit now.
+        let (b1, b2) = (b.clone(), b.clone());
+        let large =
+            tokio::spawn(async move { b1.reserve(8 << 20, None).await.map(|_| Instant::now()) });
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let small =
+            tokio::spawn(async move { b2.reserve(1 << 20, None).await.map(|_| Instant::now()) });
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        drop(a);
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        assert!(
+            !large.is_finished(),
+            "a clone still holds the first reservation"
+        );
+        drop(shared);
+        let (large, small) = (large.await.unwrap().unwrap(), small.await.unwrap().unwrap());
+        assert!(large <= small);
+        assert_eq!(b.in_use(), 0);
+        assert!(matches!(
+            b.reserve(11 << 20, None).await,
+            Err(SeaError::TooLarge(_))
+        ));
+    }
+
+    #[test]
+    fn heatmaps_dominate_when_asked_for_all_as_values() {
+        let fhd = 1920 * 1080;
+        let png = request_bytes(fhd, fhd, HeatmapFormat::Png, HeatmapScope::Top1, 5, false);
+        assert_eq!(png, fhd * 7 + fhd * 6);
+        let all = request_bytes(fhd, fhd, HeatmapFormat::Values, HeatmapScope::All, 10, true);
+        assert_eq!(all, fhd * 7 + 11 * fhd * 24);
+    }
+}

@@ -1,0 +1,231 @@
+//! The memory budget holds for any request mix: maximum-size images, raw frames and
+//! `heatmaps=all` requests at high concurrency keep the server's peak resident set (read from
+//! /proc) within the stated budget above its idle size, and every request is answered —
+//! computed, or refused with `over_budget` / `overloaded`.
+
+mod common;
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_sea-serve");
+const BUDGET_MB: u64 = 300;
+
+/// A field of /proc/PID/status, in MiB.
+fn status_mib(pid: u32, field: &str) -> f64 {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: f64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix(field))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap();
+    kb / 1024.0
+}
+
+/// The server process, killed when the test ends (also on failure).
+struct Killed(std::process::Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
+    let http = free_port();
+    let child = Command::new(BIN)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["serve", "--http-addr", &format!("127.0.0.1:{http}")])
+        .args(["--grpc-addr", &format!("127.0.0.1:{}", free_port())])
+        .args(["--max-pixels", "12000000", "--max-queue-size", "256"])
+        .args([
+            "--memory-budget-mb",
+            &BUDGET_MB.to_string(),
+            "--access-log",
+            "false",
+        ])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut child = Killed(child);
+    let base = format!("http://127.0.0.1:{http}");
+    let c = reqwest::Client::new();
+    let until = Instant::now() + Duration::from_secs(60);
+    let ready = |c: reqwest::Client, url: String| async move {
+        c.get(url).send().await.is_ok_and(|r| r.status() == 200)
+    };
+    while !ready(c.clone(), format!("{base}/readyz")).await {
+        assert!(Instant::now() < until, "not ready");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // The maximum image (12 MP), and a 1080p raw frame.
+    let big = common::encode(
+        &image::DynamicImage::ImageRgb8(common::gradient(4000, 3000)),
+        image::ImageFormat::Jpeg,
+    );
+    let frame = vec![128u8; 1920 * 1080 * 3];
+    let kinds: [(&str, &str, &[u8]); 3] = [
+        ("big-values", "heatmap=raw", &big),
+        ("big-png", "heatmap=png", &big),
+        (
+            "frame-all",
+            "pixel_format=rgb8&width=1920&height=1080&heatmap=raw&heatmaps=all&top_k=5",
+            &frame,
+        ),
+    ];
+    // Warm: one of each, alone.
+    for (kind, query, body) in kinds {
+        let ctype = if kind == "frame-all" {
+            "application/octet-stream"
+        } else {
+            "image/jpeg"
+        };
+        let (s, v) = common::post(
+            &c,
+            &format!("{base}/v1/affordance?{query}"),
+            ctype,
+            body.to_vec(),
+        )
+        .await;
+        assert_eq!(s, 200, "{kind}: {v}");
+    }
+    let idle = status_mib(child.0.id(), "VmRSS:");
+    let mut tasks = Vec::new();
+    for i in 0..24 {
+        let (kind, query, body) = kinds[i % 3];
+        let (c, url, body) = (
+            c.clone(),
+            format!("{base}/v1/affordance?{query}"),
+            body.to_vec(),
+        );
+        let ctype = if kind == "frame-all" {
+            "application/octet-stream"
+        } else {
+            "image/jpeg"
+        };
+        tasks.push(tokio::spawn(async move {
+            // Three requests, each retried (as Retry-After says) up to four times when refused.
+            let mut out = Vec::new();
+            for _ in 0..3 {
+                for _ in 0..5 {
+                    let r = c
+                        .post(&url)
+                        .header("content-type", ctype)
+                        .body(body.clone());
+                    let r = r.send().await.expect("every request is answered");
+                    let status = r.status().as_u16();
+                    let v: serde_json::Value = r.json().await.expect("a JSON answer");
+                    let code = v["error"]["code"].as_str().unwrap_or("").to_string();
+                    out.push((kind, status, code));
+                    if status == 200 {
+                        break;
+                    }
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                }
+            }
+            out
+        }));
+    }
+    let mut answers = Vec::new();
+    for t in tasks {
+        answers.extend(t.await.unwrap());
+    }
+    let peak = status_mib(child.0.id(), "VmHWM:");
+    let metrics = common::metrics_text(&c, &base).await;
+    let _ = child.0.kill();
+    let _ = child.0.wait();
+
+    let done = |k: &str| {
+        answers
+            .iter()
+            .filter(|(kind, s, _)| *kind == k && *s == 200)
+            .count()
+    };
+    eprintln!(
+        "{} answers; computed: big-values {}, big-png {}, frame-all {}",
+        answers.len(),
+        done("big-values"),
+        done("big-png"),
+        done("frame-all")
+    );
+    let over = answers.iter().filter(|a| a.2 == "over_budget").count();
+    eprintln!(
+        "idle RSS {idle:.0} MiB, peak {peak:.0} MiB, budget {BUDGET_MB} MiB, {over} refused over budget"
+    );
+    for (kind, status, code) in &answers {
+        let refused = *status == 503 && (code == "over_budget" || code == "overloaded");
+        assert!(*status == 200 || refused, "{kind}: {status} {code}");
+    }
+    for (kind, _, _) in kinds {
+        assert!(
+            answers.iter().any(|(k, s, _)| *k == kind && *s == 200),
+            "no {kind} computed"
+        );
+    }
+    assert!(over > 0, "the mix never reached the budget");
+    assert_eq!(
+        common::metric(&metrics, "sea_rejected_total{reason=\"over_budget\"}") as usize,
+        over
+    );
+    // Request bodies in flight (24 × up to 6.2 MB) are outside the budget: the margin.
+    // (Measured: idle 137 MiB, peak 440 MiB with a 300 MiB budget; 1.3 GiB without one.)
+    assert!(
+        peak < idle + BUDGET_MB as f64 * 1.5,
+        "peak {peak:.0} MiB over idle {idle:.0} + 1.5 × budget {BUDGET_MB}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn heatmaps_are_capped_and_a_request_over_the_whole_budget_is_413() {
+    let (server, base) =
+        common::start(&["--memory-budget-mb", "10", "--max-heatmap-pixels", "1000"]).await;
+    let c = reqwest::Client::new();
+    // 320×240 golden scene: its image-sized heatmap is scaled down to ≤ 1000 pixels.
+    let url = format!("{base}/v1/affordance?heatmap=raw");
+    let (status, v) = common::post(&c, &url, "image/jpeg", common::golden_image()).await;
+    assert_eq!(status, 200, "{v}");
+    let h = &v["predictions"][0]["heatmap"];
+    let (w, hh) = (h["width"].as_u64().unwrap(), h["height"].as_u64().unwrap());
+    assert!(w * hh <= 1000 && w * hh > 900, "{w}x{hh}");
+    assert_eq!((w, hh), (36, 27));
+    assert!(
+        (h["scale"][0].as_f64().unwrap() - 320.0 / 36.0).abs() < 1e-4,
+        "{h}"
+    );
+    // An explicit size over the cap is refused, naming the flag.
+    let url = format!("{base}/v1/affordance?heatmap_size=100x100");
+    let (status, v) = common::post(&c, &url, "image/jpeg", common::golden_image()).await;
+    assert_eq!(status, 422, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("--max-heatmap-pixels")
+    );
+    // 4 MP decode (28 MB) can never fit a 10 MiB budget: 413 saying what to shrink.
+    let big = common::encode(
+        &image::DynamicImage::ImageRgb8(common::gradient(2000, 2000)),
+        image::ImageFormat::Jpeg,
+    );
+    let (status, v) = common::post(&c, &format!("{base}/v1/affordance"), "image/jpeg", big).await;
+    assert_eq!(status, 413, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("--memory-budget-mb"),
+        "{v}"
+    );
+    assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
+    common::stop(server).await;
+}
