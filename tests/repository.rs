@@ -222,6 +222,12 @@ async fn explicit_load_and_unload_under_load_lose_nothing_of_the_other_model() {
         .await
         .unwrap();
     assert_eq!(r.status(), 404);
+    let v: Value = r.json().await.unwrap();
+    let msg = v["error"].as_str().unwrap();
+    assert!(
+        msg.contains("not in the repository (it has: alpha, beta)"),
+        "{msg}"
+    );
     for m in ["alpha", "beta"] {
         let r = c
             .post(format!("{base}/v2/repository/models/{m}/unload"))

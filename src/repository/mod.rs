@@ -519,7 +519,19 @@ impl Repository {
         how: Refresh,
     ) -> Result<()> {
         let dir = match dir {
-            None => return Err(self.not_found(name)),
+            None => {
+                let on_disk: Vec<String> = layout::scan(&self.source())
+                    .map(|d| d.into_keys().collect())
+                    .unwrap_or_default();
+                return Err(SeaError::NotFound(format!(
+                    "model {name:?} is not in the repository (it has: {})",
+                    if on_disk.is_empty() {
+                        "nothing".into()
+                    } else {
+                        on_disk.join(", ")
+                    }
+                )));
+            }
             Some(Err(e)) => return Err(e.clone()),
             Some(Ok(d)) => d,
         };
