@@ -14,7 +14,7 @@ use crate::api::auth::ApiKey;
 use crate::api::state::EdgeConfig;
 use crate::engine::batcher::BatcherConfig;
 use crate::engine::budget::{MemoryBudget, request_bytes};
-use crate::engine::{EngineConfig, HeatmapFormat, HeatmapScope, ModelSettings};
+use crate::engine::{EngineConfig, HeatmapFormat, HeatmapScope, ModelSettings, Shared};
 use crate::imaging::ImageLimits;
 use crate::model::LoadOptions;
 use crate::model::runtime::{DeviceChoice, RuntimeOptions};
@@ -351,7 +351,10 @@ impl ModelArgs {
                 max_text_bytes: self.max_text_bytes,
                 max_heatmap_pixels: self.max_heatmap_pixels.max(1),
             },
-            budget: Arc::new(MemoryBudget::new(self.memory_budget_bytes())),
+            shared: Shared {
+                budget: Arc::new(MemoryBudget::new(self.memory_budget_bytes())),
+                instances_changed: Default::default(),
+            },
         }
     }
 

@@ -105,6 +105,8 @@ struct Instances {
     up: AtomicUsize,
     out_of_service: AtomicUsize,
     down_because: Mutex<Option<String>>,
+    /// Signalled when an instance goes down or comes back.
+    changed: Mutex<Option<Arc<tokio::sync::Notify>>>,
 }
 
 /// Tries of a rebuild after a failed batch, with the wait before each.
@@ -163,6 +165,16 @@ impl<R: Runner> Batcher<R> {
             metrics,
             max_queue_delay: cfg.max_queue_delay,
         })
+    }
+
+    /// Signals `changed` whenever an instance goes down or comes back.
+    pub fn on_instances_changed(self, changed: Arc<tokio::sync::Notify>) -> Self {
+        *self
+            .instances
+            .changed
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()) = Some(changed);
+        self
     }
 
     /// Instances taking batches now (not rebuilding, not out of service).
@@ -291,6 +303,14 @@ impl<R: Runner> Worker<R> {
             self.instances.up.fetch_sub(1, Ordering::SeqCst) - 1
         };
         self.metrics.instances_up.set(n as i64);
+        let changed = self
+            .instances
+            .changed
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        if let Some(c) = changed.as_ref() {
+            c.notify_one();
+        }
     }
 
     /// Blocks for a first job, then gathers until the batch is full or its delay is over.

@@ -36,6 +36,13 @@ pub struct Reservation {
     _held: Option<Arc<OwnedSemaphorePermit>>,
 }
 
+impl Default for MemoryBudget {
+    /// No practical limit.
+    fn default() -> Self {
+        MemoryBudget::new(u64::MAX)
+    }
+}
+
 impl MemoryBudget {
     /// A budget of `bytes`.
     pub fn new(bytes: u64) -> MemoryBudget {

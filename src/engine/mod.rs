@@ -304,8 +304,16 @@ pub struct ModelSettings {
     pub runtime: RuntimeOptions,
     pub load: LoadOptions,
     pub engine: EngineConfig,
-    /// The memory budget every model of the server shares.
+    /// What every model of the server shares.
+    pub shared: Shared,
+}
+
+/// What the engines of one server share: the memory budget, and a signal that an
+/// instance went down or came back (readiness is recomputed on it).
+#[derive(Debug, Clone, Default)]
+pub struct Shared {
     pub budget: Arc<MemoryBudget>,
+    pub instances_changed: Arc<tokio::sync::Notify>,
 }
 
 /// The name and version a model is served under (a repository's folder names; for a
@@ -359,7 +367,7 @@ impl Engine {
         dir: &Path,
         opts: &LoadOptions,
         cfg: EngineConfig,
-        budget: Arc<MemoryBudget>,
+        shared: Shared,
         id: Option<&ModelId>,
         metrics: &Metrics,
     ) -> Result<Engine> {
@@ -388,7 +396,8 @@ impl Engine {
         )?;
         let info = Arc::new(info);
         let instances = sessions.len();
-        let batcher = Batcher::start(sessions, cfg.batcher, metrics.clone())?;
+        let batcher = Batcher::start(sessions, cfg.batcher, metrics.clone())?
+            .on_instances_changed(shared.instances_changed);
         Ok(Engine {
             spec: Arc::new(spec),
             info,
@@ -397,7 +406,7 @@ impl Engine {
             instances,
             metrics,
             cfg,
-            budget,
+            budget: shared.budget,
         })
     }
 
@@ -411,9 +420,9 @@ impl Engine {
     ) -> Result<Engine> {
         let runtime = Runtime::init(&settings.runtime)?;
         let (dir, load, cfg) = (dir.to_path_buf(), settings.load.clone(), settings.engine);
-        let budget = settings.budget.clone();
+        let shared = settings.shared.clone();
         tokio::task::spawn_blocking(move || {
-            Engine::load(&runtime, &dir, &load, cfg, budget, id.as_ref(), &metrics)
+            Engine::load(&runtime, &dir, &load, cfg, shared, id.as_ref(), &metrics)
         })
         .await
         .map_err(SeaError::internal)?

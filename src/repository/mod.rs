@@ -121,6 +121,11 @@ impl Repository {
         self.settings.poll_interval
     }
 
+    /// Signalled when an instance of any served model goes down or comes back.
+    pub fn instances_changed(&self) -> Arc<tokio::sync::Notify> {
+        self.settings.model.shared.instances_changed.clone()
+    }
+
     /// Start-up: loads what the control mode says and fixes the required models. Fails on
     /// the first model that cannot be loaded (Triton's `--exit-on-error`).
     pub async fn load_initial(&self) -> Result<Vec<Arc<ModelInfo>>> {

@@ -94,6 +94,7 @@ impl Server {
         let (health, grpc) =
             grpc::serve(grpc_config(args), state.clone(), incoming, stop.clone()).await?;
         tokio::spawn(follow_readiness(state.watch_ready(), health.clone()));
+        tokio::spawn(follow_instances(state.clone()));
         let st = state.clone();
         let dir = args.models_path().to_path_buf();
         let poll = stop.clone();
@@ -214,6 +215,15 @@ async fn poll_repository(state: Arc<AppState>, stop: CancellationToken) {
             _ = tokio::time::sleep(every) => {}
         }
         state.models.poll().await;
+        state.changed();
+    }
+}
+
+/// Recomputes readiness whenever a model instance goes down or comes back.
+async fn follow_instances(state: Arc<AppState>) {
+    let changed = state.models.instances_changed();
+    loop {
+        changed.notified().await;
         state.changed();
     }
 }

@@ -103,7 +103,7 @@ def test_a_failed_batch_fails_its_requests_and_the_instance_is_rebuilt(faulty):
     assert metric(http, 'sea_inference_failures_total{kind="error"}') == 1
     assert metric(http, 'sea_instance_rebuilds_total{result="ok"}') == 1
     assert metric(http, "sea_instances_up") == 1
-    assert status(f"http://{http}/readyz") == 200
+    assert status(f"http://{http}/readyz") == 200 and metric(http, "sea_ready") == 1
 
 
 def test_an_instance_that_cannot_be_rebuilt_takes_readiness_down(faulty):
@@ -122,3 +122,4 @@ def test_an_instance_that_cannot_be_rebuilt_takes_readiness_down(faulty):
     assert code == 503 and body["error"]["code"] == "not_ready", body
     assert "out of service" in body["error"]["message"] and "vision.onnx" in body["error"]["message"], body
     assert metric(http, "sea_instances_up") == 0
+    assert metric(http, "sea_ready") == 0  # the gauge (and gRPC health) follow, not only /readyz
