@@ -158,14 +158,6 @@ async fn device_auto_falls_back_to_the_cpu_and_says_so() {
     common::stop(server2).await;
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn model_version(url: &str) -> Option<String> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -197,7 +189,7 @@ fn wait_for(what: &str, mut done: impl FnMut() -> bool) {
 
 /// `sea-serve serve` on `bundle` and free ports, once it answers: (process, HTTP port).
 fn serve(bundle: &std::path::Path) -> (std::process::Child, u16) {
-    let (http, grpc) = (free_port(), free_port());
+    let (http, grpc) = (common::free_port(), common::free_port());
     let child = Command::new(BIN)
         .current_dir(repo())
         .args(["serve", "--http-addr", &format!("127.0.0.1:{http}")])

@@ -32,21 +32,13 @@ impl Drop for Killed {
     }
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
-    let http = free_port();
+    let http = common::free_port();
     let child = Command::new(BIN)
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args(["serve", "--http-addr", &format!("127.0.0.1:{http}")])
-        .args(["--grpc-addr", &format!("127.0.0.1:{}", free_port())])
+        .args(["--grpc-addr", &format!("127.0.0.1:{}", common::free_port())])
         .args(["--max-pixels", "12000000", "--max-queue-size", "256"])
         .args([
             "--memory-budget-mb",

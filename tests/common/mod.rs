@@ -324,3 +324,12 @@ pub async fn index(
         })
         .collect()
 }
+
+/// A loopback port free now (for a server spawned as a process).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
