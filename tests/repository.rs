@@ -302,6 +302,19 @@ async fn poll_follows_the_folder_and_refuses_broken_versions() {
     let (status, v) = predict(&c, format!("{base}/v1/affordance")).await;
     assert_eq!(status, 200, "{v}");
     assert_eq!(v["model"]["version"], "2");
+    // Removed versions: the broken one leaves the index; removing the served one brings
+    // back the highest left (1), and 2 is unloaded.
+    std::fs::remove_dir_all(root.join("gamma/3")).unwrap();
+    wait_for(&c, &base, "gamma", "3", "ABSENT").await;
+    std::fs::remove_dir_all(root.join("gamma/2")).unwrap();
+    wait_for(&c, &base, "gamma", "1", "READY").await;
+    wait_for(&c, &base, "gamma", "2", "ABSENT").await;
+    let (status, v) = predict(&c, format!("{base}/v1/affordance")).await;
+    assert_eq!(
+        (status, v["model"]["version"].as_str()),
+        (200, Some("1")),
+        "{v}"
+    );
     // A new model loads; a removed one unloads.
     common::add_version(&root, "delta", "1");
     wait_for(&c, &base, "delta", "1", "READY").await;
