@@ -247,6 +247,11 @@ async fn explicit_load_and_unload_under_load_lose_nothing_of_the_other_model() {
         .await
         .unwrap();
     assert_eq!(ready, serde_json::json!([]));
+    // A reload (SIGHUP's) re-reads what is served — nothing now — and loads nothing.
+    assert!(server.state.reload(None, None).await.unwrap().is_empty());
+    let e = server.state.reload(Some("beta"), None).await.unwrap_err();
+    assert_eq!(e.code(), "not_found");
+    assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 503);
     common::stop(server).await;
 }
 

@@ -195,10 +195,14 @@ impl Repository {
             }
         }
         let disk = layout::scan(&source)?;
+        let served: Vec<String> = self.read().keys().cloned().collect();
         let names: Vec<String> = match (name, &source) {
-            (Some(n), Source::Folder(_)) => vec![n.to_string()],
+            // A repository reloads what it serves (a reload is not a load).
+            (Some(n), Source::Folder(_)) if served.iter().any(|s| s == n) => vec![n.to_string()],
+            (Some(n), Source::Folder(_)) => return Err(self.not_found(n)),
+            (None, Source::Folder(_)) => served,
             // A lone bundle may have been renamed: its model is whatever the folder holds now.
-            _ => disk.keys().cloned().collect(),
+            (_, Source::Bundle(_)) => disk.keys().cloned().collect(),
         };
         for n in &names {
             self.refresh(n, disk.get(n), Refresh::Reload).await?;
