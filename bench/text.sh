@@ -21,7 +21,8 @@ MODELS=${SEA_BENCH_MODELS:-tiny base}
 TEXT="I%20will%20hold%20the%20knife"   # words sea-tiny's vocabulary knows
 URL=http://127.0.0.1:18080/v1/affordance
 wait_ready() { for _ in $(seq 600); do curl -sf "$1" >/dev/null && return 0; sleep 0.1; done; echo "not ready: $1" >&2; return 1; }
-metric() { curl -s http://127.0.0.1:18080/metrics | awk -v k="$1" '$1 == k {print $2}'; }
+# A metric's value, summed over its series (model-path families carry {model,version}).
+metric() { curl -s http://127.0.0.1:18080/metrics | awk -v k="$1" '{n = $1; sub(/\{.*/, "", n)} n == k {t += $2} END {print t + 0}'; }
 CSV=$OUT/text-query.csv
 echo "model,case,errors,latency_ms_p50,latency_ms_p99,req_per_s,encoder_ms_per_run" > "$CSV"
 for m in $MODELS; do

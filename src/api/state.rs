@@ -113,7 +113,7 @@ impl AppState {
     /// Whether `name` (empty: the default) at `version` (empty: the latest) answers
     /// requests now: loaded, an instance in service, not draining.
     pub fn is_model_ready(&self, name: &str, version: &str) -> bool {
-        self.engine(name, version).is_ok() && self.models.is_model_ready(name, version)
+        self.engine(name, version).is_ok_and(|e| e.is_serving())
     }
 
     /// A served model's metadata, for every transport: available whenever it is loaded

@@ -260,11 +260,6 @@ impl Repository {
         self.find(name, version, true).map(|e| e.info().clone())
     }
 
-    /// Whether `name` at `version` (empty: the latest) answers requests now.
-    pub fn is_model_ready(&self, name: &str, version: &str) -> bool {
-        self.engine(name, version).is_ok_and(|e| e.is_serving())
-    }
-
     /// The ready versions of `name`, highest last.
     pub fn ready_versions(&self, name: &str) -> Vec<String> {
         let table = self.read();
@@ -344,37 +339,27 @@ impl Repository {
             .collect()
     }
 
-    /// The names of the models with a ready version (for error messages).
-    pub fn served_names(&self) -> Vec<String> {
-        let table = self.read();
-        table
-            .iter()
-            .filter(|(_, vs)| latest_ready(vs).is_some())
-            .map(|(n, _)| n.clone())
-            .collect()
-    }
-
     /// The name of the routes without one, if the server has a default model.
     pub fn default_name(&self) -> Result<String> {
+        self.default_in(&self.read()).map(str::to_string)
+    }
+
+    /// The default model in `table`: `--default-model`, or the only served model.
+    fn default_in<'t>(&'t self, table: &'t Table) -> Result<&'t str> {
         if let Some(d) = &self.settings.default_model {
-            return Ok(d.clone());
+            return Ok(d);
         }
-        let table = self.read();
-        let served: Vec<&String> = table
-            .iter()
-            .filter(|(_, vs)| {
-                vs.values()
-                    .any(|s| matches!(s, Slot::Ready(_) | Slot::Unloading(_)))
-            })
-            .map(|(n, _)| n)
-            .collect();
-        match served[..] {
-            [only] => Ok(only.clone()),
-            [] => Err(SeaError::NotReady("no model is loaded".into())),
+        let mut served = table.iter().filter(|(_, vs)| {
+            vs.values()
+                .any(|s| matches!(s, Slot::Ready(_) | Slot::Unloading(_)))
+        });
+        match (served.next(), served.next()) {
+            (Some((only, _)), None) => Ok(only),
+            (None, _) => Err(SeaError::NotReady("no model is loaded".into())),
             _ => Err(SeaError::NotFound(format!(
                 "this server has several models and no default: name one (models: {}), or \
                  start it with --default-model",
-                self.served_names().join(", ")
+                ready_names(table).join(", ")
             ))),
         }
     }
@@ -447,26 +432,19 @@ impl Repository {
     }
 
     fn not_found(&self, name: &str) -> SeaError {
-        let names = self.served_names();
-        SeaError::NotFound(format!(
-            "model {name:?} is not served here (models: {})",
-            if names.is_empty() {
-                "none".into()
-            } else {
-                names.join(", ")
-            }
-        ))
+        not_found_in(&self.read(), name)
     }
 
+    /// One read of the table, no allocation on success (the request path).
     fn find(&self, name: &str, version: &str, unloading_too: bool) -> Result<Arc<Engine>> {
-        let name = if name.is_empty() {
-            self.default_name()?
-        } else {
-            name.to_string()
-        };
         let table = self.read();
-        let Some(versions) = table.get(&name) else {
-            return Err(self.not_found(&name));
+        let name = if name.is_empty() {
+            self.default_in(&table)?
+        } else {
+            name
+        };
+        let Some(versions) = table.get(name) else {
+            return Err(not_found_in(&table, name));
         };
         let unloading = || SeaError::NotReady(format!("model {name:?} is being unloaded"));
         let loading = || SeaError::NotReady(format!("model {name:?} is still loading"));
@@ -681,6 +659,27 @@ fn entry(name: &str, version: &Version, state: &str, reason: &str) -> IndexEntry
         state: state.to_string(),
         reason: reason.to_string(),
     }
+}
+
+/// The names of the models with a ready version (for error messages).
+fn ready_names(table: &Table) -> Vec<&str> {
+    table
+        .iter()
+        .filter(|(_, vs)| latest_ready(vs).is_some())
+        .map(|(n, _)| n.as_str())
+        .collect()
+}
+
+fn not_found_in(table: &Table, name: &str) -> SeaError {
+    let names = ready_names(table);
+    SeaError::NotFound(format!(
+        "model {name:?} is not served here (models: {})",
+        if names.is_empty() {
+            "none".into()
+        } else {
+            names.join(", ")
+        }
+    ))
 }
 
 /// The highest ready version.

@@ -82,6 +82,16 @@ const FAILURE_KINDS: [&str; 2] = ["error", "panic"];
 const CACHE_RESULTS: [&str; 2] = ["hit", "miss"];
 const REBUILD_RESULTS: [&str; 2] = ["ok", "failed"];
 
+/// A counter family with these labels.
+fn counter(name: &str, help: &str, labels: &[&str]) -> IntCounterVec {
+    IntCounterVec::new(Opts::new(name, help), labels).expect("valid counter")
+}
+
+/// A gauge family with these labels.
+fn gauge(name: &str, help: &str, labels: &[&str]) -> IntGaugeVec {
+    IntGaugeVec::new(Opts::new(name, help), labels).expect("valid gauge")
+}
+
 /// A latency histogram of one model version.
 fn histogram(name: &str, help: &str) -> HistogramVec {
     HistogramVec::new(
@@ -104,25 +114,22 @@ impl Metrics {
     /// Creates and registers every metric.
     pub fn new() -> Self {
         let registry = Registry::new();
-        let requests = IntCounterVec::new(
-            Opts::new("sea_requests_total", "Requests by route and status"),
+        let requests = counter(
+            "sea_requests_total",
+            "Requests by route and status",
             &["route", "status"],
-        )
-        .expect("valid counter");
+        );
         let request_seconds = HistogramVec::new(
             HistogramOpts::new("sea_request_duration_seconds", "Request latency by route")
                 .buckets(LATENCY_BUCKETS.to_vec()),
             &["route"],
         )
         .expect("valid histogram");
-        let stream_frames = IntCounterVec::new(
-            Opts::new(
-                "sea_stream_frames_total",
-                "Frames answered on PredictStream, by status",
-            ),
+        let stream_frames = counter(
+            "sea_stream_frames_total",
+            "Frames answered on PredictStream, by status",
             &["status"],
-        )
-        .expect("valid counter");
+        );
         let batch_size = HistogramVec::new(
             HistogramOpts::new("sea_batch_size", "Images per executed batch").buckets(vec![
                 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0,
@@ -130,58 +137,42 @@ impl Metrics {
             MODEL,
         )
         .expect("valid histogram");
-        let rejected = IntCounterVec::new(
-            Opts::new("sea_rejected_total", "Requests not computed, by reason"),
+        let rejected = counter(
+            "sea_rejected_total",
+            "Requests not computed, by reason",
             &["model", "version", "reason"],
-        )
-        .expect("valid counter");
-        let text_cache = IntCounterVec::new(
-            Opts::new(
-                "sea_text_cache_total",
-                "Text embedding cache lookups, by result (hit, miss)",
-            ),
+        );
+        let text_cache = counter(
+            "sea_text_cache_total",
+            "Text embedding cache lookups, by result (hit, miss)",
             &["model", "version", "result"],
-        )
-        .expect("valid counter");
-        let inference_failures = IntCounterVec::new(
-            Opts::new(
-                "sea_inference_failures_total",
-                "Batches the model failed on, by kind (error, panic)",
-            ),
+        );
+        let inference_failures = counter(
+            "sea_inference_failures_total",
+            "Batches the model failed on, by kind (error, panic)",
             &["model", "version", "kind"],
-        )
-        .expect("valid counter");
-        let instances_up = IntGaugeVec::new(
-            Opts::new("sea_instances_up", "Model instances taking batches"),
-            MODEL,
-        )
-        .expect("valid gauge");
-        let instance_rebuilds = IntCounterVec::new(
-            Opts::new(
-                "sea_instance_rebuilds_total",
-                "Instances rebuilt after a failed batch, by result (ok, failed)",
-            ),
+        );
+        let instances_up = gauge("sea_instances_up", "Model instances taking batches", MODEL);
+        let instance_rebuilds = counter(
+            "sea_instance_rebuilds_total",
+            "Instances rebuilt after a failed batch, by result (ok, failed)",
             &["model", "version", "result"],
-        )
-        .expect("valid counter");
-        let model_info = IntGaugeVec::new(
-            Opts::new("sea_model_info", "The model versions being served"),
+        );
+        let model_info = gauge(
+            "sea_model_info",
+            "The model versions being served",
             &["name", "version", "device"],
-        )
-        .expect("valid gauge");
-        let connections = IntGaugeVec::new(
-            Opts::new("sea_connections", "Open connections by listener"),
+        );
+        let connections = gauge(
+            "sea_connections",
+            "Open connections by listener",
             &["listener"],
-        )
-        .expect("valid gauge");
-        let connections_rejected = IntCounterVec::new(
-            Opts::new(
-                "sea_connections_rejected_total",
-                "Connections turned away at the connection limit, by listener",
-            ),
+        );
+        let connections_rejected = counter(
+            "sea_connections_rejected_total",
+            "Connections turned away at the connection limit, by listener",
             &["listener"],
-        )
-        .expect("valid counter");
+        );
         let m = Metrics {
             requests,
             stream_frames,
@@ -205,22 +196,19 @@ impl Metrics {
                 "Scores, captions and heatmaps",
             ),
             batch_size,
-            queue_depth: IntGaugeVec::new(
-                Opts::new("sea_queue_depth", "Images waiting in the batcher queue"),
+            queue_depth: gauge(
+                "sea_queue_depth",
+                "Images waiting in the batcher queue",
                 MODEL,
-            )
-            .expect("valid gauge"),
+            ),
             rejected,
             text_cache,
             inference_failures,
-            text_encoded: IntCounterVec::new(
-                Opts::new(
-                    "sea_text_encoded_total",
-                    "Texts run through the text encoder",
-                ),
+            text_encoded: counter(
+                "sea_text_encoded_total",
+                "Texts run through the text encoder",
                 MODEL,
-            )
-            .expect("valid counter"),
+            ),
             text_encode_seconds: histogram(
                 "sea_text_encode_duration_seconds",
                 "One run of the text encoder",
