@@ -10,9 +10,10 @@ ARG RUNTIME_IMAGE=debian:bookworm-slim
 FROM rust:1.95.0-slim-bookworm AS build
 ARG ORT=cpu
 # python3-pip: scripts/setup-ort.sh fetches ONNX Runtime's library from its PyPI wheel
-# (checksummed), as the project's own setup does.
+# (checksummed), as the project's own setup does; cmake + nasm build libjpeg-turbo
+# (scripts/setup-build.sh).
 RUN apt-get update \
- && apt-get install -y --no-install-recommends python3 python3-pip ca-certificates \
+ && apt-get install -y --no-install-recommends python3 python3-pip ca-certificates cmake nasm \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .

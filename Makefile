@@ -6,15 +6,19 @@ PY := .venv/bin/python
 TEST_PY := .venv-test/bin/python
 CARGO_ARGS ?=
 
-.PHONY: serve test test-gpu test-rust test-dist test-server-python test-python lint deny deny-advisories fuzz load setup-ort setup-venv setup-test-venv setup-browser model clean
+.PHONY: serve test test-gpu test-rust test-dist test-server-python test-python lint deny deny-advisories fuzz load setup-build setup-ort setup-venv setup-test-venv setup-browser model clean
 
-serve: setup-ort
+serve: setup-build setup-ort
 	cargo run $(CARGO_ARGS) --bin sea-serve -- serve
 
-test: setup-ort setup-test-venv lint deny test-rust test-dist test-server-python setup-venv test-python
+test: setup-build setup-ort setup-test-venv lint deny test-rust test-dist test-server-python setup-venv test-python
 
 setup-ort:
 	./scripts/setup-ort.sh
+
+# cmake and nasm, with which the turbojpeg crate builds libjpeg-turbo (apt where missing).
+setup-build:
+	./scripts/setup-build.sh
 
 # GPU-only checks: fails (never skips) on a machine without an NVIDIA GPU.
 test-gpu:
@@ -33,7 +37,7 @@ setup-browser:
 	./scripts/setup-browser.sh
 
 # The whole workspace: the server and sea-bench (every published figure came from it).
-lint: setup-test-venv
+lint: setup-build setup-test-venv
 	cargo fmt --all -- --check
 	cargo clippy --workspace --all-targets -- -D warnings
 	.venv-test/bin/hadolint Dockerfile
@@ -49,20 +53,20 @@ deny-advisories:
 	cargo deny check advisories
 
 # libFuzzer runs of every fuzz target (2 M executions each; see fuzz/run.sh). Not in `test`.
-fuzz: setup-ort
+fuzz: setup-build setup-ort
 	./fuzz/run.sh
 
 # Overload, soak (10 min) and graceful-shutdown tests (see tests/load/run.sh). Not in `test`.
-load: setup-ort
+load: setup-build setup-ort
 	./tests/load/run.sh
 
-test-rust: setup-ort
+test-rust: setup-build setup-ort
 	cargo test --workspace $(CARGO_ARGS)
 
 # The container image's build script, outside Docker (debug profile: the test build), and a
 # smoke run of its output as the image runs it.
 # (Outside the checkout, so nothing finds the repository's .ort/ by accident.)
-test-dist: setup-ort
+test-dist: setup-build setup-ort
 	PROFILE=dev DIST=/tmp/sea-serve-dist ./scripts/build-dist.sh
 	DIST=/tmp/sea-serve-dist ./scripts/smoke-dist.sh
 

@@ -101,6 +101,22 @@ fn bench(c: &mut Criterion) {
     c.bench_function("postprocess/png_encode640x480", |b| {
         b.iter(|| black_box(pp::png_gray(black_box(&map), 640, 480)))
     });
+    let blob: Vec<f32> = (0..gw * gh)
+        .map(|k| {
+            let (x, y) = (
+                (k % gw) as f32 - gw as f32 * 0.4,
+                (k / gw) as f32 - gh as f32 * 0.6,
+            );
+            0.6 * (-(x * x + y * y) / 4.0).exp() - 0.1
+        })
+        .collect();
+    let (pp::MapPixels::Gray8(blob_px), _) = pp::render(&blob, gw, gh, 1920, 1080, 0.5, true)
+    else {
+        unreachable!()
+    };
+    c.bench_function("postprocess/png_encode1920x1080_blob", |b| {
+        b.iter(|| black_box(pp::png_gray8(black_box(&blob_px), 1920, 1080)))
+    });
     for (w, h) in [(640usize, 480usize), (1920, 1080)] {
         c.bench_function(
             &format!("postprocess/heatmap{w}x{h}_png_separate_passes"),
@@ -113,16 +129,22 @@ fn bench(c: &mut Criterion) {
                 })
             },
         );
-        c.bench_function(&format!("postprocess/heatmap{w}x{h}_png_rendered"), |b| {
-            b.iter(|| {
-                let (px, s) = pp::render(black_box(&grid), gw, gh, w, h, 0.5, true);
-                let pp::MapPixels::Gray8(px) = px else {
-                    unreachable!()
-                };
-                black_box(s);
-                black_box(pp::png_gray8(&px, w as u32, h as u32))
-            })
-        });
+        // `grid` is noise (β leaves scattered cells); `blob` is shaped like a heatmap.
+        for (kind, g) in [("", &grid), ("_blob", &blob)] {
+            c.bench_function(
+                &format!("postprocess/heatmap{w}x{h}_png_rendered{kind}"),
+                |b| {
+                    b.iter(|| {
+                        let (px, s) = pp::render(black_box(g), gw, gh, w, h, 0.5, true);
+                        let pp::MapPixels::Gray8(px) = px else {
+                            unreachable!()
+                        };
+                        black_box(s);
+                        black_box(pp::png_gray8(&px, w as u32, h as u32))
+                    })
+                },
+            );
+        }
     }
     photos(c, &spec, limits);
 }

@@ -34,7 +34,7 @@ const LIMITS: ImageLimits = ImageLimits {
 
 /// Image bytes → decode (limits before decoding), EXIF, resize, normalise.
 pub fn image(data: &[u8]) {
-    if let Ok((pre, _)) = imaging::preprocess(data, LIMITS, preprocess_spec()) {
+    if let Ok(pre) = imaging::preprocess(data, LIMITS, preprocess_spec()) {
         let s = preprocess_spec();
         assert_eq!(pre.tensor.len(), 3 * (s.width * s.height) as usize);
         assert!(pre.width > 0 && pre.height > 0);

@@ -8,6 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PROFILE=${PROFILE:-release}
 DIST=${DIST:-dist}
+./scripts/setup-build.sh
 ./scripts/setup-ort.sh
 cargo build --locked --profile "$PROFILE" --bin sea-serve
 out=target/$([[ $PROFILE == dev ]] && echo debug || echo "$PROFILE")

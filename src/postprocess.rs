@@ -210,23 +210,49 @@ pub fn render(
             hi = hi.max(buf[x]);
         }
     }
-    let inv = 1.0 / (hi - lo + 1e-10);
+    let span = hi - lo + 1e-10;
+    let inv = 1.0 / span;
+    // Below `cut` a sample normalises under β and is 0; a lerp of two samples below it stays
+    // below it, so each output row is computed only between the first and last column where
+    // either of its two grid rows reaches it (less a margin for float rounding). Heatmaps
+    // are mostly below β: this skips most pixels, and rows with no such column entirely.
+    let cut = lo + beta * span - (1e-4 * span + 1e-6);
+    let reach: Vec<Option<(usize, usize)>> = (0..gh)
+        .map(|g| {
+            let r = &rows[g * w..(g + 1) * w];
+            Some((
+                r.iter().position(|&v| v >= cut)?,
+                r.iter().rposition(|&v| v >= cut)?,
+            ))
+        })
+        .collect();
     let mut values = if gray8 { Vec::new() } else { vec![0f32; w * h] };
     let mut gray = if gray8 { vec![0u8; w * h] } else { Vec::new() };
     let mut acc = StatsAcc::default();
     for y in 0..h {
+        let (y0, y1, _) = ys[y];
+        let cols = match (reach[y0], reach[y1]) {
+            (None, None) => None,
+            (Some(a), None) | (None, Some(a)) => Some(a),
+            (Some(a), Some(b)) => Some((a.0.min(b.0), a.1.max(b.1))),
+        };
+        let Some((x0, x1)) = cols else {
+            acc.add_zero_row(y);
+            continue;
+        };
         row(y, &mut buf);
-        for v in buf.iter_mut() {
+        let live = &mut buf[x0..=x1];
+        for v in live.iter_mut() {
             let n = (*v - lo) * inv;
             *v = if n < beta { 0.0 } else { n };
         }
-        acc.add_row(&buf, y);
+        acc.add_row(live, x0, y, w);
         if gray8 {
-            for (g, v) in gray[y * w..(y + 1) * w].iter_mut().zip(&buf) {
+            for (g, v) in gray[y * w + x0..=y * w + x1].iter_mut().zip(live.iter()) {
                 *g = (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
             }
         } else {
-            values[y * w..(y + 1) * w].copy_from_slice(&buf);
+            values[y * w + x0..=y * w + x1].copy_from_slice(live);
         }
     }
     let pixels = if gray8 {
@@ -246,24 +272,38 @@ struct StatsAcc {
 }
 
 impl StatsAcc {
-    fn add_row(&mut self, row: &[f32], y: usize) {
-        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        if self.peak.is_none_or(|(_, _, v)| max > v)
-            && let Some(x) = row.iter().position(|&v| v == max)
+    /// Columns `x0..x0 + live.len()` of row `y` (of `w`); the rest of the row is zero.
+    fn add_row(&mut self, live: &[f32], x0: usize, y: usize, w: usize) {
+        debug_assert!(x0 + live.len() <= w);
+        // Separate passes: each one vectorises, a fused loop with branches did not.
+        let max = live.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        // The first maximum in row-major order: if the row's maximum is 0, a zero left of
+        // `live` comes first.
+        if max <= 0.0 && x0 > 0 {
+            self.add_zero_row(y);
+        } else if self.peak.is_none_or(|(_, _, v)| max > v)
+            && let Some(x) = live.iter().position(|&v| v == max)
         {
-            self.peak = Some((x, y, max));
+            self.peak = Some((x0 + x, y, max));
         }
-        let n = row.iter().filter(|&&v| v > 0.0).count();
+        let n = live.iter().filter(|&&v| v > 0.0).count();
         if n == 0 {
             return;
         }
         self.nonzero += n;
-        let first = row.iter().position(|&v| v > 0.0).unwrap_or(0);
-        let last = row.iter().rposition(|&v| v > 0.0).unwrap_or(0);
+        let first = x0 + live.iter().position(|&v| v > 0.0).unwrap_or(0);
+        let last = x0 + live.iter().rposition(|&v| v > 0.0).unwrap_or(0);
         self.bbox = Some(match self.bbox {
             None => [first, y, last, y],
-            Some([x0, y0, x1, _]) => [x0.min(first), y0, x1.max(last), y],
+            Some([bx0, by0, bx1, _]) => [bx0.min(first), by0, bx1.max(last), y],
         });
+    }
+
+    /// A row of zeros.
+    fn add_zero_row(&mut self, y: usize) {
+        if self.peak.is_none_or(|(_, _, v)| 0.0 > v) {
+            self.peak = Some((0, y, 0.0));
+        }
     }
 
     fn finish(self, w: usize, h: usize) -> MapStats {
@@ -355,8 +395,18 @@ mod tests {
         .iter()
         .enumerate()
         {
-            let g = grid(gw, gh, i as u32 + 1);
-            for beta in [0.0, 0.5] {
+            // Noise, a single blob (a heatmap's usual shape: most rows skipped) and a flat map.
+            let blob: Vec<f32> = (0..gw * gh)
+                .map(|k| {
+                    let (x, y) = ((k % gw) as f32 - gw as f32 / 3.0, (k / gw) as f32 - 1.0);
+                    (-(x * x + y * y) / 3.0).exp()
+                })
+                .collect();
+            for (g, beta) in [0.0, 0.5, 0.9, 1.5]
+                .into_iter()
+                .flat_map(|b| [(grid(gw, gh, i as u32 + 1), b), (blob.clone(), b)])
+                .chain([(vec![0.25; gw * gh], 0.5), (vec![0.25; gw * gh], 0.0)])
+            {
                 let mut want = upsample(&g, gw, gh, w, h);
                 normalise_threshold(&mut want, beta);
                 let want_stats = stats(&want, w);

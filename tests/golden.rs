@@ -154,10 +154,10 @@ fn model_path_matches_golden_outputs() {
     }
 }
 
-/// The server's decode (zune-jpeg) + SIMD bilinear resize against PIL's (libjpeg): JPEG
-/// decoders differ by a level or two per pixel, so the tensors agree within 3 8-bit levels
-/// (3/255/std ≈ 0.053 after normalisation) and 0.3 levels on average; top-1 is identical and
-/// heatmaps agree within 0.05 except at the β cut.
+/// The server's decode (libjpeg-turbo, as PIL's) + SIMD bilinear resize against PIL's: the
+/// resizers round differently, so the tensors agree within 1.5 8-bit levels (measured: 1;
+/// 1.5/255/std ≈ 0.027 after normalisation) and 0.25 levels on average (measured 0.18);
+/// top-1 is identical and heatmaps agree within 0.05 except at the β cut.
 #[test]
 fn image_path_matches_golden() {
     let (spec, mut sessions, index) = load();
@@ -174,7 +174,7 @@ fn image_path_matches_golden() {
                 .join(case["image"].as_str().unwrap()),
         )
         .unwrap();
-        let (pre, _) =
+        let pre =
             sea_serve::imaging::preprocess(&bytes, limits, &spec.manifest.preprocess).unwrap();
         let want = npy(&format!("{name}.input.npy"));
         let d = max_diff(&pre.tensor, &want);
@@ -187,7 +187,7 @@ fn image_path_matches_golden() {
             / want.len() as f32;
         eprintln!("{name}: preprocessed tensor max diff {d:.4}, mean {mean:.5}");
         assert!(
-            d <= 0.054 && mean <= 0.3 / 255.0 / 0.224,
+            d <= 1.5 / 255.0 / 0.224 && mean <= 0.25 / 255.0 / 0.224,
             "{name}: preprocessed tensor differs by {d} (mean {mean})"
         );
         let out = sessions[0].run(&pre.tensor, 1).unwrap().remove(0);

@@ -57,8 +57,9 @@ def test_rust_and_python_agree_to_1e4(sea_serve_binary, lossless_split):
 
 
 def test_jpeg_split_agrees_within_decoder_differences(sea_serve_binary, small_data):
-    """On the JPEG originals the decoders differ (zune-jpeg vs libjpeg, ≤ 2 levels; see
-    docs/evaluation.md), so only the summary is compared, at the size of that effect."""
+    """On the JPEG originals both sides decode with libjpeg-turbo but resize differently
+    (≤ 1 level; see docs/evaluation.md), so only the summary is compared, at the size of that
+    effect."""
     py = sea_eval.evaluate(Bundle(BUNDLE), small_data, "Seen")
     rs = rust_eval(sea_serve_binary, small_data)
     for k in KEYS:

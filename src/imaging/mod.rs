@@ -1,6 +1,10 @@
 //! Image bytes → the model's input tensor: decode (size-checked before any pixel is
-//! decoded), EXIF orientation, RGB, SIMD bilinear resize (`fast_image_resize`, the same
+//! decoded; JPEGs through libjpeg-turbo, scaled in the DCT when the model needs fewer
+//! pixels), EXIF orientation, RGB, SIMD bilinear resize (`fast_image_resize`, the same
 //! antialiased filter as PIL's BILINEAR used in training), normalisation to NCHW floats.
+
+mod jpeg;
+mod raw;
 
 use std::io::Cursor;
 
@@ -8,8 +12,12 @@ use fast_image_resize::images::Image as FirImage;
 use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
 use image::{DynamicImage, ImageDecoder, ImageReader};
 
+use image::metadata::Orientation;
+
 use crate::error::{Result, SeaError};
 use serde::{Deserialize, Serialize};
+
+pub use raw::{PixelFormat, RawImage, raw_to_rgb};
 
 /// How an image becomes the model's input tensor (the manifest's `preprocess`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -33,8 +41,22 @@ pub struct ImageLimits {
     pub max_dimension: u32,
 }
 
-/// Decodes `bytes` into an upright 8-bit RGB image (EXIF orientation applied).
+/// Decodes `bytes` into an upright 8-bit RGB image (EXIF orientation applied), in full.
 pub fn decode(bytes: &[u8], limits: ImageLimits) -> Result<DynamicImage> {
+    decode_for(bytes, limits, None).map(|d| d.image)
+}
+
+/// A decoded image and the size it is shown at: its full upright size, even where the
+/// pixels are fewer because only `need` of them were asked for.
+pub struct Decoded {
+    pub image: DynamicImage,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// Decodes `bytes` upright; with `need` (upright width, height), a JPEG is decoded at the
+/// smallest DCT scale that keeps twice that many pixels (other formats decode in full).
+pub fn decode_for(bytes: &[u8], limits: ImageLimits, need: Option<(u32, u32)>) -> Result<Decoded> {
     if bytes.is_empty() {
         return Err(SeaError::BadImage(
             "empty image: the request carried no image bytes".into(),
@@ -43,21 +65,21 @@ pub fn decode(bytes: &[u8], limits: ImageLimits) -> Result<DynamicImage> {
     let reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| SeaError::BadImage(format!("cannot read image: {e}")))?;
-    match reader.format() {
+    let is_jpeg = match reader.format() {
         None => {
             return Err(SeaError::BadImage(
                 "not an image: expected JPEG, PNG, WebP, BMP, TIFF or GIF bytes".into(),
             ));
         }
-        // The JPEG decoder pads a cut-off stream with grey instead of failing; an end-of-image
+        // The JPEG decoders pad a cut-off stream with grey instead of failing; an end-of-image
         // marker (which cannot occur inside byte-stuffed entropy data) near the end tells.
         Some(image::ImageFormat::Jpeg) if !has_jpeg_eoi(bytes) => {
             return Err(SeaError::BadImage(
                 "truncated JPEG: no end-of-image marker".into(),
             ));
         }
-        _ => {}
-    }
+        Some(format) => format == image::ImageFormat::Jpeg,
+    };
     let mut decoder = reader
         .into_decoder()
         .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?;
@@ -71,17 +93,40 @@ pub fn decode(bytes: &[u8], limits: ImageLimits) -> Result<DynamicImage> {
     decoder
         .set_limits(lim)
         .map_err(|e| SeaError::TooLarge(format!("image exceeds limits: {e}")))?;
-    let orientation = decoder
-        .orientation()
-        .unwrap_or(image::metadata::Orientation::NoTransforms);
-    let mut img = DynamicImage::from_decoder(decoder)
-        .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?;
-    img.apply_orientation(orientation);
-    Ok(DynamicImage::ImageRgb8(img.into_rgb8()))
+    let orientation = decoder.orientation().unwrap_or(Orientation::NoTransforms);
+    let turns = matches!(
+        orientation,
+        Orientation::Rotate90
+            | Orientation::Rotate270
+            | Orientation::Rotate90FlipH
+            | Orientation::Rotate270FlipH
+    );
+    let turbo = if is_jpeg {
+        // `need` is upright; the stored image is before the orientation.
+        let need = need.map(|(nw, nh)| if turns { (nh, nw) } else { (nw, nh) });
+        let denom = need.map_or(1, |n| jpeg::scale_for((w, h), n));
+        jpeg::decode_rgb(bytes, (w, h), denom)
+            .inspect_err(|why| tracing::debug!(%why, "libjpeg-turbo declined; pure-Rust decoder"))
+            .ok()
+    } else {
+        None
+    };
+    let mut image = match turbo {
+        Some(rgb) => DynamicImage::ImageRgb8(rgb),
+        None => DynamicImage::from_decoder(decoder)
+            .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?,
+    };
+    image.apply_orientation(orientation);
+    let (width, height) = if turns { (h, w) } else { (w, h) };
+    Ok(Decoded {
+        image: DynamicImage::ImageRgb8(image.into_rgb8()),
+        width,
+        height,
+    })
 }
 
 /// The image's size within the limits, checked before any pixel is decoded.
-fn check_size(w: u32, h: u32, limits: ImageLimits) -> Result<()> {
+pub(crate) fn check_size(w: u32, h: u32, limits: ImageLimits) -> Result<()> {
     if w == 0 || h == 0 {
         return Err(SeaError::BadImage(format!("image has zero size ({w}x{h})")));
     }
@@ -149,57 +194,6 @@ pub struct Preprocessed {
     pub height: u32,
 }
 
-/// Pixel layouts of raw camera frames (ROS `sensor_msgs/Image` encodings).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PixelFormat {
-    Rgb8,
-    Bgr8,
-    Rgba8,
-    Bgra8,
-    Mono8,
-}
-
-impl PixelFormat {
-    /// Bytes per pixel.
-    pub fn channels(self) -> u32 {
-        match self {
-            PixelFormat::Rgb8 | PixelFormat::Bgr8 => 3,
-            PixelFormat::Rgba8 | PixelFormat::Bgra8 => 4,
-            PixelFormat::Mono8 => 1,
-        }
-    }
-}
-
-impl std::str::FromStr for PixelFormat {
-    type Err = SeaError;
-
-    fn from_str(s: &str) -> Result<Self> {
-        Ok(match s.trim() {
-            "rgb8" => PixelFormat::Rgb8,
-            "bgr8" => PixelFormat::Bgr8,
-            "rgba8" => PixelFormat::Rgba8,
-            "bgra8" => PixelFormat::Bgra8,
-            "mono8" => PixelFormat::Mono8,
-            other => {
-                return Err(SeaError::BadOptions(format!(
-                    "pixel_format {other:?}: expected rgb8, bgr8, rgba8, bgra8 or mono8"
-                )));
-            }
-        })
-    }
-}
-
-/// A raw frame: `height` rows of `row_stride` bytes, each starting with `width` pixels.
-#[derive(Debug, Clone)]
-pub struct RawImage {
-    pub width: u32,
-    pub height: u32,
-    pub format: PixelFormat,
-    /// Bytes per row (0: packed, `width × channels`).
-    pub row_stride: u32,
-    pub data: bytes::Bytes,
-}
-
 /// What a request carries: encoded bytes (JPEG, PNG, ...) or a raw frame.
 #[derive(Debug, Clone)]
 pub enum ImageInput {
@@ -219,51 +213,6 @@ impl From<Vec<u8>> for ImageInput {
     }
 }
 
-/// A raw frame as an RGB image, its sizes checked exactly (and against the limits) first.
-pub fn raw_to_rgb(raw: &RawImage, limits: ImageLimits) -> Result<DynamicImage> {
-    let (w, h) = (raw.width, raw.height);
-    check_size(w, h, limits)?;
-    let ch = raw.format.channels();
-    let packed = u64::from(w) * u64::from(ch);
-    let stride = if raw.row_stride == 0 {
-        packed
-    } else {
-        u64::from(raw.row_stride)
-    };
-    if stride < packed {
-        return Err(SeaError::BadImage(format!(
-            "row_stride {stride} is below width × channels = {w} × {ch} = {packed}"
-        )));
-    }
-    let want = stride * u64::from(h);
-    if raw.data.len() as u64 != want {
-        return Err(SeaError::BadImage(format!(
-            "raw frame holds {} bytes; row_stride × height = {stride} × {h} = {want}",
-            raw.data.len()
-        )));
-    }
-    let mut rgb = Vec::with_capacity(3 * (w as usize) * (h as usize));
-    for row in raw.data.chunks_exact(stride as usize) {
-        let px = &row[..packed as usize];
-        match raw.format {
-            PixelFormat::Rgb8 => rgb.extend_from_slice(px),
-            PixelFormat::Bgr8 => px
-                .chunks_exact(3)
-                .for_each(|p| rgb.extend([p[2], p[1], p[0]])),
-            PixelFormat::Rgba8 => px
-                .chunks_exact(4)
-                .for_each(|p| rgb.extend_from_slice(&p[..3])),
-            PixelFormat::Bgra8 => px
-                .chunks_exact(4)
-                .for_each(|p| rgb.extend([p[2], p[1], p[0]])),
-            PixelFormat::Mono8 => px.iter().for_each(|&v| rgb.extend([v, v, v])),
-        }
-    }
-    let img = image::RgbImage::from_raw(w, h, rgb)
-        .ok_or_else(|| SeaError::Internal("raw frame conversion lost pixels".into()))?;
-    Ok(DynamicImage::ImageRgb8(img))
-}
-
 /// The size an input declares (its header, or a raw frame's), read without decoding;
 /// `None` when the header cannot be read (decoding then says why).
 pub fn declared_size(input: &ImageInput) -> Option<(u32, u32)> {
@@ -277,40 +226,41 @@ pub fn declared_size(input: &ImageInput) -> Option<(u32, u32)> {
     }
 }
 
-/// Decoded (or converted) + to_tensor, for either kind of input.
+/// Decoded (or converted) + to_tensor, for either kind of input: what every transport runs.
 pub fn preprocess_input(
     input: &ImageInput,
     limits: ImageLimits,
     spec: &Preprocess,
 ) -> Result<Preprocessed> {
-    let img = match input {
-        ImageInput::Encoded(bytes) => decode(bytes, limits)?,
-        ImageInput::Raw(raw) => raw_to_rgb(raw, limits)?,
-    };
-    let mut tensor = Vec::new();
-    to_tensor(&img, spec, &mut Resizer::new(), &mut tensor)?;
-    Ok(Preprocessed {
-        tensor,
-        width: img.width(),
-        height: img.height(),
-    })
+    match input {
+        ImageInput::Encoded(bytes) => preprocess(bytes, limits, spec),
+        ImageInput::Raw(raw) => {
+            let image = raw_to_rgb(raw, limits)?;
+            let (width, height) = (image.width(), image.height());
+            tensor_of(
+                Decoded {
+                    image,
+                    width,
+                    height,
+                },
+                spec,
+            )
+        }
+    }
 }
 
-/// decode + to_tensor.
-pub fn preprocess(
-    bytes: &[u8],
-    limits: ImageLimits,
-    spec: &Preprocess,
-) -> Result<(Preprocessed, DynamicImage)> {
-    let img = decode(bytes, limits)?;
+/// Encoded bytes → the model's input, decoding no more pixels than it needs.
+pub fn preprocess(bytes: &[u8], limits: ImageLimits, spec: &Preprocess) -> Result<Preprocessed> {
+    let decoded = decode_for(bytes, limits, Some((spec.width, spec.height)))?;
+    tensor_of(decoded, spec)
+}
+
+fn tensor_of(decoded: Decoded, spec: &Preprocess) -> Result<Preprocessed> {
     let mut tensor = Vec::new();
-    to_tensor(&img, spec, &mut Resizer::new(), &mut tensor)?;
-    Ok((
-        Preprocessed {
-            tensor,
-            width: img.width(),
-            height: img.height(),
-        },
-        img,
-    ))
+    to_tensor(&decoded.image, spec, &mut Resizer::new(), &mut tensor)?;
+    Ok(Preprocessed {
+        tensor,
+        width: decoded.width,
+        height: decoded.height,
+    })
 }
