@@ -13,9 +13,11 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use super::{HeatmapFormat, HeatmapScope};
 use crate::error::{Result, SeaError};
 
-/// Bytes per decoded pixel budgeted for: the decoder's 8-bit RGBA output and the upright
-/// RGB copy the engine keeps while resizing.
-pub const DECODE_BYTES_PER_PIXEL: u64 = 7;
+/// Bytes per decoded pixel budgeted for, the larger of the decoders' peaks: libjpeg-turbo
+/// decoding a progressive 4:4:4 JPEG in full holds every DCT coefficient (2 bytes × 3
+/// components) beside its RGB output (3) — a scaled decode holds less; the pure-Rust decoders
+/// hold their 8-bit RGBA output and the upright RGB copy (7).
+pub const DECODE_BYTES_PER_PIXEL: u64 = 9;
 
 /// Longest wait for memory before `over_budget`.
 pub const MEMORY_WAIT: Duration = Duration::from_secs(2);
@@ -161,8 +163,8 @@ mod tests {
     fn heatmaps_dominate_when_asked_for_all_as_values() {
         let fhd = 1920 * 1080;
         let png = request_bytes(fhd, fhd, HeatmapFormat::Png, HeatmapScope::Top1, 5, false);
-        assert_eq!(png, fhd * 7 + fhd * 6);
+        assert_eq!(png, fhd * 9 + fhd * 6);
         let all = request_bytes(fhd, fhd, HeatmapFormat::Values, HeatmapScope::All, 10, true);
-        assert_eq!(all, fhd * 7 + 11 * fhd * 24);
+        assert_eq!(all, fhd * 9 + 11 * fhd * 24);
     }
 }
