@@ -6,6 +6,7 @@ use std::io::Cursor;
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder};
+use num_traits::Float;
 
 /// `v / |v|` (zero vector stays zero).
 pub fn unit(v: &[f32]) -> Vec<f32> {
@@ -46,48 +47,55 @@ pub fn top_k(scores: &[f64], k: usize) -> Vec<usize> {
     idx
 }
 
-/// Cosine similarity of each patch (rows of `patches`, width `dim`) with a unit text embedding.
-pub fn cosine_map(patches: &[f32], dim: usize, text_unit: &[f32]) -> Vec<f32> {
+/// Cosine similarity of each patch (rows of `patches`, width `dim`) with a unit text embedding,
+/// computed in `T`: f32 for the served maps, f64 for the scored ones (`eval`).
+pub fn cosine_map<T: Float>(patches: &[f32], dim: usize, text_unit: &[f32]) -> Vec<T> {
+    let of = |v: f32| T::from(v).unwrap_or_else(T::nan);
     patches
         .chunks_exact(dim)
         .map(|p| {
-            let (mut dot, mut nn) = (0f32, 0f32);
-            for (a, b) in p.iter().zip(text_unit) {
-                dot += a * b;
-                nn += a * a;
+            let (mut dot, mut nn) = (T::zero(), T::zero());
+            for (&a, &b) in p.iter().zip(text_unit) {
+                let a = of(a);
+                dot = dot + a * of(b);
+                nn = nn + a * a;
             }
-            dot / nn.sqrt().max(1e-12)
+            dot / nn.sqrt().max(of(1e-12))
         })
         .collect()
 }
 
 /// Source index and weight of output coordinate `dst` (PyTorch bilinear, align_corners=False).
-fn source(dst: usize, scale: f32, len: usize) -> (usize, usize, f32) {
-    let s = (scale * (dst as f32 + 0.5) - 0.5).max(0.0);
-    let i0 = (s as usize).min(len - 1);
+fn source<T: Float>(dst: usize, scale: T, len: usize) -> (usize, usize, T) {
+    let of = |v: f64| T::from(v).unwrap_or_else(T::nan);
+    let s = (scale * (of(dst as f64) + of(0.5)) - of(0.5)).max(T::zero());
+    let i0 = s.to_usize().unwrap_or(0).min(len - 1);
     let i1 = if i0 < len - 1 { i0 + 1 } else { i0 };
-    (i0, i1, s - i0 as f32)
+    (i0, i1, s - of(i0 as f64))
 }
 
-/// Bilinear upsampling of a `gw`×`gh` grid to `w`×`h` with half-pixel centres and edge clamp.
-/// Hand-written because it must equal PyTorch's `interpolate(align_corners=False)` (up to
-/// float rounding), which the model was trained and tested with; image resizers differ at
-/// the borders.
-pub fn upsample(grid: &[f32], gw: usize, gh: usize, w: usize, h: usize) -> Vec<f32> {
-    let (sx, sy) = (gw as f32 / w as f32, gh as f32 / h as f32);
-    let xs: Vec<(usize, usize, f32)> = (0..w).map(|x| source(x, sx, gw)).collect();
-    let mut out = vec![0f32; w * h];
-    let mut row = vec![0f32; gw];
+/// Bilinear upsampling of a `gw`×`gh` grid to `w`×`h` with half-pixel centres and edge clamp,
+/// in `T` (as PyTorch computes in the tensor's type). Hand-written because it must equal
+/// PyTorch's `interpolate(align_corners=False)` (up to float rounding), which the model was
+/// trained and tested with; image resizers differ at the borders.
+pub fn upsample<T: Float>(grid: &[T], gw: usize, gh: usize, w: usize, h: usize) -> Vec<T> {
+    let of = |v: usize| T::from(v).unwrap_or_else(T::nan);
+    let ratio = |a: usize, b: usize| of(a) / of(b);
+    let (sx, sy) = (ratio(gw, w), ratio(gh, h));
+    let xs: Vec<(usize, usize, T)> = (0..w).map(|x| source(x, sx, gw)).collect();
+    let one = T::one();
+    let mut out = vec![T::zero(); w * h];
+    let mut row = vec![T::zero(); gw];
     // Vertical pass on the small grid row first, then one lerp per output pixel (the
     // profile showed the per-pixel three-lerp form as the server's hottest function).
     for (y, out_row) in out.chunks_exact_mut(w).enumerate() {
         let (y0, y1, ly) = source(y, sy, gh);
         let (r0, r1) = (&grid[y0 * gw..(y0 + 1) * gw], &grid[y1 * gw..(y1 + 1) * gw]);
-        for ((t, a), b) in row.iter_mut().zip(r0).zip(r1) {
-            *t = (1.0 - ly) * a + ly * b;
+        for ((t, &a), &b) in row.iter_mut().zip(r0).zip(r1) {
+            *t = (one - ly) * a + ly * b;
         }
         for (o, &(x0, x1, lx)) in out_row.iter_mut().zip(&xs) {
-            *o = (1.0 - lx) * row[x0] + lx * row[x1];
+            *o = (one - lx) * row[x0] + lx * row[x1];
         }
     }
     out

@@ -41,14 +41,14 @@ def evaluate(bundle: Bundle, data: Path, split: str, batch: int = 32, limit: int
             scores = predict.pair_scores(la[i], lo[i], bundle.pair_index)
             best = predict.top_k(scores, 1)[0]
             gt = load_gt(s.gt, metrics.SIZE)
-            pred = metrics.to_eval_map(predict.cosine_grid(patches[i], bundle.text_embeds[best], bundle.grid))
+            pred = metrics.to_eval_map(predict.cosine_grid(patches[i], bundle.text_embeds[best], bundle.grid, np.float64))
             row = {"image": str(s.path), "action": s.action, "object": s.obj,
                    "pred_action": bundle.pairs[best][0], "pred_object": bundle.pairs[best][1],
                    **{f"top1_{k}": v for k, v in metrics.heatmap_metrics(pred, gt).items()},
                    **{f"centre_{k}": v for k, v in metrics.heatmap_metrics(centre, gt).items()}}
             if (s.action, s.obj) in bundle.pair_lookup:
                 gi = bundle.pair_lookup[(s.action, s.obj)]
-                gmap = metrics.to_eval_map(predict.cosine_grid(patches[i], bundle.text_embeds[gi], bundle.grid))
+                gmap = metrics.to_eval_map(predict.cosine_grid(patches[i], bundle.text_embeds[gi], bundle.grid, np.float64))
                 row.update({f"gt_{k}": v for k, v in metrics.heatmap_metrics(gmap, gt).items()})
             ra = [actions[j] for j in np.argsort(-la[i], kind="stable")]
             ro = [objects[j] for j in np.argsort(-lo[i], kind="stable")]

@@ -15,9 +15,9 @@ SIZE = 224
 
 
 def to_eval_map(grid: np.ndarray, size: int = SIZE) -> np.ndarray:
-    """[g,g] patch map → bilinear (half-pixel) to size x size → min-max (1e-10)."""
-    t = torch.from_numpy(np.ascontiguousarray(grid, np.float32))[None, None]
-    m = F.interpolate(t, size=(size, size), mode="bilinear", align_corners=False)[0, 0].double().numpy()
+    """[g,g] patch map → bilinear (half-pixel) to size x size → min-max (1e-10), in float64."""
+    t = torch.from_numpy(np.ascontiguousarray(grid, np.float64))[None, None]
+    m = F.interpolate(t, size=(size, size), mode="bilinear", align_corners=False)[0, 0].numpy()
     return (m - m.min()) / (m.max() - m.min() + 1e-10)
 
 

@@ -30,11 +30,13 @@ def top_k(scores: np.ndarray, k: int) -> list[int]:
     return sorted(range(len(scores)), key=lambda i: (-scores[i], i))[:k]
 
 
-def cosine_grid(patches: np.ndarray, text: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
-    """[N,D] patch embeddings, [D] text embedding → [gh,gw] cosine map."""
+def cosine_grid(patches: np.ndarray, text: np.ndarray, grid: tuple[int, int], dtype=np.float32) -> np.ndarray:
+    """[N,D] patch embeddings, [D] text embedding → [gh,gw] cosine map, computed in `dtype`
+    (float32 as served; float64 for the scored maps of `sea.eval`)."""
+    patches, text = patches.astype(dtype), text.astype(dtype)
     p = patches / np.maximum(np.linalg.norm(patches, axis=-1, keepdims=True), 1e-12)
     t = text / max(np.linalg.norm(text), 1e-12)
-    return (p @ t).reshape(grid).astype(np.float32)
+    return (p @ t).reshape(grid).astype(dtype)
 
 
 def upsample(grid_map: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -39,21 +39,23 @@ def lossless_split(small_data, tmp_path_factory) -> Path:
     return dst.parents[1]
 
 
-def test_rust_and_python_agree_to_1e4(sea_serve_binary, lossless_split):
+def test_rust_and_python_agree_to_2e5(sea_serve_binary, lossless_split):
+    """Both sides score maps in float64 from the cosine on; measured ≤ 9.3e-7 per image here
+    (≤ 3.6e-6 on the full split), the rest being the model's float32 outputs."""
     py = sea_eval.evaluate(Bundle(BUNDLE), lossless_split, "Seen")
     rs = rust_eval(sea_serve_binary, lossless_split)
     assert rs["images"] == py["images"] == 62
     for k in KEYS:
-        assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=1e-4), k
+        assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=2e-5), k
     rows = {r["image"]: r for r in rs["rows"]}
     for p in py["rows"]:
         r = rows[p["image"]]
         assert (r["pred_action"], r["pred_object"]) == (p["pred_action"], p["pred_object"])
         for k in KEYS:
-            assert r[k] == pytest.approx(p[k], abs=1e-4), (p["image"], k)
+            assert r[k] == pytest.approx(p[k], abs=2e-5), (p["image"], k)
     for a, g in py["per_action"].items():
         for k in KEYS:
-            assert rs["per_action"][a][k] == pytest.approx(g[k], abs=1e-4), (a, k)
+            assert rs["per_action"][a][k] == pytest.approx(g[k], abs=2e-5), (a, k)
 
 
 def test_jpeg_split_agrees_within_decoder_differences(sea_serve_binary, small_data):

@@ -23,17 +23,17 @@ pub struct MapScores {
 }
 
 /// A patch-grid map as the protocol scores it: bilinear (half-pixel) to 224×224, then
-/// min-max scaled with 1e-10 (no β threshold: the field scores continuous maps).
-pub fn eval_map(grid: &[f32], gw: usize, gh: usize) -> Vec<f64> {
+/// min-max scaled with 1e-10 (no β threshold: the field scores continuous maps). In f64 from
+/// the cosine on (the served maps are f32), so that on a tiny GT blob, where KLD's log
+/// magnifies every difference, Rust and Python still agree far inside the tolerance.
+pub fn eval_map(grid: &[f64], gw: usize, gh: usize) -> Vec<f64> {
     let up = pp::upsample(grid, gw, gh, SIZE, SIZE);
     let (lo, hi) = up
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
-            (lo.min(v as f64), hi.max(v as f64))
+            (lo.min(v), hi.max(v))
         });
-    up.iter()
-        .map(|&v| (v as f64 - lo) / (hi - lo + 1e-10))
-        .collect()
+    up.iter().map(|&v| (v - lo) / (hi - lo + 1e-10)).collect()
 }
 
 /// A ground-truth heatmap (8-bit gray, `w`×`h`) as the protocol reads it: /255, then

@@ -178,7 +178,7 @@ fn pair_of(spec: &ModelSpec, action: &str, object: &str) -> Option<usize> {
 fn grid_map(spec: &ModelSpec, raw: &RawOutput, pair: usize) -> Vec<f64> {
     let g = spec.manifest.grid;
     let out = &raw.inference.output;
-    let grid = pp::cosine_map(
+    let grid: Vec<f64> = pp::cosine_map(
         &out.patch_embeds,
         spec.embed_dim,
         &spec.pairs[pair].text_embed,
