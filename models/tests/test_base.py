@@ -51,3 +51,56 @@ def test_base_exports_with_parity(tmp_path):
     assert all(v <= 1e-4 for v in diffs.values()), diffs
     assert m["text"]["context_length"] == 77
     assert np.isfinite(list(diffs.values())).all()
+
+
+def test_base_trains_exports_and_serves(small_data, tmp_path, sea_serve_binary):
+    """The full-size path end to end: `base` (random init: no weights are reachable here)
+    trained for two steps at 224 px, exported with ONNX Runtime parity, loaded as a bundle,
+    and one request answered by the Rust server."""
+    import json
+    import socket
+    import subprocess
+    import time
+    import urllib.request
+
+    from sea import export as ex
+    from sea.bundle import Bundle
+    from sea.train import load_checkpoint, train
+
+    cfg = load_config("base", {"train.epochs": 1, "train.batch_size": 16})
+    r = train(cfg, small_data, tmp_path / "run", limit_per_pair=1, log=lambda s: None)
+    assert len(r["history"]) == 2 and all(np.isfinite(h["loss"]) for h in r["history"]), r["history"]
+    model, ck, tok = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    out = tmp_path / "bundle"
+    prov = {"synthetic": True, "data": str(small_data), "split": "Seen", "config": ck["config"], "commit": "test",
+            "metrics": {}, "version": "0.0.1", "description": "base, two training steps (test)"}
+    diffs = ex.export(model, tok, out, ck["actions"], ck["objects"], [tuple(p) for p in ck["pairs"]], prov,
+                      small_data, "Seen", int8=False)
+    assert all(v <= 1e-4 for v in diffs.values()), diffs
+    manifest = Bundle(out).manifest
+    assert manifest["preprocess"]["width"] == 224 and manifest["text"]["context_length"] == 77
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen([str(sea_serve_binary), "serve", "--model", str(out), "--http-addr", f"127.0.0.1:{port}",
+                               "--grpc-addr", "127.0.0.1:0"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        for _ in range(600):
+            try:
+                urllib.request.urlopen(url + "/readyz")
+                break
+            except OSError:
+                assert server.poll() is None, server.stderr.read().decode()
+                time.sleep(0.2)
+        image = next((small_data / "Seen" / "testset" / "egocentric").glob("*/*/*.jpg")).read_bytes()
+        req = urllib.request.Request(url + "/v1/affordance?top_k=3", data=image, headers={"content-type": "image/jpeg"})
+        answer = json.load(urllib.request.urlopen(req, timeout=60))
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert answer["model"]["name"] == manifest["name"] and len(answer["predictions"]) == 3
+    top = answer["predictions"][0]
+    assert top["heatmap"]["encoding"] == "png" and top["heatmap"]["data"]
+    assert (top["action"], top["object"]) in {(a["label"], o["label"]) for a in manifest["actions"] for o in manifest["objects"]}
