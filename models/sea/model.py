@@ -15,6 +15,7 @@ starts out as CLIP's own patch-text similarity.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -44,7 +45,13 @@ def _build_clip(cfg: Config) -> nn.Module:
     c = cfg.model.clip
     if c.get("open_clip_name"):
         pretrained = cfg.pretrained.clip or None
-        model = open_clip.create_model(c["open_clip_name"], pretrained=pretrained)
+        openai = _openai_clip_state_dict(pretrained) if pretrained and Path(pretrained).is_file() else None
+        if openai is not None:
+            # OpenAI's CLIP uses QuickGELU; open_clip's "ViT-B-16" alone would silently use GELU.
+            model = open_clip.create_model(c["open_clip_name"], pretrained=None, force_quick_gelu=True)
+            model.load_state_dict(openai, strict=True)
+        else:
+            model = open_clip.create_model(c["open_clip_name"], pretrained=pretrained)
     else:
         vision = dict(image_size=cfg.image_size, patch_size=c["patch_size"], width=c["vision_width"],
                       layers=c["vision_layers"], head_width=c["vision_width"] // c["vision_heads"])
@@ -53,6 +60,32 @@ def _build_clip(cfg: Config) -> nn.Module:
         model = open_clip.CLIP(embed_dim=c["embed_dim"], vision_cfg=vision, text_cfg=text)
     model.visual.output_tokens = True
     return model
+
+
+# Buffers that OpenAI's released CLIP files carry beside the weights (open_clip has none).
+_OPENAI_CLIP_BUFFERS = ("input_resolution", "context_length", "vocab_size")
+
+
+def _openai_clip_state_dict(path: str) -> dict | None:
+    """The weights of a CLIP file in OpenAI's format — their release is a TorchScript archive
+    (e.g. ViT-B-16.pt), or its state dict saved with `torch.save` — without OpenAI's extra
+    buffers; None for any other file (open_clip loads those itself)."""
+    import zipfile
+
+    sd = None
+    if zipfile.is_zipfile(path):
+        try:
+            sd = torch.jit.load(path, map_location="cpu").state_dict()
+        except RuntimeError:
+            sd = None  # a zip that is not TorchScript: torch.save's own format
+    if sd is None:
+        try:
+            sd = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception:
+            return None
+    if not isinstance(sd, dict) or "input_resolution" not in sd:
+        return None
+    return {k: v for k, v in sd.items() if k not in _OPENAI_CLIP_BUFFERS}
 
 
 def conv_stem(width: int, patch: int) -> nn.Sequential:

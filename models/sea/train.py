@@ -181,7 +181,7 @@ def load_checkpoint(path: Path):
     return model, ck, Tokenizer.from_str(ck["tokenizer"])
 
 
-def main(argv=None) -> None:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="tiny")
     p.add_argument("--data", type=Path, required=True)
@@ -189,9 +189,15 @@ def main(argv=None) -> None:
     p.add_argument("--split", choices=["Seen", "Unseen"])
     p.add_argument("--epochs", type=int)
     p.add_argument("--limit-per-pair", type=int, help="use at most N egocentric images per pair (smoke runs)")
-    p.add_argument("--pretrained-dino", default=None, help="timm model name or weights file for DINO-ViT")
-    p.add_argument("--pretrained-clip", default=None, help="open_clip pretrained tag or weights file for CLIP")
-    a = p.parse_args(argv)
+    p.add_argument("--pretrained-dino", default=None,
+                   help="timm model name, or a weights file (timm's, or DINO's released backbone .pth)")
+    p.add_argument("--pretrained-clip", default=None,
+                   help="open_clip pretrained tag, or a weights file (open_clip's, or OpenAI's released .pt)")
+    return p
+
+
+def overrides(a: argparse.Namespace) -> dict:
+    """The config overrides the command line asks for."""
     over = {}
     if a.split:
         over["train.split"] = a.split
@@ -201,7 +207,12 @@ def main(argv=None) -> None:
         over["pretrained.dino"] = a.pretrained_dino
     if a.pretrained_clip:
         over["pretrained.clip"] = a.pretrained_clip
-    cfg = load_config(a.config, over)
+    return over
+
+
+def main(argv=None) -> None:
+    a = parser().parse_args(argv)
+    cfg = load_config(a.config, overrides(a))
     r = train(cfg, a.data, a.out, a.limit_per_pair)
     print(f"trained in {r['seconds']:.0f}s; first loss {r['history'][0]['loss']:.3f}, last {r['history'][-1]['loss']:.3f}")
 

@@ -4,6 +4,7 @@ and export with ONNX Runtime parity (random init; real weights are not reachable
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from sea import world
 from sea.config import load_config
@@ -104,3 +105,68 @@ def test_base_trains_exports_and_serves(small_data, tmp_path, sea_serve_binary):
     top = answer["predictions"][0]
     assert top["heatmap"]["encoding"] == "png" and top["heatmap"]["data"]
     assert (top["action"], top["object"]) in {(a["label"], o["label"]) for a in manifest["actions"] for o in manifest["objects"]}
+
+
+def _dino_vits16_layout(seed: int) -> dict:
+    """A state dict with the key layout and shapes of DINO's released ViT-S/16 backbone
+    (`dino_deitsmall16_pretrain.pth`, facebookresearch/dino), written from that layout rather
+    than from timm, with random values."""
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *shape: torch.randn(*shape, generator=g) * 0.02  # noqa: E731
+    d, mlp = 384, 1536
+    sd = {"cls_token": r(1, 1, d), "pos_embed": r(1, 197, d), "patch_embed.proj.weight": r(d, 3, 16, 16),
+          "patch_embed.proj.bias": r(d), "norm.weight": 1 + r(d), "norm.bias": r(d)}
+    for i in range(12):
+        b = f"blocks.{i}."
+        sd |= {b + "norm1.weight": 1 + r(d), b + "norm1.bias": r(d), b + "attn.qkv.weight": r(3 * d, d),
+               b + "attn.qkv.bias": r(3 * d), b + "attn.proj.weight": r(d, d), b + "attn.proj.bias": r(d),
+               b + "norm2.weight": 1 + r(d), b + "norm2.bias": r(d), b + "mlp.fc1.weight": r(mlp, d),
+               b + "mlp.fc1.bias": r(mlp), b + "mlp.fc2.weight": r(d, mlp), b + "mlp.fc2.bias": r(d)}
+    return sd
+
+
+def _as_torchscript(sd: dict, path):
+    """Saves `sd` as a TorchScript archive, the container of OpenAI's CLIP release."""
+    root = nn.Module()
+    for key, t in sd.items():
+        *parts, name = key.split(".")
+        mod = root
+        for p in parts:
+            if not hasattr(mod, p):
+                mod.add_module(p, nn.Module())
+            mod = getattr(mod, p)
+        if t.dtype.is_floating_point:
+            mod.register_parameter(name, nn.Parameter(t))
+        else:
+            mod.register_buffer(name, t)
+    torch.jit.script(root).save(str(path))
+
+
+def test_original_format_checkpoints_load_through_the_flags(tmp_path):
+    """--pretrained-dino with DINO's original backbone file and --pretrained-clip with OpenAI's
+    CLIP file (TorchScript archive or its state dict, QuickGELU) load every weight."""
+    import open_clip
+
+    dino = _dino_vits16_layout(1)
+    torch.save(dino, tmp_path / "dino_deitsmall16_pretrain.pth")
+    ref = open_clip.create_model("ViT-B-16", pretrained=None, force_quick_gelu=True).state_dict()
+    openai = {k: torch.randn_like(v) if v.is_floating_point() else v for k, v in ref.items()}
+    openai |= {"input_resolution": torch.tensor(224), "context_length": torch.tensor(77),
+               "vocab_size": torch.tensor(49408)}
+    _as_torchscript(openai, tmp_path / "ViT-B-16.pt")
+    torch.save(openai, tmp_path / "ViT-B-16-state-dict.pt")
+    for clip_file in ("ViT-B-16.pt", "ViT-B-16-state-dict.pt"):
+        from sea import train
+
+        args = ["--config", "base", "--pretrained-dino", str(tmp_path / "dino_deitsmall16_pretrain.pth"),
+                "--pretrained-clip", str(tmp_path / clip_file)]
+        over = train.overrides(train.parser().parse_args([*args, "--data", "x", "--out", "y"]))
+        m = SEA(load_config("base", over), 3, 4)
+        for k, v in dino.items():
+            assert torch.equal(m.dino.state_dict()[k], v), k
+        got = m.clip.state_dict()
+        for k, v in openai.items():
+            if k not in ("input_resolution", "context_length", "vocab_size"):
+                assert torch.equal(got[k], v), (clip_file, k)
+        act = m.clip.transformer.resblocks[0].mlp.gelu
+        assert type(act).__name__ == "QuickGELU", type(act)
