@@ -36,6 +36,9 @@ train:
   optimizer: sgd               # the paper: SGD, lr 1e-3, weight decay 5e-4, batch 16, 20 epochs
   lr: 1.0e-3
   weight_decay: 5.0e-4
+  momentum: 0.0                # the paper names none (an addition if set)
   warmup_steps: 0
+  schedule: constant           # the paper names no schedule ("cosine" is an addition)
+  clip_grad_norm: 0.0          # off, as in the paper (an addition if > 0)
   threads: 2
 beta: 0.5

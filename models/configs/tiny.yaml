@@ -44,5 +44,8 @@ train:
   lr: 1.0e-3
   weight_decay: 0.05
   warmup_steps: 100
+  schedule: cosine             # additions to the paper's recipe, needed from scratch:
+  clip_grad_norm: 1.0          #   warm-up, cosine decay, gradient clipping
+  momentum: 0.0                # (SGD only)
   threads: 2
 beta: 0.5

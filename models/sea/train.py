@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from . import losses, tokenizer, world
 from .config import load_config
 from .dataset import load_gt, load_image, load_split, normalise
-from .model import SEA, minmax, patch_similarity
+from .model import SEA, ViewFeatures, minmax, patch_similarity
 
 
 def seed_everything(seed: int, threads: int) -> None:
@@ -93,14 +93,19 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
     model = SEA(cfg, len(prep.actions), len(prep.objects))
     params = [p for p in model.parameters() if p.requires_grad]
     t = cfg.train
+    # The paper: SGD, lr 1e-3, weight decay 5e-4, batch 16, 20 epochs (`base`). Momentum, a
+    # warm-up, cosine decay and gradient clipping are additions, each a config key (`tiny`
+    # needs them to train from scratch; models/README.md).
     if t.optimizer == "sgd":
-        opt = torch.optim.SGD(params, lr=t.lr, momentum=0.9, weight_decay=t.weight_decay)
+        opt = torch.optim.SGD(params, lr=t.lr, momentum=t.momentum, weight_decay=t.weight_decay)
     else:
         opt = torch.optim.AdamW(params, lr=t.lr, weight_decay=t.weight_decay)
     n = len(prep.ego)
     steps_per_epoch = math.ceil(n / t.batch_size)
     total = steps_per_epoch * t.epochs
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, t.warmup_steps)) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
+    assert t.schedule in ("constant", "cosine"), t.schedule
+    decay = (lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total) / total))) if t.schedule == "cosine" else (lambda s: 1.0)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, t.warmup_steps)) * decay(s))
     w = cfg.loss.weights
     gen = torch.Generator().manual_seed(cfg.seed)
     mean, std = cfg.preprocess.mean, cfg.preprocess.std
@@ -126,14 +131,21 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
             e_ego = losses.heatmap_weighted_embedding(h_ego, v_ego.patches)
             loss_cos = torch.zeros(())
             if prep.exo is not None:
-                exo_idx = [prep.exo_by_pair[int(p)][int(torch.randint(len(prep.exo_by_pair[int(p)]), (1,), generator=gen))] for p in pair]
+                # k exocentric images per egocentric one (drawn with replacement from its pair's),
+                # ego-major: image b*k + j is the j-th of ego b.
+                k = t.exo_per_ego
+                exo_idx = [prep.exo_by_pair[int(p)][int(j)] for p in pair
+                           for j in torch.randint(len(prep.exo_by_pair[int(p)]), (k,), generator=gen)]
                 exo = torch.from_numpy(normalise(prep.exo[exo_idx], mean, std))
                 v_exo = model.view(exo)
-                ja, jo = model.classify([v_exo, v_ego])
+                per_ego = lambda x: x.view(len(idx), k, *x.shape[1:])  # noqa: E731
+                views = [ViewFeatures(per_ego(v_exo.dino)[:, j], per_ego(v_exo.patches)[:, j]) for j in range(k)]
+                ja, jo = model.classify([*views, v_ego])
                 loss_a = 0.5 * (loss_a + F.cross_entropy(ja, prep.ego_action[idx]))
                 loss_o = 0.5 * (loss_o + F.cross_entropy(jo, prep.ego_object[idx]))
-                h_exo = minmax(patch_similarity(v_exo.patches, t_gt))
-                e_exo = losses.heatmap_weighted_embedding(h_exo, v_exo.patches)
+                h_exo = minmax(patch_similarity(v_exo.patches, t_gt.repeat_interleave(k, 0)))
+                # The paper's averaging: the k exocentric embeddings' mean is e_exo.
+                e_exo = per_ego(losses.heatmap_weighted_embedding(h_exo, v_exo.patches)).mean(1)
                 loss_cos = losses.cosine_margin(e_exo, e_ego, cfg.loss.alpha)
             caps = torch.stack([prep.caption_ids[int(i)][int(torch.randint(len(prep.caption_ids[int(i)]), (1,), generator=gen))] for i in idx])
             loss_con = losses.contrastive(e_ego, model.encode_text(caps), pair[:, None] == pair[None, :], cfg.loss.con_temperature, cfg.loss.con_eps)
@@ -146,7 +158,8 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
             loss = w.action * loss_a + w.object * loss_o + w.cos * loss_cos + w.con * loss_con + w.map * loss_map
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            if t.clip_grad_norm > 0:
+                torch.nn.utils.clip_grad_norm_(params, t.clip_grad_norm)
             opt.step()
             sched.step()
             step += 1

@@ -44,3 +44,17 @@ def test_training_is_deterministic(small_data, tmp_path):
     a = train(cfg(), small_data, tmp_path / "a", log=lambda s: None)["history"]
     b = train(cfg(), small_data, tmp_path / "b", log=lambda s: None)["history"]
     assert [x["loss"] for x in a] == [x["loss"] for x in b]
+
+
+def test_exo_per_ego_feeds_k_exocentric_images_per_egocentric_one(small_data, tmp_path, monkeypatch):
+    from sea.model import SEA
+
+    sizes = []
+    view = SEA.view
+    monkeypatch.setattr(SEA, "view", lambda self, image: sizes.append(len(image)) or view(self, image))
+    cfg = load_config("tiny", {"train.epochs": 1, "train.batch_size": 16, "train.exo_per_ego": 3})
+    h = train(cfg, small_data, tmp_path / "k3", log=lambda s: None)["history"]
+    assert all(np.isfinite(x["loss"]) and x["cos"] >= 0 for x in h)
+    # Each step: one egocentric batch, then 3× as many exocentric images.
+    ego, exo = sizes[0::2], sizes[1::2]
+    assert len(ego) == len(h) and [3 * e for e in ego] == exo, sizes
