@@ -10,20 +10,28 @@ use axum::extract::Request;
 use prost::Message;
 use sea_serve::api::native::grpc::{pb, request_options};
 use sea_serve::api::native::http::parse_request;
+use sea_serve::api::oip::rest::parse_infer;
 use sea_serve::api::state::EdgeConfig;
-use sea_serve::imaging::{self, ImageInput, ImageLimits};
+use sea_serve::imaging::{self, ImageInput, ImageLimits, PixelFormat, RawImage};
 use sea_serve::model::manifest::{Manifest, Preprocess};
+use sea_serve::model::text::Tokenizer;
+
+/// models/sea-tiny, from the fuzz crate or the server's tests.
+fn bundle_dir() -> std::path::PathBuf {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    ["models/sea-tiny", "../models/sea-tiny"]
+        .iter()
+        .map(|p| dir.join(p))
+        .find(|p| p.is_dir())
+        .expect("models/sea-tiny")
+}
 
 fn preprocess_spec() -> &'static Preprocess {
     static SPEC: OnceLock<Preprocess> = OnceLock::new();
     SPEC.get_or_init(|| {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-        let bundle = ["models/sea-tiny", "../models/sea-tiny"]
-            .iter()
-            .map(|p| dir.join(p))
-            .find(|p| p.is_dir())
-            .expect("models/sea-tiny");
-        Manifest::load(&bundle).expect("models/sea-tiny").preprocess
+        Manifest::load(&bundle_dir())
+            .expect("models/sea-tiny")
+            .preprocess
     })
 }
 
@@ -116,5 +124,98 @@ pub fn grpc_request(data: &[u8]) {
         let bytes = req.encode_to_vec();
         let again = pb::PredictRequest::decode(bytes.as_slice()).expect("re-decodes");
         assert_eq!(again.encode_to_vec(), bytes);
+    }
+}
+
+/// A raw camera frame → exact size checks → RGB → tensor. Input: width and height (u16 LE),
+/// pixel format (byte % 5), row stride (u16 LE, 0 = packed), then the pixel bytes. The
+/// oracle: a frame is accepted exactly when its sizes are consistent.
+pub fn raw_frame(data: &[u8]) {
+    let [w0, w1, h0, h1, f, s0, s1, pixels @ ..] = data else {
+        return;
+    };
+    let formats = [
+        PixelFormat::Rgb8,
+        PixelFormat::Bgr8,
+        PixelFormat::Rgba8,
+        PixelFormat::Bgra8,
+        PixelFormat::Mono8,
+    ];
+    let (w, h) = (
+        u16::from_le_bytes([*w0, *w1]),
+        u16::from_le_bytes([*h0, *h1]),
+    );
+    let format = formats[*f as usize % formats.len()];
+    let stride = u16::from_le_bytes([*s0, *s1]);
+    let raw = RawImage {
+        width: w.into(),
+        height: h.into(),
+        format,
+        row_stride: stride.into(),
+        data: bytes::Bytes::copy_from_slice(pixels),
+    };
+    let packed = usize::from(w) * format.channels() as usize;
+    let row = if stride == 0 { packed } else { stride.into() };
+    let consistent = w > 0
+        && h > 0
+        && u64::from(w) * u64::from(h) <= LIMITS.max_pixels
+        && row >= packed
+        && pixels.len() == row * usize::from(h);
+    let got = imaging::preprocess_input(&ImageInput::Raw(raw), LIMITS, preprocess_spec());
+    assert_eq!(
+        got.is_ok(),
+        consistent,
+        "w {w} h {h} stride {stride} len {}",
+        pixels.len()
+    );
+    if let Ok(pre) = got {
+        assert_eq!((pre.width, pre.height), (w.into(), h.into()));
+        assert!(pre.tensor.iter().all(|v| v.is_finite()));
+    }
+}
+
+/// An Open Inference Protocol infer body → JSON header, BYTES / UINT8 tensors (JSON data or
+/// Triton's binary extension), parameters and wanted outputs. Input: byte 0 bit 0 sends
+/// `Inference-Header-Content-Length` with the value of bytes 1..5 (u32 LE); the rest is the
+/// body. Raw frames it yields are converted (their size checks are the engine's next step).
+pub fn oip_request(data: &[u8]) {
+    let [flags, l0, l1, l2, l3, body @ ..] = data else {
+        return;
+    };
+    let mut headers = axum::http::HeaderMap::new();
+    if flags & 1 == 1 {
+        let n = u32::from_le_bytes([*l0, *l1, *l2, *l3]);
+        headers.insert("inference-header-content-length", n.into());
+    }
+    let body = bytes::Bytes::copy_from_slice(body);
+    if let Ok(infer) = parse_infer(&headers, &body) {
+        assert!(!infer.images.is_empty());
+        for image in &infer.images {
+            match image {
+                ImageInput::Encoded(b) => assert!(b.len() <= body.len()),
+                ImageInput::Raw(r) => {
+                    assert!(r.data.len() <= body.len());
+                    let _ = imaging::preprocess_input(image, LIMITS, preprocess_spec());
+                }
+            }
+        }
+    }
+}
+
+/// An intent query's text → sea-tiny's tokenizer: always exactly `context_length` ids, each
+/// in the vocabulary, and every unknown word it reports non-empty.
+pub fn intent_text(data: &[u8]) {
+    static TOKENIZER: OnceLock<Tokenizer> = OnceLock::new();
+    let tok = TOKENIZER.get_or_init(|| {
+        let dir = bundle_dir();
+        let m = Manifest::load(&dir).expect("models/sea-tiny");
+        Tokenizer::open(&dir, &m).expect("tokenizer")
+    });
+    let text = String::from_utf8_lossy(data);
+    if let Ok((ids, unknown)) = tok.encode(&text) {
+        assert_eq!(ids.len(), tok.context_length());
+        let vocab = tok.vocab_size() as i64;
+        assert!(ids.iter().all(|&i| (0..vocab).contains(&i)), "{ids:?}");
+        assert!(unknown.iter().all(|u| !u.is_empty()), "{unknown:?}");
     }
 }

@@ -27,19 +27,27 @@ fn replay(target: &str, run: fn(&[u8])) -> usize {
     n
 }
 
-#[test]
-fn image_inputs() {
-    assert!(replay("image", harness::image) >= 10);
-}
+/// A fuzz target: its name, what it runs, and the fewest inputs it must have.
+type Target = (&'static str, fn(&[u8]), usize);
 
+/// Every target's seeds and regressions.
 #[test]
-fn http_request_inputs() {
-    assert!(replay("http_request", harness::http_request) >= 5);
-}
-
-#[test]
-fn grpc_request_inputs() {
-    assert!(replay("grpc_request", harness::grpc_request) >= 3);
+fn every_target_replays() {
+    let targets: [Target; 6] = [
+        ("image", harness::image, 10),
+        ("http_request", harness::http_request, 5),
+        ("grpc_request", harness::grpc_request, 3),
+        ("raw_frame", harness::raw_frame, 7),
+        ("oip_request", harness::oip_request, 5),
+        ("intent_text", harness::intent_text, 5),
+    ];
+    for (target, run, fewest) in targets {
+        let n = replay(target, run);
+        assert!(
+            n >= fewest,
+            "{target}: {n} inputs, expected at least {fewest}"
+        );
+    }
 }
 
 /// Each image regression is an input the pipeline must refuse (the bug was accepting it:

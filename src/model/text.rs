@@ -42,6 +42,16 @@ impl Tokenizer {
         })
     }
 
+    /// Ids per text.
+    pub fn context_length(&self) -> usize {
+        self.context_length
+    }
+
+    /// Ids run from 0 to this (special tokens included).
+    pub fn vocab_size(&self) -> usize {
+        self.inner.get_vocab_size(true)
+    }
+
     /// Token ids of `text`, exactly `context_length` long: the tokenizer's own truncation
     /// and padding, then zero padding / truncation keeping the final token, should the
     /// file not set them.

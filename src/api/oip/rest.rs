@@ -424,6 +424,37 @@ fn images_of(req: &InferRequest, mut binary: Bytes) -> Result<Vec<ImageInput>, S
     Ok(images.into_iter().map(ImageInput::from).collect())
 }
 
+/// An infer request as read from its headers and body, every client-controlled part checked:
+/// the JSON header, the images it carries, its parameters and the outputs it wants.
+pub struct Infer {
+    request: InferRequest,
+    pub images: Vec<ImageInput>,
+    pub params: super::RequestParams,
+    pub wanted: Vec<&'static str>,
+}
+
+/// Parses an infer body (JSON, or JSON + binary tail with `Inference-Header-Content-Length`).
+pub fn parse_infer(headers: &HeaderMap, body: &Bytes) -> Result<Infer, SeaError> {
+    let (head, binary) = split_body(headers, body)?;
+    let request: InferRequest = serde_json::from_slice(&head)
+        .map_err(|e| SeaError::BadRequest(format!("invalid inference request JSON: {e}")))?;
+    let images = images_of(&request, binary)?;
+    let params = super::options(
+        request
+            .parameters
+            .iter()
+            .map(|(k, v)| (k.as_str(), param(v))),
+    )?;
+    let names: Vec<String> = request.outputs.iter().map(|o| o.name.clone()).collect();
+    let wanted = super::wanted_outputs(&names, &params.options)?;
+    Ok(Infer {
+        request,
+        images,
+        params,
+        wanted,
+    })
+}
+
 async fn infer(
     State(s): State<Arc<AppState>>,
     Path(name): Path<String>,
@@ -462,18 +493,12 @@ async fn run_infer(
     let (parts, body) = req.into_parts();
     let header_budget = header_budget(&parts.headers)?;
     let body = read_body(&state.edge, Body::new(body)).await?;
-    let (head, binary) = split_body(&parts.headers, &body)?;
-    let request: InferRequest = serde_json::from_slice(&head)
-        .map_err(|e| SeaError::BadRequest(format!("invalid inference request JSON: {e}")))?;
-    let images = images_of(&request, binary)?;
-    let params = super::options(
-        request
-            .parameters
-            .iter()
-            .map(|(k, v)| (k.as_str(), param(v))),
-    )?;
-    let names: Vec<String> = request.outputs.iter().map(|o| o.name.clone()).collect();
-    let wanted = super::wanted_outputs(&names, &params.options)?;
+    let Infer {
+        request,
+        images,
+        params,
+        wanted,
+    } = parse_infer(&parts.headers, &body)?;
     let all_binary = request
         .parameters
         .get("binary_data_output")
