@@ -52,7 +52,7 @@ deny-advisories:
 	command -v cargo-deny >/dev/null || cargo install --locked cargo-deny
 	cargo deny check advisories
 
-# libFuzzer runs of every fuzz target (2 M executions each; see fuzz/run.sh). Not in `test`.
+# libFuzzer runs of every fuzz target (30 minutes each, FUZZ_SECONDS; see fuzz/run.sh). Not in `test`.
 fuzz: setup-build setup-ort
 	./fuzz/run.sh
 

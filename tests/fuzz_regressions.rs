@@ -67,3 +67,25 @@ fn image_regressions_stay_refused() {
     }
     assert!(n >= 3);
 }
+
+/// The real-size seeds (fuzz/make-seeds.sh: sample photographs in every encoding the server
+/// accepts, and the rarer variants) all decode: each is a decoder path that must keep working.
+#[test]
+fn photo_seeds_decode() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/image");
+    let mut n = 0;
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.file_name()
+            .is_some_and(|f| f.to_string_lossy().starts_with("photo_"))
+        {
+            assert!(
+                !harness::image_is_refused(&std::fs::read(&p).unwrap()),
+                "{} is refused",
+                p.display()
+            );
+            n += 1;
+        }
+    }
+    assert!(n >= 16, "{n} photo seeds");
+}
