@@ -2,6 +2,8 @@
 //! (`fuzz/fuzz_targets/*.rs`) and by `cargo test`, which replays the seeds and every
 //! regression input (`tests/fuzz_regressions.rs`). A panic or a failed assertion is a bug.
 
+#![allow(dead_code)] // each fuzz target uses one of these functions
+
 use std::sync::OnceLock;
 use std::time::Duration;
 

@@ -10,7 +10,21 @@ mod harness;
 
 use libfuzzer_sys::{fuzz_mutator, fuzz_target, fuzzer_mutate};
 
-fuzz_target!(|data: &[u8]| harness::image(data));
+fuzz_target!(
+    init: {
+        // png 0.18.1 panics on a PLTE chunk whose length is not a multiple of 3; the server
+        // contains decoder panics (`imaging::contained`, a 400), so let that one unwind to the
+        // containment and keep fuzzing; every other panic aborts (a crash) as libFuzzer's does.
+        let abort = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            let known = info.location().is_some_and(|l| l.file().contains("/png-0.18.1/src/decoder/transform/palette.rs"));
+            if !known {
+                abort(info);
+            }
+        }));
+    },
+    |data: &[u8]| harness::image(data)
+);
 
 fuzz_mutator!(|data: &mut [u8], size: usize, max_size: usize, seed: u32| {
     if seed % 4 != 0
@@ -100,8 +114,9 @@ fn mutate_piece(data: &mut [u8], size: usize, max_size: usize, seed: u32) -> Opt
     let old = p.end - p.start;
     let room = max_size.checked_sub(size - old)?;
     let mut payload = data[p.start..p.end].to_vec();
-    payload.resize(room.min(2 * old + 64), 0);
-    let new = fuzzer_mutate(&mut payload, old, payload.len());
+    let cap = room.min(2 * old + 64);
+    payload.resize(cap, 0);
+    let new = fuzzer_mutate(&mut payload, old, cap);
     payload.truncate(new);
     let mut out = Vec::with_capacity(size - old + new);
     match p.frame {

@@ -80,9 +80,11 @@ pub fn decode_for(bytes: &[u8], limits: ImageLimits, need: Option<(u32, u32)>) -
         }
         Some(format) => format == image::ImageFormat::Jpeg,
     };
-    let mut decoder = reader
-        .into_decoder()
-        .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?;
+    let mut decoder = contained(|| {
+        reader
+            .into_decoder()
+            .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))
+    })?;
     let (w, h) = decoder.dimensions();
     check_size(w, h, limits)?;
     let mut lim = image::Limits::default();
@@ -113,8 +115,10 @@ pub fn decode_for(bytes: &[u8], limits: ImageLimits, need: Option<(u32, u32)>) -
     };
     let mut image = match turbo {
         Some(rgb) => DynamicImage::ImageRgb8(rgb),
-        None => DynamicImage::from_decoder(decoder)
-            .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))?,
+        None => contained(|| {
+            DynamicImage::from_decoder(decoder)
+                .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))
+        })?,
     };
     image.apply_orientation(orientation);
     let (width, height) = if turns { (h, w) } else { (w, h) };
@@ -122,6 +126,17 @@ pub fn decode_for(bytes: &[u8], limits: ImageLimits, need: Option<(u32, u32)>) -
         image: DynamicImage::ImageRgb8(image.into_rgb8()),
         width,
         height,
+    })
+}
+
+/// Runs a third-party decoder so that a panic on malformed data is a bad image, not a failed
+/// request: fuzzing found png 0.18.1 indexing past a PLTE chunk whose length is not a
+/// multiple of 3 (fuzz/regressions/image/png_plte_length).
+fn contained<T>(decode: impl FnOnce() -> Result<T>) -> Result<T> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(decode)).unwrap_or_else(|_| {
+        Err(SeaError::BadImage(
+            "cannot decode image: the decoder failed on malformed data".into(),
+        ))
     })
 }
 
