@@ -7,24 +7,28 @@ mod harness;
 
 use std::path::Path;
 
+/// The input files in `fuzz/<dir>/<target>` (none if it does not exist), README files aside.
+fn inputs(dir: &str, target: &str) -> Vec<std::path::PathBuf> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fuzz")
+        .join(dir)
+        .join(target);
+    let Ok(entries) = std::fs::read_dir(path) else {
+        return Vec::new();
+    };
+    entries
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_none_or(|x| x != "md"))
+        .collect()
+}
+
 fn replay(target: &str, run: fn(&[u8])) -> usize {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
-    let mut n = 0;
-    for dir in ["seeds", "regressions"] {
-        let Ok(entries) = std::fs::read_dir(root.join(dir).join(target)) else {
-            continue;
-        };
-        for e in entries {
-            let p = e.unwrap().path();
-            if p.extension().is_some_and(|x| x == "md") {
-                continue;
-            }
-            eprintln!("{target}: {}", p.display());
-            run(&std::fs::read(&p).unwrap());
-            n += 1;
-        }
+    let files = [inputs("seeds", target), inputs("regressions", target)].concat();
+    for p in &files {
+        eprintln!("{target}: {}", p.display());
+        run(&std::fs::read(p).unwrap());
     }
-    n
+    files.len()
 }
 
 /// A fuzz target: its name, what it runs, and the fewest inputs it must have.
@@ -54,38 +58,34 @@ fn every_target_replays() {
 /// grey padding for a truncated JPEG, an allocation for a PNG bomb, a zero-sized image).
 #[test]
 fn image_regressions_stay_refused() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions/image");
-    let mut n = 0;
-    for e in std::fs::read_dir(dir).unwrap() {
-        let p = e.unwrap().path();
+    let files = inputs("regressions", "image");
+    for p in &files {
         assert!(
-            harness::image_is_refused(&std::fs::read(&p).unwrap()),
+            harness::image_is_refused(&std::fs::read(p).unwrap()),
             "{} is accepted again",
             p.display()
         );
-        n += 1;
     }
-    assert!(n >= 3);
+    assert!(files.len() >= 3);
 }
 
 /// The real-size seeds (fuzz/make-seeds.sh: sample photographs in every encoding the server
 /// accepts, and the rarer variants) all decode: each is a decoder path that must keep working.
 #[test]
 fn photo_seeds_decode() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/image");
-    let mut n = 0;
-    for e in std::fs::read_dir(dir).unwrap() {
-        let p = e.unwrap().path();
-        if p.file_name()
-            .is_some_and(|f| f.to_string_lossy().starts_with("photo_"))
-        {
-            assert!(
-                !harness::image_is_refused(&std::fs::read(&p).unwrap()),
-                "{} is refused",
-                p.display()
-            );
-            n += 1;
-        }
+    let photos: Vec<_> = inputs("seeds", "image")
+        .into_iter()
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|f| f.to_string_lossy().starts_with("photo_"))
+        })
+        .collect();
+    for p in &photos {
+        assert!(
+            !harness::image_is_refused(&std::fs::read(p).unwrap()),
+            "{} is refused",
+            p.display()
+        );
     }
-    assert!(n >= 16, "{n} photo seeds");
+    assert!(photos.len() >= 16, "{} photo seeds", photos.len());
 }

@@ -31,3 +31,16 @@ def sea_serve_binary() -> Path:
     """The debug sea-serve binary, built (or confirmed current) by cargo first."""
     subprocess.run(["cargo", "build", "--bin", "sea-serve"], cwd=REPO, check=True)
     return REPO / "target" / "debug" / "sea-serve"
+
+
+def export_run(run: Path, out: Path, data: Path, description: str, int8: bool) -> dict:
+    """Exports the checkpoint of a training run in `run` to the bundle `out` (test
+    provenance); returns the ONNX-vs-PyTorch parity differences."""
+    from sea import export as ex
+    from sea.train import load_checkpoint
+
+    model, ck, tok = load_checkpoint(run / "checkpoint.pt")
+    prov = {"synthetic": True, "data": str(data), "split": "Seen", "config": ck["config"], "commit": "test",
+            "metrics": {}, "version": "0.0.1", "description": description}
+    return ex.export(model, tok, out, ck["actions"], ck["objects"], [tuple(p) for p in ck["pairs"]], prov,
+                     data, "Seen", int8=int8)

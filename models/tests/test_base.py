@@ -64,19 +64,15 @@ def test_base_trains_exports_and_serves(small_data, tmp_path, sea_serve_binary):
     import time
     import urllib.request
 
-    from sea import export as ex
+    from conftest import export_run
     from sea.bundle import Bundle
-    from sea.train import load_checkpoint, train
+    from sea.train import train
 
     cfg = load_config("base", {"train.epochs": 1, "train.batch_size": 16})
     r = train(cfg, small_data, tmp_path / "run", limit_per_pair=1, log=lambda s: None)
     assert len(r["history"]) == 2 and all(np.isfinite(h["loss"]) for h in r["history"]), r["history"]
-    model, ck, tok = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     out = tmp_path / "bundle"
-    prov = {"synthetic": True, "data": str(small_data), "split": "Seen", "config": ck["config"], "commit": "test",
-            "metrics": {}, "version": "0.0.1", "description": "base, two training steps (test)"}
-    diffs = ex.export(model, tok, out, ck["actions"], ck["objects"], [tuple(p) for p in ck["pairs"]], prov,
-                      small_data, "Seen", int8=False)
+    diffs = export_run(tmp_path / "run", out, small_data, "base, two training steps (test)", int8=False)
     assert all(v <= 1e-4 for v in diffs.values()), diffs
     manifest = Bundle(out).manifest
     assert manifest["preprocess"]["width"] == 224 and manifest["text"]["context_length"] == 77

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from sea import export as ex
+from conftest import export_run
 from sea.config import load_config
 from sea.eval import evaluate
 from sea.bundle import Bundle
@@ -19,12 +19,9 @@ def test_training_smoke_run_loss_falls_and_export_is_exact(small_data, tmp_path)
     last = np.mean([x["loss"] for x in h[-4:]])
     assert last < 0.8 * first, (first, last)
 
-    model, ck, tok = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    _, ck, _ = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     out = tmp_path / "bundle"
-    prov = {"synthetic": True, "data": str(small_data), "split": "Seen", "config": ck["config"], "commit": "test",
-            "metrics": {}, "version": "0.0.1", "description": "test"}
-    diffs = ex.export(model, tok, out, ck["actions"], ck["objects"], [tuple(p) for p in ck["pairs"]], prov,
-                      small_data, "Seen", int8=True)
+    diffs = export_run(tmp_path / "run", out, small_data, "test", int8=True)
     assert all(v <= 1e-4 for v in diffs.values()), diffs
     index = json.loads((out / "golden" / "index.json").read_text())
     assert len(index["cases"]) == 4
