@@ -12,7 +12,9 @@ use axum::extract::Request;
 use prost::Message;
 use sea_serve::api::native::grpc::{pb, request_options};
 use sea_serve::api::native::http::parse_request;
-use sea_serve::api::oip::rest::parse_infer;
+use sea_serve::api::oip::check_load_parameters;
+use sea_serve::api::oip::grpc::pb as oip_pb;
+use sea_serve::api::oip::rest::{parse_index, parse_infer, parse_load};
 use sea_serve::api::state::EdgeConfig;
 use sea_serve::imaging::{self, ImageInput, ImageLimits, PixelFormat, RawImage};
 use sea_serve::model::manifest::{Manifest, Preprocess};
@@ -219,5 +221,54 @@ pub fn intent_text(data: &[u8]) {
         let vocab = tok.vocab_size() as i64;
         assert!(ids.iter().all(|&i| (0..vocab).contains(&i)), "{ids:?}");
         assert!(unknown.iter().all(|u| !u.is_empty()), "{unknown:?}");
+    }
+}
+
+/// Model-repository request bodies: byte 0 picks the HTTP index body (0), the HTTP load body
+/// (1) or a gRPC `RepositoryModelLoadRequest` message (2); the rest is the body. Oracle: a
+/// load is refused for its parameters exactly when one is named `config` or `file:…`, and
+/// the same parameter names get the same answer on both transports.
+pub fn repository_request(data: &[u8]) {
+    let [op, body @ ..] = data else {
+        return;
+    };
+    let forbidden = |k: &str| k == "config" || k.starts_with("file:");
+    let http_load_of = |names: &[&str]| {
+        let params: serde_json::Map<String, serde_json::Value> = names
+            .iter()
+            .map(|k| (k.to_string(), serde_json::json!({})))
+            .collect();
+        parse_load(
+            serde_json::json!({ "parameters": params })
+                .to_string()
+                .as_bytes(),
+        )
+    };
+    match op % 3 {
+        0 => {
+            let _ = parse_index(body);
+        }
+        1 => {
+            if parse_load(body).is_ok() && !body.is_empty() {
+                let v: serde_json::Value = serde_json::from_slice(body).expect("accepted JSON");
+                let names = v["parameters"]
+                    .as_object()
+                    .into_iter()
+                    .flat_map(|p| p.keys());
+                assert!(!names.clone().any(|k| forbidden(k)), "{v}");
+            }
+        }
+        _ => {
+            if let Ok(r) = oip_pb::RepositoryModelLoadRequest::decode(body) {
+                let names: Vec<&str> = r.parameters.keys().map(String::as_str).collect();
+                let grpc = check_load_parameters(names.iter().copied());
+                assert_eq!(
+                    grpc.is_err(),
+                    names.iter().any(|k| forbidden(k)),
+                    "{names:?}"
+                );
+                assert_eq!(http_load_of(&names).is_err(), grpc.is_err(), "{names:?}");
+            }
+        }
     }
 }

@@ -8,6 +8,7 @@
 # (1 MiB for images, frames and OIP bodies).
 #
 #   fuzz/run.sh [target...]   targets: image raw_frame oip_request http_request grpc_request intent_text
+#                                     repository_request
 #   FUZZ_SECONDS=300 fuzz/run.sh image
 #
 # cargo-fuzz needs nightly flags (-Zsanitizer); RUSTC_BOOTSTRAP=1 lets the stable toolchain
@@ -16,7 +17,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${RUNS:-100000000}
 TIME=${FUZZ_SECONDS:-1800}
-targets=("$@"); [[ ${#targets[@]} -gt 0 ]] || targets=(image raw_frame oip_request http_request grpc_request intent_text)
+targets=("$@"); [[ ${#targets[@]} -gt 0 ]] || targets=(image raw_frame oip_request http_request grpc_request intent_text repository_request)
 command -v cargo-fuzz >/dev/null || cargo install --locked cargo-fuzz
 export RUSTC_BOOTSTRAP=1
 ./scripts/setup-build.sh

@@ -1,24 +1,41 @@
 #!/usr/bin/env bash
-# Reproduces models/sea-tiny: synthetic data, training (tiny config, Seen split), evaluation
-# on Seen and Unseen test splits (Unseen with its own model trained on the Unseen train split),
-# export with golden outputs and the int8 variant. Deterministic for a given seed.
+# Reproduces models/sea-tiny (v0.2): synthetic data, then four trainings of the tiny config —
+# the shipped model (weak supervision, the paper's losses, Seen split), its Unseen-split twin
+# (trained on the Unseen train split), and the labelled dense-supervision variant (L_map = 1)
+# on both splits for comparison — each evaluated on its split's test set; then the export of
+# the shipped bundle with golden outputs, the int8 variant and every figure in its provenance.
+# Deterministic for a given seed, thread count, data and code. ~42 minutes on 2 cores.
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../models"
 PY=../.venv/bin/python
-cd models
 DATA=data/synth-agd20k
-[[ -d $DATA ]] || $PY -m sea.synth --out $DATA
-$PY -m sea.train --config tiny --data $DATA --out build/sea-tiny
-$PY -m sea.export --checkpoint build/sea-tiny/checkpoint.pt --out build/sea-tiny/bundle --golden-data $DATA --int8
-$PY -m sea.eval --bundle build/sea-tiny/bundle --data $DATA --split Seen --json build/sea-tiny/eval-seen.json
-$PY -m sea.eval --bundle build/sea-tiny/bundle --data $DATA --split Seen --vision vision.int8.onnx --json build/sea-tiny/eval-seen-int8.json
-if [[ "${SEA_SKIP_UNSEEN:-0}" != 1 ]]; then
-  $PY -m sea.train --config tiny --data $DATA --split Unseen --out build/sea-tiny-unseen
-  $PY -m sea.export --checkpoint build/sea-tiny-unseen/checkpoint.pt --out build/sea-tiny-unseen/bundle
-  $PY -m sea.eval --bundle build/sea-tiny-unseen/bundle --data $DATA --split Unseen --json build/sea-tiny/eval-unseen.json
+B=build
+if ! grep -qs 'synth-agd20k/2' $DATA/README.txt; then
+  rm -rf $DATA
+  $PY -m sea.synth --out $DATA
 fi
-metrics=(build/sea-tiny/eval-seen.json)
-[[ -f build/sea-tiny/eval-unseen.json ]] && metrics+=(build/sea-tiny/eval-unseen.json)
+DENSE=(--set loss.weights.map=1.0)
+run() {  # run NAME SPLIT [train args...]: train, export (with int8), evaluate on SPLIT's test set
+  local name=$1 split=$2; shift 2
+  $PY -m sea.train --config tiny --data $DATA --split "$split" --out $B/$name "$@"
+  $PY -m sea.export --checkpoint $B/$name/checkpoint.pt --out $B/$name/bundle --int8
+  $PY -m sea.eval --bundle $B/$name/bundle --data $DATA --split "$split" --json $B/$name/eval.json
+}
+run sea-tiny Seen
+$PY -m sea.eval --bundle $B/sea-tiny/bundle --data $DATA --split Seen --vision vision.int8.onnx \
+  --json $B/sea-tiny/eval-int8.json
+if [[ "${SEA_SKIP_VARIANTS:-0}" != 1 ]]; then
+  run sea-tiny-unseen Unseen
+  run sea-tiny-dense Seen "${DENSE[@]}"
+  run sea-tiny-dense-unseen Unseen "${DENSE[@]}"
+fi
 rm -rf sea-tiny
-$PY -m sea.export --checkpoint build/sea-tiny/checkpoint.pt --out sea-tiny --golden-data $DATA --int8 --metrics "${metrics[@]}"
+metrics=("sea-tiny 0.2.0 (this bundle; weak supervision)=$B/sea-tiny/eval.json"
+         "sea-tiny 0.2.0 (this bundle), int8 vision=$B/sea-tiny/eval-int8.json")
+[[ -f $B/sea-tiny-unseen/eval.json ]] && metrics+=(
+  "sea-tiny-unseen (NOT this bundle: same recipe trained on the Unseen train split)=$B/sea-tiny-unseen/eval.json"
+  "sea-tiny-dense (NOT this bundle: dense-supervision variant, L_map 1, Seen train split)=$B/sea-tiny-dense/eval.json"
+  "sea-tiny-dense-unseen (NOT this bundle: dense-supervision variant, Unseen train split)=$B/sea-tiny-dense-unseen/eval.json")
+$PY -m sea.export --checkpoint $B/sea-tiny/checkpoint.pt --out sea-tiny --golden-data $DATA --int8 --version 0.2.0 \
+  --metrics "${metrics[@]}"
 du -sh sea-tiny

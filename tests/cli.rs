@@ -4,7 +4,7 @@
 
 mod common;
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_sea-serve");
@@ -143,7 +143,7 @@ async fn device_auto_falls_back_to_the_cpu_and_says_so() {
     assert_eq!(
         common::metric(
             &metrics,
-            "sea_model_info{device=\"cpu\",name=\"sea-tiny\",version=\"0.1.0\"}"
+            &common::model_info_series(&common::shipped_version())
         ),
         1.0
     );
@@ -188,40 +188,33 @@ fn wait_for(what: &str, mut done: impl FnMut() -> bool) {
 }
 
 /// `sea-serve serve` on `bundle` and free ports, once it answers: (process, HTTP port).
-fn serve(bundle: &std::path::Path) -> (std::process::Child, u16) {
-    let (http, grpc) = (common::free_port(), common::free_port());
-    let child = Command::new(BIN)
-        .current_dir(repo())
-        .args(["serve", "--http-addr", &format!("127.0.0.1:{http}")])
-        .args(["--grpc-addr", &format!("127.0.0.1:{grpc}"), "--model"])
-        .arg(bundle)
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let url = format!("http://127.0.0.1:{http}/v1/model");
+fn serve(bundle: &std::path::Path) -> common::Spawned {
+    let server = common::Spawned::serve(&["--model", bundle.to_str().unwrap()]);
+    let url = format!("http://127.0.0.1:{}/v1/model", server.http);
     wait_for("the server", || model_version(&url).is_some());
-    (child, http)
+    server
 }
 
 #[test]
 fn sighup_reloads_the_bundle_from_disk() {
     let bundle = common::copy_bundle("sighup");
-    let (mut child, http) = serve(&bundle);
+    let mut server = serve(&bundle);
+    let http = server.http;
     let url = format!("http://127.0.0.1:{http}/v1/model");
-    assert_eq!(model_version(&url).as_deref(), Some("0.1.0"));
+    assert_eq!(model_version(&url), Some(common::shipped_version()));
 
     let path = bundle.join("manifest.json");
     let mut m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     m["version"] = "0.3.0".into();
     std::fs::write(&path, serde_json::to_string(&m).unwrap()).unwrap();
-    signal(child.id(), "-HUP");
+    signal(server.child.id(), "-HUP");
     wait_for("the reload", || {
         model_version(&url).as_deref() == Some("0.3.0")
     });
 
-    signal(child.id(), "-TERM");
-    let status = child.wait().unwrap();
+    signal(server.child.id(), "-TERM");
+    let status = server.child.wait().unwrap();
     assert!(status.success(), "exit after SIGTERM: {status}");
     let _ = std::fs::remove_dir_all(&bundle);
 }
@@ -263,7 +256,8 @@ fn predict_until(
 #[test]
 fn a_sighup_storm_while_the_bundle_is_rewritten_loses_no_request() {
     let bundle = common::copy_bundle("sighup-storm");
-    let (mut child, http) = serve(&bundle);
+    let mut server = serve(&bundle);
+    let http = server.http;
     let url = format!("http://127.0.0.1:{http}/v1/model");
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let clients: Vec<_> = (0..2)
@@ -291,11 +285,11 @@ fn a_sighup_storm_while_the_bundle_is_rewritten_loses_no_request() {
             with_version(&format!("0.{}.0", 4 + i % 3))
         };
         std::fs::write(&path, text).unwrap();
-        signal(child.id(), "-HUP");
+        signal(server.child.id(), "-HUP");
         std::thread::sleep(Duration::from_millis(20));
     }
     std::fs::write(&path, with_version("0.9.0")).unwrap();
-    signal(child.id(), "-HUP");
+    signal(server.child.id(), "-HUP");
     wait_for("the last reload", || {
         model_version(&url).as_deref() == Some("0.9.0")
     });
@@ -308,8 +302,8 @@ fn a_sighup_storm_while_the_bundle_is_rewritten_loses_no_request() {
             "requests failed during the storm: {other:?}"
         );
     }
-    signal(child.id(), "-TERM");
-    let status = child.wait().unwrap();
+    signal(server.child.id(), "-TERM");
+    let status = server.child.wait().unwrap();
     assert!(status.success(), "exit after SIGTERM: {status}");
     let _ = std::fs::remove_dir_all(&bundle);
 }

@@ -122,8 +122,12 @@ fn eval_reports_metrics_per_image_and_writes_the_worst() {
         ] {
             assert!(row[k].as_f64().unwrap().is_finite(), "{name} {k}");
         }
-        // The model's own top pair has the GT action, so it is also the best pair of it.
-        assert_eq!(row["action_KLD"], row["top1_KLD"], "{name}");
+        // Where the model's own top pair has the GT action, it is also the best pair of it.
+        if row["pred_action"] == row["action"] {
+            assert_eq!(row["action_KLD"], row["top1_KLD"], "{name}");
+        } else {
+            assert!(row["action_KLD"].as_f64().unwrap().is_finite(), "{name}");
+        }
         let sim = row["top1_SIM"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&sim));
     }

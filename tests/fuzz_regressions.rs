@@ -37,13 +37,14 @@ type Target = (&'static str, fn(&[u8]), usize);
 /// Every target's seeds and regressions.
 #[test]
 fn every_target_replays() {
-    let targets: [Target; 6] = [
+    let targets: [Target; 7] = [
         ("image", harness::image, 10),
         ("http_request", harness::http_request, 5),
         ("grpc_request", harness::grpc_request, 3),
         ("raw_frame", harness::raw_frame, 7),
         ("oip_request", harness::oip_request, 5),
         ("intent_text", harness::intent_text, 5),
+        ("repository_request", harness::repository_request, 10),
     ];
     for (target, run, fewest) in targets {
         let n = replay(target, run);
@@ -88,4 +89,34 @@ fn photo_seeds_decode() {
         );
     }
     assert!(photos.len() >= 16, "{} photo seeds", photos.len());
+}
+
+/// The repository seeds are answered as Triton's clients expect: the overrides sea-serve
+/// does not support are refused on both transports, everything else is accepted.
+#[test]
+fn repository_seeds_refuse_exactly_the_overrides() {
+    use sea_serve::api::oip::rest::{parse_index, parse_load};
+    let seed = |name: &str| {
+        let bytes = std::fs::read(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("fuzz/seeds/repository_request")
+                .join(name),
+        )
+        .unwrap();
+        bytes[1..].to_vec()
+    };
+    assert!(!parse_index(&seed("index_empty")).unwrap());
+    assert!(parse_index(&seed("index_ready")).unwrap());
+    assert_eq!(
+        parse_index(&seed("index_ready_not_bool"))
+            .unwrap_err()
+            .code(),
+        "bad_request"
+    );
+    assert!(parse_load(&seed("load_empty")).is_ok());
+    assert!(parse_load(&seed("load_other_parameter")).is_ok());
+    for name in ["load_config_override", "load_file_override"] {
+        let e = parse_load(&seed(name)).unwrap_err();
+        assert!(e.to_string().contains("not supported"), "{name}: {e}");
+    }
 }

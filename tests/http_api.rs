@@ -376,7 +376,7 @@ async fn probes_and_metrics_from_start_up() {
     assert_eq!(
         common::metric(
             &text,
-            "sea_model_info{device=\"cpu\",name=\"sea-tiny\",version=\"0.1.0\"}"
+            &common::model_info_series(&common::shipped_version())
         ),
         1.0
     );

@@ -35,6 +35,11 @@ async fn top1(c: &reqwest::Client, base: &str, img: &[u8]) -> (String, f64) {
 async fn two_int8_instances_serve_the_same_answers() {
     assert_eq!(model_threads(), 0);
     let (server, base) = common::start(&["--instances", "2", "--vision-file", "vision_int8"]).await;
+    // A thread names itself once it runs: wait for both (bounded) before counting.
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while model_threads() < 2 && std::time::Instant::now() < until {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
     assert_eq!(model_threads(), 2, "one thread per instance");
     let c = reqwest::Client::new();
     let info = common::get_json(&c, format!("{base}/v1/model")).await;

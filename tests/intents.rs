@@ -129,15 +129,15 @@ async fn a_captions_text_locates_exactly_where_its_pair_does() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn action_and_object_filter_the_ranking_without_reordering_it() {
-    let (server, base) = common::start(&[]).await;
+    let (server, base) = common::start(&["--max-top-k", "200"]).await;
     let c = reqwest::Client::new();
     let img = common::golden_image();
-    let (_, all) = ask(&c, &base, &img, &[("top_k", "50"), ("heatmap", "none")]).await;
+    let (_, all) = ask(&c, &base, &img, &[("top_k", "200"), ("heatmap", "none")]).await;
     let all = pairs_of(&all);
     assert_eq!(all.len(), model_pairs(&c, &base).await.len());
     for action in ["open", "hold", "pour"] {
         // The display phrase is accepted as well as the label.
-        let (status, v) = ask(&c, &base, &img, &[("action", action), ("top_k", "50")]).await;
+        let (status, v) = ask(&c, &base, &img, &[("action", action), ("top_k", "200")]).await;
         assert_eq!(status, 200, "{v}");
         let want: Vec<_> = all.iter().filter(|(a, _)| a == action).cloned().collect();
         assert!(!want.is_empty());
@@ -153,7 +153,7 @@ async fn action_and_object_filter_the_ranking_without_reordering_it() {
     .await;
     assert_eq!(pairs_of(&v), vec![("cut_with".into(), "knife".into())]);
     assert_eq!(v["predictions"][0]["known_pair"], true);
-    let (_, v) = ask(&c, &base, &img, &[("object", "bottle"), ("top_k", "50")]).await;
+    let (_, v) = ask(&c, &base, &img, &[("object", "bottle"), ("top_k", "200")]).await;
     let want: Vec<_> = all.iter().filter(|(_, o)| o == "bottle").cloned().collect();
     assert_eq!(pairs_of(&v), want);
     common::stop(server).await;
@@ -509,7 +509,16 @@ async fn a_bundle_without_a_text_encoder_serves_all_but_free_text() {
         .iter()
         .zip(want["predictions"].as_array().unwrap())
     {
-        assert_eq!(floats(&p["heatmap"]), floats(&q["heatmap"]));
+        // The shipped embeddings are made unit length again on load, which can move a
+        // float by an ulp (measured ≤ 2.4e-7 in the maps).
+        let (a, b) = (floats(&p["heatmap"]), floats(&q["heatmap"]));
+        assert_eq!(a.len(), b.len());
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(worst <= 1e-6, "heatmaps differ by {worst}");
     }
     let refused: [&[(&str, &str)]; 2] = [
         &[("text", "I will open the book")],

@@ -5,10 +5,8 @@
 
 mod common;
 
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_sea-serve");
 const BUDGET_MB: u64 = 300;
 
 /// A field of /proc/PID/status, in MiB.
@@ -22,35 +20,19 @@ fn status_mib(pid: u32, field: &str) -> f64 {
     kb / 1024.0
 }
 
-/// The server process, killed when the test ends (also on failure).
-struct Killed(std::process::Child);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
-    let http = common::free_port();
-    let child = Command::new(BIN)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args(["serve", "--http-addr", &format!("127.0.0.1:{http}")])
-        .args(["--grpc-addr", &format!("127.0.0.1:{}", common::free_port())])
-        .args(["--max-pixels", "12000000", "--max-queue-size", "256"])
-        .args([
-            "--memory-budget-mb",
-            &BUDGET_MB.to_string(),
-            "--access-log",
-            "false",
-        ])
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut child = Killed(child);
-    let base = format!("http://127.0.0.1:{http}");
+    let server = common::Spawned::serve(&[
+        "--max-pixels",
+        "12000000",
+        "--max-queue-size",
+        "256",
+        "--memory-budget-mb",
+        &BUDGET_MB.to_string(),
+        "--access-log",
+        "false",
+    ]);
+    let base = format!("http://127.0.0.1:{}", server.http);
     let c = reqwest::Client::new();
     let until = Instant::now() + Duration::from_secs(60);
     let ready = |c: reqwest::Client, url: String| async move {
@@ -91,7 +73,7 @@ async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
         .await;
         assert_eq!(s, 200, "{kind}: {v}");
     }
-    let idle = status_mib(child.0.id(), "VmRSS:");
+    let idle = status_mib(server.child.id(), "VmRSS:");
     let mut tasks = Vec::new();
     for i in 0..24 {
         let (kind, query, body) = kinds[i % 3];
@@ -132,10 +114,9 @@ async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
     for t in tasks {
         answers.extend(t.await.unwrap());
     }
-    let peak = status_mib(child.0.id(), "VmHWM:");
+    let peak = status_mib(server.child.id(), "VmHWM:");
     let metrics = common::metrics_text(&c, &base).await;
-    let _ = child.0.kill();
-    let _ = child.0.wait();
+    drop(server);
 
     let done = |k: &str| {
         answers

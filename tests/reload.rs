@@ -16,7 +16,7 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
     let v2 = common::copy_bundle("reload-v2");
     let mut m: Value =
         serde_json::from_str(&std::fs::read_to_string(v2.join("manifest.json")).unwrap()).unwrap();
-    m["version"] = "0.2.0".into();
+    m["version"] = "reload-test".into();
     std::fs::write(v2.join("manifest.json"), m.to_string()).unwrap();
 
     let stop = Arc::new(AtomicBool::new(false));
@@ -61,8 +61,11 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
         .unwrap();
     assert_eq!(r.status(), 200);
     let body: Value = r.json().await.unwrap();
-    assert_eq!(body["model"]["version"], "0.2.0");
-    assert_eq!(body["previous"]["version"], "0.1.0");
+    assert_eq!(body["model"]["version"], "reload-test");
+    assert_eq!(
+        body["previous"]["version"],
+        common::shipped_version().as_str()
+    );
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
 
     let broken = std::env::temp_dir().join("sea-no-such-bundle");
@@ -120,22 +123,19 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
     }
     assert!(ok > 0);
     assert!(
-        versions.contains("0.1.0") && versions.contains("0.2.0"),
+        versions.contains(&common::shipped_version()) && versions.contains("reload-test"),
         "{versions:?}"
     );
     let model: Value = common::get_json(&c, format!("{base}/v1/model")).await;
-    assert_eq!(model["version"], "0.2.0");
+    assert_eq!(model["version"], "reload-test");
     let text = common::metrics_text(&c, &base).await;
     assert_eq!(
-        common::metric(
-            &text,
-            "sea_model_info{device=\"cpu\",name=\"sea-tiny\",version=\"0.2.0\"}"
-        ),
+        common::metric(&text, &common::model_info_series("reload-test")),
         1.0
     );
     let stale: Vec<&str> = text
         .lines()
-        .filter(|l| l.contains("version=\"0.1.0\""))
+        .filter(|l| l.contains(&format!("version=\"{}\"", common::shipped_version())))
         .collect();
     assert!(
         stale.is_empty(),
@@ -154,6 +154,6 @@ async fn a_reload_while_draining_is_refused_and_the_model_stays() {
     assert_eq!(e.code(), "not_ready", "{e}");
     let c = reqwest::Client::new();
     let model = common::get_json(&c, format!("{base}/v1/model")).await;
-    assert_eq!(model["version"], "0.1.0");
+    assert_eq!(model["version"], common::shipped_version().as_str());
     common::stop(server).await;
 }

@@ -34,10 +34,13 @@ loss:
   alpha: 0.2                   # L_cos margin
   con_eps: 1.0e-6              # L_con epsilon
   con_temperature: 0.07
-  weights: {action: 1.0, object: 1.0, cos: 0.5, con: 0.2, map: 1.0}
+  # The paper's losses only (weak supervision: image-level labels, exocentric views). `map` is
+  # a dense per-pixel loss the paper does not have; `--set loss.weights.map=1.0` trains the
+  # labelled dense-supervision variant (synthetic data has training masks, AGD20K has none).
+  weights: {action: 1.0, object: 1.0, cos: 0.5, con: 0.2, map: 0.0}
 train:
   split: Seen
-  epochs: 14
+  epochs: 10
   batch_size: 32
   exo_per_ego: 1
   optimizer: adamw             # from scratch; the paper's SGD 1e-3 is for frozen pretrained backbones

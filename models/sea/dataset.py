@@ -5,6 +5,10 @@
     <root>/<Seen|Unseen>/testset/GT/<action>/<object>/<stem>.png
     <root>/<Seen|Unseen>/captions.json        (optional SEA captions; templates otherwise)
     <root>/<Seen|Unseen>/trainset/GT/...      (optional training masks; synthetic data has them)
+    <root>/Seen/valset/{egocentric,GT}/...     (optional validation set, the test set's layout)
+
+The vocabulary (actions, objects, pairs) is the training set's only, as AGD20K's protocol has
+it: on the Unseen split the test objects are not in it.
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ def _scan(folder: Path, gt_root: Path | None) -> list[Sample]:
 
 @dataclass
 class Split:
-    """A Seen or Unseen split: samples plus the vocabulary derived from its folders."""
+    """A Seen or Unseen split: samples plus the vocabulary of its training folders."""
 
     root: Path
     name: str
@@ -59,23 +63,24 @@ class Split:
     pairs: list[tuple[str, str]]
 
 
-def load_split(root: Path, name: str) -> Split:
-    """Scans `root/name`; vocabularies are the sorted folder names (AGD20K's class order)."""
+def load_split(root: Path, name: str, test_subset: str = "testset") -> Split:
+    """Scans `root/name` (`test` from `test_subset`: "testset" or "valset"); vocabularies are
+    the training set's sorted folder names (AGD20K's class order)."""
     base = Path(root) / name
     if not base.is_dir():
         raise FileNotFoundError(f"{base}: no such split folder (expected AGD20K layout)")
     train_ego = _scan(base / "trainset" / "egocentric", base / "trainset" / "GT")
     train_exo = _scan(base / "trainset" / "exocentric", None)
-    test = [s for s in _scan(base / "testset" / "egocentric", base / "testset" / "GT")]
+    test = _scan(base / test_subset / "egocentric", base / test_subset / "GT")
     caps_file = base / "captions.json"
     if caps_file.exists():
         caps = {e["image"]: e["captions"] for e in json.loads(caps_file.read_text())["images"]}
         for s in train_ego + test:
             s.captions = caps.get(str(s.path.relative_to(base)), [])
-    everything = train_ego + train_exo + test
-    actions = sorted({s.action for s in everything})
-    objects = sorted({s.obj for s in everything})
-    pairs = sorted({(s.action, s.obj) for s in everything})
+    train = train_ego + train_exo
+    actions = sorted({s.action for s in train})
+    objects = sorted({s.obj for s in train})
+    pairs = sorted({(s.action, s.obj) for s in train})
     return Split(Path(root), name, train_ego, train_exo, test, actions, objects, pairs)
 
 

@@ -3,7 +3,9 @@
     python -m sea.eval --bundle models/sea-tiny --data models/data/synth-agd20k --split Seen [--json out.json]
 
 Reports KLD / SIM / NSS of the map of the model's own top-1 (action, object) prediction
-(SEA's protocol) and of the ground-truth pair's map (LOCATE's protocol), T_a@1/5 and T_o@1/5
+(SEA's protocol), of the ground-truth pair's map when the model knows the pair, of the map of
+the best-ranked pair with the ground-truth action (LOCATE's protocol: the action is given;
+on Unseen the only one, as the test objects are not in the vocabulary), T_a@1/5 and T_o@1/5
 (rankings of the action and object heads), and a centre-Gaussian baseline map's scores.
 Maps are compared before the β threshold (continuous maps, as the field scores them).
 """
@@ -22,8 +24,11 @@ from .bundle import Bundle
 from .dataset import load_gt, load_image, load_split, normalise
 
 
-def evaluate(bundle: Bundle, data: Path, split: str, batch: int = 32, limit: int | None = None) -> dict:
-    sp = load_split(data, split)
+def evaluate(bundle: Bundle, data: Path, split: str, batch: int = 32, limit: int | None = None,
+             subset: str = "testset", beta: float | None = None) -> dict:
+    """Scores `bundle` on `split`'s `subset`; with `beta`, the maps are thresholded at β first
+    (F_β as served: values below β set to 0) — for the β sweep; otherwise scored before β."""
+    sp = load_split(data, split, subset)
     test = [s for s in sp.test if s.gt is not None][:limit]
     if not test:
         raise SystemExit(f"{data}/{split}/testset: no images with GT heatmaps")
@@ -32,6 +37,16 @@ def evaluate(bundle: Bundle, data: Path, split: str, batch: int = 32, limit: int
     actions = [a["label"] for a in m["actions"]]
     objects = [o["label"] for o in m["objects"]]
     centre = metrics.centre_gaussian()
+    by_action: dict[str, list[int]] = defaultdict(list)
+    for i, (a, _) in enumerate(bundle.pairs):
+        by_action[a].append(i)
+
+    def score_map(patches_i, pair, gt):
+        m = metrics.to_eval_map(predict.cosine_grid(patches_i, bundle.text_embeds[pair], bundle.grid, np.float64))
+        if beta is not None:
+            m = np.where(m >= beta, m, 0.0)
+        return metrics.heatmap_metrics(m, gt)
+
     rows = []
     for start in range(0, len(test), batch):
         chunk = test[start:start + batch]
@@ -41,22 +56,22 @@ def evaluate(bundle: Bundle, data: Path, split: str, batch: int = 32, limit: int
             scores = predict.pair_scores(la[i], lo[i], bundle.pair_index)
             best = predict.top_k(scores, 1)[0]
             gt = load_gt(s.gt, metrics.SIZE)
-            pred = metrics.to_eval_map(predict.cosine_grid(patches[i], bundle.text_embeds[best], bundle.grid, np.float64))
             row = {"image": str(s.path), "action": s.action, "object": s.obj,
                    "pred_action": bundle.pairs[best][0], "pred_object": bundle.pairs[best][1],
-                   **{f"top1_{k}": v for k, v in metrics.heatmap_metrics(pred, gt).items()},
+                   **{f"top1_{k}": v for k, v in score_map(patches[i], best, gt).items()},
                    **{f"centre_{k}": v for k, v in metrics.heatmap_metrics(centre, gt).items()}}
             if (s.action, s.obj) in bundle.pair_lookup:
-                gi = bundle.pair_lookup[(s.action, s.obj)]
-                gmap = metrics.to_eval_map(predict.cosine_grid(patches[i], bundle.text_embeds[gi], bundle.grid, np.float64))
-                row.update({f"gt_{k}": v for k, v in metrics.heatmap_metrics(gmap, gt).items()})
+                row.update({f"gt_{k}": v for k, v in score_map(patches[i], bundle.pair_lookup[(s.action, s.obj)], gt).items()})
+            if by_action.get(s.action):
+                act = max(by_action[s.action], key=lambda j: (scores[j], -j))
+                row.update({f"action_{k}": v for k, v in score_map(patches[i], act, gt).items()})
             ra = [actions[j] for j in np.argsort(-la[i], kind="stable")]
             ro = [objects[j] for j in np.argsort(-lo[i], kind="stable")]
             for k in (1, 5):
                 row[f"T_a@{k}"] = metrics.topk_hit(ra, s.action, k)
                 row[f"T_o@{k}"] = metrics.topk_hit(ro, s.obj, k)
             rows.append(row)
-    return summarise(rows, split, str(data))
+    return {**summarise(rows, split, str(data)), "subset": subset, "beta": beta}
 
 
 def _mean(rows, key):
@@ -64,7 +79,8 @@ def _mean(rows, key):
     return float(np.mean(vals)) if vals else None
 
 
-KEYS = ["top1_KLD", "top1_SIM", "top1_NSS", "gt_KLD", "gt_SIM", "gt_NSS", "centre_KLD", "centre_SIM", "centre_NSS",
+KEYS = ["top1_KLD", "top1_SIM", "top1_NSS", "gt_KLD", "gt_SIM", "gt_NSS", "action_KLD", "action_SIM", "action_NSS",
+        "centre_KLD", "centre_SIM", "centre_NSS",
         "T_a@1", "T_a@5", "T_o@1", "T_o@5"]
 
 
@@ -82,10 +98,20 @@ def format_table(res: dict) -> str:
     o = res["overall"]
     lines = [f"{res['split']}: {res['images']} images ({res['data']})",
              f"{'map':<22}{'KLD↓':>8}{'SIM↑':>8}{'NSS↑':>8}"]
-    for name, p in (("top-1 prediction", "top1"), ("ground-truth pair", "gt"), ("centre Gaussian", "centre")):
+    for name, p in (("top-1 prediction", "top1"), ("ground-truth pair", "gt"), ("best pair of GT action", "action"),
+                    ("centre Gaussian", "centre")):
         if o[f"{p}_KLD"] is not None:
             lines.append(f"{name:<22}{o[p + '_KLD']:>8.3f}{o[p + '_SIM']:>8.3f}{o[p + '_NSS']:>8.3f}")
     lines.append(f"T_a@1 {100 * o['T_a@1']:.1f}  T_a@5 {100 * o['T_a@5']:.1f}  T_o@1 {100 * o['T_o@1']:.1f}  T_o@5 {100 * o['T_o@5']:.1f}")
+    return "\n".join(lines)
+
+
+def per_action_table(res: dict) -> str:
+    """A Markdown table per action: images, caption accuracies, top-1 map and centre KLD."""
+    lines = ["| action | images | T_a@1 | T_a@5 | T_o@1 | top-1 KLD ↓ | top-1 NSS ↑ | centre KLD |", "|---|---|---|---|---|---|---|---|"]
+    for a, r in res["per_action"].items():
+        lines.append(f"| {a} | {r['images']} | {100 * r['T_a@1']:.0f} | {100 * r['T_a@5']:.0f} | {100 * r['T_o@1']:.0f} | "
+                     f"{r['top1_KLD']:.3f} | {r['top1_NSS']:.3f} | {r['centre_KLD']:.3f} |")
     return "\n".join(lines)
 
 
@@ -95,11 +121,16 @@ def main(argv=None) -> None:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--split", choices=["Seen", "Unseen"], default="Seen")
     p.add_argument("--vision", default=None, help="another vision file of the bundle (e.g. vision.int8.onnx)")
+    p.add_argument("--subset", choices=["testset", "valset"], default="testset")
+    p.add_argument("--beta", type=float, help="score the maps thresholded at β (default: before β)")
     p.add_argument("--limit", type=int)
     p.add_argument("--json", type=Path, help="write the full result (with per-image rows) here")
+    p.add_argument("--per-action", action="store_true", help="also print the per-action Markdown table")
     a = p.parse_args(argv)
-    res = evaluate(Bundle(a.bundle, vision_file=a.vision), a.data, a.split, limit=a.limit)
+    res = evaluate(Bundle(a.bundle, vision_file=a.vision), a.data, a.split, limit=a.limit, subset=a.subset, beta=a.beta)
     print(format_table(res))
+    if a.per_action:
+        print(per_action_table(res))
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
 

@@ -1,7 +1,7 @@
 """Exports a trained checkpoint to a bundle directory the server loads (docs/model-bundle.md).
 
     python -m sea.export --checkpoint models/build/sea-tiny/checkpoint.pt --out models/sea-tiny \
-        --golden-data models/data/synth-agd20k [--int8] [--metrics eval.json]
+        --golden-data models/data/synth-agd20k [--int8] [--metrics "MODEL=eval.json" ...]
     python -m sea.export --config base --random-init --out models/build/sea-base   # paper shapes
 
 Writes vision.onnx, text.onnx, tokenizer.json, manifest.json and golden/ (a few images with
@@ -187,6 +187,17 @@ def export(model: SEA, tok, out: Path, actions, objects, pairs, provenance: dict
     return diffs
 
 
+def provenance_metrics(item: str) -> dict:
+    """One `MODEL=EVAL_JSON` argument as a provenance entry: the model the figures are of, the
+    split and subset they were measured on, how many images, and the overall means."""
+    model, sep, path = item.rpartition("=")
+    if not sep or not model:
+        raise SystemExit(f"--metrics {item}: expected MODEL=EVAL_JSON")
+    r = json.loads(Path(path).read_text())
+    return {"model": model, "split": r["split"], "subset": r.get("subset", "testset"), "images": r["images"],
+            "metrics": r["overall"]}
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_mutually_exclusive_group(required=True)
@@ -196,7 +207,8 @@ def main(argv=None) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--golden-data", type=Path, help="AGD20K-layout data to pick golden images from")
     p.add_argument("--int8", action="store_true", help="also write vision.int8.onnx (dynamic quantisation)")
-    p.add_argument("--metrics", type=Path, nargs="*", default=[], help="eval JSON files to record in the provenance")
+    p.add_argument("--metrics", nargs="*", default=[], metavar="MODEL=EVAL_JSON",
+                   help="figures to record in the provenance: which model they are of, and its eval JSON")
     p.add_argument("--version", default="0.1.0")
     a = p.parse_args(argv)
     if a.checkpoint:
@@ -222,10 +234,7 @@ def main(argv=None) -> None:
         model = SEA(cfg, len(actions), len(objects)).eval()
         data, split, synthetic = "none (random initialisation)", "Seen", True
         desc = f"SEA {cfg.name} architecture with RANDOM weights, for parity and speed tests only."
-    metrics = {}
-    for f in a.metrics:
-        r = json.loads(f.read_text())
-        metrics[r["split"]] = r["overall"]
+    metrics = [provenance_metrics(item) for item in a.metrics]
     provenance = {"synthetic": synthetic, "data": data, "split": split, "config": model.cfg.raw, "commit": _git_commit(),
                   "created": dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat(), "metrics": metrics,
                   "version": a.version, "description": desc}

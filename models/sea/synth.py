@@ -3,12 +3,17 @@
     python -m sea.synth --out models/data/synth-agd20k [--seed 0] [--train-per-pair 100]
 
 Writes exactly AGD20K's layout (`<Seen|Unseen>/trainset/{egocentric,exocentric}/<action>/<object>/*.jpg`,
-`<Seen|Unseen>/testset/{egocentric,GT}/...`) plus `<split>/captions.json` (SEA captions) and,
-as an extension real AGD20K does not have, `trainset/GT/` masks for egocentric training images.
+`<Seen|Unseen>/testset/{egocentric,GT}/...`) plus `<split>/captions.json` (SEA captions), a
+Seen validation set (`Seen/valset/`, same layout as the test set, for tuning) and, as an
+extension real AGD20K does not have, `trainset/GT/` part masks (only the labelled dense-
+supervision variant uses them).
 
-Egocentric images show the object alone with the action's scene prop; exocentric images add a
-hand and arm touching the action's part. Ground truth is the touched part's mask, blurred.
-Output is a pure function of the seed and the counts (tested).
+As in AGD20K, egocentric images show the object alone: nothing in them says which of the
+object's actions is meant. Exocentric images add a person's arm and hand touching the action's
+part, with the action's gesture (`world.gesture`). Test GT is AGD20K's kind: a few points
+annotated on the touched part, Gaussian-blurred. Image counts per pair are long-tailed
+(`world.pair_weight`); the `--*-per-pair` numbers are means. Output is a pure function of the
+seed and the counts (tested).
 """
 
 from __future__ import annotations
@@ -101,43 +106,43 @@ def _clutter(draw, rng, w, h):
             draw.rectangle([x - r, y - r * 0.5, x + r, y + r * 0.5], fill=col)
 
 
-def _prop(draw, rng, action, w, h):
-    shape, col = world.CONTEXT_PROPS[action]
-    col = tuple(int(np.clip(c + rng.integers(-15, 15), 0, 255)) for c in col)
-    r = rng.uniform(0.07, 0.1) * min(w, h)
-    corner = int(rng.integers(4))
-    x = (0.14 if corner % 2 == 0 else 0.86) * w + rng.uniform(-0.04, 0.04) * w
-    y = (0.15 if corner < 2 else 0.85) * h + rng.uniform(-0.04, 0.04) * h
-    pose = _Pose(x, y, r, rng.uniform(-0.4, 0.4))
-    if shape == "star":
-        pts = [(math.cos(t) * (1 if k % 2 == 0 else 0.45), math.sin(t) * (1 if k % 2 == 0 else 0.45))
-               for k, t in enumerate(np.linspace(-math.pi / 2, 1.5 * math.pi, 10, endpoint=False))]
-        draw.polygon(pose(pts), fill=col)
-    elif shape == "drop":
-        draw.polygon(pose(_ellipse_pts(0, 0.3, 0.7, 0.7) ), fill=col)
-        draw.polygon(pose([(-0.6, 0.1), (0, -1.0), (0.6, 0.1)]), fill=col)
-    elif shape == "board":
-        draw.polygon(pose([(-1, -0.6), (1, -0.6), (1, 0.6), (-1, 0.6)]), fill=col)
-    elif shape == "arrow":
-        draw.polygon(pose([(-1, -0.25), (0.2, -0.25), (0.2, -0.6), (1, 0), (0.2, 0.6), (0.2, 0.25), (-1, 0.25)]), fill=col)
-    elif shape == "plate":
-        draw.polygon(pose(_ellipse_pts(0, 0, 1, 1)), fill=col)
-        draw.line(pose(_ellipse_pts(0, 0, 0.65, 0.65)) + pose([(0.65, 0)]), fill=(120, 120, 120), width=2)
-    elif shape == "ring":
-        pts = pose(_ellipse_pts(0, 0, 0.8, 0.8))
-        draw.line(pts + pts[:1], fill=col, width=max(2, int(0.3 * r)))
-    elif shape == "cross":
-        draw.polygon(pose([(-1, -0.25), (1, -0.25), (1, 0.25), (-1, 0.25)]), fill=col)
-        draw.polygon(pose([(-0.25, -1), (0.25, -1), (0.25, 1), (-0.25, 1)]), fill=col)
+def _hand(draw, rng, form: str, x: float, y: float, r: float, skin) -> None:
+    """The hand at (x, y) in one of `world.HANDS`' forms."""
+    if form == "grip":
+        draw.ellipse([x - r, y - r, x + r, y + r], fill=skin)
+    elif form == "pinch":
+        for dx in (-0.7, 0.7):
+            draw.ellipse([x + dx * r - 0.45 * r, y - 0.45 * r, x + dx * r + 0.45 * r, y + 0.45 * r], fill=skin)
+    elif form == "palm":
+        draw.rectangle([x - 1.2 * r, y - 0.55 * r, x + 1.2 * r, y + 0.55 * r], fill=skin)
+    else:  # fist: a smaller, darker ball
+        dark = tuple(int(c * 0.8) for c in skin)
+        draw.ellipse([x - 0.7 * r, y - 0.7 * r, x + 0.7 * r, y + 0.7 * r], fill=dark)
 
 
-def render(rng: np.random.Generator, action: str, obj: str, exo: bool) -> tuple[Image.Image, np.ndarray]:
-    """One scene of `action` on `obj`: (RGB image, float mask in [0,1] of the touched part)."""
+def _arm_start(rng, side: str, w: int, h: int) -> tuple[float, float]:
+    return {"bottom": (rng.uniform(0, w), h + 10), "top": (rng.uniform(0, w), -10),
+            "left": (-10, rng.uniform(0, h)), "right": (w + 10, rng.uniform(0, h))}[side]
+
+
+def point_gt(rng, part_mask: np.ndarray, sigma: float) -> np.ndarray:
+    """AGD20K-style ground truth: 2–8 points on the part, Gaussian-blurred, max 1."""
+    ys, xs = np.nonzero(part_mask > 128)
+    pick = rng.integers(len(xs), size=int(rng.integers(2, 9)))
+    yy, xx = np.mgrid[0:part_mask.shape[0], 0:part_mask.shape[1]].astype(np.float32)
+    gt = np.zeros(part_mask.shape, np.float32)
+    for k in pick:
+        gt += np.exp(-((xx - xs[k]) ** 2 + (yy - ys[k]) ** 2) / (2 * sigma**2))
+    return gt / gt.max()
+
+
+def render(rng: np.random.Generator, action: str, obj: str, exo: bool, points: bool = False) -> tuple[Image.Image, np.ndarray]:
+    """One scene of `action` on `obj`: (RGB image, GT in [0,1]: the touched part's blurred mask,
+    or with `points` blurred points on it)."""
     w, h = SIZES[int(rng.integers(len(SIZES)))]
     img = _background(rng, w, h)
     draw = ImageDraw.Draw(img)
     _clutter(draw, rng, w, h)
-    _prop(draw, rng, action, w, h)
 
     scale = rng.uniform(0.26, 0.36) * min(w, h)
     angle = rng.uniform(-math.pi, math.pi) if obj in TOOLS else rng.uniform(-0.45, 0.45)
@@ -157,18 +162,18 @@ def render(rng: np.random.Generator, action: str, obj: str, exo: bool) -> tuple[
         masks[part] = np.asarray(m).copy()
     part_mask = masks[target]
 
-    if exo:  # a hand and arm touching the part
+    if exo:  # a person's arm and hand touching the part, with the action's gesture
         ys, xs = np.nonzero(part_mask > 128)
         k = int(rng.integers(len(xs)))
         hx, hy = float(xs[k]), float(ys[k])
-        edge = int(rng.integers(4))
-        ex, ey = [(rng.uniform(0, w), h + 10), (rng.uniform(0, w), -10), (-10, rng.uniform(0, h)), (w + 10, rng.uniform(0, h))][edge]
+        form, side = world.gesture(action)
+        ex, ey = _arm_start(rng, side, w, h)
         skin = SKIN[int(rng.integers(len(SKIN)))]
-        aw = max(4, int(0.07 * min(w, h)))
-        draw.line([(ex, ey), (hx, hy)], fill=skin, width=aw)
-        hr = 0.06 * min(w, h)
-        draw.ellipse([hx - hr, hy - hr, hx + hr, hy + hr], fill=skin)
+        draw.line([(ex, ey), (hx, hy)], fill=skin, width=max(4, int(0.07 * min(w, h))))
+        _hand(draw, rng, form, hx, hy, 0.06 * min(w, h), skin)
 
+    if points:
+        return img, point_gt(rng, part_mask, 0.04 * min(w, h))
     soft = Image.fromarray(part_mask).filter(ImageFilter.GaussianBlur(0.03 * min(w, h)))
     gt = np.asarray(soft, np.float32)
     gt /= max(gt.max(), 1e-6)
@@ -183,25 +188,45 @@ def captions_for(action: str, obj: str, rng: np.random.Generator) -> list[str]:
     return [world.CAPTION_STYLES[int(s)].format(**fill) for s in styles]
 
 
-def generate(out: Path, seed: int, train_per_pair: int, exo_per_pair: int, test_per_pair: int) -> None:
+def counts(pairs: list[tuple[str, str]], mean: float, tail: float = 1.0) -> dict[tuple[str, str], int]:
+    """Long-tailed images per pair averaging about `mean`: ∝ `world.pair_weight`^tail, at least 1."""
+    w = {p: world.pair_weight(p[0]) ** tail for p in pairs}
+    avg = sum(w.values()) / max(1, len(w))
+    return {p: max(1, round(mean * v / avg)) for p, v in w.items()}
+
+
+# subset -> ((view, which mean, tail), ...): test and validation counts are flatter (√ of the
+# weights) so that every pair is scored; the validation set is Seen's only.
+SUBSETS = {"trainset": (("egocentric", "train", 1.0), ("exocentric", "exo", 1.0)),
+           "testset": (("egocentric", "test", 0.5),),
+           "valset": (("egocentric", "val", 0.5),)}
+
+
+def generate(out: Path, seed: int, train_per_pair: int, exo_per_pair: int, test_per_pair: int,
+             val_per_pair: int | None = None) -> None:
     """Writes both splits under `out`."""
+    means = {"train": train_per_pair, "exo": exo_per_pair, "test": test_per_pair,
+             "val": test_per_pair // 2 if val_per_pair is None else val_per_pair}
     out.mkdir(parents=True, exist_ok=True)
     for split in ("Seen", "Unseen"):
         captions = []
         counter: dict[str, int] = {}
-        for subset, views in (("trainset", (("egocentric", train_per_pair), ("exocentric", exo_per_pair))),
-                              ("testset", (("egocentric", test_per_pair),))):
-            for action, obj in world.split_pairs(split, subset):
-                for view, count in views:
+        for subset, views in SUBSETS.items():
+            if subset == "valset" and (split != "Seen" or not means["val"]):
+                continue
+            pairs = world.split_pairs(split, subset)
+            for view, which, tail in views:
+                for (action, obj), count in counts(pairs, means[which], tail).items():
                     folder = out / split / subset / view / action / obj
                     folder.mkdir(parents=True, exist_ok=True)
                     for i in range(count):
                         rng = _rng(seed, split, subset, view, action, obj, i)
-                        img, gt = render(rng, action, obj, exo=view == "exocentric")
+                        ego = view == "egocentric"
+                        img, gt = render(rng, action, obj, exo=not ego, points=ego and subset != "trainset")
                         counter[obj] = counter.get(obj, 0) + 1
                         stem = f"{obj}_{counter[obj]:06d}"
                         img.save(folder / f"{stem}.jpg", quality=90)
-                        if view == "egocentric":
+                        if ego:
                             gt_dir = out / split / subset / "GT" / action / obj
                             gt_dir.mkdir(parents=True, exist_ok=True)
                             Image.fromarray((gt * 255).round().astype(np.uint8)).save(gt_dir / f"{stem}.png")
@@ -211,18 +236,20 @@ def generate(out: Path, seed: int, train_per_pair: int, exo_per_pair: int, test_
         (out / split / "captions.json").write_text(json.dumps({"format": "sea-captions/1", "images": captions}, indent=1))
     (out / "README.txt").write_text(
         "Synthetic AGD20K-layout data generated by `python -m sea.synth` (sea-serve). Not real images.\n"
-        f"seed={seed} train_per_pair={train_per_pair} exo_per_pair={exo_per_pair} test_per_pair={test_per_pair}\n")
+        "format synth-agd20k/2 (no egocentric props, point GT, long-tailed counts)\n"
+        f"seed={seed} mean per pair: train={means['train']} exo={means['exo']} test={means['test']} val={means['val']}\n")
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--train-per-pair", type=int, default=100)
-    p.add_argument("--exo-per-pair", type=int, default=50)
-    p.add_argument("--test-per-pair", type=int, default=24)
+    p.add_argument("--train-per-pair", type=int, default=30, help="mean egocentric training images per pair")
+    p.add_argument("--exo-per-pair", type=int, default=15)
+    p.add_argument("--test-per-pair", type=int, default=8)
+    p.add_argument("--val-per-pair", type=int, default=4, help="Seen validation set (0: none)")
     a = p.parse_args(argv)
-    generate(a.out, a.seed, a.train_per_pair, a.exo_per_pair, a.test_per_pair)
+    generate(a.out, a.seed, a.train_per_pair, a.exo_per_pair, a.test_per_pair, a.val_per_pair)
     print(f"wrote {a.out}")
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+import yaml
 
 from . import losses, tokenizer, world
 from .config import load_config
@@ -56,7 +57,7 @@ class Prepared:
         self.ego_pair = torch.tensor([pair_index[(s.action, s.obj)] for s in ego])
         self.ego_action = torch.tensor([self.actions.index(s.action) for s in ego])
         self.ego_object = torch.tensor([self.objects.index(s.obj) for s in ego])
-        self.has_mask = all(s.gt is not None for s in ego)
+        self.has_mask = cfg.loss.weights.map > 0 and all(s.gt is not None for s in ego)
         if self.has_mask:
             m = torch.from_numpy(np.stack([load_gt(s.gt, size) for s in ego]))
             self.mask = F.adaptive_avg_pool2d(m.unsqueeze(1), grid).flatten(1)  # [B, N]
@@ -71,10 +72,11 @@ class Prepared:
 
 
 def build_tokenizer(cfg, split):
+    """The tokenizer of the training set's captions and pairs (never the test set's)."""
     texts = []
     for a, o in split.pairs:
         texts.append(caption(TEMPLATE, a, o))
-    for s in split.train_ego + split.test:
+    for s in split.train_ego:
         texts.extend(s.captions)
     for style in world.CAPTION_STYLES:  # the styles' words, with every part name
         for a, o in split.pairs:
@@ -83,7 +85,9 @@ def build_tokenizer(cfg, split):
     return tokenizer.build(cfg.text.tokenizer, texts, cfg.text.context_length)
 
 
-def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=print) -> dict:
+def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=print,
+          max_steps: int | None = None) -> dict:
+    """Trains `cfg` on `data` into `out`; `limit_per_pair` and `max_steps` cut a smoke run short."""
     seed_everything(cfg.seed, cfg.train.threads)
     split = load_split(data, cfg.train.split)
     tok = build_tokenizer(cfg, split)
@@ -103,6 +107,8 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
     n = len(prep.ego)
     steps_per_epoch = math.ceil(n / t.batch_size)
     total = steps_per_epoch * t.epochs
+    if max_steps:
+        total = min(total, max_steps)
     assert t.schedule in ("constant", "cosine"), t.schedule
     decay = (lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total) / total))) if t.schedule == "cosine" else (lambda s: 1.0)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, t.warmup_steps)) * decay(s))
@@ -116,6 +122,8 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
         model.train()
         order = torch.randperm(n, generator=gen)
         for b in range(steps_per_epoch):
+            if step == total:
+                break
             idx = order[b * t.batch_size:(b + 1) * t.batch_size]
             flip = torch.rand(len(idx), generator=gen) < 0.5
             ego = torch.from_numpy(normalise(prep.ego[idx.numpy()], mean, std))
@@ -202,6 +210,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--split", choices=["Seen", "Unseen"])
     p.add_argument("--epochs", type=int)
     p.add_argument("--limit-per-pair", type=int, help="use at most N egocentric images per pair (smoke runs)")
+    p.add_argument("--max-steps", type=int, help="stop after N optimiser steps (smoke runs)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. loss.weights.map=1 (the dense-supervision variant)")
     p.add_argument("--pretrained-dino", default=None,
                    help="timm model name, or a weights file (timm's, or DINO's released backbone .pth)")
     p.add_argument("--pretrained-clip", default=None,
@@ -220,13 +231,18 @@ def overrides(a: argparse.Namespace) -> dict:
         over["pretrained.dino"] = a.pretrained_dino
     if a.pretrained_clip:
         over["pretrained.clip"] = a.pretrained_clip
+    for item in a.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item}: expected KEY=VALUE")
+        over[key] = yaml.safe_load(value)
     return over
 
 
 def main(argv=None) -> None:
     a = parser().parse_args(argv)
     cfg = load_config(a.config, overrides(a))
-    r = train(cfg, a.data, a.out, a.limit_per_pair)
+    r = train(cfg, a.data, a.out, a.limit_per_pair, max_steps=a.max_steps)
     print(f"trained in {r['seconds']:.0f}s; first loss {r['history'][0]['loss']:.3f}, last {r['history'][-1]['loss']:.3f}")
 
 

@@ -41,6 +41,6 @@ def export_run(run: Path, out: Path, data: Path, description: str, int8: bool) -
 
     model, ck, tok = load_checkpoint(run / "checkpoint.pt")
     prov = {"synthetic": True, "data": str(data), "split": "Seen", "config": ck["config"], "commit": "test",
-            "metrics": {}, "version": "0.0.1", "description": description}
+            "metrics": [], "version": "0.0.1", "description": description}
     return ex.export(model, tok, out, ck["actions"], ck["objects"], [tuple(p) for p in ck["pairs"]], prov,
                      data, "Seen", int8=int8)

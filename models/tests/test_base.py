@@ -69,7 +69,7 @@ def test_base_trains_exports_and_serves(small_data, tmp_path, sea_serve_binary):
     from sea.train import train
 
     cfg = load_config("base", {"train.epochs": 1, "train.batch_size": 16})
-    r = train(cfg, small_data, tmp_path / "run", limit_per_pair=1, log=lambda s: None)
+    r = train(cfg, small_data, tmp_path / "run", limit_per_pair=1, log=lambda s: None, max_steps=2)
     assert len(r["history"]) == 2 and all(np.isfinite(h["loss"]) for h in r["history"]), r["history"]
     out = tmp_path / "bundle"
     diffs = export_run(tmp_path / "run", out, small_data, "base, two training steps (test)", int8=False)

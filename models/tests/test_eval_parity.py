@@ -19,7 +19,7 @@ KEYS = sea_eval.KEYS
 
 def rust_eval(binary: Path, data: Path) -> dict:
     out = subprocess.run([str(binary), "eval", "--bundle", str(BUNDLE), "--data", str(data), "--split", "seen",
-                          "--gt-intent", "--json"], cwd=REPO, check=True, capture_output=True, text=True)
+                          "--gt-intent", "--intent", "action", "--json"], cwd=REPO, check=True, capture_output=True, text=True)
     return json.loads(out.stdout)
 
 
@@ -40,11 +40,11 @@ def lossless_split(small_data, tmp_path_factory) -> Path:
 
 
 def test_rust_and_python_agree_to_2e5(sea_serve_binary, lossless_split):
-    """Both sides score maps in float64 from the cosine on; measured ≤ 9.3e-7 per image here
-    (≤ 3.6e-6 on the full split), the rest being the model's float32 outputs."""
+    """Both sides score maps in float64 from the cosine on; measured ≤ 7.5e-7 per image here
+    (and on the full 802-image split), the rest being the model's float32 outputs."""
     py = sea_eval.evaluate(Bundle(BUNDLE), lossless_split, "Seen")
     rs = rust_eval(sea_serve_binary, lossless_split)
-    assert rs["images"] == py["images"] == 62
+    assert rs["images"] == py["images"] == 207
     for k in KEYS:
         assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=2e-5), k
     rows = {r["image"]: r for r in rs["rows"]}

@@ -3,8 +3,12 @@
 import hashlib
 import json
 
+import numpy as np
+
 from sea import synth, world
+from sea.config import load_config
 from sea.dataset import load_split
+from sea.train import build_tokenizer
 
 
 def _digest(root):
@@ -25,20 +29,47 @@ def test_generation_is_deterministic(tmp_path):
     assert _digest(tmp_path / "c") != _digest(a)
 
 
-def test_layout_vocabulary_and_splits(small_data):
+def test_the_world_is_large_and_ambiguous():
+    assert len(world.ACTIONS) >= 24 and len(world.OBJECT_NAMES) >= 30 and len(world.PAIRS) >= 60
+    per_object = {o: [a for a, oo in world.PAIRS if oo == o] for o in world.OBJECT_NAMES}
+    assert sum(len(a) >= 3 for a in per_object.values()) >= 15
+    for (action, obj), part in world.PAIRS.items():
+        assert part in world.OBJECTS[obj], (action, obj)
+    c = synth.counts(sorted(world.PAIRS), 30)
+    assert max(c.values()) >= 8 * min(c.values())  # long-tailed, as AGD20K's
+
+
+def test_egocentric_images_carry_no_action_cue():
+    """The same draw of a cup for "hold" and for "pour" is the same image: only the GT differs
+    (the cue is in the exocentric images, which show the gesture)."""
+    def draw(action, exo=False, points=False):
+        img, gt = synth.render(synth._rng(0, "x"), action, "cup", exo=exo, points=points)
+        return np.asarray(img), gt
+    (hold, hold_gt), (pour, pour_gt) = draw("hold"), draw("pour")
+    assert (hold == pour).all() and not np.allclose(hold_gt, pour_gt)
+    assert not (draw("hold", exo=True)[0] == draw("pour", exo=True)[0]).all()
+    # Test GT: blurred points on the part, not the blurred part mask.
+    _, mask = draw("hold")
+    _, points = draw("hold", points=True)
+    assert mask[np.unravel_index(points.argmax(), points.shape)] > 0.5
+    assert (points > 0.5).sum() < 0.8 * (mask > 0.5).sum()
+
+
+def test_layout_and_splits_follow_agd20k(small_data):
     seen = load_split(small_data, "Seen")
-    assert len(seen.objects) >= 10 and len(seen.actions) >= 12
-    multi = {o for o in seen.objects if sum(1 for _, oo in seen.pairs if oo == o) >= 2}
-    assert len(multi) >= 4
-    for o in multi:  # ambiguous objects: each action touches a different part
-        parts = [world.PAIRS[p] for p in seen.pairs if p[1] == o]
-        assert len(parts) == len(set(parts))
+    assert seen.pairs == sorted(world.PAIRS)
     assert all(s.gt is not None for s in seen.test)
     assert all(len(s.captions) == 2 for s in seen.test)
+    assert load_split(small_data, "Seen", "valset").test
     unseen = load_split(small_data, "Unseen")
     train_objs = {s.obj for s in unseen.train_ego}
     test_objs = {s.obj for s in unseen.test}
-    assert test_objs and not (train_objs & test_objs)
+    assert test_objs == set(world.UNSEEN_TEST_OBJECTS) and not (train_objs & test_objs)
+    # The vocabulary and the tokenizer are the training split's: no test object in either.
+    assert not test_objs & set(unseen.objects) and not test_objs & {o for _, o in unseen.pairs}
+    tok = build_tokenizer(load_config("tiny"), unseen)
+    vocab = tok.get_vocab()
+    assert "knife" not in vocab and "hammer" in vocab
     assert (small_data / "Seen/testset/GT").is_dir() and (small_data / "Seen/trainset/exocentric").is_dir()
 
 

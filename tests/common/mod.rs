@@ -16,6 +16,18 @@ pub fn bundle() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/sea-tiny")
 }
 
+/// The default bundle's version, from its manifest (tests do not hard-code a release).
+pub fn shipped_version() -> String {
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(bundle().join("manifest.json")).unwrap()).unwrap();
+    m["version"].as_str().unwrap().to_string()
+}
+
+/// `sea_model_info`'s series for the default bundle.
+pub fn model_info_series(version: &str) -> String {
+    format!("sea_model_info{{device=\"cpu\",name=\"sea-tiny\",version=\"{version}\"}}")
+}
+
 /// `serve` arguments as the CLI would parse them, on 127.0.0.1:0, plus `extra` flags.
 pub fn serve_args(extra: &[&str]) -> ServeArgs {
     serve_args_for(&bundle(), extra)
@@ -323,6 +335,68 @@ pub async fn index(
             ((s("name"), s("version")), (s("state"), s("reason")))
         })
         .collect()
+}
+
+/// A `sea-serve serve` process on ports it picks itself (no race with other tests for a
+/// free port), killed when dropped. A child that exits before it listens fails the test
+/// with its last log lines.
+pub struct Spawned {
+    pub child: std::process::Child,
+    pub http: u16,
+    pub grpc: u16,
+}
+
+impl Spawned {
+    /// Starts `sea-serve serve` with `args` (from the repository root) and waits until it
+    /// listens.
+    pub fn serve(args: &[&str]) -> Spawned {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_sea-serve"))
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .args([
+                "serve",
+                "--http-addr",
+                "127.0.0.1:0",
+                "--grpc-addr",
+                "127.0.0.1:0",
+            ])
+            .args(["--log-format", "json"])
+            .args(args)
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut lines = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
+        let mut seen = Vec::new();
+        let addrs = loop {
+            let Some(Ok(line)) = lines.next() else {
+                let _ = child.kill();
+                panic!("sea-serve exited before listening: {}", seen.join("\n"));
+            };
+            let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
+            let port = |k: &str| {
+                let addr = v["fields"][k].as_str()?;
+                addr.parse::<std::net::SocketAddr>().ok().map(|a| a.port())
+            };
+            if let (Some(http), Some(grpc)) = (port("http_addr"), port("grpc_addr")) {
+                break (http, grpc);
+            }
+            seen.push(line);
+        };
+        // Keep draining the log so that the server never blocks on a full pipe.
+        std::thread::spawn(move || lines.for_each(drop));
+        Spawned {
+            child,
+            http: addrs.0,
+            grpc: addrs.1,
+        }
+    }
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }
 
 /// A loopback port free now (for a server spawned as a process).

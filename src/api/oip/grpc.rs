@@ -246,16 +246,7 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
     ) -> Result<Response<pb::RepositoryModelLoadResponse>, Status> {
         self.control_here().map_err(status_of)?;
         let r = r.into_inner();
-        if r.parameters
-            .keys()
-            .any(|k| k == "config" || k.starts_with("file:"))
-        {
-            return Err(status_of(SeaError::BadRequest(
-                "load parameters `config` and `file:` are not supported: put the bundle and its \
-                 config.json in the repository folder"
-                    .into(),
-            )));
-        }
+        super::check_load_parameters(r.parameters.keys().map(String::as_str)).map_err(status_of)?;
         let loaded = self.state.models.load(&r.model_name).await;
         self.state.changed();
         loaded.map_err(status_of)?;

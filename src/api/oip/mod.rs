@@ -50,6 +50,24 @@ pub const EXTENSIONS: [&str; 4] = [
     "model_configuration",
 ];
 
+/// Triton's repository load may carry a model config or model files to use instead of the
+/// repository's (`config`, `file:<path>` parameters); sea-serve loads only what is on disk
+/// and refuses them rather than ignore them. Both transports check a load's parameter names
+/// here.
+pub fn check_load_parameters<'a>(names: impl IntoIterator<Item = &'a str>) -> Result<()> {
+    if names
+        .into_iter()
+        .any(|k| k == "config" || k.starts_with("file:"))
+    {
+        return Err(SeaError::BadRequest(
+            "load parameters `config` and `file:` are not supported: put the bundle and its \
+             config.json in the repository folder"
+                .into(),
+        ));
+    }
+    Ok(())
+}
+
 /// Name, datatype and shape of one tensor (-1: variable).
 #[derive(Debug, Clone)]
 pub struct TensorMeta {

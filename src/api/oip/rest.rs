@@ -145,38 +145,41 @@ struct IndexRequest {
     ready: bool,
 }
 
+/// The body of `POST /v2/repository/index` (empty, or `{"ready": bool}`): whether only ready
+/// models are listed.
+pub fn parse_index(body: &[u8]) -> Result<bool, SeaError> {
+    if body.is_empty() {
+        return Ok(false);
+    }
+    let r: IndexRequest = serde_json::from_slice(body)
+        .map_err(|e| SeaError::BadRequest(format!("invalid index request JSON: {e}")))?;
+    Ok(r.ready)
+}
+
+/// `{"parameters": {...}}` (optional) of `POST /v2/repository/models/{name}/load`.
+#[derive(Deserialize, Default)]
+struct LoadRequest {
+    #[serde(default)]
+    parameters: Map<String, Value>,
+}
+
+/// Checks the body of `POST /v2/repository/models/{name}/load` (empty, or Triton's
+/// `{"parameters": {...}}`; see [`super::check_load_parameters`]).
+pub fn parse_load(body: &[u8]) -> Result<(), SeaError> {
+    if body.is_empty() {
+        return Ok(());
+    }
+    let r: LoadRequest = serde_json::from_slice(body)
+        .map_err(|e| SeaError::BadRequest(format!("invalid load request JSON: {e}")))?;
+    super::check_load_parameters(r.parameters.keys().map(String::as_str))
+}
+
 async fn repository_index(
     State(s): State<Arc<AppState>>,
     body: Body,
 ) -> Result<Json<Value>, OipError> {
-    let body = read_body(&s.edge, body).await?;
-    let r: IndexRequest = if body.is_empty() {
-        IndexRequest::default()
-    } else {
-        serde_json::from_slice(&body)
-            .map_err(|e| SeaError::BadRequest(format!("invalid index request JSON: {e}")))?
-    };
-    Ok(Json(json!(s.models.index(r.ready))))
-}
-
-/// Triton's load may carry a config or model files to use instead of the repository's;
-/// sea-serve loads only what is on disk, and says so rather than ignore them.
-fn no_overrides(body: &[u8]) -> Result<(), SeaError> {
-    if body.is_empty() {
-        return Ok(());
-    }
-    let v: Value = serde_json::from_slice(body)
-        .map_err(|e| SeaError::BadRequest(format!("invalid load request JSON: {e}")))?;
-    match v.get("parameters").and_then(Value::as_object) {
-        Some(p) if p.keys().any(|k| k == "config" || k.starts_with("file:")) => {
-            Err(SeaError::BadRequest(
-                "load parameters `config` and `file:` are not supported: put the bundle and its \
-                 config.json in the repository folder"
-                    .into(),
-            ))
-        }
-        _ => Ok(()),
-    }
+    let ready = parse_index(&read_body(&s.edge, body).await?)?;
+    Ok(Json(json!(s.models.index(ready))))
 }
 
 async fn repository_load(
@@ -184,7 +187,7 @@ async fn repository_load(
     Path(name): Path<String>,
     body: Body,
 ) -> Result<Json<Value>, OipError> {
-    no_overrides(&read_body(&s.edge, body).await?)?;
+    parse_load(&read_body(&s.edge, body).await?)?;
     let r = s.models.load(&name).await;
     s.changed();
     r?;
