@@ -250,7 +250,8 @@ pub fn repository_request(data: &[u8]) {
         }
         1 => {
             if parse_load(body).is_ok() && !body.is_empty() {
-                let v: serde_json::Value = serde_json::from_slice(body).expect("accepted JSON");
+                let v: serde_json::Value = serde_json::from_slice(body)
+                    .expect("parse_load accepted a body that is not JSON");
                 let names = v["parameters"]
                     .as_object()
                     .into_iter()

@@ -120,3 +120,17 @@ fn repository_seeds_refuse_exactly_the_overrides() {
         assert!(e.to_string().contains("not supported"), "{name}: {e}");
     }
 }
+
+/// Each repository regression is a body that is not JSON and must be refused as such (the
+/// bug was accepting it because the invalid part sat in a member serde skips).
+#[test]
+fn repository_regressions_stay_refused() {
+    use sea_serve::api::oip::rest::parse_load;
+    let files = inputs("regressions", "repository_request");
+    for p in &files {
+        let bytes = std::fs::read(p).unwrap();
+        let e = parse_load(&bytes[1..]).unwrap_err();
+        assert_eq!(e.code(), "bad_request", "{}: {e}", p.display());
+    }
+    assert!(!files.is_empty());
+}

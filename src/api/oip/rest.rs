@@ -16,6 +16,7 @@ use base64::Engine as _;
 use base64::engine::general_purpose::STANDARD as B64;
 use bytes::Bytes;
 use serde::Deserialize;
+use serde::de::DeserializeOwned;
 use serde_json::{Map, Value, json};
 
 use super::{Data, Output, Param};
@@ -145,15 +146,22 @@ struct IndexRequest {
     ready: bool,
 }
 
+/// A repository request body (empty: `T::default()`). The whole document must be valid JSON:
+/// read straight into `T`, serde would skip unknown members unchecked (invalid UTF-8
+/// included), so it is read as a `Value` first (found by the `repository_request` fuzzer).
+fn repository_body<T: DeserializeOwned + Default>(body: &[u8], what: &str) -> Result<T, SeaError> {
+    if body.is_empty() {
+        return Ok(T::default());
+    }
+    serde_json::from_slice::<Value>(body)
+        .and_then(T::deserialize)
+        .map_err(|e| SeaError::BadRequest(format!("invalid {what} request JSON: {e}")))
+}
+
 /// The body of `POST /v2/repository/index` (empty, or `{"ready": bool}`): whether only ready
 /// models are listed.
 pub fn parse_index(body: &[u8]) -> Result<bool, SeaError> {
-    if body.is_empty() {
-        return Ok(false);
-    }
-    let r: IndexRequest = serde_json::from_slice(body)
-        .map_err(|e| SeaError::BadRequest(format!("invalid index request JSON: {e}")))?;
-    Ok(r.ready)
+    Ok(repository_body::<IndexRequest>(body, "index")?.ready)
 }
 
 /// `{"parameters": {...}}` (optional) of `POST /v2/repository/models/{name}/load`.
@@ -166,11 +174,7 @@ struct LoadRequest {
 /// Checks the body of `POST /v2/repository/models/{name}/load` (empty, or Triton's
 /// `{"parameters": {...}}`; see [`super::check_load_parameters`]).
 pub fn parse_load(body: &[u8]) -> Result<(), SeaError> {
-    if body.is_empty() {
-        return Ok(());
-    }
-    let r: LoadRequest = serde_json::from_slice(body)
-        .map_err(|e| SeaError::BadRequest(format!("invalid load request JSON: {e}")))?;
+    let r: LoadRequest = repository_body(body, "load")?;
     super::check_load_parameters(r.parameters.keys().map(String::as_str))
 }
 
