@@ -98,15 +98,24 @@ def error_text(driver) -> str:
     return driver.find_element(By.ID, "error").text
 
 
-def zero_far_from(values: list[float], w: int, h: int, bbox: list[int], margin: int) -> tuple[int, int]:
-    """A pixel where the map is 0, `margin` pixels outside its bounding box."""
-    x0, y0, x1, y1 = bbox
-    for y in range(0, h, 3):
-        for x in range(0, w, 3):
-            outside = x < x0 - margin or x > x1 + margin or y < y0 - margin or y > y1 + margin
-            if outside and values[y * w + x] == 0:
+def zero_far_from(values: list[float], w: int, h: int, margin: int) -> tuple[int, int]:
+    """A pixel where the map is 0 and stays 0 for `margin` pixels around (so no edge of a
+    drawn region can reach it). Not outside the map's bounding box: a weakly supervised
+    map's regions are scattered, and their box is often the whole image."""
+    # Summed-area table of the non-zero pixels.
+    sat = [[0] * (w + 1) for _ in range(h + 1)]
+    for y in range(h):
+        row, above, here = values[y * w:(y + 1) * w], sat[y], sat[y + 1]
+        run = 0
+        for x in range(w):
+            run += row[x] != 0
+            here[x + 1] = above[x + 1] + run
+    for y in range(margin, h - margin, 3):
+        for x in range(margin, w - margin, 3):
+            y0, y1, x0, x1 = y - margin, y + margin + 1, x - margin, x + margin + 1
+            if sat[y1][x1] - sat[y0][x1] - sat[y1][x0] + sat[y0][x0] == 0:
                 return x, y
-    pytest.fail("the map has no zero pixel far from its region")
+    pytest.fail(f"the map has no zero pixel {margin} pixels from its regions")
 
 
 def test_upload_draws_the_apis_answer_and_beta_redraws_without_a_request(browser, server):
@@ -122,7 +131,7 @@ def test_upload_draws_the_apis_answer_and_beta_redraws_without_a_request(browser
     w, h = top["width"], top["height"]
     assert (w, h) == (want["image"]["width"], want["image"]["height"])
     assert alpha_at(browser, top["peak"]["x"], top["peak"]["y"]) > 0
-    x, y = zero_far_from(floats(top), w, h, top["bbox"], 12)
+    x, y = zero_far_from(floats(top), w, h, 12)
     assert alpha_at(browser, x, y) == 0
 
     # The second caption's own map.
