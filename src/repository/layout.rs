@@ -131,14 +131,19 @@ pub struct ModelDir {
 /// `config.json`) maps to its reason.
 pub fn scan(source: &Source) -> Result<BTreeMap<String, Result<ModelDir>>> {
     match source {
-        Source::Bundle(dir) => {
-            let (name, version) = bundle_id(dir);
-            let dir = ModelDir {
-                config: ModelConfig::default(),
-                versions: BTreeMap::from([(Version::new(&version), (dir.clone(), modified(dir)))]),
-            };
-            Ok(BTreeMap::from([(name, Ok(dir))]))
-        }
+        Source::Bundle(dir) => Ok(BTreeMap::from([match bundle_id(dir) {
+            Ok((name, version)) => (
+                name,
+                Ok(ModelDir {
+                    config: ModelConfig::default(),
+                    versions: BTreeMap::from([(
+                        Version::new(&version),
+                        (dir.clone(), modified(dir)),
+                    )]),
+                }),
+            ),
+            Err(e) => (folder_name(dir), Err(e)),
+        }])),
         Source::Folder(root) => {
             let entries = std::fs::read_dir(root).map_err(|e| {
                 SeaError::Bundle(format!(
@@ -194,26 +199,27 @@ fn valid_name(name: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
 }
 
-/// A bundle's own name and version (its manifest's; the folder name when unreadable, so
-/// loading reports the real problem).
-fn bundle_id(dir: &Path) -> (String, String) {
-    let manifest = std::fs::read_to_string(dir.join("manifest.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
-    let field = |k: &str| {
-        manifest
-            .as_ref()
-            .and_then(|m| m[k].as_str())
-            .map(str::to_string)
-    };
-    let folder = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "model".into());
-    (
-        field("name").unwrap_or(folder),
+/// A bundle's own name and version, from one read of its manifest (the folder name when
+/// the manifest has none). An unreadable manifest is the bundle's error, not a reason to
+/// name it after its folder: a manifest read mid-write during a reload would otherwise
+/// swap the served model for one of another name (found by the SIGHUP-storm test).
+fn bundle_id(dir: &Path) -> Result<(String, String)> {
+    let path = dir.join("manifest.json");
+    let manifest: serde_json::Value = std::fs::read_to_string(&path)
+        .map_err(|e| e.to_string())
+        .and_then(|t| serde_json::from_str(&t).map_err(|e| e.to_string()))
+        .map_err(|e| SeaError::Bundle(format!("{}: {e}", path.display())))?;
+    let field = |k: &str| manifest[k].as_str().map(str::to_string);
+    Ok((
+        field("name").unwrap_or_else(|| folder_name(dir)),
         field("version").unwrap_or_else(|| "1".into()),
-    )
+    ))
+}
+
+fn folder_name(dir: &Path) -> String {
+    dir.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "model".into())
 }
 
 /// When the bundle's files last changed (the latest of them).
