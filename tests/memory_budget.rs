@@ -150,10 +150,10 @@ async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
         common::metric(&metrics, "sea_rejected_total{reason=\"over_budget\"}") as usize,
         over
     );
-    // Outside the budget's accounting, hence the margin: request bodies in flight (24 × up
-    // to 6.2 MB), answers still being sent, and freed memory the allocator keeps. Measured
-    // with a 300 MiB budget: peak 440, 496 and 606 MiB over idle ~140 (the last in a
-    // clean-clone CI run, over a 1.5 × margin); 1.3 GiB without a budget.
+    // Outside the budget's accounting, hence the margin: bodies of requests not yet
+    // admitted, and freed memory the allocator keeps. Measured with a 300 MiB budget: 145
+    // and 185 MiB over idle since answers hold their memory until sent (before: peaks of
+    // 440–606 MiB over an idle ~140, once over a 1.5 × margin); 1.3 GiB without a budget.
     assert!(
         peak < idle + BUDGET_MB as f64 * 2.0,
         "peak {peak:.0} MiB over idle {idle:.0} + 2 × budget {BUDGET_MB}"
@@ -202,5 +202,85 @@ async fn heatmaps_are_capped_and_a_request_over_the_whole_budget_is_413() {
         "{v}"
     );
     assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
+    common::stop(server).await;
+}
+
+/// An answer holds its reservation until it has been sent: a client that has not read a
+/// 55 MB answer keeps its memory reserved (`sea_memory_reserved_bytes`), and reading it to
+/// the end releases it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_answer_holds_its_memory_until_the_client_has_read_it() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (server, base) = common::start(&["--memory-budget-mb", "400"]).await;
+    let c = reqwest::Client::new();
+    let reserved = |text: &str| common::metric(text, "sea_memory_reserved_bytes");
+    let budget = common::metric(
+        &common::metrics_text(&c, &base).await,
+        "sea_memory_budget_bytes",
+    );
+    assert_eq!(budget, (400u64 << 20) as f64);
+
+    // Five raw 1080p heatmaps of the golden scene: ~11 MB of base64 each, far more than
+    // the loopback socket buffers hold.
+    let image = common::golden_image();
+    let head = format!(
+        "POST /v1/affordance?heatmap=raw&heatmaps=all&top_k=5&heatmap_size=1920x1080 HTTP/1.1\r\n\
+         host: x\r\ncontent-type: image/jpeg\r\ncontent-length: {}\r\n\r\n",
+        image.len()
+    );
+    let mut conn = tokio::net::TcpStream::connect(server.http_addr)
+        .await
+        .unwrap();
+    conn.write_all(head.as_bytes()).await.unwrap();
+    conn.write_all(&image).await.unwrap();
+    let mut first = [0u8; 12];
+    conn.read_exact(&mut first).await.unwrap();
+    assert_eq!(&first, b"HTTP/1.1 200");
+    // The answer is computed and being sent; the client reads nothing more for now.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let held = reserved(&common::metrics_text(&c, &base).await);
+    assert!(held > 200e6, "reserved while unread: {held}");
+
+    let mut rest = Vec::new();
+    let header_end = loop {
+        let mut buf = vec![0u8; 1 << 20];
+        let n = conn.read(&mut buf).await.unwrap();
+        assert!(n > 0, "closed before the headers ended");
+        rest.extend_from_slice(&buf[..n]);
+        if let Some(i) = rest.windows(4).position(|w| w == b"\r\n\r\n") {
+            break i + 4;
+        }
+    };
+    let headers = String::from_utf8_lossy(&rest[..header_end]).to_ascii_lowercase();
+    let length: usize = headers
+        .lines()
+        .find_map(|l| l.strip_prefix("content-length:"))
+        .expect("a content-length")
+        .trim()
+        .parse()
+        .unwrap();
+    assert!(length > 50_000_000, "{length}");
+    let mut body = rest.split_off(header_end);
+    while body.len() < length {
+        let mut buf = vec![0u8; 1 << 20];
+        let n = conn.read(&mut buf).await.unwrap();
+        assert!(n > 0, "closed mid-answer");
+        body.extend_from_slice(&buf[..n]);
+    }
+    let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+    assert_eq!(v["predictions"].as_array().unwrap().len(), 5);
+    // Released once the connection took the last frame (before the client read it all).
+    let until = Instant::now() + Duration::from_secs(5);
+    loop {
+        let now = reserved(&common::metrics_text(&c, &base).await);
+        if now == 0.0 {
+            break;
+        }
+        assert!(
+            Instant::now() < until,
+            "still reserved after the answer was read: {now}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     common::stop(server).await;
 }

@@ -65,6 +65,10 @@ pub async fn readyz(State(state): State<Arc<AppState>>) -> Response {
     (status = 200, description = "Prometheus text format 0.0.4", body = String, content_type = "text/plain"),
     (status = 401, description = "Missing or wrong API key (with --protect-metrics)", body = ErrorBody)))]
 pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
+    let budget = state.models.memory_budget();
+    let gauge = |bytes: u64| i64::try_from(bytes).unwrap_or(i64::MAX);
+    state.metrics.memory_budget.set(gauge(budget.total()));
+    state.metrics.memory_reserved.set(gauge(budget.in_use()));
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
         state.metrics.render(),

@@ -3,7 +3,8 @@
 //! shares (`--memory-budget-mb`). Requests that do not fit wait in arrival order (so a large
 //! one is not starved by a stream of small ones) for at most [`MEMORY_WAIT`] or their
 //! deadline, then get 503 `over_budget`; one that could never fit is 413. The reservation
-//! lives as long as the answer does, so it covers the edge's serialisation too.
+//! lives until the answer has been sent (`api::edge::held`), so it covers the edge's
+//! serialisation and the body on its way out too.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -32,10 +33,17 @@ pub struct MemoryBudget {
     free: Arc<Semaphore>,
 }
 
-/// Bytes held by one request until its answer is dropped (clones share it).
+/// Bytes held by one request or more until their answer is dropped (clones share them).
 #[derive(Debug, Clone, Default)]
 pub struct Reservation {
-    _held: Option<Arc<OwnedSemaphorePermit>>,
+    held: Vec<Arc<OwnedSemaphorePermit>>,
+}
+
+impl Reservation {
+    /// Holds `other`'s bytes too (an answer built from several requests).
+    pub fn join(&mut self, other: Reservation) {
+        self.held.extend(other.held);
+    }
 }
 
 impl Default for MemoryBudget {
@@ -80,7 +88,7 @@ impl MemoryBudget {
         let acquire = self.free.clone().acquire_many_owned(units);
         match tokio::time::timeout_at(until.into(), acquire).await {
             Ok(Ok(permit)) => Ok(Reservation {
-                _held: Some(Arc::new(permit)),
+                held: vec![Arc::new(permit)],
             }),
             Ok(Err(closed)) => Err(SeaError::internal(closed)),
             Err(_) => Err(SeaError::OverBudget { retry_after_s: 1 }),
@@ -157,6 +165,16 @@ mod tests {
             b.reserve(11 << 20, None).await,
             Err(SeaError::TooLarge(_))
         ));
+    }
+
+    #[tokio::test]
+    async fn a_joined_reservation_holds_both_until_dropped() {
+        let b = MemoryBudget::new(10 << 20);
+        let mut one = b.reserve(1 << 20, None).await.unwrap();
+        one.join(b.reserve(2 << 20, None).await.unwrap());
+        assert_eq!(b.in_use(), 3 << 20);
+        drop(one);
+        assert_eq!(b.in_use(), 0);
     }
 
     #[test]

@@ -267,8 +267,8 @@ pub struct Prediction {
     pub query: Option<QueryAnswer>,
     pub batch_size: usize,
     pub timing: Timing,
-    /// The memory budget held for this answer (released when the last clone is dropped,
-    /// after the edge has serialised it).
+    /// The memory budget held for this answer (released when the last clone is dropped:
+    /// when the edge has sent it, see `api::edge::held`).
     pub reservation: Reservation,
 }
 
@@ -562,8 +562,9 @@ impl Engine {
         Ok(prediction)
     }
 
-    /// Reserves what the request will hold (its decoded image and its heatmaps as answered)
-    /// from the server's memory budget, from the image's header, before any decoding.
+    /// Reserves what the request will hold (the bytes it carries, its decoded image and its
+    /// heatmaps as answered) from the server's memory budget, from the image's header,
+    /// before any decoding.
     async fn reserve_memory(
         &self,
         req: &PredictRequest,
@@ -584,7 +585,7 @@ impl Engine {
             o.heatmaps,
             k,
             text,
-        );
+        ) + req.image.carried_bytes() as u64;
         self.budget
             .reserve(bytes, req.deadline)
             .await

@@ -216,6 +216,16 @@ pub enum ImageInput {
     Raw(RawImage),
 }
 
+impl ImageInput {
+    /// The bytes the request carries (the encoded file, or the frame's pixels).
+    pub fn carried_bytes(&self) -> usize {
+        match self {
+            ImageInput::Encoded(bytes) => bytes.len(),
+            ImageInput::Raw(raw) => raw.data.len(),
+        }
+    }
+}
+
 impl From<bytes::Bytes> for ImageInput {
     fn from(b: bytes::Bytes) -> Self {
         ImageInput::Encoded(b)

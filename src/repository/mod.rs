@@ -121,6 +121,11 @@ impl Repository {
         self.settings.poll_interval
     }
 
+    /// The memory budget every served model's requests share.
+    pub fn memory_budget(&self) -> &crate::engine::budget::MemoryBudget {
+        &self.settings.model.shared.budget
+    }
+
     /// Signalled when an instance of any served model goes down or comes back.
     pub fn instances_changed(&self) -> Arc<tokio::sync::Notify> {
         self.settings.model.shared.instances_changed.clone()

@@ -19,6 +19,7 @@ use tracing::Instrument as _;
 
 use super::listener::Conn;
 use crate::api::edge::grpc::require_key;
+use crate::api::edge::held::{self, HeldBody};
 use crate::api::native::grpc::{AffordanceService, pb};
 use crate::api::oip::grpc::{InferenceService, pb as oip_pb};
 use crate::api::state::AppState;
@@ -136,7 +137,8 @@ fn status_label(code: &[u8]) -> String {
 /// in the response headers), its trace span (continuing the client's `traceparent`), its
 /// count and latency by method and final status (from the headers of a trailers-only
 /// answer, or from the trailers) until the answer is complete, and its access-log line; a
-/// stream counts once, when it ends.
+/// stream counts once, when it ends. An answer holding memory keeps it until it has been
+/// sent (`api::edge::held`).
 #[derive(Clone)]
 struct ObserveLayer {
     metrics: Arc<Metrics>,
@@ -166,7 +168,7 @@ where
     S: Service<axum::http::Request<B>, Response = axum::http::Response<R>>,
     S::Future: Send + 'static,
 {
-    type Response = axum::http::Response<MeteredBody<R>>;
+    type Response = axum::http::Response<MeteredBody<HeldBody<R>>>;
     type Error = S::Error;
     type Future = Pin<Box<dyn Future<Output = Result<Self::Response, S::Error>> + Send>>;
 
@@ -210,7 +212,7 @@ where
                 .headers()
                 .get("grpc-status")
                 .map(|v| status_label(v.as_bytes()));
-            Ok(resp.map(|inner| MeteredBody {
+            Ok(held::hold(resp).map(|inner| MeteredBody {
                 inner,
                 call: Some(Call {
                     layer,

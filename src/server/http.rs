@@ -16,6 +16,7 @@ use axum::{Json, Router};
 use tower_http::cors::{AllowOrigin, Any, CorsLayer};
 use tracing::Instrument as _;
 
+use crate::api::edge::held;
 use crate::api::native::http::DEADLINE_HEADER;
 use crate::api::state::AppState;
 use crate::api::{admin, native, oip, openapi};
@@ -97,7 +98,8 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
 
 /// Every matched request: its id (the client's `x-request-id` or a new one, returned on
 /// the answer), its trace span (continuing the client's `traceparent`), its count and
-/// latency by route and status, and its access-log line.
+/// latency by route and status, and its access-log line; an answer holding memory keeps it
+/// until it has been sent (`api::edge::held`).
 async fn observe(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
     let started = Instant::now();
     let route = req
@@ -156,7 +158,7 @@ async fn observe(State(state): State<Arc<AppState>>, req: Request, next: Next) -
         };
         span.in_scope(|| request::log_access(&scope, &access));
     }
-    resp
+    held::hold_http(resp)
 }
 
 /// While draining, every answer asks the client to close its connection, so nothing new

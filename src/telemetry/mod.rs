@@ -57,6 +57,11 @@ pub struct Metrics {
     model_info: IntGaugeVec,
     /// `sea_ready`: 1 when every required model is warm and the server is not draining.
     pub ready: IntGauge,
+    /// `sea_memory_budget_bytes`: the budget for request data (`--memory-budget-mb`).
+    pub memory_budget: IntGauge,
+    /// `sea_memory_reserved_bytes`: what requests hold of it now, until their answers are
+    /// sent (set when scraped).
+    pub memory_reserved: IntGauge,
     /// `sea_connections{listener}`: open connections.
     pub connections: IntGaugeVec,
     /// `sea_connections_rejected_total{listener}`: connections turned away at the limit.
@@ -217,6 +222,16 @@ impl Metrics {
             instance_rebuilds,
             model_info,
             ready: IntGauge::new("sea_ready", "1 when ready to serve").expect("valid gauge"),
+            memory_budget: IntGauge::new(
+                "sea_memory_budget_bytes",
+                "Memory budget for request data (--memory-budget-mb)",
+            )
+            .expect("valid gauge"),
+            memory_reserved: IntGauge::new(
+                "sea_memory_reserved_bytes",
+                "Memory reserved by requests in flight, until their answers are sent",
+            )
+            .expect("valid gauge"),
             registry,
         };
         let collectors: Vec<Box<dyn prometheus::core::Collector>> = vec![
@@ -238,6 +253,8 @@ impl Metrics {
             Box::new(m.instance_rebuilds.clone()),
             Box::new(m.model_info.clone()),
             Box::new(m.ready.clone()),
+            Box::new(m.memory_budget.clone()),
+            Box::new(m.memory_reserved.clone()),
             Box::new(m.connections.clone()),
             Box::new(m.connections_rejected.clone()),
             Box::new(traces::SPANS_DROPPED.clone()),

@@ -1,8 +1,9 @@
 //! What every surface of one transport shares: the one mapping of [`crate::SeaError`] per
-//! transport, reading bodies within limits, the client's deadline, and wire encodings of
-//! engine values.
+//! transport, reading bodies within limits, the client's deadline, answers that hold their
+//! memory reservation until sent, and wire encodings of engine values.
 
 pub mod grpc;
+pub mod held;
 pub mod http;
 
 /// Heatmap values as the wire's raw form: float32 little-endian, row-major.

@@ -13,6 +13,7 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::api::edge::f32_le_bytes;
 use crate::api::edge::grpc::{client_budget, code_label, status_of};
 use crate::api::state::AppState;
+use crate::engine::budget::Reservation;
 use crate::engine::{
     Freshness, Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, Intent, PredictOptions,
     PredictRequest, Prediction, QueryAnswer, Ranking,
@@ -189,13 +190,13 @@ fn unix_us(t: SystemTime) -> u64 {
         .map_or(0, |d| d.as_micros() as u64)
 }
 
-/// Answers one message; the deadline is the engine's rule over the call's budget, no
-/// later than the call's own deadline.
+/// Answers one message, with the memory its answer holds; the deadline is the engine's rule
+/// over the call's budget, no later than the call's own deadline.
 async fn predict_one(
     state: &AppState,
     r: pb::PredictRequest,
     arrival: &Arrival,
-) -> Result<pb::PredictResponse, SeaError> {
+) -> Result<(pb::PredictResponse, Reservation), SeaError> {
     let engine = state.engine(&r.model_name, &r.model_version)?;
     let options = request_options(&r)?;
     let deadline = match (engine.deadline(arrival.call_budget), arrival.call_deadline) {
@@ -204,7 +205,7 @@ async fn predict_one(
     };
     let freshness = arrival.freshness(&r);
     let frame_id = r.frame_id;
-    let p = engine
+    let mut p = engine
         .predict(PredictRequest {
             image: image_input(r.image, r.raw)?,
             options,
@@ -212,7 +213,8 @@ async fn predict_one(
             freshness,
         })
         .await?;
-    Ok(response(frame_id, p))
+    let reservation = std::mem::take(&mut p.reservation);
+    Ok((response(frame_id, p), reservation))
 }
 
 /// The frame's times on an answer (or an error frame).
@@ -333,7 +335,11 @@ impl Affordance for AffordanceService {
         let capture = r.capture_time_us;
         predict_one(&self.state, r, &arrival)
             .await
-            .map(|resp| Response::new(stamp(resp, capture, &arrival)))
+            .map(|(resp, reservation)| {
+                let mut resp = Response::new(stamp(resp, capture, &arrival));
+                resp.extensions_mut().insert(reservation);
+                resp
+            })
             .map_err(status_of)
     }
 
@@ -367,7 +373,9 @@ impl Affordance for AffordanceService {
             async move {
                 let frame = frame?;
                 let (id, capture) = (frame.frame_id, frame.capture_time_us);
-                let result = predict_one(&state, frame, &arrival).await;
+                // A frame's memory is released once its answer message is built: one body
+                // carries the whole stream, so it cannot hold a reservation per message.
+                let result = predict_one(&state, frame, &arrival).await.map(|(r, _)| r);
                 state
                     .metrics
                     .stream_frames

@@ -9,6 +9,7 @@ use std::time::Duration;
 use axum::Json;
 use axum::body::Body;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
+use axum::response::Response;
 use base64::Engine as _;
 use base64::engine::general_purpose::STANDARD as B64;
 use serde::{Deserialize, Serialize};
@@ -18,6 +19,7 @@ use super::types::{
     AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, parse_json_body,
     parse_pairs,
 };
+use crate::api::edge::held::with_reservation;
 use crate::api::edge::http::{ErrorBody, content_type, read_body};
 use crate::api::state::{AppState, EdgeConfig};
 use crate::engine::{ModelInfo, PredictRequest};
@@ -114,7 +116,7 @@ pub async fn list_models(State(state): State<Arc<AppState>>) -> Json<ModelList> 
 pub async fn affordance(
     State(state): State<Arc<AppState>>,
     req: Request,
-) -> Result<Json<AffordanceResponse>, SeaError> {
+) -> Result<Response, SeaError> {
     predict(&state, &ModelPath::default(), req).await
 }
 
@@ -138,19 +140,15 @@ pub async fn model_affordance(
     State(state): State<Arc<AppState>>,
     Path(model): Path<ModelPath>,
     req: Request,
-) -> Result<Json<AffordanceResponse>, SeaError> {
+) -> Result<Response, SeaError> {
     predict(&state, &model, req).await
 }
 
-async fn predict(
-    state: &AppState,
-    model: &ModelPath,
-    req: Request,
-) -> Result<Json<AffordanceResponse>, SeaError> {
+async fn predict(state: &AppState, model: &ModelPath, req: Request) -> Result<Response, SeaError> {
     let engine = state.engine(&model.name, &model.version)?;
     let (image, options) = parse_request(&state.edge, req).await?;
     let deadline = engine.deadline(options.deadline_ms.map(Duration::from_millis));
-    let prediction = engine
+    let mut prediction = engine
         .predict(PredictRequest {
             image,
             options: options.to_engine()?,
@@ -158,7 +156,9 @@ async fn predict(
             freshness: Default::default(),
         })
         .await?;
-    Ok(Json(prediction.into()))
+    let reservation = std::mem::take(&mut prediction.reservation);
+    let answer = Json(AffordanceResponse::from(prediction));
+    Ok(with_reservation(reservation, answer))
 }
 
 /// Image bytes and options from any of the three body forms plus the query string and the

@@ -296,9 +296,6 @@ pub struct AffordanceResponse {
     pub query: Option<QueryJson>,
     pub batch_size: usize,
     pub timing_ms: TimingMs,
-    /// The memory budget the answer holds until it is serialised.
-    #[serde(skip)]
-    pub reservation: crate::engine::budget::Reservation,
 }
 
 /// Model name and version.
@@ -467,7 +464,6 @@ impl From<Prediction> for AffordanceResponse {
             timing_ms: p.timing.into(),
             predictions: p.predictions.into_iter().map(Into::into).collect(),
             query: p.query.map(Into::into),
-            reservation: p.reservation,
         }
     }
 }

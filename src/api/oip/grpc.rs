@@ -12,6 +12,7 @@ use tonic::{Request, Response, Status};
 use super::Param;
 use crate::api::edge::grpc::{client_budget, status_of};
 use crate::api::state::AppState;
+use crate::engine::budget::Reservation;
 use crate::error::SeaError;
 use crate::imaging::ImageInput;
 use crate::repository::VersionPolicy;
@@ -95,7 +96,7 @@ impl InferenceService {
     async fn run_infer(
         &self,
         request: Request<pb::ModelInferRequest>,
-    ) -> Result<pb::ModelInferResponse, SeaError> {
+    ) -> Result<(pb::ModelInferResponse, Reservation), SeaError> {
         let budget = client_budget(request.metadata());
         let mut r = request.into_inner();
         let engine = self.state.engine(&r.model_name, &r.model_version)?;
@@ -109,7 +110,8 @@ impl InferenceService {
         let names: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
         let wanted = super::wanted_outputs(&names, &params.options)?;
         let deadline = engine.deadline(budget.or(params.timeout));
-        let outputs = super::infer(&engine, images, params.options, deadline, &wanted).await?;
+        let (outputs, reservation) =
+            super::infer(&engine, images, params.options, deadline, &wanted).await?;
         let m = engine.info();
         let mut resp = pb::ModelInferResponse {
             model_name: m.name.clone(),
@@ -127,7 +129,7 @@ impl InferenceService {
                     ..Default::default()
                 });
         }
-        Ok(resp)
+        Ok((resp, reservation))
     }
 }
 
@@ -200,10 +202,10 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         &self,
         r: Request<pb::ModelInferRequest>,
     ) -> Result<Response<pb::ModelInferResponse>, Status> {
-        self.run_infer(r)
-            .await
-            .map(Response::new)
-            .map_err(status_of)
+        let (answer, reservation) = self.run_infer(r).await.map_err(status_of)?;
+        let mut resp = Response::new(answer);
+        resp.extensions_mut().insert(reservation);
+        Ok(resp)
     }
 
     async fn model_config(

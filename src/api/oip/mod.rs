@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 
+use crate::engine::budget::Reservation;
 use crate::engine::{
     Engine, HeatmapData, HeatmapFormat, HeatmapScope, HeatmapSize, ModelInfo, PredictOptions,
     PredictRequest,
@@ -415,14 +416,14 @@ pub fn wanted_outputs(names: &[String], options: &PredictOptions) -> Result<Vec<
 }
 
 /// Runs every row through the engine (concurrently, so they batch) and builds the
-/// requested outputs.
+/// requested outputs, with the memory the rows' answers hold.
 pub async fn infer(
     engine: &Engine,
     images: Vec<ImageInput>,
     mut options: PredictOptions,
     deadline: Option<Instant>,
     wanted: &[&'static str],
-) -> Result<Vec<Output>> {
+) -> Result<(Vec<Output>, Reservation)> {
     // One tensor for the batch needs one size: the model's (default), the grid's or WxH.
     let (w, h) = match options.heatmap_size {
         HeatmapSize::Image => {
@@ -447,7 +448,11 @@ pub async fn infer(
             freshness: Default::default(),
         })
     });
-    let predictions = futures::future::try_join_all(rows).await?;
+    let mut predictions = futures::future::try_join_all(rows).await?;
+    let mut reservation = Reservation::default();
+    for p in &mut predictions {
+        reservation.join(std::mem::take(&mut p.reservation));
+    }
     let b = predictions.len() as i64;
     let k = predictions.first().map_or(0, |p| p.predictions.len()) as i64;
     let text = |f: fn(&crate::engine::PairPrediction) -> &str| {
@@ -498,7 +503,7 @@ pub async fn infer(
             data,
         });
     }
-    Ok(out)
+    Ok((out, reservation))
 }
 
 #[cfg(test)]

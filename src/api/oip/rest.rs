@@ -20,6 +20,7 @@ use serde::de::DeserializeOwned;
 use serde_json::{Map, Value, json};
 
 use super::{Data, Output, Param};
+use crate::api::edge::held::with_reservation;
 use crate::api::edge::http::{read_body, retry_after, status_of};
 use crate::api::native::http::DEADLINE_HEADER;
 use crate::api::state::AppState;
@@ -520,7 +521,8 @@ async fn run_infer(
             .unwrap_or(all_binary)
     };
     let deadline = engine.deadline(header_budget.or(params.timeout));
-    let outputs = super::infer(&engine, images, params.options, deadline, &wanted).await?;
+    let (outputs, reservation) =
+        super::infer(&engine, images, params.options, deadline, &wanted).await?;
     let m = engine.info();
     let mut tail = Vec::new();
     let outputs: Vec<Value> = outputs
@@ -533,12 +535,14 @@ async fn run_infer(
     }
     let header = serde_json::to_vec(&header).map_err(SeaError::internal)?;
     if tail.is_empty() {
-        return Ok(([(header::CONTENT_TYPE, "application/json")], header).into_response());
+        let answer = ([(header::CONTENT_TYPE, "application/json")], header);
+        return Ok(with_reservation(reservation, answer));
     }
     let len = header.len();
     let mut body = header;
     body.extend_from_slice(&tail);
-    let mut resp = ([(header::CONTENT_TYPE, "application/octet-stream")], body).into_response();
+    let answer = ([(header::CONTENT_TYPE, "application/octet-stream")], body);
+    let mut resp = with_reservation(reservation, answer);
     resp.headers_mut()
         .insert(HEADER_LENGTH, HeaderValue::from(len));
     Ok(resp)
