@@ -133,6 +133,15 @@ def test_upload_draws_the_apis_answer_and_beta_redraws_without_a_request(browser
     assert alpha_at(browser, top["peak"]["x"], top["peak"]["y"]) > 0
     x, y = zero_far_from(floats(top), w, h, 12)
     assert alpha_at(browser, x, y) == 0
+    # The map lies on the picture: both canvases cover the same box on the page, and the
+    # hidden camera view takes no room.
+    boxes = browser.execute_script(
+        "return ['picture', 'overlay', 'video'].map((id) => {"
+        " const r = document.getElementById(id).getBoundingClientRect();"
+        " return [r.left, r.top, r.width, r.height]; });")
+    assert boxes[0] == boxes[1], boxes
+    assert boxes[0][2] > 0 and abs(boxes[0][3] / boxes[0][2] - h / w) < 0.01, boxes
+    assert boxes[2][2:] == [0, 0], boxes
 
     # The second caption's own map.
     second = want["predictions"][1]
