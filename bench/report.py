@@ -36,8 +36,8 @@ for m in models:
     lines.append("")
     top = max(int(r["concurrency"]) for r in load if r["model"] == m)
     py_top = next((x for x in series.get("python-fastapi (http)", []) if int(x["concurrency"]) == top), None)
-    lines.append(f"| system | saturated req/s (at conc.) | / raw ceiling | / Python | p99 at conc. {top} ms | p99 / Python p99 (conc. {top}) | p50 at conc. 1 ms | − raw b1 ms | peak RSS MB | errors |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|")
+    lines.append(f"| system | saturated req/s (at conc.) | / raw ceiling | / Python | p99 at conc. {top} ms | p99 / Python p99 (conc. {top}) | p50 at conc. 1 ms | − raw b1 ms | server cores per 1,000 req/s | peak RSS MB | errors |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for k, r in sat.items():
         c1 = next(x for x in series[k] if x["concurrency"] == "1")
         thr = float(r["throughput_rps"])
@@ -46,8 +46,9 @@ for m in models:
         p99_py = f"{float(r_top['p99_ms']) / float(py_top['p99_ms']):.2f}" if py_top else ""
         rss = max(float(x["peak_rss_mb"] or 0) for x in series[k])
         errs = sum(int(x["errors"]) for x in series[k])
+        cores = f"{float(r['server_cpu_cores']) / thr * 1000:.2f}" if r["server_cpu_cores"] and thr > 0 else ""  # at saturation
         lines.append(f"| {k} | {thr:.1f} ({r['concurrency']}) | {thr / best:.3f} | {vs_py} | {float(r_top['p99_ms']):.1f} | {p99_py} | "
-                     f"{float(c1['p50_ms']):.2f} | {float(c1['p50_ms']) - b1:+.2f} | {rss:.0f} | {errs} |")
+                     f"{float(c1['p50_ms']):.2f} | {float(c1['p50_ms']) - b1:+.2f} | {cores} | {rss:.0f} | {errs} |")
     lines.append(f"\nraw ceiling: {best:.1f} images/s at batch {best_b}; raw batch-1 p50 {b1:.2f} ms\n")
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
     for k, v in series.items():

@@ -36,6 +36,6 @@ metrics=("sea-tiny 0.2.0 (this bundle; weak supervision)=$B/sea-tiny/eval.json"
   "sea-tiny-unseen (NOT this bundle: same recipe trained on the Unseen train split)=$B/sea-tiny-unseen/eval.json"
   "sea-tiny-dense (NOT this bundle: dense-supervision variant, L_map 1, Seen train split)=$B/sea-tiny-dense/eval.json"
   "sea-tiny-dense-unseen (NOT this bundle: dense-supervision variant, Unseen train split)=$B/sea-tiny-dense-unseen/eval.json")
-$PY -m sea.export --checkpoint $B/sea-tiny/checkpoint.pt --out sea-tiny --golden-data $DATA --int8 --version 0.2.0 \
+$PY -m sea.export --checkpoint $B/sea-tiny/checkpoint.pt --out sea-tiny --golden-data $DATA --int8 --fp16 --version 0.2.0 \
   --metrics "${metrics[@]}"
 du -sh sea-tiny

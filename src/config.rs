@@ -17,7 +17,7 @@ use crate::engine::budget::{MemoryBudget, request_bytes};
 use crate::engine::{EngineConfig, HeatmapFormat, HeatmapScope, ModelSettings, Shared};
 use crate::imaging::ImageLimits;
 use crate::model::LoadOptions;
-use crate::model::runtime::{DeviceChoice, RuntimeOptions};
+use crate::model::runtime::{ConvSearch, DeviceChoice, GpuOptions, RuntimeOptions};
 use crate::repository::{ModelControl, RepositorySettings, Source};
 use crate::telemetry::traces::{OtlpProtocol, TraceSettings};
 
@@ -63,6 +63,13 @@ pub struct ModelArgs {
     /// be used) or `auto` (CUDA on GPU 0 if possible, else the CPU, logged).
     #[arg(long, env = "SEA_DEVICE", default_value = "cpu")]
     pub device: DeviceChoice,
+    /// GPU devices: cap on ONNX Runtime's CUDA memory arena per instance, in MiB (0: no
+    /// cap); with a cap the arena grows by what is needed instead of doubling.
+    #[arg(long, env = "SEA_GPU_MEM_LIMIT_MB", default_value_t = 0)]
+    pub gpu_mem_limit_mb: u64,
+    /// GPU devices: how cuDNN picks convolution algorithms.
+    #[arg(long, env = "SEA_CUDNN_CONV_ALGO_SEARCH", value_enum, default_value_t = ConvSearch::Exhaustive)]
+    pub cudnn_conv_algo_search: ConvSearch,
     /// Model instances (ONNX Runtime sessions), each running one batch at a time.
     #[arg(long, env = "SEA_INSTANCES", default_value_t = 1)]
     pub instances: usize,
@@ -327,6 +334,11 @@ impl ModelArgs {
             runtime: RuntimeOptions {
                 library: self.ort_lib.clone(),
                 device: self.device,
+                gpu: GpuOptions {
+                    memory_limit: (self.gpu_mem_limit_mb > 0)
+                        .then_some(self.gpu_mem_limit_mb << 20),
+                    conv_search: self.cudnn_conv_algo_search,
+                },
             },
             load: LoadOptions {
                 instances: self.instances.max(1),

@@ -129,6 +129,36 @@ fn a_gpu_device_the_runtime_cannot_provide_fails_start_up_naming_what_is_missing
     );
 }
 
+#[test]
+fn gpu_provider_options_are_for_gpu_devices_only() {
+    let run = |args: &[&str]| {
+        let out = Command::new(BIN)
+            .current_dir(repo())
+            .arg("predict")
+            .args(args)
+            .arg(golden())
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{args:?} must fail here");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    // Taken with a GPU device: start-up then fails on the missing provider, as without them.
+    let err = run(&[
+        "--device",
+        "cuda",
+        "--gpu-mem-limit-mb",
+        "512",
+        "--cudnn-conv-algo-search",
+        "heuristic",
+    ]);
+    assert!(err.contains("has no CUDA execution provider"), "{err}");
+    // Refused on the CPU, not ignored.
+    let err = run(&["--device", "cpu", "--gpu-mem-limit-mb", "512"]);
+    assert!(err.contains("configure a GPU provider"), "{err}");
+    let err = run(&["--cudnn-conv-algo-search", "fastest"]);
+    assert!(err.contains("exhaustive, heuristic, default"), "{err}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn device_auto_falls_back_to_the_cpu_and_says_so() {
     let (server, base) = common::start(&["--device", "auto"]).await;

@@ -6,6 +6,7 @@ mod common;
 
 use ndarray::ArrayD;
 use ndarray_npy::read_npy;
+use sea_serve::model::outputs::ImageOutput;
 use sea_serve::model::runtime::Runtime;
 use sea_serve::model::{self, LoadOptions, ModelSpec, Runner};
 use sea_serve::postprocess as pp;
@@ -41,12 +42,17 @@ fn assert_maps_close(got: &[f32], want: &[f32], beta: f32, tol: f32) {
 }
 
 fn load() -> (ModelSpec, Vec<model::session::VisionSession>, Value) {
+    load_file("vision")
+}
+
+/// The bundle with the vision file of manifest key `vision_file`, and the golden index.
+fn load_file(vision_file: &str) -> (ModelSpec, Vec<model::session::VisionSession>, Value) {
     let runtime =
         Runtime::init(&Default::default()).expect("ONNX Runtime (run scripts/setup-ort.sh)");
     let opts = LoadOptions {
         instances: 1,
         intra_threads: 1,
-        vision_file: "vision".into(),
+        vision_file: vision_file.into(),
         warmup_runs: 1,
     };
     let model::Loaded { spec, sessions, .. } =
@@ -56,6 +62,14 @@ fn load() -> (ModelSpec, Vec<model::session::VisionSession>, Value) {
     )
     .unwrap();
     (spec, sessions, index)
+}
+
+/// The network's outputs for golden case `name`'s preprocessed input.
+fn run_case(session: &mut model::session::VisionSession, name: &str) -> ImageOutput {
+    session
+        .run(&npy(&format!("{name}.input.npy")), 1)
+        .unwrap()
+        .remove(0)
 }
 
 fn top_labels(spec: &ModelSpec, scores: &[f64], k: usize) -> Vec<(String, String)> {
@@ -105,10 +119,7 @@ fn model_path_matches_golden_outputs() {
     let beta = index["beta"].as_f64().unwrap() as f32;
     for case in index["cases"].as_array().unwrap() {
         let name = case["name"].as_str().unwrap();
-        let out = sessions[0]
-            .run(&npy(&format!("{name}.input.npy")), 1)
-            .unwrap()
-            .remove(0);
+        let out = run_case(&mut sessions[0], name);
         assert!(
             max_diff(
                 &out.action_logits,
@@ -151,6 +162,32 @@ fn model_path_matches_golden_outputs() {
         );
         let map = spec.heatmap(&out.patch_embeds, &spec.pairs[best].text_embed, w, h, beta);
         assert_maps_close(&map, &npy(&format!("{name}.heatmap_top1.npy")), beta, 1e-3);
+    }
+}
+
+/// The float16 vision file (for GPUs) gives PyTorch's float32 outputs up to float16
+/// rounding (measured on the CPU: logits within 0.0036, patch embeddings within 0.008) and
+/// the same ranking.
+#[test]
+fn fp16_file_matches_golden_outputs_within_float16_rounding() {
+    let (spec, mut sessions, index) = load_file("vision_fp16");
+    for case in index["cases"].as_array().unwrap() {
+        let name = case["name"].as_str().unwrap();
+        let out = run_case(&mut sessions[0], name);
+        for (got, file, tol) in [
+            (&out.action_logits, "action_logits", 0.02),
+            (&out.object_logits, "object_logits", 0.02),
+            (&out.patch_embeds, "patch_embeds", 0.04),
+        ] {
+            let d = max_diff(got, &npy(&format!("{name}.{file}.npy")));
+            assert!(d <= tol && d > 0.0, "{name} {file}: {d}");
+        }
+        let scores = spec.scores(&out.action_logits, &out.object_logits).pairs;
+        assert_eq!(
+            top_labels(&spec, &scores, 1),
+            golden_top(case)[..1],
+            "{name}"
+        );
     }
 }
 

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::{Parser, Subcommand};
 use sea_serve::api::native::grpc::pb;
-use sea_serve::model::runtime::Runtime;
+use sea_serve::model::runtime::{DeviceChoice, Runtime, RuntimeOptions};
 use sea_serve::model::{self, LoadOptions, Runner};
 use sea_serve::postprocess as pp;
 
@@ -60,6 +60,15 @@ struct CeilingArgs {
     /// Label for the `system` column.
     #[arg(long, default_value = "raw-ort")]
     label: String,
+    /// Execution provider, as `sea-serve --device` (`cuda` for the GPU ceiling).
+    #[arg(long, default_value = "cpu")]
+    device: DeviceChoice,
+    /// libonnxruntime.so (as `sea-serve --ort-lib`; the GPU build for a GPU device).
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
+    /// The network alone: no scores or heatmaps after each batch.
+    #[arg(long)]
+    model_only: bool,
 }
 
 #[derive(clap::Args)]
@@ -107,8 +116,15 @@ fn ceiling(args: CeilingArgs) -> anyhow::Result<()> {
         width: w,
         height: h,
         label,
+        device,
+        ort_lib,
+        model_only,
     } = args;
-    let runtime = Runtime::init(&Default::default())?;
+    let runtime = Runtime::init(&RuntimeOptions {
+        library: ort_lib,
+        device,
+        ..Default::default()
+    })?;
     let opts = LoadOptions {
         instances: 1,
         intra_threads: threads,
@@ -131,12 +147,17 @@ fn ceiling(args: CeilingArgs) -> anyhow::Result<()> {
         let mut images = 0usize;
         while start.elapsed().as_secs_f64() < seconds {
             let t = Instant::now();
-            for out in s.run(&input, b)? {
-                let scores = spec.scores(&out.action_logits, &out.object_logits);
-                let best = pp::top_k(&scores.pairs, 5)[0];
-                let text = &spec.pairs[best].text_embed;
-                let map = spec.heatmap(&out.patch_embeds, text, w, h, beta);
-                std::hint::black_box(pp::stats(&map, w as usize));
+            let outputs = s.run(&input, b)?;
+            if model_only {
+                std::hint::black_box(outputs);
+            } else {
+                for out in outputs {
+                    let scores = spec.scores(&out.action_logits, &out.object_logits);
+                    let best = pp::top_k(&scores.pairs, 5)[0];
+                    let text = &spec.pairs[best].text_embed;
+                    let map = spec.heatmap(&out.patch_embeds, text, w, h, beta);
+                    std::hint::black_box(pp::stats(&map, w as usize));
+                }
             }
             lat.push(t.elapsed().as_secs_f64() * 1e3);
             images += b;

@@ -67,6 +67,17 @@ def quantize_int8(out: Path) -> None:
     quantize_dynamic(str(out / "vision.onnx"), str(out / "vision.int8.onnx"), weight_type=QuantType.QInt8)
 
 
+def convert_fp16(out: Path) -> None:
+    """vision.fp16.onnx: vision.onnx with float16 weights and arithmetic (ONNX Runtime's
+    converter), float32 inputs and outputs kept, so the server feeds and reads it unchanged.
+    For GPUs; its accuracy against float32 is measured by `sea-serve eval`."""
+    import onnx
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    half = convert_float_to_float16(onnx.load(str(out / "vision.onnx")), keep_io_types=True)
+    onnx.save(half, str(out / "vision.fp16.onnx"))
+
+
 def parity(model: SEA, out: Path, ids: np.ndarray, vision_file: str = "vision.onnx") -> dict[str, float]:
     """Max |ONNX Runtime - PyTorch| per output, on a random batch and the pair captions."""
     import onnxruntime as ort
@@ -162,7 +173,7 @@ def write_golden(model: SEA, out: Path, data: Path, split: str, actions, objects
 
 
 def export(model: SEA, tok, out: Path, actions, objects, pairs, provenance: dict, golden_data: Path | None,
-           golden_split: str, int8: bool) -> dict:
+           golden_split: str, int8: bool, fp16: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
     export_onnx(model, out)
@@ -179,6 +190,9 @@ def export(model: SEA, tok, out: Path, actions, objects, pairs, provenance: dict
     if int8:
         quantize_int8(out)
         extra["vision_int8"] = "vision.int8.onnx"
+    if fp16:
+        convert_fp16(out)
+        extra["vision_fp16"] = "vision.fp16.onnx"
     provenance = dict(provenance, parity_max_abs_diff=diffs, embed_dim=int(text_embeds.shape[1]))
     write_manifest(out, cfg, actions, objects, pairs, provenance, extra)
     if golden_data:
@@ -207,6 +221,7 @@ def main(argv=None) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--golden-data", type=Path, help="AGD20K-layout data to pick golden images from")
     p.add_argument("--int8", action="store_true", help="also write vision.int8.onnx (dynamic quantisation)")
+    p.add_argument("--fp16", action="store_true", help="also write vision.fp16.onnx (float16, for GPUs)")
     p.add_argument("--metrics", nargs="*", default=[], metavar="MODEL=EVAL_JSON",
                    help="figures to record in the provenance: which model they are of, and its eval JSON")
     p.add_argument("--version", default="0.1.0")
@@ -238,7 +253,7 @@ def main(argv=None) -> None:
     provenance = {"synthetic": synthetic, "data": data, "split": split, "config": model.cfg.raw, "commit": _git_commit(),
                   "created": dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat(), "metrics": metrics,
                   "version": a.version, "description": desc}
-    diffs = export(model, tok, a.out, actions, objects, pairs, provenance, a.golden_data, split, a.int8)
+    diffs = export(model, tok, a.out, actions, objects, pairs, provenance, a.golden_data, split, a.int8, a.fp16)
     print(f"exported {a.out}; ONNX Runtime vs PyTorch max abs diff: " + ", ".join(f"{k} {v:.2e}" for k, v in diffs.items()))
 
 

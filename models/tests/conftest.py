@@ -33,7 +33,7 @@ def sea_serve_binary() -> Path:
     return REPO / "target" / "debug" / "sea-serve"
 
 
-def export_run(run: Path, out: Path, data: Path, description: str, int8: bool) -> dict:
+def export_run(run: Path, out: Path, data: Path, description: str, int8: bool, fp16: bool = False) -> dict:
     """Exports the checkpoint of a training run in `run` to the bundle `out` (test
     provenance); returns the ONNX-vs-PyTorch parity differences."""
     from sea import export as ex
@@ -43,4 +43,4 @@ def export_run(run: Path, out: Path, data: Path, description: str, int8: bool) -
     prov = {"synthetic": True, "data": str(data), "split": "Seen", "config": ck["config"], "commit": "test",
             "metrics": [], "version": "0.0.1", "description": description}
     return ex.export(model, tok, out, ck["actions"], ck["objects"], [tuple(p) for p in ck["pairs"]], prov,
-                     data, "Seen", int8=int8)
+                     data, "Seen", int8=int8, fp16=fp16)

@@ -25,7 +25,7 @@ def test_training_smoke_run_loss_falls_and_export_is_exact(small_data, tmp_path)
 
     _, ck, _ = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     out = tmp_path / "bundle"
-    diffs = export_run(tmp_path / "run", out, small_data, "test", int8=True)
+    diffs = export_run(tmp_path / "run", out, small_data, "test", int8=True, fp16=True)
     assert all(v <= 1e-4 for v in diffs.values()), diffs
     index = json.loads((out / "golden" / "index.json").read_text())
     assert len(index["cases"]) == 4
@@ -39,6 +39,13 @@ def test_training_smoke_run_loss_falls_and_export_is_exact(small_data, tmp_path)
     assert res8["images"] == res["images"]
     print("int8", res8["overall"])
     assert res8["overall"]["T_o@1"] > 2 * chance, res8["overall"]
+    # float16 (for GPUs): the same answers up to float16 rounding.
+    res16 = evaluate(Bundle(out, vision_file="vision.fp16.onnx"), small_data, "Seen")
+    assert res16["images"] == res["images"]
+    print("fp16", res16["overall"])
+    for key in ("T_o@1", "T_a@1"):
+        assert abs(res16["overall"][key] - res["overall"][key]) <= 0.02, (key, res16["overall"], res["overall"])
+    assert abs(res16["overall"]["top1_KLD"] - res["overall"]["top1_KLD"]) <= 0.01, (res16["overall"], res["overall"])
 
 
 def test_training_is_deterministic(small_data, tmp_path):

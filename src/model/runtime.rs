@@ -83,6 +83,7 @@ pub struct RuntimeOptions {
     /// An explicit `libonnxruntime.so` (otherwise the search order above).
     pub library: Option<PathBuf>,
     pub device: DeviceChoice,
+    pub gpu: GpuOptions,
 }
 
 impl Default for RuntimeOptions {
@@ -90,8 +91,32 @@ impl Default for RuntimeOptions {
         RuntimeOptions {
             library: None,
             device: DeviceChoice::Exact(Device::Cpu),
+            gpu: GpuOptions::default(),
         }
     }
+}
+
+/// The CUDA provider's options (also under TensorRT, for the nodes CUDA runs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct GpuOptions {
+    /// Cap on the CUDA memory arena, in bytes (`None`: no cap). With a cap the arena grows
+    /// by what each allocation needs instead of doubling, so it stays close to the model's
+    /// real use.
+    pub memory_limit: Option<u64>,
+    pub conv_search: ConvSearch,
+}
+
+/// How cuDNN picks a convolution algorithm (`--cudnn-conv-algo-search`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum ConvSearch {
+    /// Benchmark every algorithm on the first run of each shape (ONNX Runtime's default):
+    /// the fastest, at a slow first batch and a memory peak.
+    #[default]
+    Exhaustive,
+    /// cuDNN's heuristics: no benchmark, usually as fast.
+    Heuristic,
+    /// cuDNN's default algorithm.
+    Default,
 }
 
 /// The loaded ONNX Runtime library and the provider choice; cheap to clone.
@@ -100,6 +125,7 @@ pub struct Runtime {
     env: Environment,
     library: PathBuf,
     device: Device,
+    gpu: GpuOptions,
     /// Why `--device auto` chose the CPU, when it did.
     fallback: Option<String>,
 }
@@ -111,6 +137,11 @@ static INIT: Mutex<()> = Mutex::new(());
 impl Runtime {
     /// Loads the library (first call) and returns the runtime for `opts.device`.
     pub fn init(opts: &RuntimeOptions) -> Result<Runtime> {
+        if opts.device == DeviceChoice::Exact(Device::Cpu) && opts.gpu != GpuOptions::default() {
+            return Err(SeaError::Runtime(
+                "--gpu-mem-limit-mb and --cudnn-conv-algo-search configure a GPU provider, and --device is cpu".into(),
+            ));
+        }
         let _guard = INIT.lock().unwrap_or_else(|p| p.into_inner());
         let (env, library) = match LOADED.get() {
             Some(loaded) => loaded.clone(),
@@ -121,10 +152,10 @@ impl Runtime {
         };
         let (device, fallback) = match opts.device {
             DeviceChoice::Exact(d) => {
-                check_provider(d, &env, &library)?;
+                check_provider(d, opts.gpu, &env, &library)?;
                 (d, None)
             }
-            DeviceChoice::Auto => match check_provider(Device::Cuda(0), &env, &library) {
+            DeviceChoice::Auto => match check_provider(Device::Cuda(0), opts.gpu, &env, &library) {
                 Ok(()) => (Device::Cuda(0), None),
                 Err(e) => {
                     tracing::warn!(reason = %e, "--device auto: using the CPU");
@@ -136,6 +167,7 @@ impl Runtime {
             env,
             library,
             device,
+            gpu: opts.gpu,
             fallback,
         })
     }
@@ -162,7 +194,7 @@ impl Runtime {
         let bundle =
             |e: ort::Error| SeaError::Bundle(format!("{shown}: cannot load ONNX model: {e}"));
         let builder = self.builder(intra_threads).map_err(bundle)?;
-        let mut builder = register(builder, self.device, &self.library)?;
+        let mut builder = register(builder, self.device, self.gpu, &self.library)?;
         builder.commit_from_file(path).map_err(bundle)
     }
 
@@ -175,8 +207,13 @@ impl Runtime {
 }
 
 /// Registers `device`'s providers (before the CPU's) on `builder`.
-fn register(builder: SessionBuilder, device: Device, library: &Path) -> Result<SessionBuilder> {
-    let providers = providers(device);
+fn register(
+    builder: SessionBuilder,
+    device: Device,
+    gpu: GpuOptions,
+    library: &Path,
+) -> Result<SessionBuilder> {
+    let providers = providers(device, gpu);
     if providers.is_empty() {
         return Ok(builder);
     }
@@ -190,12 +227,21 @@ fn register(builder: SessionBuilder, device: Device, library: &Path) -> Result<S
 }
 
 /// The execution providers of `device` (none for the CPU).
-fn providers(device: Device) -> Vec<ExecutionProviderDispatch> {
+fn providers(device: Device, gpu: GpuOptions) -> Vec<ExecutionProviderDispatch> {
     let cuda = |n: u32| {
-        ep::CUDA::default()
+        let mut cuda = ep::CUDA::default()
             .with_device_id(n as i32)
-            .build()
-            .error_on_failure()
+            .with_conv_algorithm_search(match gpu.conv_search {
+                ConvSearch::Exhaustive => ep::cuda::ConvAlgorithmSearch::Exhaustive,
+                ConvSearch::Heuristic => ep::cuda::ConvAlgorithmSearch::Heuristic,
+                ConvSearch::Default => ep::cuda::ConvAlgorithmSearch::Default,
+            });
+        if let Some(limit) = gpu.memory_limit {
+            cuda = cuda
+                .with_memory_limit(usize::try_from(limit).unwrap_or(usize::MAX))
+                .with_arena_extend_strategy(ep::ArenaExtendStrategy::SameAsRequested);
+        }
+        cuda.build().error_on_failure()
     };
     match device {
         Device::Cpu => vec![],
@@ -213,7 +259,12 @@ fn providers(device: Device) -> Vec<ExecutionProviderDispatch> {
 
 /// Checks that `device`'s provider can be used: the library has it (the CPU build has none),
 /// and it registers (its CUDA libraries load, the device exists).
-fn check_provider(device: Device, env: &Environment, library: &Path) -> Result<()> {
+fn check_provider(
+    device: Device,
+    gpu: GpuOptions,
+    env: &Environment,
+    library: &Path,
+) -> Result<()> {
     let available = match device {
         Device::Cpu => return Ok(()),
         Device::Cuda(_) => ep::CUDA::is_available(),
@@ -222,7 +273,7 @@ fn check_provider(device: Device, env: &Environment, library: &Path) -> Result<(
     match available {
         Ok(true) => {
             let builder = Session::builder(env).map_err(|e| SeaError::Runtime(e.to_string()))?;
-            register(builder, device, library).map(drop)
+            register(builder, device, gpu, library).map(drop)
         }
         Ok(false) => Err(SeaError::Runtime(format!(
             "--device {}: the ONNX Runtime library {} has no {} execution provider (it is the CPU build); install the GPU build with scripts/setup-ort.sh --gpu and pass --ort-lib .ort-gpu/libonnxruntime.so",
