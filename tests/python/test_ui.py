@@ -93,6 +93,13 @@ def alpha_at(driver, x: int, y: int) -> int:
         "return document.getElementById('overlay').getContext('2d').getImageData(arguments[0], arguments[1], 1, 1).data[3];", x, y)
 
 
+def boxes(driver, *ids: str) -> list[list[float]]:
+    """The page boxes (left, top, width, height) of these elements."""
+    return driver.execute_script(
+        "return arguments[0].map((id) => { const r = document.getElementById(id).getBoundingClientRect();"
+        " return [r.left, r.top, r.width, r.height]; });", list(ids))
+
+
 def error_text(driver) -> str:
     WebDriverWait(driver, WAIT).until(lambda d: d.find_element(By.ID, "error").is_displayed())
     return driver.find_element(By.ID, "error").text
@@ -135,13 +142,10 @@ def test_upload_draws_the_apis_answer_and_beta_redraws_without_a_request(browser
     assert alpha_at(browser, x, y) == 0
     # The map lies on the picture: both canvases cover the same box on the page, and the
     # hidden camera view takes no room.
-    boxes = browser.execute_script(
-        "return ['picture', 'overlay', 'video'].map((id) => {"
-        " const r = document.getElementById(id).getBoundingClientRect();"
-        " return [r.left, r.top, r.width, r.height]; });")
-    assert boxes[0] == boxes[1], boxes
-    assert boxes[0][2] > 0 and abs(boxes[0][3] / boxes[0][2] - h / w) < 0.01, boxes
-    assert boxes[2][2:] == [0, 0], boxes
+    picture, overlay, video = boxes(browser, "picture", "overlay", "video")
+    assert picture == overlay, (picture, overlay)
+    assert picture[2] > 0 and abs(picture[3] / picture[2] - h / w) < 0.01, picture
+    assert video[2:] == [0, 0], video
 
     # The second caption's own map.
     second = want["predictions"][1]
@@ -204,6 +208,9 @@ def test_the_camera_captures_and_goes_live_one_frame_at_a_time(browser, server):
     size = browser.execute_script("const v = document.getElementById('video'); return [v.videoWidth, v.videoHeight];")
     canvas = browser.execute_script("const c = document.getElementById('overlay'); return [c.width, c.height];")
     assert canvas == size
+    # The answer is drawn on the captured frame, below the camera view, not over the view.
+    picture, overlay, video = boxes(browser, "picture", "overlay", "video")
+    assert picture == overlay and video[3] > 0 and overlay[1] >= video[1] + video[3], (picture, overlay, video)
     # Live: frames follow answers; the page counts the most it ever had in flight.
     before = predicts(server)
     browser.find_element(By.ID, "camera-live").click()
