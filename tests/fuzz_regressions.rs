@@ -1,6 +1,7 @@
-//! Replays the fuzz seeds and every input a fuzz run ever found a bug with
-//! (`fuzz/seeds/<target>/*`, `fuzz/regressions/<target>/*`) through the fuzz harness, so a
-//! fixed crash stays fixed. The fuzzing itself: `fuzz/run.sh`.
+//! Replays the fuzz seeds, the minimised corpus of the fuzz runs and every input a fuzz run
+//! ever found a bug with (`fuzz/seeds/<target>/*`, `fuzz/corpora/<target>/*`,
+//! `fuzz/regressions/<target>/*`) through the fuzz harness and its oracles, so a fixed crash
+//! stays fixed and what the fuzzer reached keeps working. The fuzzing itself: `fuzz/run.sh`.
 
 #[path = "../fuzz/harness.rs"]
 mod harness;
@@ -23,7 +24,12 @@ fn inputs(dir: &str, target: &str) -> Vec<std::path::PathBuf> {
 }
 
 fn replay(target: &str, run: fn(&[u8])) -> usize {
-    let files = [inputs("seeds", target), inputs("regressions", target)].concat();
+    let files = [
+        inputs("seeds", target),
+        inputs("corpora", target),
+        inputs("regressions", target),
+    ]
+    .concat();
     for p in &files {
         eprintln!("{target}: {}", p.display());
         run(&std::fs::read(p).unwrap());
@@ -34,17 +40,18 @@ fn replay(target: &str, run: fn(&[u8])) -> usize {
 /// A fuzz target: its name, what it runs, and the fewest inputs it must have.
 type Target = (&'static str, fn(&[u8]), usize);
 
-/// Every target's seeds and regressions.
+/// Every target's seeds, committed corpus and regressions (the least counts include the
+/// corpus, so a lost corpus folder fails).
 #[test]
 fn every_target_replays() {
     let targets: [Target; 7] = [
-        ("image", harness::image, 10),
-        ("http_request", harness::http_request, 5),
-        ("grpc_request", harness::grpc_request, 3),
-        ("raw_frame", harness::raw_frame, 7),
-        ("oip_request", harness::oip_request, 5),
-        ("intent_text", harness::intent_text, 5),
-        ("repository_request", harness::repository_request, 10),
+        ("image", harness::image, 600),
+        ("http_request", harness::http_request, 4000),
+        ("grpc_request", harness::grpc_request, 500),
+        ("raw_frame", harness::raw_frame, 100),
+        ("oip_request", harness::oip_request, 2500),
+        ("intent_text", harness::intent_text, 700),
+        ("repository_request", harness::repository_request, 2700),
     ];
     for (target, run, fewest) in targets {
         let n = replay(target, run);
