@@ -11,7 +11,8 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def test_gpu_benchmark_dry_run_on_the_cpu_writes_every_table(tmp_path):
-    subprocess.run(["cargo", "build", "--bin", "sea-serve", "-p", "sea-serve", "-p", "sea-bench"], cwd=REPO, check=True)
+    for package in ("sea-serve", "sea-bench"):  # `make test` builds no sea-bench otherwise
+        subprocess.run(["cargo", "build", "-p", package, "--bin", package], cwd=REPO, check=True)
     photo = tmp_path / "photo.jpg"
     photo.write_bytes((REPO / "fuzz/seeds/image/photo_coffee_baseline.jpg").read_bytes())
     env = dict(os.environ, SEA_BENCH_BIN="target/debug", SEA_BENCH_DEVICE="cpu",
