@@ -17,14 +17,6 @@ fn npy(name: &str) -> Vec<f32> {
     a.iter().copied().collect()
 }
 
-fn max_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
-
 /// Thresholded maps agree within `tol` except where one side sits at β and the other was cut.
 fn assert_maps_close(got: &[f32], want: &[f32], beta: f32, tol: f32) {
     assert_eq!(got.len(), want.len());
@@ -107,7 +99,7 @@ fn text_embeddings_match_pytorch() {
     for (i, pair) in spec.pairs.iter().enumerate() {
         let want = pp::unit(&golden[i * d..(i + 1) * d]);
         assert!(
-            max_diff(&pair.text_embed, &want) < 1e-4,
+            common::max_abs_diff(&pair.text_embed, &want) < 1e-4,
             "pair {i} text embedding"
         );
     }
@@ -121,21 +113,22 @@ fn model_path_matches_golden_outputs() {
         let name = case["name"].as_str().unwrap();
         let out = run_case(&mut sessions[0], name);
         assert!(
-            max_diff(
+            common::max_abs_diff(
                 &out.action_logits,
                 &npy(&format!("{name}.action_logits.npy"))
             ) <= 1e-4,
             "{name} action logits"
         );
         assert!(
-            max_diff(
+            common::max_abs_diff(
                 &out.object_logits,
                 &npy(&format!("{name}.object_logits.npy"))
             ) <= 1e-4,
             "{name} object logits"
         );
         assert!(
-            max_diff(&out.patch_embeds, &npy(&format!("{name}.patch_embeds.npy"))) <= 1e-4,
+            common::max_abs_diff(&out.patch_embeds, &npy(&format!("{name}.patch_embeds.npy")))
+                <= 1e-4,
             "{name} patch embeds"
         );
         let scores = spec.scores(&out.action_logits, &out.object_logits).pairs;
@@ -179,7 +172,7 @@ fn fp16_file_matches_golden_outputs_within_float16_rounding() {
             (&out.object_logits, "object_logits", 0.02),
             (&out.patch_embeds, "patch_embeds", 0.04),
         ] {
-            let d = max_diff(got, &npy(&format!("{name}.{file}.npy")));
+            let d = common::max_abs_diff(got, &npy(&format!("{name}.{file}.npy")));
             assert!(d <= tol && d > 0.0, "{name} {file}: {d}");
         }
         let scores = spec.scores(&out.action_logits, &out.object_logits).pairs;
@@ -214,7 +207,7 @@ fn image_path_matches_golden() {
         let pre =
             sea_serve::imaging::preprocess(&bytes, limits, &spec.manifest.preprocess).unwrap();
         let want = npy(&format!("{name}.input.npy"));
-        let d = max_diff(&pre.tensor, &want);
+        let d = common::max_abs_diff(&pre.tensor, &want);
         let mean = pre
             .tensor
             .iter()

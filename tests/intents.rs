@@ -34,15 +34,6 @@ fn floats(heatmap: &Value) -> Vec<f32> {
         .collect()
 }
 
-/// The largest difference between two maps of the same size.
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
-
 fn pairs_of(v: &Value) -> Vec<(String, String)> {
     v["predictions"]
         .as_array()
@@ -122,7 +113,7 @@ async fn a_captions_text_locates_exactly_where_its_pair_does() {
         assert_eq!(pairs_of(&v), vec![(action.clone(), object.clone())]);
         let own = floats(&v["predictions"][0]["heatmap"]);
         let query = floats(&v["query"]["heatmap"]);
-        let diff = max_abs_diff(&own, &query);
+        let diff = common::max_abs_diff(&own, &query);
         assert!(diff <= 1e-5, "{caption}: heatmaps differ by {diff}");
         let first = &v["query"]["nearest"][0];
         assert_eq!(first["caption"], caption.as_str());
@@ -516,7 +507,7 @@ async fn a_bundle_without_a_text_encoder_serves_all_but_free_text() {
     {
         // The shipped embeddings are made unit length again on load, which can move a
         // float by an ulp (measured ≤ 2.4e-7 in the maps).
-        let worst = max_abs_diff(&floats(&p["heatmap"]), &floats(&q["heatmap"]));
+        let worst = common::max_abs_diff(&floats(&p["heatmap"]), &floats(&q["heatmap"]));
         assert!(worst <= 1e-6, "heatmaps differ by {worst}");
     }
     let refused: [&[(&str, &str)]; 2] = [

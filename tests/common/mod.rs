@@ -187,6 +187,15 @@ fn crc32(data: &[u8]) -> u32 {
     !crc
 }
 
+/// The largest difference between two float slices of the same length.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
 /// Reads a metric from Prometheus text: the sum over the series of that exact name whose
 /// labels include the given ones (`sea_rejected_total{reason="stale"}` sums every model).
 pub fn metric(text: &str, series: &str) -> f64 {
