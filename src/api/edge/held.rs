@@ -39,8 +39,12 @@ pub fn hold<B>(mut resp: Response<B>) -> Response<HeldBody<B>> {
     })
 }
 
-/// [`hold`] for an HTTP answer.
+/// [`hold`] for an HTTP answer; one without a reservation is passed through as it is (no
+/// second boxed body per request).
 pub fn hold_http(resp: axum::response::Response) -> axum::response::Response {
+    if resp.extensions().get::<Reservation>().is_none() {
+        return resp;
+    }
     hold(resp).map(axum::body::Body::new)
 }
 
