@@ -1,59 +1,55 @@
-"""Fixtures of the server's Python tests: the sea-serve binary and a real server on free
-loopback ports (run with the small test venv: scripts/setup-test-venv.sh)."""
+"""Fixtures of the server's Python tests (run with the small test venv:
+scripts/setup-test-venv.sh): the sea-serve binary, a real server (`support.Server`), and
+helpers that bound every wait and every gRPC call."""
 
-import socket
-import subprocess
 import time
 import urllib.request
-from pathlib import Path
 
+import grpc
 import pytest
+from support import BUNDLE, REPO, Server, sea_serve_binary, status  # noqa: F401
+from support import pytest_runtest_logstart, pytest_runtest_makereport  # noqa: F401
 
-REPO = Path(__file__).resolve().parents[2]
-BUNDLE = REPO / "models" / "sea-tiny"
-
-
-@pytest.fixture(scope="session")
-def sea_serve_binary() -> Path:
-    """The debug sea-serve binary, built (or confirmed current) by cargo first."""
-    subprocess.run(["cargo", "build", "--bin", "sea-serve"], cwd=REPO, check=True)
-    return REPO / "target" / "debug" / "sea-serve"
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_server(binary: Path, *extra: str, bundle: Path = BUNDLE):
-    """Starts `sea-serve serve` with `bundle` (models/sea-tiny) on free loopback ports plus
-    `extra` flags and waits until it is ready: (process, HTTP address, gRPC address)."""
-    http, grpc_port = _port(), _port()
-    proc = subprocess.Popen([str(binary), "serve", "--http-addr", f"127.0.0.1:{http}",
-                             "--grpc-addr", f"127.0.0.1:{grpc_port}", "--model", str(bundle), *extra], cwd=REPO)
-    for _ in range(300):
-        try:
-            if urllib.request.urlopen(f"http://127.0.0.1:{http}/readyz", timeout=1).status == 200:
-                break
-        except OSError:
-            time.sleep(0.05)
-    else:
-        proc.kill()
-        pytest.fail("sea-serve did not become ready")
-    return proc, f"127.0.0.1:{http}", f"127.0.0.1:{grpc_port}"
-
-
-def stop_server(proc) -> None:
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait()
+TIMEOUT = 60  # seconds: the deadline of a client call, and of a wait for a condition
 
 
 @pytest.fixture(scope="module")
-def sea_server(sea_serve_binary):
-    """A real `sea-serve serve` on free loopback ports with models/sea-tiny, ready:
-    yields (process, HTTP address, gRPC address); killed at the end if still running."""
-    server = start_server(sea_serve_binary)
-    yield server
-    stop_server(server[0])
+def sea_server(sea_serve_binary) -> Server:
+    """A real `sea-serve serve` with models/sea-tiny, ready; killed at the end."""
+    with Server(sea_serve_binary) as server:
+        yield server
+
+
+def wait_for(condition, what: str, timeout: float = TIMEOUT) -> None:
+    """Polls `condition` until it holds; fails with `what` after `timeout` seconds."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f"{what} (waited {timeout} s)"
+        time.sleep(0.05)
+
+
+def metric(http: str, series: str) -> float:
+    """The sum of the samples of `series` (`name` or `name{label="value",...}`, a subset of
+    the labels) on the server's /metrics."""
+    text = urllib.request.urlopen(f"http://{http}/metrics", timeout=TIMEOUT).read().decode()
+    name, _, labels = series.partition("{")
+    wanted = [label for label in labels.rstrip("}").split(",") if label]
+    total = 0.0
+    for line in text.splitlines():
+        head, _, value = line.rpartition(" ")
+        if head.split("{")[0] == name and all(w in head for w in wanted):
+            total += float(value)
+    return total
+
+
+class _Deadline(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamClientInterceptor,
+                grpc.StreamUnaryClientInterceptor, grpc.StreamStreamClientInterceptor):
+    def _call(self, continuation, details, request):
+        return continuation(details if details.timeout else details._replace(timeout=TIMEOUT), request)
+
+    intercept_unary_unary = intercept_unary_stream = intercept_stream_unary = intercept_stream_stream = _call
+
+
+def with_deadline(channel: grpc.Channel) -> grpc.Channel:
+    """`channel` with a TIMEOUT deadline on every call that sets none."""
+    return grpc.intercept_channel(channel, _Deadline())

@@ -6,7 +6,6 @@ import concurrent.futures
 import hashlib
 import json
 import shutil
-import time
 import urllib.error
 import urllib.request
 
@@ -15,7 +14,7 @@ import onnx
 import pytest
 from onnx import helper, numpy_helper
 
-from conftest import BUNDLE, start_server, stop_server
+from conftest import BUNDLE, TIMEOUT, Server, metric, status, wait_for
 
 IMAGE = (BUNDLE / "golden" / "case0.jpg").read_bytes()
 
@@ -51,17 +50,15 @@ def faulty(sea_serve_binary, tmp_path_factory):
     shutil.copytree(BUNDLE, bundle)
     fail_on_batches(bundle)
     # Batches wait 400 ms for a second image, so two requests sent together share one.
-    proc, http, _ = start_server(sea_serve_binary, "--max-batch-size", "4", "--max-queue-delay-us", "400000",
-                                 bundle=bundle)
-    yield bundle, http
-    stop_server(proc)
+    with Server(sea_serve_binary, "--max-batch-size", "4", "--max-queue-delay-us", "400000", bundle=bundle) as server:
+        yield bundle, server.http
 
 
 def predict(http):
     req = urllib.request.Request(f"http://{http}/v1/affordance?heatmap=none", data=IMAGE,
                                  headers={"content-type": "image/jpeg"})
     try:
-        with urllib.request.urlopen(req, timeout=30) as r:
+        with urllib.request.urlopen(req, timeout=TIMEOUT) as r:
             return r.status, json.loads(r.read())
     except urllib.error.HTTPError as e:
         return e.code, json.loads(e.read())
@@ -70,27 +67,6 @@ def predict(http):
 def two_together(http):
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         return list(pool.map(lambda _: predict(http), range(2)))
-
-
-def status(url):
-    try:
-        with urllib.request.urlopen(url, timeout=5) as r:
-            return r.status
-    except urllib.error.HTTPError as e:
-        return e.code
-
-
-def metric(http, series):
-    text = urllib.request.urlopen(f"http://{http}/metrics").read().decode()
-    name, _, labels = series.partition("{")
-    wanted = [l for l in labels.rstrip("}").split(",") if l]
-    total = 0.0
-    for line in text.splitlines():
-        if line.startswith(name + "{") or line.startswith(name + " "):
-            head, value = line.rsplit(" ", 1)
-            if head.split("{")[0] == name and all(w in head for w in wanted):
-                total += float(value)
-    return total
 
 
 def test_a_failed_batch_fails_its_requests_and_the_instance_is_rebuilt(faulty):
@@ -110,14 +86,9 @@ def test_an_instance_that_cannot_be_rebuilt_takes_readiness_down(faulty):
     bundle, http = faulty
     (bundle / "vision.onnx").unlink()
     assert all(code == 500 for code, _ in two_together(http))
-    deadline = time.monotonic() + 15
-    while status(f"http://{http}/readyz") != 503:
-        assert time.monotonic() < deadline, "readiness never reflected the instance down"
-        time.sleep(0.1)
+    wait_for(lambda: status(f"http://{http}/readyz") == 503, "readiness reflecting the instance down")
     assert status(f"http://{http}/v2/models/sea-tiny/ready") != 200
-    while metric(http, 'sea_instance_rebuilds_total{result="failed"}') < 3:
-        assert time.monotonic() < deadline
-        time.sleep(0.1)
+    wait_for(lambda: metric(http, 'sea_instance_rebuilds_total{result="failed"}') >= 3, "three failed rebuilds")
     code, body = predict(http)
     assert code == 503 and body["error"]["code"] == "not_ready", body
     assert "out of service" in body["error"]["message"] and "vision.onnx" in body["error"]["message"], body

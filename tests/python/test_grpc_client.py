@@ -3,36 +3,23 @@ also checks graceful shutdown: SIGTERM while a stream is provably open (its requ
 held half-sent until the server has stopped being ready), every frame answered in order,
 exit status 0."""
 
+import concurrent.futures
 import signal
 import sys
 import threading
-import time
-import urllib.request
-from pathlib import Path
 
 import grpc
 import pytest
+from conftest import REPO, TIMEOUT, metric, status, wait_for, with_deadline
 
-REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "examples" / "python"))
 import client as sea_client  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def server(sea_server):
-    return sea_server
-
-
-def _ready(http: str) -> bool:
-    try:
-        return urllib.request.urlopen(f"http://{http}/readyz", timeout=1).status == 200
-    except OSError:  # 503 while draining, or refused once the listener closed
-        return False
-
-
-def test_unary_stream_and_graceful_shutdown(server):
-    proc, http, addr = server
-    c = sea_client.Client(addr)
+def test_unary_stream_and_graceful_shutdown(sea_server):
+    http = sea_server.http
+    c = sea_client.Client(sea_server.grpc)
+    c.stub = c.rpc.AffordanceStub(with_deadline(c.channel))  # the example's stream sets no deadline
     img = (REPO / "models" / "sea-tiny" / "golden" / "case0.jpg").read_bytes()
     r = c.predict(img, top_k=3)
     assert len(r.predictions) == 3 and r.predictions[0].caption.startswith("I will ")
@@ -49,30 +36,26 @@ def test_unary_stream_and_graceful_shutdown(server):
         c.predict(img, action="fly")
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "unknown action" in e.value.details()
 
-    half_sent, draining = threading.Event(), threading.Event()
+    draining = threading.Event()
 
     def frames():
         for _ in range(20):
             yield img
-        half_sent.set()
-        assert draining.wait(timeout=30), "the test never signalled"
+        assert draining.wait(timeout=TIMEOUT), "the test never signalled"
         for _ in range(20):
             yield img
 
-    results = {}
-    t = threading.Thread(target=lambda: results.update(out=c.stream(frames(), top_k=1)))
-    t.start()
-    assert half_sent.wait(timeout=30)
-    time.sleep(0.5)  # the first half is computed; the stream stays open
-    proc.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + 10
-    while _ready(http) and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert not _ready(http), "SIGTERM must turn readiness off"
-    draining.set()
-    t.join(timeout=60)
-    assert proc.wait(timeout=60) == 0
-    out = results["out"]
+    answered = 'sea_stream_frames_total{status="OK"}'
+    before = metric(http, answered)
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        stream = pool.submit(c.stream, frames(), top_k=1)
+        # The first half is computed; the stream stays open, its request side held.
+        wait_for(lambda: metric(http, answered) >= before + 20 or stream.done(), "the first 20 frames answered")
+        sea_server.proc.send_signal(signal.SIGTERM)
+        wait_for(lambda: status(f"http://{http}/readyz", timeout=2) != 200, "SIGTERM turning readiness off")
+        draining.set()
+        out = stream.result(timeout=TIMEOUT)
+    assert sea_server.proc.wait(timeout=TIMEOUT) == 0
     assert [r.frame_id for r in out] == list(range(40)), "every frame answered, in order"
     # Frames sent before SIGTERM were answered; frames sent into the open stream after the
     # drain began are refused, on the same stream.

@@ -2,13 +2,13 @@
 interface): every service is listed, and the affordance service's methods resolve."""
 
 import grpc
+from conftest import with_deadline
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
 
 def test_reflection_client_lists_and_resolves_services(sea_server):
-    _, _, grpc_addr = sea_server
-    with grpc.insecure_channel(grpc_addr) as channel:
-        db = ProtoReflectionDescriptorDatabase(channel)
+    with grpc.insecure_channel(sea_server.grpc) as channel:
+        db = ProtoReflectionDescriptorDatabase(with_deadline(channel))
         services = set(db.get_services())
         assert {"sea.v1.Affordance", "inference.GRPCInferenceService", "grpc.health.v1.Health"} <= services
         desc = db.FindFileContainingSymbol("sea.v1.Affordance")

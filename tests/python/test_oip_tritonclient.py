@@ -3,10 +3,10 @@ client (`tritonclient`, HTTP and gRPC): health, metadata, inference with binary 
 with JSON, bad input, agreement with the native API on the same image, and the model
 repository and configuration extensions on a two-model repository."""
 
+import functools
 import json
 import shutil
 import urllib.request
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,17 +14,26 @@ import tritonclient.grpc as tgrpc
 import tritonclient.http as thttp
 from tritonclient.utils import InferenceServerException
 
-from conftest import start_server, stop_server
+from conftest import REPO, TIMEOUT, Server
 
-REPO = Path(__file__).resolve().parents[2]
 GOLDEN = REPO / "models" / "sea-tiny" / "golden"
 MODEL = "sea-tiny"
 
 
 @pytest.fixture(scope="module")
 def server(sea_server):
-    _, http, grpc_addr = sea_server
-    return http, grpc_addr
+    return sea_server.http, sea_server.grpc
+
+
+class GrpcClient:
+    """tritonclient's gRPC client with a TIMEOUT deadline on every call (its default is none;
+    its HTTP client's connection and network timeouts default to 60 s)."""
+
+    def __init__(self, url: str):
+        self._client = tgrpc.InferenceServerClient(url=url)
+
+    def __getattr__(self, name):
+        return functools.partial(getattr(self._client, name), client_timeout=TIMEOUT)
 
 
 def images() -> list[bytes]:
@@ -34,7 +43,7 @@ def images() -> list[bytes]:
 def native_top(http: str, image: bytes, k: int) -> list[dict]:
     req = urllib.request.Request(f"http://{http}/v1/affordance?top_k={k}&heatmap=none", data=image,
                                  headers={"content-type": "image/jpeg"})
-    return json.loads(urllib.request.urlopen(req).read())["predictions"]
+    return json.loads(urllib.request.urlopen(req, timeout=TIMEOUT).read())["predictions"]
 
 
 def check_result(result, http: str):
@@ -83,7 +92,7 @@ def test_http_client(server):
 
 def test_grpc_client(server):
     http, grpc_addr = server
-    c = tgrpc.InferenceServerClient(url=grpc_addr)
+    c = GrpcClient(grpc_addr)
     assert c.is_server_live() and c.is_server_ready() and c.is_model_ready(MODEL)
     assert c.get_server_metadata().name == "sea-serve"
     meta = c.get_model_metadata(MODEL)
@@ -122,10 +131,9 @@ def repository_server(sea_serve_binary, tmp_path_factory):
     root = tmp_path_factory.mktemp("repository")
     for name in ("alpha", "beta"):
         shutil.copytree(REPO / "models" / "sea-tiny", root / name / "1", ignore=shutil.ignore_patterns("golden"))
-    proc, http, grpc_addr = start_server(sea_serve_binary, "--model-repository", str(root),
-                                         "--model-control", "explicit", "--load-model", "alpha")
-    yield http, grpc_addr
-    stop_server(proc)
+    with Server(sea_serve_binary, "--model-repository", str(root), "--model-control", "explicit",
+                "--load-model", "alpha", bundle=None) as server:
+        yield server.http, server.grpc
 
 
 def one_image(module):
@@ -157,7 +165,7 @@ def test_http_repository_and_config(repository_server):
 
 def test_grpc_repository_and_config(repository_server):
     _, grpc_addr = repository_server
-    c = tgrpc.InferenceServerClient(url=grpc_addr)
+    c = GrpcClient(grpc_addr)
     index = c.get_model_repository_index()
     assert {(m.name, m.version, m.state) for m in index.models} == {("alpha", "1", "READY"), ("beta", "1", "UNAVAILABLE")}
     c.load_model("beta")

@@ -10,9 +10,8 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def test_schemathesis_finds_no_server_errors_and_no_schema_violations(sea_server, tmp_path):
-    _, http, _ = sea_server
     run = subprocess.run(
-        [str(REPO / ".venv-test" / "bin" / "schemathesis"), "run", f"http://{http}/openapi.json",
+        [str(REPO / ".venv-test" / "bin" / "schemathesis"), "run", f"http://{sea_server.http}/openapi.json",
          "--checks", "not_a_server_error,response_schema_conformance,status_code_conformance,content_type_conformance",
          "--max-examples", "20", "--seed", "1", "--phases", "examples,coverage,fuzzing",
          "--generation-database", "none", "--request-timeout", "30"],

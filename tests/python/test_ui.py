@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 from PIL import Image
-from conftest import REPO, start_server, stop_server
+from conftest import REPO, TIMEOUT, Server, metric, status, wait_for
 from selenium import webdriver
 from selenium.common.exceptions import TimeoutException
 from selenium.webdriver.chrome.service import Service
@@ -43,16 +43,14 @@ def browser():
 
 
 @pytest.fixture(scope="module")
-def server(sea_serve_binary):
-    proc, http, _ = start_server(sea_serve_binary)
-    yield f"http://{http}"
-    stop_server(proc)
+def server(sea_server):
+    return f"http://{sea_server.http}"
 
 
 def api(base: str, image: bytes, **params) -> dict:
     q = urllib.parse.urlencode({"heatmap": "raw", "heatmaps": "all", **params})
     req = urllib.request.Request(f"{base}/v1/affordance?{q}", data=image, headers={"Content-Type": "image/jpeg"})
-    return json.load(urllib.request.urlopen(req, timeout=30))
+    return json.load(urllib.request.urlopen(req, timeout=TIMEOUT))
 
 
 def floats(heatmap: dict) -> list[float]:
@@ -61,9 +59,7 @@ def floats(heatmap: dict) -> list[float]:
 
 
 def predicts(base: str) -> float:
-    text = urllib.request.urlopen(f"{base}/metrics", timeout=10).read().decode()
-    key = 'sea_requests_total{route="/v1/affordance",status="200"}'
-    return sum(float(line.split()[-1]) for line in text.splitlines() if line.startswith(key))
+    return metric(urllib.parse.urlsplit(base).netloc, 'sea_requests_total{route="/v1/affordance",status="200"}')
 
 
 def open_page(driver, base: str) -> None:
@@ -211,13 +207,12 @@ def test_the_camera_captures_and_goes_live_one_frame_at_a_time(browser, server):
     # The answer is drawn on the captured frame, below the camera view, not over the view.
     picture, overlay, video = boxes(browser, "picture", "overlay", "video")
     assert picture == overlay and video[3] > 0 and overlay[1] >= video[1] + video[3], (picture, overlay, video)
-    # Live: frames follow answers; the page counts the most it ever had in flight.
+    # Live: frames keep following answers, one at a time (the page counts the most it ever
+    # had in flight).
     before = predicts(server)
     browser.find_element(By.ID, "camera-live").click()
-    time.sleep(3)
+    wait_for(lambda: predicts(server) - before >= 3, "three live frames answered")
     browser.find_element(By.ID, "camera-live").click()
-    time.sleep(0.5)
-    assert predicts(server) - before >= 3
     assert browser.execute_script("return window.seaMaxInFlight") == 1
 
 
@@ -235,8 +230,8 @@ def test_bad_files_and_a_busy_server_get_plain_words(browser, server, sea_serve_
     assert "too large" in error_text(browser)
 
     # A burst of large images keeps a queue of one full: the page's image is turned away.
-    proc, http, _ = start_server(sea_serve_binary, "--max-queue-size", "1", "--max-batch-size", "1")
-    busy = f"http://{http}"
+    busy_server = Server(sea_serve_binary, "--max-queue-size", "1", "--max-batch-size", "1")
+    busy = f"http://{busy_server.http}"
     burst_image = tmp_path / "burst.jpg"
     Image.effect_noise((3000, 2000), 64).convert("RGB").save(burst_image, quality=95)
     burst = burst_image.read_bytes()
@@ -254,7 +249,7 @@ def test_bad_files_and_a_busy_server_get_plain_words(browser, server, sea_serve_
         open_page(browser, busy)
         for t in threads:
             t.start()
-        time.sleep(0.5)
+        wait_for(lambda: metric(busy_server.http, 'sea_rejected_total{reason="overloaded"}') > 0, "the burst filling the queue")
         for _ in range(10):  # the page's request may slip between two of the burst's
             browser.execute_script("document.getElementById('error').hidden = true;")
             upload(browser, GOLDEN)
@@ -271,7 +266,7 @@ def test_bad_files_and_a_busy_server_get_plain_words(browser, server, sea_serve_
         stop.set()
         for t in threads:
             t.join()
-        stop_server(proc)
+        busy_server.stop()
 
 
 def test_no_request_leaves_the_origin(browser, server):
@@ -294,9 +289,8 @@ def test_no_request_leaves_the_origin(browser, server):
 
 
 def test_with_an_api_key_the_page_asks_for_it(browser, sea_serve_binary):
-    proc, http, _ = start_server(sea_serve_binary, "--api-key", "s3cret")
-    try:
-        base = f"http://{http}"
+    with Server(sea_serve_binary, "--api-key", "s3cret") as server:
+        base = f"http://{server.http}"
         browser.get(f"{base}/")
         browser.execute_script("sessionStorage.clear();")
         browser.get(f"{base}/")
@@ -305,19 +299,12 @@ def test_with_an_api_key_the_page_asks_for_it(browser, sea_serve_binary):
         WebDriverWait(browser, WAIT).until(lambda d: d.find_element(By.ID, "model-name").text.startswith("sea-tiny"))
         upload(browser, GOLDEN)
         WebDriverWait(browser, WAIT).until(lambda d: len(captions(d)) == 5)
-    finally:
-        stop_server(proc)
 
 
 def test_the_page_can_be_turned_off(sea_serve_binary):
-    proc, http, _ = start_server(sea_serve_binary, "--ui", "false")
-    try:
+    with Server(sea_serve_binary, "--ui", "false") as server:
         for path in ("/", "/docs/"):
-            with pytest.raises(urllib.error.HTTPError) as e:
-                urllib.request.urlopen(f"http://{http}{path}", timeout=10)
-            assert e.value.code == 404
-    finally:
-        stop_server(proc)
+            assert status(f"http://{server.http}{path}") == 404, path
 
 
 def test_the_page_is_small():
