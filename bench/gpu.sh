@@ -20,6 +20,7 @@
 #     SEA_BENCH_SECONDS=1 bench/gpu.sh              # a dry run of the plumbing on a CPU
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/sea-ready.sh
 DEVICE=${SEA_BENCH_DEVICE:-cuda}
 ORT_LIB=${SEA_BENCH_ORT_LIB:-.ort-gpu/libonnxruntime.so}
 SECONDS_PER=${SEA_BENCH_SECONDS:-3}
@@ -51,14 +52,13 @@ mkdir -p "$OUT"
   echo "cpu: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2)"
   echo "photo: $PHOTO"
 } > "$OUT/machine.txt"
-wait_ready() { for _ in $(seq 900); do curl -sf "$1" >/dev/null && return 0; sleep 0.1; done; echo "not ready: $1" >&2; return 1; }
-serve() {  # serve MODEL DELAY_US: starts sea-serve in the background, sets $pid
+serve() {  # serve MODEL DELAY_US: starts sea-serve in the background, sets $pid, $http and $grpc
   local m=$1
   SEA_LOG_FORMAT=json "$BIN/sea-serve" serve --model "${DIRS[$m]}" --vision-file "${FILES[$m]}" \
-    --device "$DEVICE" --ort-lib "$ORT_LIB" --http-addr 127.0.0.1:18280 --grpc-addr 127.0.0.1:18281 \
+    --device "$DEVICE" --ort-lib "$ORT_LIB" --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0 \
     --max-batch-size 64 --max-queue-size 512 --max-queue-delay-us "$2" 2>"$OUT/$m-server.log" &
   pid=$!
-  wait_ready http://127.0.0.1:18280/readyz
+  sea_ready $pid "$OUT/$m-server.log" 90
 }
 load() {  # load PROTOCOL URL LABEL MODEL
   "$BIN/sea-bench" load --protocol "$1" --url "$2" --image "$PHOTO" --concurrency "$LEVELS" \
@@ -72,11 +72,11 @@ for m in $MODELS; do
     sed "s/^raw-ort,[^,]*,/raw-ort,$m,/" >> "$OUT/ceiling.csv"
   echo "== $m: sea-serve on $DEVICE" >&2
   serve "$m" 0
-  load http http://127.0.0.1:18280/v1/affordance sea-serve "$m" >> "$OUT/load.csv"
-  load grpc http://127.0.0.1:18281 sea-serve "$m" >> "$OUT/load.csv"
+  load http "http://$http/v1/affordance" sea-serve "$m" >> "$OUT/load.csv"
+  load grpc "http://$grpc" sea-serve "$m" >> "$OUT/load.csv"
   kill -TERM $pid; wait $pid || true
   serve "$m" 2000
-  load grpc http://127.0.0.1:18281 sea-serve-delay-2ms "$m" >> "$OUT/load.csv"
+  load grpc "http://$grpc" sea-serve-delay-2ms "$m" >> "$OUT/load.csv"
   kill -TERM $pid; wait $pid || true
 done
 for f in ceiling load; do
