@@ -1,6 +1,6 @@
 //! What each fuzz target runs on one input, shared by the libFuzzer targets
 //! (`fuzz/fuzz_targets/*.rs`) and by `cargo test`, which replays the seeds and every
-//! regression input (`tests/fuzz_regressions.rs`). A panic or a failed assertion is a bug.
+//! regression input (`tests/integration/fuzz_regressions.rs`). A panic or a failed assertion is a bug.
 
 #![allow(dead_code)] // each fuzz target uses one of these functions
 

@@ -5,7 +5,7 @@
 # add coverage beyond the seeds (fuzz/seeds/<target>, replayed anyway). Larger inputs are
 # left out: for the image target they are mutated photographs of up to 1 MiB, which would
 # add ~100 MB to the repository for the last ~9 % of edges (docs/reliability.md); the seeds
-# carry the real-size paths. `cargo test` replays every file kept (tests/fuzz_regressions.rs)
+# carry the real-size paths. `cargo test` replays every file kept (tests/integration/fuzz_regressions.rs)
 # and fuzz/run.sh starts from them.
 #
 #   fuzz/minimise.sh [target...]   (default: every target with a working corpus)

@@ -5,7 +5,7 @@
 # minimised corpus of earlier runs in fuzz/corpora/<target> (fuzz/minimise.sh makes it) into
 # a working corpus in fuzz/corpus/<target> (ignored). Crashers land in fuzz/artifacts/<target>; each
 # one found becomes a file in fuzz/regressions/<target>, replayed by `cargo test`
-# (tests/fuzz_regressions.rs). Inputs may be as large as the real files they start from
+# (tests/integration/fuzz_regressions.rs). Inputs may be as large as the real files they start from
 # (1 MiB for images, frames and OIP bodies; 4 KiB for intent text).
 #
 #   fuzz/run.sh [target...]   targets: image raw_frame oip_request http_request grpc_request intent_text

@@ -1,7 +1,9 @@
 //! Command line and environment configuration: every setting is a `--flag` and a `SEA_*`
-//! variable; the doc comments are the `--help` text. The flags become plain settings
-//! structs here, once ([`ModelArgs::settings`], [`ServeArgs::model_settings`],
-//! [`ServeArgs::edge`]); nothing below this module sees clap.
+//! variable; the doc comments are the `--help` text. The model, repository, edge and trace
+//! flags become plain settings structs here ([`ModelArgs::settings`],
+//! [`ServeArgs::model_settings`], [`ServeArgs::repository`], [`ServeArgs::edge`],
+//! [`ServeArgs::traces`]); `server` reads its listener and gRPC settings from [`ServeArgs`]
+//! itself, and the commands take their `*Args`.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -76,6 +78,11 @@ pub struct ModelArgs {
     /// ONNX Runtime intra-op threads per instance (0: cores / instances).
     #[arg(long, env = "SEA_INTRA_THREADS", default_value_t = 0)]
     pub intra_threads: usize,
+    /// Whether ONNX Runtime's intra-op threads spin (busy-wait) for work between operators:
+    /// lower latency on cores of its own; `false` leaves idle cores to decoding, heatmaps and
+    /// other processes (the tests run with `false`).
+    #[arg(long, env = "SEA_ORT_SPINNING", default_value_t = true, action = clap::ArgAction::Set)]
+    pub ort_spinning: bool,
     /// Warm-up inferences per instance before the server reports ready.
     #[arg(long, env = "SEA_WARMUP_RUNS", default_value_t = 1)]
     pub warmup_runs: usize,
@@ -197,7 +204,8 @@ pub struct ServeArgs {
     /// request for its whole head (slow-loris guard).
     #[arg(long, env = "SEA_HEADER_READ_TIMEOUT_S", default_value_t = 10)]
     pub header_read_timeout_s: u64,
-    /// Seconds an HTTP request body has to arrive completely (408 after it).
+    /// Seconds an HTTP request body has to arrive completely (408 after it), and a gRPC
+    /// unary call has to be answered, reading its message included (`CANCELLED` after it).
     #[arg(long, env = "SEA_BODY_READ_TIMEOUT_S", default_value_t = 30)]
     pub body_read_timeout_s: u64,
     /// TLS certificate chain (PEM) for every listener; needs --tls-key. Unset: plain TCP.
@@ -334,6 +342,7 @@ impl ModelArgs {
             runtime: RuntimeOptions {
                 library: self.ort_lib.clone(),
                 device: self.device,
+                spinning: self.ort_spinning,
                 gpu: GpuOptions {
                     memory_limit: (self.gpu_mem_limit_mb > 0)
                         .then_some(self.gpu_mem_limit_mb << 20),

@@ -3,6 +3,9 @@ use sea_serve::config::{Cli, Command};
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    if matches!(cli.command, Command::Serve(_)) {
+        sea_serve::server::signals::hold_hangup();
+    }
     sea_serve::alloc::tune();
     // Blocking-pool threads run decode and postprocessing: a few per core keep the cores
     // busy; hundreds (tokio's default limit) only add malloc arenas and memory.
@@ -23,7 +26,7 @@ fn main() -> std::process::ExitCode {
             Command::Predict(args) => sea_serve::predict_cli::run(args).await,
             Command::Eval(args) => sea_serve::eval::run(args).await,
             Command::Openapi => {
-                print!("{}", sea_serve::api::openapi::document_json());
+                print!("{}", sea_serve::api::native::openapi::document_json());
                 Ok(())
             }
         }

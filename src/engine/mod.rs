@@ -1,10 +1,11 @@
 //! The engine: the one place that knows the order of work for a request —
-//! intent checks → admission → preprocess (blocking pool) → enqueue (batcher), beside it a
-//! text query's embedding (`texts`) → await → ranking under the intent → postprocess
-//! (blocking pool) — and the rules every transport shares: option limits, intents
-//! (`intent`), deadlines and the model's metadata ([`ModelInfo`]). Every edge, `sea-serve predict` and `sea-serve
-//! eval` call [`Engine::predict`] or [`Engine::infer`]. Answers are values: wire encodings
-//! (base64, little-endian floats, schemas) belong to the edges.
+//! option and intent checks → memory reservation (`budget`) → admission → preprocess
+//! (blocking pool) → enqueue (batcher), beside it a text query's embedding (`texts`) →
+//! await → ranking under the intent → postprocess (blocking pool) — and the rules every
+//! transport shares: option limits, intents (`intent`), deadlines and the model's metadata
+//! ([`ModelInfo`]). Every edge and `sea-serve predict` call [`Engine::predict`];
+//! `sea-serve eval` calls [`Engine::infer`]. Answers are values: wire encodings (base64,
+//! little-endian floats, schemas) belong to the edges.
 
 mod answer;
 pub mod batcher;
@@ -267,8 +268,9 @@ pub struct Prediction {
     pub query: Option<QueryAnswer>,
     pub batch_size: usize,
     pub timing: Timing,
-    /// The memory budget held for this answer (released when the last clone is dropped:
-    /// when the edge has sent it, see `api::edge::held`).
+    /// The memory budget held for this answer, released with its last clone: the edges
+    /// hold it until the answer is sent (`api::edge::held`), a `PredictStream` frame only
+    /// until its message is built.
     pub reservation: Reservation,
 }
 
@@ -354,9 +356,10 @@ fn margin(budget: Duration) -> Duration {
     (budget / 10).min(Duration::from_millis(25))
 }
 
-/// The deadline of a time budget starting now, less the margin (see [`Engine::deadline`]).
-pub fn deadline_for(budget: Duration) -> Instant {
-    Instant::now() + budget - margin(budget)
+/// The deadline of a time budget starting at `from`, less the margin (see
+/// [`Engine::deadline`]).
+pub fn deadline_for(budget: Duration, from: Instant) -> Instant {
+    from + budget - margin(budget)
 }
 
 impl Engine {
@@ -444,10 +447,12 @@ impl Engine {
     }
 
     /// The one deadline rule: the client's time budget (or the server's default when it
-    /// brings none) from now, less a small margin so the engine answers
-    /// `DeadlineExceeded` before a transport gives up on the call.
-    pub fn deadline(&self, client: Option<Duration>) -> Option<Instant> {
-        client.or(self.cfg.default_deadline).map(deadline_for)
+    /// brings none) from `from` — when the request (or a stream's frame) arrived — less a
+    /// small margin so the engine answers `DeadlineExceeded` before the client gives up.
+    pub fn deadline(&self, client: Option<Duration>, from: Instant) -> Option<Instant> {
+        client
+            .or(self.cfg.default_deadline)
+            .map(|budget| deadline_for(budget, from))
     }
 
     /// Images a bulk client (`sea-serve eval`) should keep in flight: two full batches per
@@ -462,11 +467,6 @@ impl Engine {
         self.batcher.instances_up() > 0
     }
 
-    /// Images waiting in the queue.
-    pub fn queue_depth(&self) -> usize {
-        self.batcher.depth()
-    }
-
     /// Checks options against the limits and the model; returns (top_k, β, intent).
     fn resolve(&self, o: &PredictOptions) -> Result<(usize, f32, intent::Resolved)> {
         let k = o.top_k.unwrap_or(self.cfg.default_top_k);
@@ -476,10 +476,10 @@ impl Engine {
                 self.cfg.max_top_k
             )));
         }
-        let beta = o.threshold.unwrap_or(self.spec.manifest.heatmap.beta);
-        if !(0.0..=1.0).contains(&beta) {
+        let threshold = o.threshold.unwrap_or(self.spec.manifest.heatmap.beta);
+        if !(0.0..=1.0).contains(&threshold) {
             return Err(SeaError::BadOptions(format!(
-                "threshold must be in [0, 1], got {beta}"
+                "threshold must be in [0, 1], got {threshold}"
             )));
         }
         // (max_side never upscales, so only an exact size can ask for too many pixels.)
@@ -498,12 +498,12 @@ impl Engine {
             }
         }
         let intent = intent::resolve(&self.spec, &o.intent, self.cfg.max_text_bytes)?;
-        Ok((k, beta, intent))
+        Ok((k, threshold, intent))
     }
 
     /// Answers one image.
     pub async fn predict(&self, req: PredictRequest) -> Result<Prediction> {
-        let (k, beta, intent) = self.resolve(&req.options)?;
+        let (k, threshold, intent) = self.resolve(&req.options)?;
         let span = tracing::Span::current();
         span.record("top_k", k);
         span.record("model", self.info.name.as_str());
@@ -543,7 +543,7 @@ impl Engine {
         let t1 = Instant::now();
         let preprocess = ranked.raw.preprocess;
         let mut prediction = tokio::task::spawn_blocking(move || {
-            answer::answer(&spec, &info, &ranked, beta, &options, max_heatmap)
+            answer::answer(&spec, &info, &ranked, threshold, &options, max_heatmap)
         })
         .instrument(tracing::info_span!("postprocess"))
         .await

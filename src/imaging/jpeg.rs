@@ -14,7 +14,7 @@ use turbojpeg::{Colorspace, Decompressor, Image, PixelFormat, ScalingFactor};
 /// The DCT scale denominator (1, 2, 4 or 8) for a `size` image when `need` pixels per side
 /// will be used: the smallest decode that keeps at least twice `need` on both sides. With
 /// less than twice, the model's input moved by up to 20 of 255 levels at sharp edges; with
-/// twice, by a few (tests/golden.rs, docs/benchmarks.md).
+/// twice, by a few (tests/integration/golden.rs, docs/benchmarks.md).
 pub fn scale_for(size: (u32, u32), need: (u32, u32)) -> u32 {
     [8, 4, 2]
         .into_iter()

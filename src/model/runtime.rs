@@ -84,6 +84,8 @@ pub struct RuntimeOptions {
     pub library: Option<PathBuf>,
     pub device: DeviceChoice,
     pub gpu: GpuOptions,
+    /// Whether intra-op threads spin between operators (ONNX Runtime's default: yes).
+    pub spinning: bool,
 }
 
 impl Default for RuntimeOptions {
@@ -92,6 +94,7 @@ impl Default for RuntimeOptions {
             library: None,
             device: DeviceChoice::Exact(Device::Cpu),
             gpu: GpuOptions::default(),
+            spinning: true,
         }
     }
 }
@@ -126,6 +129,7 @@ pub struct Runtime {
     library: PathBuf,
     device: Device,
     gpu: GpuOptions,
+    spinning: bool,
     /// Why `--device auto` chose the CPU, when it did.
     fallback: Option<String>,
 }
@@ -168,6 +172,7 @@ impl Runtime {
             library,
             device,
             gpu: opts.gpu,
+            spinning: opts.spinning,
             fallback,
         })
     }
@@ -180,11 +185,6 @@ impl Runtime {
     /// The execution provider sessions use.
     pub fn device(&self) -> Device {
         self.device
-    }
-
-    /// The shared library in use.
-    pub fn library(&self) -> &Path {
-        &self.library
     }
 
     /// A session over the ONNX file at `path` on this runtime's device. A provider that
@@ -202,6 +202,7 @@ impl Runtime {
         Ok(Session::builder(&self.env)?
             .with_optimization_level(GraphOptimizationLevel::Level3)?
             .with_intra_threads(intra_threads)?
+            .with_intra_op_spinning(self.spinning)?
             .with_inter_threads(1)?)
     }
 }

@@ -18,8 +18,9 @@ use tracing::Instrument as _;
 
 use crate::api::edge::held;
 use crate::api::native::http::DEADLINE_HEADER;
+use crate::api::native::openapi;
 use crate::api::state::AppState;
-use crate::api::{admin, native, oip, openapi};
+use crate::api::{admin, native, oip};
 use crate::telemetry::request::{self, Access, REQUEST_ID_HEADER, RequestScope};
 use crate::telemetry::traces;
 use crate::ui;
@@ -47,7 +48,7 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
             .route("/v1/models/{name}", get(native::http::named_model_info))
             .route(
                 "/v1/models/{name}/versions/{version}",
-                get(native::http::named_model_info),
+                get(native::http::version_model_info),
             )
             .route(
                 "/v1/models/{name}/affordance",
@@ -55,7 +56,7 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
             )
             .route(
                 "/v1/models/{name}/versions/{version}/affordance",
-                post(native::http::model_affordance),
+                post(native::http::version_affordance),
             )
             .merge(oip::rest::protected_routes());
     }

@@ -296,9 +296,11 @@ async fn serve_http(
 
 /// `sea-serve serve`: runs until SIGTERM / SIGINT, then drains and returns.
 pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
+    // First, so that no signal during start-up takes its default action.
+    let signals = signals::Signals::install().context("cannot install signal handlers")?;
     let traces = crate::telemetry::traces::provider(&args.traces())?;
     crate::telemetry::logging::init(args.log_format == LogFormat::Json, traces.as_ref());
-    let result = serve(&args).await;
+    let result = serve(&args, signals).await;
     if let Some(p) = traces {
         // Flushes what is queued (bounded by the export timeout).
         let _ = tokio::task::spawn_blocking(move || p.shutdown()).await;
@@ -306,24 +308,29 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     result
 }
 
-async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
+async fn serve(args: &ServeArgs, mut signals: signals::Signals) -> anyhow::Result<()> {
+    let drain = Duration::from_secs(args.drain_timeout_s);
     let mut server = Server::start(args).await?;
-    tokio::select! {
-        r = server.wait_loaded() => {
-            if let Err(e) = r {
-                server.shutdown(Duration::from_secs(1)).await.ok();
-                return Err(e);
-            }
-        }
-        _ = signals::shutdown() => {
-            return server.shutdown(Duration::from_secs(args.drain_timeout_s)).await;
+    loop {
+        tokio::select! {
+            r = server.wait_loaded() => match r {
+                Ok(()) => break,
+                Err(e) => {
+                    server.shutdown(Duration::from_secs(1)).await.ok();
+                    return Err(e);
+                }
+            },
+            signal = signals.next() => match signal {
+                signals::Received::Hangup => tracing::warn!(
+                    "SIGHUP before the start-up models are loaded: refused (the load in progress reads them from disk)"
+                ),
+                signals::Received::Shutdown => return server.shutdown(drain).await,
+            },
         }
     }
-    signals::reload_on_sighup_until_shutdown(&server.state).await;
+    signals.reload_on_hangup_until_shutdown(&server.state).await;
     tracing::info!("shutdown signal: draining");
-    server
-        .shutdown(Duration::from_secs(args.drain_timeout_s))
-        .await?;
+    server.shutdown(drain).await?;
     tracing::info!("drained, exiting");
     Ok(())
 }

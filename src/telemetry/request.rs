@@ -6,7 +6,7 @@
 use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// The header (and gRPC metadata key) carrying the request id, both ways.
 pub const REQUEST_ID_HEADER: &str = "x-request-id";
@@ -33,6 +33,9 @@ pub struct Served {
 #[derive(Debug)]
 pub struct RequestScope {
     pub id: String,
+    /// When the transport's layer first saw the request: a client's time budget runs from
+    /// here (not from when its handler got to it).
+    pub arrived: Instant,
     served: Mutex<Served>,
 }
 
@@ -46,6 +49,7 @@ impl RequestScope {
             .map_or_else(|| uuid::Uuid::new_v4().to_string(), str::to_string);
         Arc::new(RequestScope {
             id,
+            arrived: Instant::now(),
             served: Mutex::new(Served::default()),
         })
     }
@@ -70,6 +74,13 @@ fn acceptable(v: &[u8]) -> bool {
 /// The current request's id (inside a transport's scope).
 pub fn current_id() -> Option<String> {
     CURRENT.try_with(|s| s.id.clone()).ok()
+}
+
+/// When the current request arrived (now, outside a request).
+pub fn arrived() -> Instant {
+    CURRENT
+        .try_with(|s| s.arrived)
+        .unwrap_or_else(|_| Instant::now())
 }
 
 /// Records one image answered by the engine for the current request (no-op outside one).

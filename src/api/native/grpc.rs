@@ -139,8 +139,6 @@ fn image_input(image: Vec<u8>, raw: Option<pb::RawImage>) -> Result<ImageInput, 
     }))
 }
 
-/// Answers one message; the deadline is the engine's rule over the call's budget, no
-/// later than `call_deadline` (a stream's own deadline bounds each of its frames).
 /// How one message arrived: the call's budget and deadline (a stream's own deadline bounds
 /// each of its frames), when it was read, and its place in its stream.
 struct Arrival {
@@ -152,11 +150,12 @@ struct Arrival {
 }
 
 impl Arrival {
-    fn now(call_budget: Option<Duration>) -> Self {
+    /// A unary call's message: it arrived with its call.
+    fn unary(call_budget: Option<Duration>) -> Self {
         Arrival {
             call_budget,
             call_deadline: None,
-            received: (SystemTime::now(), Instant::now()),
+            received: (SystemTime::now(), crate::telemetry::request::arrived()),
             stream_seq: None,
         }
     }
@@ -199,7 +198,10 @@ async fn predict_one(
 ) -> Result<(pb::PredictResponse, Reservation), SeaError> {
     let engine = state.engine(&r.model_name, &r.model_version)?;
     let options = request_options(&r)?;
-    let deadline = match (engine.deadline(arrival.call_budget), arrival.call_deadline) {
+    let deadline = match (
+        engine.deadline(arrival.call_budget, arrival.received.1),
+        arrival.call_deadline,
+    ) {
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
     };
@@ -330,7 +332,7 @@ impl Affordance for AffordanceService {
         &self,
         request: Request<pb::PredictRequest>,
     ) -> Result<Response<pb::PredictResponse>, Status> {
-        let arrival = Arrival::now(client_budget(request.metadata()));
+        let arrival = Arrival::unary(client_budget(request.metadata()));
         let r = request.into_inner();
         let capture = r.capture_time_us;
         predict_one(&self.state, r, &arrival)
@@ -352,7 +354,9 @@ impl Affordance for AffordanceService {
         let state = self.state.clone();
         // The call's own deadline (if any) bounds every frame; each frame also gets the
         // server's default budget from when it is read.
-        let call_deadline = client_budget(request.metadata()).map(crate::engine::deadline_for);
+        let call_deadline = client_budget(request.metadata()).map(|budget| {
+            crate::engine::deadline_for(budget, crate::telemetry::request::arrived())
+        });
         // Frames are numbered as they are read; a `latest_only` frame raises the stream's
         // latest number, which supersedes its frames still queued.
         let latest = Arc::new(AtomicU64::new(0));
@@ -360,9 +364,10 @@ impl Affordance for AffordanceService {
         let frames = request.into_inner().map(move |frame| {
             seq += 1;
             let arrival = Arrival {
+                call_budget: None,
                 call_deadline,
+                received: (SystemTime::now(), Instant::now()),
                 stream_seq: Some((latest.clone(), seq)),
-                ..Arrival::now(None)
             };
             if let Ok(f) = &frame
                 && f.latest_only

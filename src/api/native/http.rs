@@ -15,6 +15,7 @@ use base64::engine::general_purpose::STANDARD as B64;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::model::ModelJson;
 use super::types::{
     AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, parse_json_body,
     parse_pairs,
@@ -22,7 +23,7 @@ use super::types::{
 use crate::api::edge::held::with_reservation;
 use crate::api::edge::http::{ErrorBody, content_type, read_body};
 use crate::api::state::{AppState, EdgeConfig};
-use crate::engine::{ModelInfo, PredictRequest};
+use crate::engine::PredictRequest;
 use crate::error::SeaError;
 use crate::imaging::ImageInput;
 use crate::repository::IndexEntry;
@@ -33,11 +34,11 @@ pub const DEADLINE_HEADER: &str = "x-sea-deadline-ms";
 /// The served model: name, version, description, vocabularies, valid pairs with their
 /// captions, preprocessing, patch grid, heatmap β, provenance, vision file and device.
 #[utoipa::path(get, path = "/v1/model", tag = "model", responses(
-    (status = 200, description = "The model", body = Object),
+    (status = 200, description = "The model", body = ModelJson),
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
     (status = 503, description = "Still loading", body = ErrorBody)))]
-pub async fn model_info(State(state): State<Arc<AppState>>) -> Result<Json<ModelInfo>, SeaError> {
-    Ok(Json(state.model_info("", "")?.as_ref().clone()))
+pub async fn model_info(State(state): State<Arc<AppState>>) -> Result<Json<ModelJson>, SeaError> {
+    Ok(Json(ModelJson::from(state.model_info("", "")?.as_ref())))
 }
 
 /// A model named in the path, `/v1/models/{name}[/versions/{version}]/...` (no version:
@@ -53,17 +54,34 @@ pub struct ModelPath {
 #[utoipa::path(get, path = "/v1/models/{name}", tag = "model",
     params(("name" = String, Path, description = "Model name (a repository folder)")),
     responses(
-    (status = 200, description = "The model", body = Object),
+    (status = 200, description = "The model", body = ModelJson),
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
     (status = 404, description = "No such model (the message names those there are)", body = ErrorBody),
     (status = 503, description = "Loading or unloading", body = ErrorBody)))]
 pub async fn named_model_info(
     State(state): State<Arc<AppState>>,
     Path(m): Path<ModelPath>,
-) -> Result<Json<ModelInfo>, SeaError> {
-    Ok(Json(
-        state.model_info(&m.name, &m.version)?.as_ref().clone(),
-    ))
+) -> Result<Json<ModelJson>, SeaError> {
+    Ok(Json(ModelJson::from(
+        state.model_info(&m.name, &m.version)?.as_ref(),
+    )))
+}
+
+/// One version of a named model: the same fields.
+#[utoipa::path(get, path = "/v1/models/{name}/versions/{version}", tag = "model",
+    params(
+        ("name" = String, Path, description = "Model name (a repository folder)"),
+        ("version" = String, Path, description = "Version (a folder under the model's)")),
+    responses(
+    (status = 200, description = "The model version", body = ModelJson),
+    (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 404, description = "No such model or version (the message names those there are)", body = ErrorBody),
+    (status = 503, description = "Loading or unloading", body = ErrorBody)))]
+pub async fn version_model_info(
+    state: State<Arc<AppState>>,
+    model: Path<ModelPath>,
+) -> Result<Json<ModelJson>, SeaError> {
+    named_model_info(state, model).await
 }
 
 /// `GET /v1/models`: every model version in the repository and its state.
@@ -123,7 +141,7 @@ pub async fn affordance(
 /// `POST /v1/affordance` for a named model (and version): the same parameters, bodies and
 /// answers.
 #[utoipa::path(post, path = "/v1/models/{name}/affordance", tag = "affordance",
-    params(("name" = String, Path, description = "Model name; `/v1/models/{name}/versions/{version}/affordance` names a version")),
+    params(("name" = String, Path, description = "Model name (its highest ready version)")),
     request_body(description = "As for /v1/affordance", content(
         (Vec<u8> = "image/jpeg"), (AffordanceJson = "application/json"))),
     responses(
@@ -144,10 +162,38 @@ pub async fn model_affordance(
     predict(&state, &model, req).await
 }
 
+/// `POST /v1/affordance` for one version of a named model.
+#[utoipa::path(post, path = "/v1/models/{name}/versions/{version}/affordance", tag = "affordance",
+    params(
+        ("name" = String, Path, description = "Model name"),
+        ("version" = String, Path, description = "Version")),
+    request_body(description = "As for /v1/affordance", content(
+        (Vec<u8> = "image/jpeg"), (AffordanceJson = "application/json"))),
+    responses(
+        (status = 200, description = "Ranked intentions with heatmaps", body = AffordanceResponse),
+        (status = 400, description = "Not a decodable image or a malformed body", body = ErrorBody),
+        (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+        (status = 404, description = "No such model or version", body = ErrorBody),
+        (status = 413, description = "Body or image too large", body = ErrorBody),
+        (status = 415, description = "Unsupported content type", body = ErrorBody),
+        (status = 422, description = "Options out of range, of the wrong type, or unknown", body = ErrorBody),
+        (status = 503, description = "Overloaded, loading or unloading", body = ErrorBody),
+        (status = 504, description = "Deadline exceeded", body = ErrorBody)))]
+pub async fn version_affordance(
+    state: State<Arc<AppState>>,
+    model: Path<ModelPath>,
+    req: Request,
+) -> Result<Response, SeaError> {
+    model_affordance(state, model, req).await
+}
+
 async fn predict(state: &AppState, model: &ModelPath, req: Request) -> Result<Response, SeaError> {
     let engine = state.engine(&model.name, &model.version)?;
     let (image, options) = parse_request(&state.edge, req).await?;
-    let deadline = engine.deadline(options.deadline_ms.map(Duration::from_millis));
+    let deadline = engine.deadline(
+        options.deadline_ms.map(Duration::from_millis),
+        crate::telemetry::request::arrived(),
+    );
     let mut prediction = engine
         .predict(PredictRequest {
             image,

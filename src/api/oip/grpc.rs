@@ -109,7 +109,10 @@ impl InferenceService {
         let params = super::options(r.parameters.iter().map(|(k, v)| (k.as_str(), param(v))))?;
         let names: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
         let wanted = super::wanted_outputs(&names, &params.options)?;
-        let deadline = engine.deadline(budget.or(params.timeout));
+        let deadline = engine.deadline(
+            budget.or(params.timeout),
+            crate::telemetry::request::arrived(),
+        );
         let (outputs, reservation) =
             super::infer(&engine, images, params.options, deadline, &wanted).await?;
         let m = engine.info();

@@ -12,7 +12,9 @@
 //!   deadline, as `grpc-timeout` or `x-sea-deadline-ms`);
 //! - outputs `actions`, `objects`, `captions` BYTES `[B, k]`, `scores` FP32 `[B, k]`,
 //!   `heatmap` FP32 `[B, H, W]`: the top-1 heatmap at the model's input size (β applied),
-//!   and, when `text` is given, `query_heatmap` FP32 `[B, H, W]`: the text's heatmap.
+//!   and `query_heatmap` FP32: the text's heatmap, `[B, H, W]` when `text` is given; without
+//!   one it is left out of a request for all outputs, and an explicit request for it gets
+//!   an empty `[B, 0, 0]` tensor (so generic clients may ask for every listed output).
 
 pub mod grpc;
 pub mod rest;
@@ -41,7 +43,7 @@ pub const OUTPUTS: [&str; 6] = [
     "heatmap",
     QUERY_HEATMAP,
 ];
-/// The output only a request with a `text` parameter gets.
+/// The output only a request with a `text` parameter fills.
 pub const QUERY_HEATMAP: &str = "query_heatmap";
 /// Protocol extensions sea-serve implements.
 pub const EXTENSIONS: [&str; 4] = [
@@ -104,10 +106,11 @@ pub fn outputs(info: &ModelInfo) -> Vec<TensorMeta> {
             datatype: "FP32",
             shape: vec![-1, i64::from(h), i64::from(w)],
         },
+        // `[B, H, W]` with a `text` parameter, `[B, 0, 0]` without.
         TensorMeta {
             name: QUERY_HEATMAP,
             datatype: "FP32",
-            shape: vec![-1, i64::from(h), i64::from(w)],
+            shape: vec![-1, -1, -1],
         },
     ]
 }
@@ -387,7 +390,7 @@ pub struct Output {
     pub data: Data,
 }
 
-/// Resolves requested output names (empty: all; `query_heatmap` only with `text`).
+/// Resolves requested output names (empty: all, `query_heatmap` only with `text`).
 pub fn wanted_outputs(names: &[String], options: &PredictOptions) -> Result<Vec<&'static str>> {
     let has_text = options.intent.text.is_some();
     if names.is_empty() {
@@ -399,18 +402,12 @@ pub fn wanted_outputs(names: &[String], options: &PredictOptions) -> Result<Vec<
     names
         .iter()
         .map(|n| {
-            let name = OUTPUTS.iter().find(|o| *o == n).copied().ok_or_else(|| {
+            OUTPUTS.iter().find(|o| *o == n).copied().ok_or_else(|| {
                 SeaError::BadRequest(format!(
                     "unknown output {n:?} (outputs: {})",
                     OUTPUTS.join(", ")
                 ))
-            })?;
-            if name == QUERY_HEATMAP && !has_text {
-                return Err(SeaError::BadRequest(format!(
-                    "output {QUERY_HEATMAP:?} needs a \"text\" request parameter"
-                )));
-            }
-            Ok(name)
+            })
         })
         .collect()
 }
@@ -475,6 +472,9 @@ pub async fn infer(
                     .flat_map(|p| p.predictions.iter().map(|x| x.score as f32))
                     .collect();
                 ("FP32", vec![b, k], Data::Fp32(v))
+            }
+            QUERY_HEATMAP if options.intent.text.is_none() => {
+                ("FP32", vec![b, 0, 0], Data::Fp32(Vec::new()))
             }
             _ => {
                 let query = name == QUERY_HEATMAP;

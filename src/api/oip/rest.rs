@@ -520,7 +520,10 @@ async fn run_infer(
             .and_then(|o| o.parameters.get("binary_data").and_then(Value::as_bool))
             .unwrap_or(all_binary)
     };
-    let deadline = engine.deadline(header_budget.or(params.timeout));
+    let deadline = engine.deadline(
+        header_budget.or(params.timeout),
+        crate::telemetry::request::arrived(),
+    );
     let (outputs, reservation) =
         super::infer(&engine, images, params.options, deadline, &wanted).await?;
     let m = engine.info();

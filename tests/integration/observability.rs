@@ -1,17 +1,11 @@
 //! Request ids end to end (HTTP, gRPC, OIP: echoed, generated, replaced when unacceptable,
 //! in error bodies) and the structured access log of the real binary.
 
-mod common;
-
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
-use std::time::Duration;
+use crate::common;
 
 use sea_serve::api::native::grpc::pb;
 use sea_serve::api::native::grpc::pb::affordance_client::AffordanceClient;
 use serde_json::Value;
-
-const BIN: &str = env!("CARGO_BIN_EXE_sea-serve");
 
 async fn post_with_id(
     c: &reqwest::Client,
@@ -37,7 +31,7 @@ fn is_uuid(s: &str) -> bool {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn request_ids_round_trip_on_every_transport() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let predict = format!("{base}/v1/affordance?heatmap=none");
 
@@ -74,9 +68,7 @@ async fn request_ids_round_trip_on_every_transport() {
     assert_eq!(body["request_id"], "oip-1");
 
     // gRPC: response metadata, on answers and on errors.
-    let mut grpc = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let mut grpc = AffordanceClient::new(common::channel(server.grpc_addr).await);
     let mut req = tonic::Request::new(pb::PredictRequest {
         image: img.clone(),
         ..Default::default()
@@ -112,33 +104,12 @@ async fn request_ids_round_trip_on_every_transport() {
 
 #[test]
 fn the_access_log_has_one_json_line_per_request_without_probes() {
-    let port = |()| {
-        std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port()
-    };
-    let (http, grpc) = (port(()), port(()));
-    let mut child = Command::new(BIN)
-        .args(["serve", "--log-format", "json", "--model"])
-        .arg(common::bundle())
-        .args(["--http-addr", &format!("127.0.0.1:{http}")])
-        .args(["--grpc-addr", &format!("127.0.0.1:{grpc}")])
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut server = common::Spawned::serve(&[]);
+    server.wait_ready();
+    let (base, grpc) = (server.base(), server.grpc);
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let c = reqwest::Client::new();
-        let base = format!("http://127.0.0.1:{http}");
-        for _ in 0..200 {
-            let ready = c.get(format!("{base}/readyz")).send().await;
-            if ready.is_ok_and(|r| r.status() == 200) {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        let c = common::http();
         let r = post_with_id(
             &c,
             &format!("{base}/v1/affordance?heatmap=none"),
@@ -156,9 +127,7 @@ fn the_access_log_has_one_json_line_per_request_without_probes() {
         .await;
         assert_eq!(r.status(), 400);
         common::get_status(&c, format!("{base}/healthz")).await;
-        let mut grpc = AffordanceClient::connect(format!("http://127.0.0.1:{grpc}"))
-            .await
-            .unwrap();
+        let mut grpc = AffordanceClient::new(common::channel(format!("127.0.0.1:{grpc}")).await);
         let mut req = tonic::Request::new(pb::PredictRequest {
             image: common::golden_image(),
             ..Default::default()
@@ -168,15 +137,15 @@ fn the_access_log_has_one_json_line_per_request_without_probes() {
         grpc.predict(req).await.unwrap();
     });
     drop(rt); // closes the client connections, so the drain does not wait for them
-    // SIGTERM: the server drains and exits, closing stderr.
-    let _ = Command::new("kill").arg(child.id().to_string()).status();
-    let lines: Vec<Value> = BufReader::new(child.stderr.take().unwrap())
+    // SIGTERM: the server drains and exits; its whole log is in.
+    server.signal(libc::SIGTERM);
+    assert!(server.wait_exit().success());
+    let lines: Vec<Value> = server
+        .log()
         .lines()
-        .map_while(Result::ok)
-        .filter_map(|l| serde_json::from_str::<Value>(&l).ok())
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
         .filter(|v| v["target"] == "sea_serve::access")
         .collect();
-    child.wait().unwrap();
     let by_id = |id: &str| {
         lines
             .iter()

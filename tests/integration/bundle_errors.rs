@@ -1,6 +1,6 @@
 //! A broken bundle is refused at load with a message naming the file and the problem.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 
@@ -16,7 +16,7 @@ fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
 }
 
 fn load_error(dir: &Path) -> String {
-    let runtime = Runtime::init(&Default::default()).expect("ONNX Runtime");
+    let runtime = Runtime::init(&common::runtime_options()).expect("ONNX Runtime");
     let opts = LoadOptions {
         instances: 1,
         intra_threads: 1,

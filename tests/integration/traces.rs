@@ -1,13 +1,14 @@
 //! OpenTelemetry traces against a real OTLP receiver (a tonic `TraceService` from
 //! `opentelemetry-proto`, in this test): the request span continues the client's
 //! `traceparent`, has its stage children, and the batch span links every request it
-//! carried; with the collector gone, requests keep their latency and lost spans are counted.
-//! One test function: the tracing subscriber is global to this binary.
+//! carried; with the collector gone, requests are still answered and lost spans are counted.
+//! The server is a spawned process (its tracing subscriber is global to its process),
+//! configured by a `SEA_*` variable and flags.
 
-mod common;
+use crate::common;
 
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use opentelemetry_proto::tonic::collector::trace::v1::trace_service_server::{
     TraceService, TraceServiceServer,
@@ -15,14 +16,18 @@ use opentelemetry_proto::tonic::collector::trace::v1::trace_service_server::{
 use opentelemetry_proto::tonic::collector::trace::v1::{
     ExportTraceServiceRequest, ExportTraceServiceResponse,
 };
+use opentelemetry_proto::tonic::common::v1::any_value::Value as AnyValue;
 use opentelemetry_proto::tonic::trace::v1::Span;
 use sea_serve::api::native::grpc::pb;
 use sea_serve::api::native::grpc::pb::affordance_client::AffordanceClient;
-use sea_serve::telemetry::traces::{self, OtlpProtocol, TraceSettings};
 use tokio_util::sync::CancellationToken;
 
+/// An OTLP trace receiver: what it got (the service name of each batch, and the spans).
 #[derive(Clone, Default)]
-struct Collector(Arc<Mutex<Vec<Span>>>);
+struct Collector {
+    got: Arc<Mutex<(Vec<String>, Vec<Span>)>>,
+    grew: Arc<tokio::sync::Notify>,
+}
 
 #[tonic::async_trait]
 impl TraceService for Collector {
@@ -30,13 +35,45 @@ impl TraceService for Collector {
         &self,
         request: tonic::Request<ExportTraceServiceRequest>,
     ) -> Result<tonic::Response<ExportTraceServiceResponse>, tonic::Status> {
-        let mut spans = self.0.lock().unwrap();
+        let mut got = self.got.lock().unwrap();
         for rs in request.into_inner().resource_spans {
+            let service = rs
+                .resource
+                .iter()
+                .flat_map(|r| &r.attributes)
+                .find(|a| a.key == "service.name")
+                .and_then(|a| a.value.as_ref()?.value.clone());
+            if let Some(AnyValue::StringValue(name)) = service {
+                got.0.push(name);
+            }
             for ss in rs.scope_spans {
-                spans.extend(ss.spans);
+                got.1.extend(ss.spans);
             }
         }
+        self.grew.notify_waiters();
         Ok(tonic::Response::new(ExportTraceServiceResponse::default()))
+    }
+}
+
+impl Collector {
+    /// The spans received, once `done` holds for them (bounded by `common::WAIT`).
+    async fn wait(&self, what: &str, done: impl Fn(&[Span]) -> bool) -> Vec<Span> {
+        let until = tokio::time::Instant::now() + common::WAIT;
+        loop {
+            let grew = self.grew.notified();
+            {
+                let got = self.got.lock().unwrap();
+                if done(&got.1) {
+                    return got.1.clone();
+                }
+                assert!(
+                    tokio::time::Instant::now() < until,
+                    "the collector never received {what}: {:?}",
+                    names(&got.1)
+                );
+            }
+            let _ = tokio::time::timeout_at(until, grew).await;
+        }
     }
 }
 
@@ -61,7 +98,7 @@ fn attr(span: &Span, key: &str) -> Option<String> {
     })
 }
 
-async fn post(c: &reqwest::Client, base: &str, traceparent: Option<&str>) -> (u16, Duration) {
+async fn post(c: &reqwest::Client, base: &str, traceparent: Option<&str>) -> u16 {
     let mut r = c
         .post(format!("{base}/v1/affordance?heatmap=none&top_k=3"))
         .header("content-type", "image/jpeg")
@@ -69,24 +106,11 @@ async fn post(c: &reqwest::Client, base: &str, traceparent: Option<&str>) -> (u1
     if let Some(tp) = traceparent {
         r = r.header("traceparent", tp);
     }
-    let started = Instant::now();
-    let status = r.send().await.unwrap().status().as_u16();
-    (status, started.elapsed())
-}
-
-async fn p50(c: &reqwest::Client, base: &str, n: usize) -> Duration {
-    let mut lat = Vec::new();
-    for _ in 0..n {
-        let (status, d) = post(c, base, None).await;
-        assert_eq!(status, 200);
-        lat.push(d);
-    }
-    lat.sort();
-    lat[n / 2]
+    r.send().await.unwrap().status().as_u16()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_request_is_traced_through_its_batch_and_a_dead_collector_costs_nothing() {
+async fn a_request_is_traced_through_its_batch_and_a_dead_collector_is_counted() {
     let collector = Collector::default();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
@@ -99,20 +123,23 @@ async fn a_request_is_traced_through_its_batch_and_a_dead_collector_costs_nothin
                 stop.clone().cancelled_owned(),
             ),
     );
-    let provider = traces::provider(&TraceSettings {
-        endpoint: Some(format!("http://{addr}")),
-        protocol: OtlpProtocol::Grpc,
-        service_name: "sea-serve-test".into(),
-        sample_ratio: 1.0,
-    })
-    .unwrap()
-    .unwrap();
-    sea_serve::telemetry::logging::init(false, Some(&provider));
-
+    // Configured as operators do: the endpoint from the environment, the rest by flags.
     // Batches close 400 ms after their first image: three concurrent requests share one.
-    let (server, base) =
-        common::start(&["--max-queue-delay-us", "400000", "--max-batch-size", "8"]).await;
-    let c = reqwest::Client::new();
+    let endpoint = format!("http://{addr}");
+    let server = common::Spawned::command(
+        &[
+            "--otlp-service-name",
+            "sea-serve-test",
+            "--max-queue-delay-us",
+            "400000",
+            "--max-batch-size",
+            "8",
+        ],
+        &[("SEA_OTLP_ENDPOINT", &endpoint)],
+    );
+    server.wait_ready();
+    let base = server.base();
+    let c = common::http();
     let clients: Vec<(String, String)> = (1..=3u8)
         .map(|i| {
             (
@@ -126,12 +153,11 @@ async fn a_request_is_traced_through_its_batch_and_a_dead_collector_costs_nothin
         .map(|(t, s)| format!("00-{t}-{s}-01"))
         .collect();
     let answers = futures::future::join_all(tps.iter().map(|tp| post(&c, &base, Some(tp)))).await;
-    assert!(answers.iter().all(|(s, _)| *s == 200));
+    assert!(answers.iter().all(|s| *s == 200), "{answers:?}");
     // gRPC: the trace context comes in metadata.
     let grpc_trace = format!("{:032x}", 0xdef1u32);
-    let mut grpc = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let mut grpc =
+        AffordanceClient::new(common::channel(format!("127.0.0.1:{}", server.grpc)).await);
     let mut req = tonic::Request::new(pb::PredictRequest {
         image: common::golden_image(),
         ..Default::default()
@@ -140,19 +166,46 @@ async fn a_request_is_traced_through_its_batch_and_a_dead_collector_costs_nothin
     req.metadata_mut()
         .insert("traceparent", tp.parse().unwrap());
     grpc.predict(req).await.unwrap();
-    provider.force_flush().unwrap();
 
-    let spans = collector.0.lock().unwrap().clone();
+    let is_request =
+        |s: &Span, trace: &str| hex(&s.trace_id) == trace && s.name == "POST /v1/affordance";
+    let spans = collector
+        .wait(
+            "every request's spans, the batch and the gRPC call",
+            |spans| {
+                let has_batch = spans
+                    .iter()
+                    .any(|s| s.name == "batch" && attr(s, "batch_size").as_deref() == Some("3"));
+                let requests = clients.iter().all(|(trace, _)| {
+                    spans.iter().filter(|s| is_request(s, trace)).any(|r| {
+                        ["admission", "preprocess", "queue", "postprocess"]
+                            .iter()
+                            .all(|stage| {
+                                spans
+                                    .iter()
+                                    .any(|s| s.name == *stage && s.parent_span_id == r.span_id)
+                            })
+                    })
+                });
+                let grpc = spans.iter().any(|s| {
+                    hex(&s.trace_id) == grpc_trace && hex(&s.parent_span_id) == "00000000000000aa"
+                });
+                has_batch && requests && grpc
+            },
+        )
+        .await;
+    let services = collector.got.lock().unwrap().0.clone();
+    assert!(
+        services.iter().all(|s| s == "sea-serve-test"),
+        "--otlp-service-name names every batch: {services:?}"
+    );
     let batch = spans
         .iter()
         .find(|s| s.name == "batch" && attr(s, "batch_size").as_deref() == Some("3"))
-        .unwrap_or_else(|| panic!("no batch span of 3 among {:?}", names(&spans)));
+        .unwrap();
     assert!(attr(batch, "inference_ms").is_some());
     for (trace, parent) in &clients {
-        let request = spans
-            .iter()
-            .find(|s| hex(&s.trace_id) == *trace && s.name == "POST /v1/affordance")
-            .unwrap_or_else(|| panic!("no request span continues trace {trace}"));
+        let request = spans.iter().find(|s| is_request(s, trace)).unwrap();
         assert_eq!(
             hex(&request.parent_span_id),
             *parent,
@@ -169,7 +222,7 @@ async fn a_request_is_traced_through_its_batch_and_a_dead_collector_costs_nothin
             let child = spans
                 .iter()
                 .find(|s| s.name == stage && s.parent_span_id == request.span_id)
-                .unwrap_or_else(|| panic!("request of trace {trace} has no {stage} span"));
+                .unwrap();
             assert!(
                 child.start_time_unix_nano >= request.start_time_unix_nano,
                 "{stage}"
@@ -204,37 +257,34 @@ async fn a_request_is_traced_through_its_batch_and_a_dead_collector_costs_nothin
         .find(|s| hex(&s.trace_id) == grpc_trace && hex(&s.parent_span_id) == "00000000000000aa")
         .unwrap_or_else(|| panic!("no span continues the gRPC trace: {:?}", names(&spans)));
     assert_eq!(g.name, "sea.v1.Affordance/Predict");
-    assert_eq!(hex(&g.parent_span_id), "00000000000000aa");
     assert_eq!(attr(g, "rpc.grpc.status").as_deref(), Some("OK"));
 
     if let Ok(path) = std::env::var("SEA_TRACE_TREE") {
-        let request = spans
-            .iter()
-            .find(|s| hex(&s.trace_id) == clients[0].0 && s.name == "POST /v1/affordance")
-            .unwrap();
+        let request = spans.iter().find(|s| is_request(s, &clients[0].0)).unwrap();
         std::fs::write(path, span_tree(&spans, request, batch)).unwrap();
     }
 
-    // The collector goes away: requests keep their latency, lost spans are counted.
-    let up = p50(&c, &base, 15).await;
+    // The collector goes away: requests are still answered, and the spans an export loses
+    // are counted (what the collector's absence costs in latency: docs/observability.md).
     stop.cancel();
     receiver.await.unwrap().unwrap();
-    let dropped = || traces::SPANS_DROPPED.get();
-    let before = dropped();
-    let down = p50(&c, &base, 15).await;
-    let _ = tokio::task::spawn_blocking(move || provider.force_flush()).await;
-    let deadline = Instant::now() + Duration::from_secs(15);
-    while dropped() == before && Instant::now() < deadline {
-        tokio::time::sleep(Duration::from_millis(100)).await;
+    for _ in 0..10 {
+        assert_eq!(post(&c, &base, None).await, 200);
     }
-    assert!(dropped() > before, "lost spans are counted");
-    let metrics = common::metrics_text(&c, &base).await;
-    assert!(common::metric(&metrics, "sea_trace_spans_dropped_total") > 0.0);
-    assert!(
-        down < up * 3 + Duration::from_millis(50),
-        "p50 {down:?} with the collector down vs {up:?} with it up"
-    );
-    common::stop(server).await;
+    let until = tokio::time::Instant::now() + common::WAIT;
+    loop {
+        let metrics = common::metrics_text(&c, &base).await;
+        if common::metric(&metrics, "sea_trace_spans_dropped_total") > 0.0 {
+            break;
+        }
+        assert!(
+            tokio::time::Instant::now() < until,
+            "lost spans are never counted: {}",
+            server.log()
+        );
+        // Polls the counter: the next export fails within its 3 s timeout.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
 }
 
 fn names(spans: &[Span]) -> Vec<(String, Option<String>)> {

@@ -1,7 +1,7 @@
 //! Intent queries (`action`, `object`, `text`, `ranking`) on a real server with `sea-tiny`:
 //! real expectations from the bundle's own pairs, captions and golden logits.
 
-mod common;
+use crate::common;
 
 use base64::Engine as _;
 use base64::engine::general_purpose::STANDARD as B64;
@@ -91,7 +91,7 @@ async fn model_pairs(c: &reqwest::Client, base: &str) -> Vec<(String, String, St
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_captions_text_locates_exactly_where_its_pair_does() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let pairs = model_pairs(&c, &base).await;
     assert_eq!(pairs.len(), manifest()["pairs"].as_array().unwrap().len());
@@ -126,7 +126,7 @@ async fn a_captions_text_locates_exactly_where_its_pair_does() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn action_and_object_filter_the_ranking_without_reordering_it() {
     let (server, base) = common::start(&["--max-top-k", "200"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let (_, all) = ask(&c, &base, &img, &[("top_k", "200"), ("heatmap", "none")]).await;
     let all = pairs_of(&all);
@@ -167,7 +167,7 @@ fn argmax(v: &[f32]) -> usize {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ranking_heads_is_each_heads_argmax_even_for_unlisted_pairs() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let m = manifest();
     let label = |kind: &str, i: usize| m[kind][i]["label"].as_str().unwrap().to_string();
     let index: Value = serde_json::from_str(
@@ -217,7 +217,7 @@ async fn ranking_heads_is_each_heads_argmax_even_for_unlisted_pairs() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn repeated_texts_come_from_a_bounded_cache() {
     let (server, base) = common::start(&["--text-cache-size", "2"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let encoded = |t: &str| common::metric(t, "sea_text_encoded_total");
     let hits = |t: &str| common::metric(t, "sea_text_cache_total{result=\"hit\"}");
@@ -250,7 +250,7 @@ async fn images_with_and_without_text_share_batches_and_bad_texts_fail_alone() {
     // Batches close after 1 s, so concurrent requests meet in one.
     let (server, base) =
         common::start(&["--max-queue-delay-us", "1000000", "--max-batch-size", "8"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let plain: &[(&str, &str)] = &[];
     let text: &[(&str, &str)] = &[("text", "I will beat the drum")];
@@ -297,11 +297,9 @@ fn bad_intents() -> Vec<(Vec<(&'static str, String)>, &'static str)> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_intents_are_refused_on_every_transport_with_their_code() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
-    let mut grpc = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let mut grpc = AffordanceClient::new(common::channel(server.grpc_addr).await);
     for (params, code) in bad_intents() {
         let query: Vec<(&str, &str)> = params.iter().map(|(k, v)| (*k, v.as_str())).collect();
         let (status, v) = ask(&c, &base, &img, &query).await;
@@ -358,7 +356,7 @@ async fn bad_intents_are_refused_on_every_transport_with_their_code() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn intents_over_grpc_and_oip_answer_as_http_does() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let (_, h) = ask(
         &c,
@@ -372,9 +370,7 @@ async fn intents_over_grpc_and_oip_answer_as_http_does() {
         ],
     )
     .await;
-    let mut grpc = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let mut grpc = AffordanceClient::new(common::channel(server.grpc_addr).await);
     let g = grpc
         .predict(pb::PredictRequest {
             image: img.clone(),
@@ -439,16 +435,22 @@ async fn intents_over_grpc_and_oip_answer_as_http_does() {
         .map(|x| x.as_f64().unwrap() as f32)
         .collect();
     assert_eq!(oq, gq);
-    // Without text there is no query_heatmap to ask for.
+    // Without text, every listed output may still be asked for: query_heatmap is empty.
     let r = oip(
         &c,
         &base,
         &img,
         json!({}),
-        json!([{"name": "query_heatmap"}]),
+        json!([{"name": "heatmap"}, {"name": "query_heatmap"}]),
     )
     .await;
-    assert_eq!(r.status().as_u16(), 400);
+    assert_eq!(r.status().as_u16(), 200);
+    let v: Value = r.json().await.unwrap();
+    let query = &v["outputs"][1];
+    assert_eq!(query["name"], "query_heatmap");
+    assert_eq!(query["shape"], json!([1, 0, 0]), "{query}");
+    assert_eq!(query["data"], json!([]));
+    assert_eq!(v["outputs"][0]["shape"], json!([1, 128, 128]));
     common::stop(server).await;
 }
 
@@ -460,7 +462,7 @@ fn bundle_without_text_encoder() -> std::path::PathBuf {
     use sea_serve::model::text::{TextEncoder, Tokenizer};
     let dir = common::copy_bundle("no-text-encoder");
     let m = Manifest::load(&dir).unwrap();
-    let runtime = Runtime::init(&Default::default()).unwrap();
+    let runtime = Runtime::init(&common::runtime_options()).unwrap();
     let tokenizer = Tokenizer::open(&dir, &m).unwrap();
     let captions: Vec<String> = m
         .pairs
@@ -488,7 +490,7 @@ async fn a_bundle_without_a_text_encoder_serves_all_but_free_text() {
     let dir = bundle_without_text_encoder();
     let (server, base) = common::start_with(common::serve_args_for(&dir, &[])).await;
     let (full, full_base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let info = common::get_json(&c, format!("{base}/v1/model")).await;
     assert_eq!(info["text_queries"], false);
@@ -540,9 +542,7 @@ async fn a_bundle_without_a_text_encoder_serves_all_but_free_text() {
     )
     .await;
     assert_eq!(status, 200);
-    let mut grpc = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let mut grpc = AffordanceClient::new(common::channel(server.grpc_addr).await);
     let status = grpc
         .predict(pb::PredictRequest {
             image: img.clone(),

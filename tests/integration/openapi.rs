@@ -3,14 +3,14 @@
 //! every operation it documents is a route the router answers (schemathesis against the
 //! live server: tests/python/test_openapi.py).
 
-mod common;
+use crate::common;
 
 #[test]
 fn committed_document_is_current() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/openapi.json");
     let committed = std::fs::read_to_string(&path).unwrap();
     assert!(
-        committed == sea_serve::api::openapi::document_json(),
+        committed == sea_serve::api::native::openapi::document_json(),
         "docs/openapi.json is stale: run `cargo run -- openapi > docs/openapi.json`"
     );
 }
@@ -18,7 +18,7 @@ fn committed_document_is_current() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn served_document_matches_the_router() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let doc = common::get_json(&c, format!("{base}/openapi.json")).await;
     let committed: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(
@@ -42,17 +42,28 @@ async fn served_document_matches_the_router() {
                 (status != 404 || handler_404) && status != 405,
                 "{method} {path} is documented but not routed ({status})"
             );
+            assert!(status < 500, "{method} {path}: {status} {body}");
         }
     }
-    for path in [
-        "/v1/affordance",
-        "/v1/model",
-        "/admin/reload",
-        "/healthz",
-        "/readyz",
-        "/metrics",
-    ] {
-        assert!(doc["paths"][path].is_object(), "{path} missing");
+    // The other way: every native and operator route the router registers is documented
+    // (read from the router's source; OIP routes follow their own specification, the web
+    // page and /openapi.json itself are not API).
+    let router = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/server/http.rs"),
+    )
+    .unwrap();
+    let routes: Vec<&str> = router
+        .split(".route(")
+        .skip(1)
+        .filter_map(|r| r.split('"').nth(1))
+        .filter(|p| *p != "/openapi.json")
+        .collect();
+    assert!(routes.len() >= 10, "{routes:?}");
+    for path in routes {
+        assert!(
+            paths.contains_key(path),
+            "{path} is routed but not documented"
+        );
     }
     let statuses = doc["paths"]["/v1/affordance"]["post"]["responses"]
         .as_object()

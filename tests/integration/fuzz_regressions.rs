@@ -3,7 +3,7 @@
 //! `fuzz/regressions/<target>/*`) through the fuzz harness and its oracles, so a fixed crash
 //! stays fixed and what the fuzzer reached keeps working. The fuzzing itself: `fuzz/run.sh`.
 
-#[path = "../fuzz/harness.rs"]
+#[path = "../../fuzz/harness.rs"]
 mod harness;
 
 use std::path::Path;

@@ -2,7 +2,7 @@
 //! the model path from the golden preprocessed tensors, and the image path through the
 //! server's own decoding and resizing.
 
-mod common;
+use crate::common;
 
 use ndarray::ArrayD;
 use ndarray_npy::read_npy;
@@ -40,7 +40,7 @@ fn load() -> (ModelSpec, Vec<model::session::VisionSession>, Value) {
 /// The bundle with the vision file of manifest key `vision_file`, and the golden index.
 fn load_file(vision_file: &str) -> (ModelSpec, Vec<model::session::VisionSession>, Value) {
     let runtime =
-        Runtime::init(&Default::default()).expect("ONNX Runtime (run scripts/setup-ort.sh)");
+        Runtime::init(&common::runtime_options()).expect("ONNX Runtime (run scripts/setup-ort.sh)");
     let opts = LoadOptions {
         instances: 1,
         intra_threads: 1,

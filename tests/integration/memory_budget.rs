@@ -1,24 +1,13 @@
 //! The memory budget holds for any request mix: maximum-size images, raw frames and
 //! `heatmaps=all` requests at high concurrency keep the server's peak resident set (read from
 //! /proc) within the stated budget above its idle size, and every request is answered —
-//! computed, or refused with `over_budget` / `overloaded`.
+//! computed, or refused with `over_budget` / `overloaded`; afterwards the budget is whole.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 
 const BUDGET_MB: u64 = 300;
-
-/// A field of /proc/PID/status, in MiB.
-fn status_mib(pid: u32, field: &str) -> f64 {
-    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    let kb: f64 = text
-        .lines()
-        .find_map(|l| l.strip_prefix(field))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        .unwrap();
-    kb / 1024.0
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
@@ -32,16 +21,9 @@ async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
         "--access-log",
         "false",
     ]);
-    let base = format!("http://127.0.0.1:{}", server.http);
-    let c = reqwest::Client::new();
-    let until = Instant::now() + Duration::from_secs(60);
-    let ready = |c: reqwest::Client, url: String| async move {
-        c.get(url).send().await.is_ok_and(|r| r.status() == 200)
-    };
-    while !ready(c.clone(), format!("{base}/readyz")).await {
-        assert!(Instant::now() < until, "not ready");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    server.wait_ready();
+    let base = server.base();
+    let c = common::http();
     // The maximum image (12 MP), and a 1080p raw frame.
     let big = common::encode(
         &image::DynamicImage::ImageRgb8(common::gradient(4000, 3000)),
@@ -57,23 +39,21 @@ async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
             &frame,
         ),
     ];
-    // Warm: one of each, alone.
-    for (kind, query, body) in kinds {
-        let ctype = if kind == "frame-all" {
-            "application/octet-stream"
-        } else {
-            "image/jpeg"
-        };
-        let (s, v) = common::post(
-            &c,
-            &format!("{base}/v1/affordance?{query}"),
-            ctype,
-            body.to_vec(),
-        )
-        .await;
-        assert_eq!(s, 200, "{kind}: {v}");
-    }
-    let idle = status_mib(server.child.id(), "VmRSS:");
+    // One of each, alone: each is computed (the budget fits any one of them).
+    let one_of_each = || async {
+        for (kind, query, body) in kinds {
+            let ctype = if kind == "frame-all" {
+                "application/octet-stream"
+            } else {
+                "image/jpeg"
+            };
+            let url = format!("{base}/v1/affordance?{query}");
+            let (s, v) = common::post(&c, &url, ctype, body.to_vec()).await;
+            assert_eq!(s, 200, "{kind}: {v}");
+        }
+    };
+    one_of_each().await; // and warms the server
+    let idle = common::status_mib(server.child.id(), "VmRSS:");
     let mut tasks = Vec::new();
     for i in 0..24 {
         let (kind, query, body) = kinds[i % 3];
@@ -88,7 +68,7 @@ async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
             "image/jpeg"
         };
         tasks.push(tokio::spawn(async move {
-            // Three requests, each retried (as Retry-After says) up to four times when refused.
+            // Three requests, each retried up to four times when refused.
             let mut out = Vec::new();
             for _ in 0..3 {
                 for _ in 0..5 {
@@ -114,8 +94,10 @@ async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
     for t in tasks {
         answers.extend(t.await.unwrap());
     }
-    let peak = status_mib(server.child.id(), "VmHWM:");
+    let peak = common::status_mib(server.child.id(), "VmHWM:");
     let metrics = common::metrics_text(&c, &base).await;
+    // After the flood, the whole budget is free again: each kind is computed alone.
+    one_of_each().await;
     drop(server);
 
     let done = |k: &str| {
@@ -139,24 +121,22 @@ async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
         let refused = *status == 503 && (code == "over_budget" || code == "overloaded");
         assert!(*status == 200 || refused, "{kind}: {status} {code}");
     }
-    for (kind, _, _) in kinds {
-        assert!(
-            answers.iter().any(|(k, s, _)| *k == kind && *s == 200),
-            "no {kind} computed"
-        );
-    }
+    assert!(
+        answers.iter().any(|(_, s, _)| *s == 200),
+        "nothing computed in the mix"
+    );
     assert!(over > 0, "the mix never reached the budget");
     assert_eq!(
         common::metric(&metrics, "sea_rejected_total{reason=\"over_budget\"}") as usize,
         over
     );
-    // Outside the budget's accounting, hence the margin: bodies of requests not yet
-    // admitted, and freed memory the allocator keeps. Measured with a 300 MiB budget: 145
-    // and 185 MiB over idle since answers hold their memory until sent (before: peaks of
-    // 440–606 MiB over an idle ~140, once over a 1.5 × margin); 1.3 GiB without a budget.
+    // What the budget promises: the peak stays within it above idle. Outside its accounting
+    // (docs/reliability.md): bodies of requests not yet admitted, and freed memory the
+    // allocator keeps; measured with this 300 MiB budget, peaks of 145–185 MiB over idle
+    // (1.3 GiB without a budget).
     assert!(
-        peak < idle + BUDGET_MB as f64 * 2.0,
-        "peak {peak:.0} MiB over idle {idle:.0} + 2 × budget {BUDGET_MB}"
+        peak < idle + BUDGET_MB as f64,
+        "peak {peak:.0} MiB over idle {idle:.0} + budget {BUDGET_MB}"
     );
 }
 
@@ -164,7 +144,7 @@ async fn a_request_mix_stays_within_the_memory_budget_and_nothing_is_lost() {
 async fn heatmaps_are_capped_and_a_request_over_the_whole_budget_is_413() {
     let (server, base) =
         common::start(&["--memory-budget-mb", "10", "--max-heatmap-pixels", "1000"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     // 320×240 golden scene: its image-sized heatmap is scaled down to ≤ 1000 pixels.
     let url = format!("{base}/v1/affordance?heatmap=raw");
     let (status, v) = common::post(&c, &url, "image/jpeg", common::golden_image()).await;
@@ -212,7 +192,7 @@ async fn heatmaps_are_capped_and_a_request_over_the_whole_budget_is_413() {
 async fn an_answer_holds_its_memory_until_the_client_has_read_it() {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let (server, base) = common::start(&["--memory-budget-mb", "400"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let reserved = |text: &str| common::metric(text, "sea_memory_reserved_bytes");
     let budget = common::metric(
         &common::metrics_text(&c, &base).await,
@@ -237,7 +217,6 @@ async fn an_answer_holds_its_memory_until_the_client_has_read_it() {
     conn.read_exact(&mut first).await.unwrap();
     assert_eq!(&first, b"HTTP/1.1 200");
     // The answer is computed and being sent; the client reads nothing more for now.
-    tokio::time::sleep(Duration::from_millis(500)).await;
     let held = reserved(&common::metrics_text(&c, &base).await);
     assert!(held > 200e6, "reserved while unread: {held}");
 
@@ -270,7 +249,7 @@ async fn an_answer_holds_its_memory_until_the_client_has_read_it() {
     let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
     assert_eq!(v["predictions"].as_array().unwrap().len(), 5);
     // Released once the connection took the last frame (before the client read it all).
-    let until = Instant::now() + Duration::from_secs(5);
+    let until = Instant::now() + common::WAIT;
     loop {
         let now = reserved(&common::metrics_text(&c, &base).await);
         if now == 0.0 {

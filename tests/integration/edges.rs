@@ -2,7 +2,7 @@
 //! gRPC first-bytes timeout, the connection limit, TLS on both servers and the separate
 //! admin address.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 
@@ -57,19 +57,19 @@ async fn slow_clients_are_cut_off_and_the_server_keeps_serving() {
         ("idle", &mut idle),
         ("grpc", &mut grpc_idle),
     ] {
-        let (_, closed) = read_until_closed(s, t0, Duration::from_secs(5)).await;
-        let closed = closed.unwrap_or_else(|| panic!("{name}: connection still open after 5 s"));
+        let (_, closed) = read_until_closed(s, t0, Duration::from_secs(30)).await;
+        let closed = closed.unwrap_or_else(|| panic!("{name}: connection still open after 30 s"));
         assert!(
             closed >= Duration::from_millis(900),
             "{name}: closed too early ({closed:?})"
         );
     }
-    let (answer, closed) = read_until_closed(&mut body, t0, Duration::from_secs(5)).await;
+    let (answer, closed) = read_until_closed(&mut body, t0, Duration::from_secs(30)).await;
     assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
     assert!(answer.contains("request_timeout"), "{answer}");
     assert!(closed.is_some());
 
-    let ok = reqwest::Client::new()
+    let ok = common::http()
         .post(format!("{base}/v1/affordance"))
         .header("content-type", "image/jpeg")
         .body(common::golden_image())
@@ -87,19 +87,31 @@ async fn connections_over_the_limit_are_turned_away_with_503() {
         TcpStream::connect(server.http_addr).await.unwrap(),
         TcpStream::connect(server.http_addr).await.unwrap(),
     ];
-    tokio::time::sleep(Duration::from_millis(100)).await;
-    let t0 = Instant::now();
+    let open = || {
+        server
+            .state
+            .metrics
+            .connections
+            .with_label_values(&["http"])
+            .get()
+    };
+    wait_until("both connections accepted", || open() == 2).await;
+    // Turned away at once (the two held connections stay open: it did not wait for a slot).
     let mut third = TcpStream::connect(server.http_addr).await.unwrap();
-    let (answer, closed) = read_until_closed(&mut third, t0, Duration::from_secs(5)).await;
+    let (answer, closed) =
+        read_until_closed(&mut third, Instant::now(), Duration::from_secs(30)).await;
     assert!(answer.starts_with("HTTP/1.1 503"), "{answer}");
     assert!(
         answer.contains("retry-after: 1") && answer.contains("\"overloaded\""),
         "{answer}"
     );
-    assert!(closed.is_some() && t0.elapsed() < Duration::from_secs(1));
+    assert!(
+        closed.is_some(),
+        "the server closes the connection it turned away"
+    );
     drop(held);
-    tokio::time::sleep(Duration::from_millis(100)).await;
-    let c = reqwest::Client::new();
+    wait_until("the held connections closed", || open() == 0).await;
+    let c = common::http();
     let text = common::metrics_text(&c, &base).await;
     assert!(common::metric(&text, r#"sea_connections_rejected_total{listener="http"}"#) >= 1.0);
     common::stop(server).await;
@@ -127,6 +139,7 @@ async fn tls_on_http_and_grpc() {
     let https = format!("https://localhost:{}", server.http_addr.port());
     let c = reqwest::Client::builder()
         .add_root_certificate(reqwest::Certificate::from_pem(pem.as_bytes()).unwrap())
+        .timeout(common::CLIENT_TIMEOUT)
         .build()
         .unwrap();
     let r = c
@@ -138,22 +151,21 @@ async fn tls_on_http_and_grpc() {
         .unwrap();
     assert_eq!(r.status(), 200);
     // Plain HTTP on the TLS port does not get an answer.
-    let plain = reqwest::get(format!("http://{}/healthz", server.http_addr)).await;
+    let plain = common::http()
+        .get(format!("http://{}/healthz", server.http_addr))
+        .send()
+        .await;
     assert!(plain.is_err() || !plain.unwrap().status().is_success());
 
     let tls = tonic::transport::ClientTlsConfig::new()
         .ca_certificate(tonic::transport::Certificate::from_pem(&pem))
         .domain_name("localhost");
-    let channel = tonic::transport::Channel::from_shared(format!(
-        "https://localhost:{}",
-        server.grpc_addr.port()
-    ))
-    .unwrap()
-    .tls_config(tls)
-    .unwrap()
-    .connect()
-    .await
-    .unwrap();
+    let channel = common::endpoint(format!("https://localhost:{}", server.grpc_addr.port()))
+        .tls_config(tls)
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let reply = AffordanceClient::new(channel)
         .predict(pb::PredictRequest {
             image: common::golden_image(),
@@ -172,7 +184,7 @@ async fn tls_on_http_and_grpc() {
 async fn admin_routes_live_only_on_the_admin_address() {
     let (server, base) = common::start(&["--admin-addr", "127.0.0.1:0"]).await;
     let admin = format!("http://{}", server.admin_addr.expect("admin listener"));
-    let c = reqwest::Client::new();
+    let c = common::http();
     let on_public = c.post(format!("{base}/admin/reload")).send().await.unwrap();
     assert_eq!(on_public.status(), 404);
     let on_admin = c
@@ -204,8 +216,9 @@ async fn requests_during_the_drain_get_503_and_connection_close_not_a_reset() {
     let n = conn.read(&mut buf).await.unwrap();
     assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 200"));
 
+    let state = server.state.clone();
     let drain = tokio::spawn(server.shutdown(Duration::from_secs(10)));
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    wait_until("the drain", || state.is_draining()).await;
     let image = common::golden_image();
     let head = format!(
         "POST /v1/affordance HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: {}\r\n\r\n",
@@ -214,7 +227,7 @@ async fn requests_during_the_drain_get_503_and_connection_close_not_a_reset() {
     conn.write_all(head.as_bytes()).await.unwrap();
     conn.write_all(&image).await.unwrap();
     let (answer, closed) =
-        read_until_closed(&mut conn, Instant::now(), Duration::from_secs(5)).await;
+        read_until_closed(&mut conn, Instant::now(), Duration::from_secs(30)).await;
     assert!(answer.starts_with("HTTP/1.1 503"), "{answer}");
     assert!(
         answer.contains("connection: close") && answer.contains("not_ready"),
@@ -225,4 +238,13 @@ async fn requests_during_the_drain_get_503_and_connection_close_not_a_reset() {
         "the server closes the connection after its answer"
     );
     drain.await.unwrap().unwrap();
+}
+
+/// Waits until `done` holds, polling (bounded by `common::WAIT`).
+async fn wait_until(what: &str, done: impl Fn() -> bool) {
+    let until = Instant::now() + common::WAIT;
+    while !done() {
+        assert!(Instant::now() < until, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
 }

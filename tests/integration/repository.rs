@@ -2,10 +2,10 @@
 //! transport; explicit load/unload under load; `poll` following the folder; broken
 //! versions refused while the version before keeps serving.
 
-mod common;
+use crate::common;
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use sea_serve::api::native::grpc::pb;
@@ -41,7 +41,7 @@ async fn models_and_versions_are_addressed_on_every_transport() {
     .unwrap();
     let (single, single_base) = common::start(&[]).await;
     let (server, base) = common::start_repository(&root, &["--default-model", "alpha"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
 
     let index = common::index(&c, &base).await;
     let keys: Vec<(&str, &str, &str)> = index
@@ -105,9 +105,7 @@ async fn models_and_versions_are_addressed_on_every_transport() {
     );
 
     // Native gRPC: model_name / model_version.
-    let mut g = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let mut g = AffordanceClient::new(common::channel(server.grpc_addr).await);
     let r = g
         .predict(pb::PredictRequest {
             image: common::golden_image(),
@@ -162,7 +160,7 @@ async fn explicit_load_and_unload_under_load_lose_nothing_of_the_other_model() {
         &["--model-control", "explicit", "--load-model", "alpha"],
     )
     .await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
     let index = common::index(&c, &base).await;
     assert_eq!(
@@ -173,13 +171,20 @@ async fn explicit_load_and_unload_under_load_lose_nothing_of_the_other_model() {
     assert_eq!(status, 404);
 
     let stop = Arc::new(AtomicBool::new(false));
+    // Answers with 200, by beta's hammer.
+    let beta_ok = Arc::new(AtomicUsize::new(0));
     let hammer = |model: &str| {
-        let (c, stop) = (c.clone(), stop.clone());
+        let (c, stop, ok) = (c.clone(), stop.clone(), beta_ok.clone());
         let url = format!("{base}/v1/models/{model}/affordance?heatmap=none");
+        let counted = model == "beta";
         tokio::spawn(async move {
             let mut statuses = Vec::new();
             while !stop.load(Ordering::Relaxed) {
-                statuses.push(predict(&c, url.clone()).await.0);
+                let status = predict(&c, url.clone()).await.0;
+                if counted && status == 200 {
+                    ok.fetch_add(1, Ordering::Relaxed);
+                }
+                statuses.push(status);
             }
             statuses
         })
@@ -199,7 +204,13 @@ async fn explicit_load_and_unload_under_load_lose_nothing_of_the_other_model() {
         let again = server.state.models.engine("beta", "").unwrap();
         assert!(Arc::ptr_eq(&engine, &again));
         drop((engine, again));
-        tokio::time::sleep(Duration::from_millis(300)).await;
+        // Unloaded only once beta has answered its hammer since this load.
+        let from = beta_ok.load(Ordering::Relaxed);
+        let until = Instant::now() + common::WAIT;
+        while beta_ok.load(Ordering::Relaxed) == from {
+            assert!(Instant::now() < until, "beta never answered after its load");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
         assert_eq!(control("unload").await, 200);
         let (status, v) = predict(&c, format!("{base}/v1/models/beta/affordance")).await;
         assert_eq!(status, 404, "{v}");
@@ -283,7 +294,7 @@ async fn poll_follows_the_folder_and_refuses_broken_versions() {
         &["--model-control", "poll", "--repository-poll-secs", "1"],
     )
     .await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     // A new version replaces the old one (policy: latest).
     common::add_version(&root, "gamma", "2");
     wait_for(&c, &base, "gamma", "2", "READY").await;
@@ -360,7 +371,7 @@ async fn model_control_lives_on_the_admin_address_behind_the_key() {
     )
     .await;
     let admin = format!("http://{}", server.admin_addr.unwrap());
-    let c = reqwest::Client::new();
+    let c = common::http();
     let post = |url: String, key: bool| {
         let c = c.clone();
         async move {
@@ -421,11 +432,7 @@ async fn model_control_lives_on_the_admin_address_behind_the_key() {
     ));
     drop((a, b));
     // gRPC model control is refused when the admin routes have their own address.
-    let mut g = sea_serve::api::oip::grpc::pb::grpc_inference_service_client::GrpcInferenceServiceClient::connect(
-        format!("http://{}", server.grpc_addr),
-    )
-    .await
-    .unwrap();
+    let mut g = sea_serve::api::oip::grpc::pb::grpc_inference_service_client::GrpcInferenceServiceClient::new(common::channel(server.grpc_addr).await);
     let mut req = tonic::Request::new(
         sea_serve::api::oip::grpc::pb::RepositoryModelUnloadRequest {
             model_name: "beta".into(),

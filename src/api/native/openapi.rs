@@ -1,14 +1,18 @@
 //! The OpenAPI 3 document of the native HTTP API, generated from the handlers' and wire
 //! types' annotations (utoipa). Served at `/openapi.json`, printed by `sea-serve openapi`,
-//! committed as docs/openapi.json (tests/openapi.rs keeps it current). The Open Inference
+//! committed as docs/openapi.json (tests/integration/openapi.rs keeps it current). The Open Inference
 //! Protocol routes follow their own published specification (docs/oip.md).
 
 use utoipa::OpenApi;
 
-use super::admin::{self, ProbeStatus, ReloadRequest};
-use super::edge::http::{ErrorBody, ErrorDetail};
-use super::native::http;
-use super::native::types::{
+use crate::api::admin::{self, ProbeStatus, ReloadRequest};
+use crate::api::edge::http::{ErrorBody, ErrorDetail};
+
+use super::http;
+use super::model::{
+    GridJson, HeatmapDefaultsJson, LabelJson, ModelJson, PairJson, PreprocessJson, ServingJson,
+};
+use super::types::{
     AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, HeatmapEncoding,
     HeatmapJson, HeatmapsParam, ModelRef, NearestJson, Point, PredictionJson, QueryJson, Size,
     TimingMs,
@@ -26,6 +30,8 @@ use super::native::types::{
         http::model_affordance,
         http::model_info,
         http::named_model_info,
+        http::version_model_info,
+        http::version_affordance,
         http::list_models,
         admin::reload,
         admin::healthz,
@@ -37,7 +43,8 @@ use super::native::types::{
         NearestJson,
         HeatmapEncoding, HeatmapsParam, ErrorBody, ErrorDetail, ProbeStatus, AffordanceJson,
         AffordanceForm, AffordanceOptions, ReloadRequest, http::ModelList,
-        crate::repository::IndexEntry
+        crate::repository::IndexEntry, ModelJson, LabelJson, PairJson, PreprocessJson, GridJson,
+        HeatmapDefaultsJson, ServingJson
     )),
     tags(
         (name = "affordance", description = "Predictions"),

@@ -2,7 +2,7 @@
 //! binary-data extension, and each malformed request's 4xx in the protocol's error shape.
 //! (tritonclient against the binary: tests/python/test_oip_tritonclient.py.)
 
-mod common;
+use crate::common;
 
 use base64::Engine as _;
 use serde_json::{Value, json};
@@ -22,7 +22,7 @@ fn prefixed(images: &[&[u8]]) -> Vec<u8> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn json_and_binary_infer_agree_and_bad_requests_get_4xx() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let url = format!("{base}/v2/models/sea-tiny/infer");
     let img = common::golden_image();
 

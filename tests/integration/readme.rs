@@ -1,8 +1,9 @@
 //! The README stays true to the code: every `SEA_*` variable of `serve` and every error the
-//! code can return (its HTTP status and machine code) appear in it.
+//! code can return has its row in the error table (HTTP status, machine code, gRPC code).
 
 use clap::CommandFactory;
 use sea_serve::SeaError;
+use sea_serve::api::edge::grpc::status_of as grpc_status_of;
 use sea_serve::api::edge::http::status_of;
 use sea_serve::config::Cli;
 
@@ -92,15 +93,38 @@ fn every_env_variable_is_documented() {
 }
 
 #[test]
-fn every_error_status_and_code_is_documented() {
+fn every_error_has_its_row_in_the_error_table() {
     let readme = readme();
+    // `| 400 | `code` | INVALID_ARGUMENT | when |` → (status, code, gRPC code).
+    let rows: Vec<Vec<&str>> = readme
+        .lines()
+        .filter(|l| l.starts_with("| ") && l.contains("| `"))
+        .map(|l| l.split('|').map(str::trim).collect())
+        .collect();
     for e in every_error() {
         let status = status_of(&e).as_u16().to_string();
-        assert!(
-            readme.contains(&status),
-            "README lacks status {status} ({e:?})"
-        );
         let code = format!("`{}`", e.code());
-        assert!(readme.contains(&code), "README lacks code {code}");
+        let grpc = upper_snake(&format!("{:?}", grpc_status_of(e.clone()).code()));
+        let row = rows
+            .iter()
+            .find(|r| r.get(2) == Some(&code.as_str()))
+            .unwrap_or_else(|| panic!("the README's error table has no row for {code}"));
+        assert_eq!(
+            (row[1], row[3]),
+            (status.as_str(), grpc.as_str()),
+            "the README's row for {code}"
+        );
     }
+}
+
+/// `InvalidArgument` → `INVALID_ARGUMENT`.
+fn upper_snake(camel: &str) -> String {
+    let mut out = String::new();
+    for (i, c) in camel.chars().enumerate() {
+        if c.is_uppercase() && i > 0 {
+            out.push('_');
+        }
+        out.push(c.to_ascii_uppercase());
+    }
+    out
 }

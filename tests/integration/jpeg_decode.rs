@@ -6,7 +6,7 @@
 //! 255, mean 0.9); real photographs at 720p and 1080p measured max 4–7, p99 1–3, mean
 //! 0.2–0.34 levels, with the same top-5 pairs (docs/benchmarks.md).
 
-mod common;
+use crate::common;
 
 use fast_image_resize::Resizer;
 use image::{Rgb, RgbImage};

@@ -1,18 +1,7 @@
-//! Unloading gives memory back: this process's resident set after loading a second model,
-//! and after unloading it (its own test binary, so no other test shares the process).
+//! Unloading gives memory back: a spawned server's resident set after loading three versions
+//! of a second model, and after unloading them.
 
-mod common;
-
-/// This process's resident set, in MiB (Linux `/proc`).
-fn rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap();
-    let kb: f64 = status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        .unwrap();
-    kb / 1024.0
-}
+use crate::common;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unload_frees_the_sessions() {
@@ -26,12 +15,18 @@ async fn unload_frees_the_sessions() {
         r#"{"instances": 2, "version_policy": {"all": {}}}"#,
     )
     .unwrap();
-    let (server, base) = common::start_repository(
-        &root,
-        &["--model-control", "explicit", "--load-model", "alpha"],
-    )
-    .await;
-    let c = reqwest::Client::new();
+    let server = common::Spawned::serve(&[
+        "--model-repository",
+        root.to_str().unwrap(),
+        "--model-control",
+        "explicit",
+        "--load-model",
+        "alpha",
+    ]);
+    server.wait_ready();
+    let base = server.base();
+    let rss = || common::status_mib(server.child.id(), "VmRSS:");
+    let c = common::http();
     let post = |verb: &str| {
         let (c, url) = (
             c.clone(),
@@ -39,30 +34,36 @@ async fn unload_frees_the_sessions() {
         );
         async move { c.post(url).send().await.unwrap().status().as_u16() }
     };
+    let answer_each_version = || async {
+        for v in ["1", "2", "3"] {
+            let url = format!("{base}/v1/models/beta/versions/{v}/affordance");
+            let (status, _) = common::post(&c, &url, "image/jpeg", common::golden_image()).await;
+            assert_eq!(status, 200);
+        }
+    };
     // One cycle first, so allocations that stay for the process's life are made.
     assert_eq!(post("load").await, 200);
+    answer_each_version().await;
     assert_eq!(post("unload").await, 200);
-    let before = rss_mib();
+    let before = rss();
     assert_eq!(post("load").await, 200);
-    for v in ["1", "2", "3"] {
-        let url = format!("{base}/v1/models/beta/versions/{v}/affordance");
-        let (status, _) = common::post(&c, &url, "image/jpeg", common::golden_image()).await;
-        assert_eq!(status, 200);
-    }
-    let loaded = rss_mib();
+    answer_each_version().await;
+    let loaded = rss();
     assert_eq!(post("unload").await, 200);
-    let after = rss_mib();
+    let after = rss();
     eprintln!("RSS MiB: before load {before:.1}, loaded {loaded:.1}, after unload {after:.1}");
     let grew = loaded - before;
     assert!(
         grew > 20.0,
         "three versions × two instances should cost memory: {grew:.1} MiB"
     );
-    // Generous: at least half of what the load took comes back.
     assert!(
-        after < before + grew / 2.0,
+        after < before + grew * RETAINED,
         "before {before:.1}, loaded {loaded:.1}, after unload {after:.1} MiB"
     );
-    common::stop(server).await;
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// The share of a load's memory that may stay resident after the unload (allocator
+/// retention; measured: see docs/repository.md).
+const RETAINED: f64 = 0.5;

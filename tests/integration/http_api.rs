@@ -1,6 +1,6 @@
 //! `POST /v1/affordance` and the probes against a real server with `models/sea-tiny`.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 
@@ -14,7 +14,7 @@ use common::post;
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn answers_every_body_form_with_captions_and_heatmaps() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let url = format!("{base}/v1/affordance");
     let img = common::golden_image();
 
@@ -92,7 +92,7 @@ async fn answers_every_body_form_with_captions_and_heatmaps() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn decodes_every_supported_encoding_and_applies_exif() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let url = format!("{base}/v1/affordance?heatmap=none");
     let rgb = common::gradient(64, 48);
     let dynimg = DynamicImage::ImageRgb8(rgb.clone());
@@ -163,7 +163,7 @@ async fn decodes_every_supported_encoding_and_applies_exif() {
 async fn bad_input_gets_its_4xx_and_the_server_stays_ready() {
     let (server, base) =
         common::start(&["--max-body-bytes", "200000", "--max-pixels", "1000000"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let url = format!("{base}/v1/affordance");
     let img = common::golden_image();
     let truncated = img[..img.len() / 3].to_vec();
@@ -354,7 +354,7 @@ async fn bad_input_gets_its_4xx_and_the_server_stays_ready() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn probes_and_metrics_from_start_up() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     assert_eq!(common::get_status(&c, format!("{base}/healthz")).await, 200);
     assert_eq!(common::get_status(&c, format!("{base}/readyz")).await, 200);
     let text = common::metrics_text(&c, &base).await;
@@ -387,7 +387,7 @@ async fn probes_and_metrics_from_start_up() {
 async fn concurrent_requests_form_batches() {
     let (server, base) =
         common::start(&["--max-batch-size", "8", "--max-queue-delay-us", "200000"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let mut tasks = Vec::new();
     for _ in 0..8 {
@@ -436,7 +436,7 @@ async fn overload_sheds_with_503_and_loses_nothing() {
         "0",
     ])
     .await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let n = 40;
     let mut tasks = Vec::new();
@@ -501,7 +501,7 @@ async fn deadlines_and_departed_clients_are_not_computed() {
     // A lone request waits for the batch to fill or the 1.5 s delay to pass.
     let (server, base) =
         common::start(&["--max-batch-size", "8", "--max-queue-delay-us", "1500000"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let r = c
         .post(format!("{base}/v1/affordance"))
@@ -527,12 +527,12 @@ async fn deadlines_and_departed_clients_are_not_computed() {
         .send()
         .await;
     assert!(gone.is_err());
-    tokio::time::sleep(Duration::from_millis(2500)).await;
+    // Counted when its batch closes (1.5 s after it was queued), having been dropped.
+    common::wait_metric(&c, &base, "sea_rejected_total{reason=\"cancelled\"}", |v| {
+        v >= 1.0
+    })
+    .await;
     let text = common::metrics_text(&c, &base).await;
-    assert!(
-        common::metric(&text, "sea_rejected_total{reason=\"cancelled\"}") >= 1.0,
-        "{text}"
-    );
     assert!(common::metric(&text, "sea_rejected_total{reason=\"deadline\"}") >= 1.0);
     assert_eq!(
         common::metric(&text, "sea_batch_size_count"),
@@ -545,7 +545,7 @@ async fn deadlines_and_departed_clients_are_not_computed() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn heatmap_size_picks_the_resolution_and_states_the_scale() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let (iw, ih) = image::load_from_memory(&img)
         .map(|i| (i.width(), i.height()))

@@ -2,10 +2,10 @@
 //! `sea-serve serve` reloading its bundle on SIGHUP (one, and a storm of them while the bundle
 //! is rewritten and requests flow).
 
-mod common;
+use crate::common;
 
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const BIN: &str = env!("CARGO_BIN_EXE_sea-serve");
 
@@ -162,7 +162,7 @@ fn gpu_provider_options_are_for_gpu_devices_only() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn device_auto_falls_back_to_the_cpu_and_says_so() {
     let (server, base) = common::start(&["--device", "auto"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let m = common::get_json(&c, format!("{base}/v1/model")).await;
     assert_eq!(m["device"], "cpu");
     assert!(
@@ -188,65 +188,88 @@ async fn device_auto_falls_back_to_the_cpu_and_says_so() {
     common::stop(server2).await;
 }
 
-fn model_version(url: &str) -> Option<String> {
+/// The version `/v1/model` reports (one request of a blocking client).
+fn model_version(server: &common::Spawned) -> String {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .unwrap();
-    rt.block_on(async {
-        let r = reqwest::get(url).await.ok()?;
-        let v: serde_json::Value = r.json().await.ok()?;
-        v["version"].as_str().map(str::to_string)
+    let url = format!("{}/v1/model", server.base());
+    let v = rt.block_on(common::get_json(&common::http(), url));
+    v["version"].as_str().unwrap().to_string()
+}
+
+/// `sea-serve serve` on `bundle`, once it is ready.
+fn serve(bundle: &std::path::Path) -> common::Spawned {
+    let server = common::Spawned::serve(&["--model", bundle.to_str().unwrap()]);
+    server.wait_ready();
+    server
+}
+
+/// Sends SIGHUP and waits for the reload it starts to be logged as done (or refused):
+/// the log line.
+fn reload(server: &common::Spawned) -> serde_json::Value {
+    let from = server.log_len();
+    server.signal(libc::SIGHUP);
+    server.wait_log(from, "the SIGHUP reload", |v| {
+        let m = v["fields"]["message"].as_str().unwrap_or("");
+        m.starts_with("SIGHUP: reload")
     })
 }
 
-fn signal(pid: u32, sig: &str) {
-    let ok = Command::new("kill")
-        .args([sig, &pid.to_string()])
-        .status()
-        .unwrap()
-        .success();
-    assert!(ok, "kill {sig} {pid}");
-}
-
-fn wait_for(what: &str, mut done: impl FnMut() -> bool) {
-    let until = Instant::now() + Duration::from_secs(60);
-    while !done() {
-        assert!(Instant::now() < until, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-/// `sea-serve serve` on `bundle` and free ports, once it answers: (process, HTTP port).
-fn serve(bundle: &std::path::Path) -> common::Spawned {
-    let server = common::Spawned::serve(&["--model", bundle.to_str().unwrap()]);
-    let url = format!("http://127.0.0.1:{}/v1/model", server.http);
-    wait_for("the server", || model_version(&url).is_some());
-    server
+/// SIGTERM, then the exit status must be a success.
+fn terminate(mut server: common::Spawned) {
+    server.signal(libc::SIGTERM);
+    let status = server.wait_exit();
+    assert!(
+        status.success(),
+        "exit after SIGTERM: {status}; its log:\n{}",
+        server.log()
+    );
 }
 
 #[test]
 fn sighup_reloads_the_bundle_from_disk() {
     let bundle = common::copy_bundle("sighup");
-    let mut server = serve(&bundle);
-    let http = server.http;
-    let url = format!("http://127.0.0.1:{http}/v1/model");
-    assert_eq!(model_version(&url), Some(common::shipped_version()));
+    let server = serve(&bundle);
+    assert_eq!(model_version(&server), common::shipped_version());
 
     let path = bundle.join("manifest.json");
     let mut m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     m["version"] = "0.3.0".into();
     std::fs::write(&path, serde_json::to_string(&m).unwrap()).unwrap();
-    signal(server.child.id(), "-HUP");
-    wait_for("the reload", || {
-        model_version(&url).as_deref() == Some("0.3.0")
-    });
-
-    signal(server.child.id(), "-TERM");
-    let status = server.child.wait().unwrap();
-    assert!(status.success(), "exit after SIGTERM: {status}");
+    let done = reload(&server);
+    assert_eq!(done["fields"]["message"], "SIGHUP: reloaded", "{done}");
+    assert_eq!(model_version(&server), "0.3.0");
+    terminate(server);
     let _ = std::fs::remove_dir_all(&bundle);
+}
+
+#[test]
+fn sighup_during_start_up_is_refused_not_fatal() {
+    // Many warm-up runs make the load window long enough to land signals in it.
+    for _ in 0..3 {
+        let server = common::Spawned::serve(&["--warmup-runs", "100"]);
+        // Signals handled from the moment the listeners are bound (the first byte could be
+        // served), until the models are warm.
+        let mut sent = 0;
+        while !server.log().contains("models warm, ready") {
+            server.signal(libc::SIGHUP);
+            sent += 1;
+            // Pacing only: signals that arrive together are delivered once.
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let log = server.log();
+        assert!(
+            log.contains("SIGHUP before the start-up models are loaded: refused"),
+            "{sent} SIGHUPs during the load, none refused; its log:\n{log}"
+        );
+        // It serves, and a SIGHUP now reloads.
+        assert_eq!(model_version(&server), common::shipped_version());
+        assert_eq!(reload(&server)["fields"]["message"], "SIGHUP: reloaded");
+        terminate(server);
+    }
 }
 
 /// Sends predictions until `stop`; returns (answered 200, the other answers).
@@ -259,7 +282,7 @@ fn predict_until(
         .build()
         .unwrap();
     rt.block_on(async move {
-        let c = reqwest::Client::new();
+        let c = common::http();
         let img = common::golden_image();
         let (mut ok, mut other) = (0, Vec::new());
         while !stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -286,14 +309,12 @@ fn predict_until(
 #[test]
 fn a_sighup_storm_while_the_bundle_is_rewritten_loses_no_request() {
     let bundle = common::copy_bundle("sighup-storm");
-    let mut server = serve(&bundle);
-    let http = server.http;
-    let url = format!("http://127.0.0.1:{http}/v1/model");
+    let server = serve(&bundle);
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let clients: Vec<_> = (0..2)
         .map(|_| {
             let (u, s) = (
-                format!("http://127.0.0.1:{http}/v1/affordance?heatmap=none"),
+                format!("{}/v1/affordance?heatmap=none", server.base()),
                 stop.clone(),
             );
             std::thread::spawn(move || predict_until(u, s))
@@ -306,8 +327,9 @@ fn a_sighup_storm_while_the_bundle_is_rewritten_loses_no_request() {
         m["version"] = v.into();
         serde_json::to_string(&m).unwrap()
     };
-    // 30 signals 20 ms apart; the manifest is rewritten between them, broken every third
-    // time (those reloads are refused and the serving version stays).
+    // 30 signals, the manifest rewritten before each, broken every third time (those
+    // reloads are refused and the serving version stays); every third signal waits for its
+    // reload to finish, the others land while one runs.
     for i in 0..30 {
         let text = if i % 3 == 2 {
             "{ broken".to_string()
@@ -315,14 +337,22 @@ fn a_sighup_storm_while_the_bundle_is_rewritten_loses_no_request() {
             with_version(&format!("0.{}.0", 4 + i % 3))
         };
         std::fs::write(&path, text).unwrap();
-        signal(server.child.id(), "-HUP");
-        std::thread::sleep(Duration::from_millis(20));
+        if i % 3 == 0 {
+            reload(&server);
+        } else {
+            server.signal(libc::SIGHUP);
+        }
     }
     std::fs::write(&path, with_version("0.9.0")).unwrap();
-    signal(server.child.id(), "-HUP");
-    wait_for("the last reload", || {
-        model_version(&url).as_deref() == Some("0.9.0")
+    let from = server.log_len();
+    server.signal(libc::SIGHUP);
+    server.wait_log(from, "the reload to 0.9.0", |v| {
+        v["fields"]["message"] == "SIGHUP: reloaded"
+            && v["fields"]["models"]
+                .as_str()
+                .is_some_and(|m| m.contains("0.9.0"))
     });
+    assert_eq!(model_version(&server), "0.9.0");
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     for c in clients {
         let (ok, other) = c.join().unwrap();
@@ -332,8 +362,6 @@ fn a_sighup_storm_while_the_bundle_is_rewritten_loses_no_request() {
             "requests failed during the storm: {other:?}"
         );
     }
-    signal(server.child.id(), "-TERM");
-    let status = server.child.wait().unwrap();
-    assert!(status.success(), "exit after SIGTERM: {status}");
+    terminate(server);
     let _ = std::fs::remove_dir_all(&bundle);
 }

@@ -1,17 +1,18 @@
 //! Hot reload: under load a reload loses no request; a broken bundle is refused and the
 //! serving model stays.
 
-mod common;
+use crate::common;
 
-use std::sync::Arc;
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
 use serde_json::{Value, json};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
     let (server, base) = common::start(&["--max-queue-size", "256"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     // A second bundle: the same files with another version, to see the swap happen.
     let v2 = common::copy_bundle("reload-v2");
     let mut m: Value =
@@ -20,14 +21,17 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
     std::fs::write(v2.join("manifest.json"), m.to_string()).unwrap();
 
     let stop = Arc::new(AtomicBool::new(false));
+    // Answers by model version, as the clients get them.
+    let answered = Arc::new(Mutex::new(BTreeMap::<String, usize>::new()));
     let img = common::golden_image();
     let mut clients = Vec::new();
     for _ in 0..4 {
-        let (c, url, img, stop) = (
+        let (c, url, img, stop, answered) = (
             c.clone(),
             format!("{base}/v1/affordance?heatmap=none"),
             img.clone(),
             stop.clone(),
+            answered.clone(),
         );
         clients.push(tokio::spawn(async move {
             let (mut ok, mut failed, mut versions) =
@@ -44,7 +48,9 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
                 let v: Value = r.json().await.unwrap();
                 if status == 200 {
                     ok += 1;
-                    versions.insert(v["model"]["version"].as_str().unwrap().to_string());
+                    let version = v["model"]["version"].as_str().unwrap().to_string();
+                    *answered.lock().unwrap().entry(version.clone()).or_default() += 1;
+                    versions.insert(version);
                 } else {
                     failed.push(v);
                 }
@@ -52,7 +58,25 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
             (ok, failed, versions)
         }));
     }
-    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    // Each reload happens with requests flowing: a few answered since the last step.
+    let answers_flow = |version: String| {
+        let answered = answered.clone();
+        async move {
+            let seen = |a: &Mutex<BTreeMap<String, usize>>| {
+                a.lock().unwrap().get(&version).copied().unwrap_or(0)
+            };
+            let from = seen(&answered);
+            let until = tokio::time::Instant::now() + common::WAIT;
+            while seen(&answered) < from + 3 {
+                assert!(
+                    tokio::time::Instant::now() < until,
+                    "no answers from {version}"
+                );
+                tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+            }
+        }
+    };
+    answers_flow(common::shipped_version()).await;
     let r = c
         .post(format!("{base}/admin/reload"))
         .json(&json!({"model": v2}))
@@ -66,7 +90,7 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
         body["previous"]["version"],
         common::shipped_version().as_str()
     );
-    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    answers_flow("reload-test".into()).await;
 
     let broken = std::env::temp_dir().join("sea-no-such-bundle");
     let r = c
@@ -109,7 +133,7 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
 
     let r = c.post(format!("{base}/admin/reload")).send().await.unwrap(); // the current (v2) again
     assert_eq!(r.status(), 200);
-    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    answers_flow("reload-test".into()).await;
     stop.store(true, Ordering::Relaxed);
     let (mut ok, mut versions) = (0, std::collections::BTreeSet::new());
     for t in clients {
@@ -152,7 +176,7 @@ async fn a_reload_while_draining_is_refused_and_the_model_stays() {
     server.state.start_draining();
     let e = server.state.reload(None, None).await.unwrap_err();
     assert_eq!(e.code(), "not_ready", "{e}");
-    let c = reqwest::Client::new();
+    let c = common::http();
     let model = common::get_json(&c, format!("{base}/v1/model")).await;
     assert_eq!(model["version"], common::shipped_version().as_str());
     common::stop(server).await;

@@ -3,7 +3,7 @@
 //! `--default-deadline-ms`, answered as 504 / DEADLINE_EXCEEDED (never a transport
 //! CANCELLED). A batch that waits 1.5 s for company makes every deadline below pass.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 
@@ -44,7 +44,7 @@ async fn the_default_deadline_applies_on_all_five_paths() {
     let mut args = SLOW_BATCHES.to_vec();
     args.extend(["--default-deadline-ms", "200"]);
     let (server, base) = common::start(&args).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
 
     let r = c
@@ -64,7 +64,7 @@ async fn the_default_deadline_applies_on_all_five_paths() {
     assert_eq!(r.status(), 504, "OIP REST");
 
     let grpc = format!("http://{}", server.grpc_addr);
-    let mut native = AffordanceClient::connect(grpc.clone()).await.unwrap();
+    let mut native = AffordanceClient::new(common::channel(grpc.clone()).await);
     let frame = |id| pb::PredictRequest {
         image: img.clone(),
         frame_id: id,
@@ -85,9 +85,9 @@ async fn the_default_deadline_applies_on_all_five_paths() {
         "PredictStream frame"
     );
     drop(frames);
-    let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::connect(grpc)
-        .await
-        .unwrap();
+    let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::new(
+        common::channel(grpc).await,
+    );
     let e = o.model_infer(oip_grpc_request(&img)).await.unwrap_err();
     assert_eq!(e.code(), Code::DeadlineExceeded, "OIP gRPC: {e}");
 
@@ -115,22 +115,17 @@ async fn the_default_deadline_applies_on_all_five_paths() {
         assert_eq!(common::metric(&text, series), want, "{series}");
     }
     // The stream ended when its client dropped it: counted once, with a latency.
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    let series = r#"sea_request_duration_seconds_count{route="grpc:PredictStream"}"#;
+    common::wait_metric(&c, &base, series, |v| v > 0.0).await;
     let text = common::metrics_text(&c, &base).await;
-    assert_eq!(
-        common::metric(
-            &text,
-            r#"sea_request_duration_seconds_count{route="grpc:PredictStream"}"#
-        ),
-        1.0
-    );
+    assert_eq!(common::metric(&text, series), 1.0);
     common::stop(server).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn client_deadlines_reach_the_engine_on_oip() {
     let (server, base) = common::start(&SLOW_BATCHES).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let img = common::golden_image();
     let url = format!("{base}/v2/models/sea-tiny/infer");
     let r = c
@@ -151,12 +146,9 @@ async fn client_deadlines_reach_the_engine_on_oip() {
     let v: serde_json::Value = r.json().await.unwrap();
     assert!(v["error"].as_str().unwrap().contains("deadline"), "{v}");
 
-    let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::connect(format!(
-        "http://{}",
-        server.grpc_addr
-    ))
-    .await
-    .unwrap();
+    let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::new(
+        common::channel(format!("http://{}", server.grpc_addr)).await,
+    );
     let mut req = tonic::Request::new(oip_grpc_request(&img));
     req.set_timeout(Duration::from_millis(300));
     let e = o.model_infer(req).await.unwrap_err();

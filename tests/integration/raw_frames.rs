@@ -2,7 +2,7 @@
 //! with row padding, mono8) give identical predictions over HTTP, gRPC and OIP; sizes are
 //! checked exactly.
 
-mod common;
+use crate::common;
 
 use image::{DynamicImage, ImageFormat};
 use sea_serve::api::native::grpc::pb;
@@ -37,7 +37,7 @@ fn answer(v: &Value) -> (Vec<(String, f64)>, Value) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn raw_frames_answer_exactly_as_the_same_pixels_in_a_png() {
     let (server, base) = common::start(&[]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let (png, rgb, w, h) = scene();
     let url = |q: &str| format!("{base}/v1/affordance?top_k=3&{q}");
     let (s, v) = common::post(&c, &url(""), "image/png", png.clone()).await;
@@ -136,9 +136,7 @@ async fn raw_frames_answer_exactly_as_the_same_pixels_in_a_png() {
     assert_eq!(s, 400, "raw-frame options on an encoded image");
 
     // gRPC RawImage.
-    let mut g = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let mut g = AffordanceClient::new(common::channel(server.grpc_addr).await);
     let raw = |data: Vec<u8>| pb::RawImage {
         width: w,
         height: h,

@@ -1,6 +1,6 @@
 //! Optional API key on predict/model/admin routes and gRPC; probes stay open; CORS.
 
-mod common;
+use crate::common;
 
 use sea_serve::api::native::grpc::pb;
 use sea_serve::api::native::grpc::pb::affordance_client::AffordanceClient;
@@ -15,7 +15,7 @@ async fn api_key_guards_predictions_and_admin_but_not_probes() {
         "https://ops.example",
     ])
     .await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     let url = format!("{base}/v1/affordance?heatmap=none");
     let img = common::golden_image();
     let post = |auth: Option<&str>| {
@@ -109,12 +109,9 @@ async fn api_key_guards_predictions_and_admin_but_not_probes() {
     }
     // OIP gRPC: the same key in metadata.
     use sea_serve::api::oip::grpc::pb as oip;
-    let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::connect(format!(
-        "http://{}",
-        server.grpc_addr
-    ))
-    .await
-    .unwrap();
+    let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::new(
+        common::channel(format!("http://{}", server.grpc_addr)).await,
+    );
     let meta = || oip::ModelMetadataRequest {
         name: "sea-tiny".into(),
         version: String::new(),
@@ -130,9 +127,7 @@ async fn api_key_guards_predictions_and_admin_but_not_probes() {
     );
 
     // gRPC: the affordance service needs the key in metadata; health stays open.
-    let mut g = AffordanceClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap();
+    let mut g = AffordanceClient::new(common::channel(server.grpc_addr).await);
     let e = g
         .get_model(pb::GetModelRequest::default())
         .await
@@ -145,11 +140,7 @@ async fn api_key_guards_predictions_and_admin_but_not_probes() {
         g.get_model(req).await.unwrap().into_inner().name,
         "sea-tiny"
     );
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
+    let channel = common::channel(server.grpc_addr).await;
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
     let s = health
         .check(tonic_health::pb::HealthCheckRequest {
@@ -167,7 +158,7 @@ async fn api_key_guards_predictions_and_admin_but_not_probes() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn metrics_can_be_protected_too() {
     let (server, base) = common::start(&["--api-key", "k", "--protect-metrics"]).await;
-    let c = reqwest::Client::new();
+    let c = common::http();
     assert_eq!(common::get_status(&c, format!("{base}/metrics")).await, 401);
     let r = c
         .get(format!("{base}/metrics"))

@@ -28,6 +28,18 @@ pub fn model_info_series(version: &str) -> String {
     format!("sea_model_info{{device=\"cpu\",name=\"sea-tiny\",version=\"{version}\"}}")
 }
 
+/// ONNX Runtime's worker threads do not spin in tests: two test threads on two cores would
+/// otherwise starve each other (and the servers they talk to).
+pub const SPIN_OFF: [&str; 2] = ["--ort-spinning", "false"];
+
+/// The runtime options of in-process sessions: the CPU, no spinning (see [`SPIN_OFF`]).
+pub fn runtime_options() -> sea_serve::model::runtime::RuntimeOptions {
+    sea_serve::model::runtime::RuntimeOptions {
+        spinning: false,
+        ..Default::default()
+    }
+}
+
 /// `serve` arguments as the CLI would parse them, on 127.0.0.1:0, plus `extra` flags.
 pub fn serve_args(extra: &[&str]) -> ServeArgs {
     serve_args_for(&bundle(), extra)
@@ -45,6 +57,7 @@ pub fn serve_args_for(model: &std::path::Path, extra: &[&str]) -> ServeArgs {
         "--model",
         model.to_str().unwrap(),
     ];
+    argv.extend_from_slice(&SPIN_OFF);
     argv.extend_from_slice(extra);
     match Cli::parse_from(argv).command {
         Command::Serve(a) => *a,
@@ -63,6 +76,39 @@ pub async fn start_with(args: ServeArgs) -> (Server, String) {
     server.wait_loaded().await.expect("model loads");
     let base = format!("http://{}", server.http_addr);
     (server, base)
+}
+
+/// The timeout of every test client's call: far above any answer here, so reaching it is a
+/// hang, reported as an error instead of a stuck test.
+pub const CLIENT_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// An HTTP client whose every request times out after [`CLIENT_TIMEOUT`].
+pub fn http() -> reqwest::Client {
+    reqwest::Client::builder()
+        .timeout(CLIENT_TIMEOUT)
+        .connect_timeout(Duration::from_secs(10))
+        .build()
+        .unwrap()
+}
+
+/// A gRPC channel to `addr` (`host:port`, or a URL) whose every call times out after
+/// [`CLIENT_TIMEOUT`].
+pub async fn channel(addr: impl std::fmt::Display) -> tonic::transport::Channel {
+    endpoint(addr).connect().await.unwrap()
+}
+
+/// The endpoint [`channel`] connects to, for tests that set more options.
+pub fn endpoint(addr: impl std::fmt::Display) -> tonic::transport::Endpoint {
+    let addr = addr.to_string();
+    let url = if addr.contains("://") {
+        addr
+    } else {
+        format!("http://{addr}")
+    };
+    tonic::transport::Endpoint::from_shared(url)
+        .unwrap()
+        .timeout(CLIENT_TIMEOUT)
+        .connect_timeout(Duration::from_secs(10))
 }
 
 /// Stops a server.
@@ -187,6 +233,17 @@ fn crc32(data: &[u8]) -> u32 {
     !crc
 }
 
+/// A field of /proc/PID/status (`VmRSS:`, `VmHWM:`), in MiB.
+pub fn status_mib(pid: u32, field: &str) -> f64 {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: f64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix(field))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap();
+    kb / 1024.0
+}
+
 /// The largest difference between two float slices of the same length.
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
@@ -210,6 +267,28 @@ pub fn metric(text: &str, series: &str) -> f64 {
                 .flatten()
         })
         .sum()
+}
+
+/// Waits until the server's metric `series` (summed as [`metric`] does) satisfies `done`,
+/// polling `/metrics`; fails after [`WAIT`] with the last value.
+pub async fn wait_metric(
+    c: &reqwest::Client,
+    base: &str,
+    series: &str,
+    done: impl Fn(f64) -> bool,
+) -> f64 {
+    let until = tokio::time::Instant::now() + WAIT;
+    loop {
+        let value = metric(&metrics_text(c, base).await, series);
+        if done(value) {
+            return value;
+        }
+        assert!(
+            tokio::time::Instant::now() < until,
+            "{series} stayed at {value}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
 }
 
 /// `name{a="1",b="2"}` → (name, [a="1", b="2"]).
@@ -346,19 +425,39 @@ pub async fn index(
         .collect()
 }
 
-/// A `sea-serve serve` process on ports it picks itself (no race with other tests for a
-/// free port), killed when dropped. A child that exits before it listens fails the test
-/// with its last log lines.
+/// A `sea-serve serve` process on ports it picks itself (`127.0.0.1:0`, read back from its
+/// JSON log: no race with other tests for a free port), killed when dropped. Its whole log is
+/// kept and printed when the test fails; every wait fails at once, with that log, when the
+/// process has exited.
 pub struct Spawned {
     pub child: std::process::Child,
     pub http: u16,
     pub grpc: u16,
+    /// The `--admin-addr` listener's port, when there is one.
+    pub admin: Option<u16>,
+    log: std::sync::Arc<Log>,
 }
+
+/// A child's stderr, line by line, as it arrives; `closed` once the pipe ends (it exited).
+#[derive(Default)]
+struct Log {
+    state: std::sync::Mutex<(Vec<String>, bool)>,
+    grew: std::sync::Condvar,
+}
+
+/// How long any wait on a spawned server may take before the test fails (far above what a
+/// loaded CI machine needs; reaching it is a bug, reported with the log).
+pub const WAIT: Duration = Duration::from_secs(120);
 
 impl Spawned {
     /// Starts `sea-serve serve` with `args` (from the repository root) and waits until it
     /// listens.
     pub fn serve(args: &[&str]) -> Spawned {
+        Spawned::command(args, &[])
+    }
+
+    /// [`Spawned::serve`] with extra environment variables.
+    pub fn command(args: &[&str], env: &[(&str, &str)]) -> Spawned {
         use std::io::BufRead;
         let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_sea-serve"))
             .current_dir(env!("CARGO_MANIFEST_DIR"))
@@ -370,34 +469,125 @@ impl Spawned {
                 "127.0.0.1:0",
             ])
             .args(["--log-format", "json"])
+            .args(SPIN_OFF)
             .args(args)
+            .envs(env.iter().copied())
             .stderr(std::process::Stdio::piped())
             .spawn()
             .unwrap();
-        let mut lines = std::io::BufReader::new(child.stderr.take().unwrap()).lines();
-        let mut seen = Vec::new();
-        let addrs = loop {
-            let Some(Ok(line)) = lines.next() else {
-                let _ = child.kill();
-                panic!("sea-serve exited before listening: {}", seen.join("\n"));
-            };
-            let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
-            let port = |k: &str| {
-                let addr = v["fields"][k].as_str()?;
-                addr.parse::<std::net::SocketAddr>().ok().map(|a| a.port())
-            };
-            if let (Some(http), Some(grpc)) = (port("http_addr"), port("grpc_addr")) {
-                break (http, grpc);
+        let log = std::sync::Arc::new(Log::default());
+        let stderr = child.stderr.take().unwrap();
+        let sink = log.clone();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines() {
+                let Ok(line) = line else { break };
+                sink.state.lock().unwrap().0.push(line);
+                sink.grew.notify_all();
             }
-            seen.push(line);
-        };
-        // Keep draining the log so that the server never blocks on a full pipe.
-        std::thread::spawn(move || lines.for_each(drop));
-        Spawned {
+            sink.state.lock().unwrap().1 = true;
+            sink.grew.notify_all();
+        });
+        let mut server = Spawned {
             child,
-            http: addrs.0,
-            grpc: addrs.1,
+            http: 0,
+            grpc: 0,
+            admin: None,
+            log,
+        };
+        let listening = server.wait_log(0, "the listening line", |v| {
+            v["fields"]["http_addr"].is_string()
+        });
+        let port = |k: &str| {
+            let addr = listening["fields"][k].as_str()?.trim_start_matches("Some(");
+            addr.trim_end_matches(')')
+                .parse::<std::net::SocketAddr>()
+                .ok()
+                .map(|a| a.port())
+        };
+        server.http = port("http_addr").expect("the HTTP port");
+        server.grpc = port("grpc_addr").expect("the gRPC port");
+        server.admin = port("admin");
+        server
+    }
+
+    /// `http://127.0.0.1:<http port>`.
+    pub fn base(&self) -> String {
+        format!("http://127.0.0.1:{}", self.http)
+    }
+
+    /// Waits until the start-up models are warm and the server reports ready.
+    pub fn wait_ready(&self) {
+        self.wait_log(0, "readiness", |v| {
+            v["fields"]["message"] == "models warm, ready"
+        });
+    }
+
+    /// The number of log lines so far (a starting point for [`Spawned::wait_log`]).
+    pub fn log_len(&self) -> usize {
+        self.log.state.lock().unwrap().0.len()
+    }
+
+    /// The first JSON log line from index `from` on for which `found` holds; fails the test
+    /// (with the log) when the process exits first or after [`WAIT`].
+    pub fn wait_log(
+        &self,
+        from: usize,
+        what: &str,
+        found: impl Fn(&serde_json::Value) -> bool,
+    ) -> serde_json::Value {
+        let until = std::time::Instant::now() + WAIT;
+        let mut state = self.log.state.lock().unwrap();
+        let mut next = from;
+        loop {
+            while next < state.0.len() {
+                let v = serde_json::from_str(&state.0[next]).unwrap_or_default();
+                next += 1;
+                if found(&v) {
+                    return v;
+                }
+            }
+            let now = std::time::Instant::now();
+            let why = if state.1 {
+                "sea-serve exited"
+            } else if now >= until {
+                "timed out"
+            } else {
+                state = self.log.grew.wait_timeout(state, until - now).unwrap().0;
+                continue;
+            };
+            let log = state.0.join("\n");
+            drop(state);
+            panic!("{why} while waiting for {what}; its log:\n{log}");
         }
+    }
+
+    /// Everything the process has logged so far.
+    pub fn log(&self) -> String {
+        self.log.state.lock().unwrap().0.join("\n")
+    }
+
+    /// Sends `signal` (`libc::SIGHUP`, ...) to the process.
+    pub fn signal(&self, signal: i32) {
+        // SAFETY: kill(2) on our own child's pid; it has not been reaped (we hold `child`).
+        let r = unsafe { libc::kill(self.child.id() as i32, signal) };
+        assert_eq!(r, 0, "kill({}, {signal})", self.child.id());
+    }
+
+    /// Waits for the process to exit (bounded by [`WAIT`]; the log on failure).
+    pub fn wait_exit(&mut self) -> std::process::ExitStatus {
+        let until = std::time::Instant::now() + WAIT;
+        let mut state = self.log.state.lock().unwrap();
+        while !state.1 {
+            let now = std::time::Instant::now();
+            assert!(
+                now < until,
+                "sea-serve did not exit; its log:\n{}",
+                state.0.join("\n")
+            );
+            state = self.log.grew.wait_timeout(state, until - now).unwrap().0;
+        }
+        drop(state);
+        self.child.wait().unwrap()
     }
 }
 
@@ -405,14 +595,12 @@ impl Drop for Spawned {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+        if std::thread::panicking() {
+            eprintln!(
+                "--- sea-serve (pid {}) log ---\n{}",
+                self.child.id(),
+                self.log()
+            );
+        }
     }
-}
-
-/// A loopback port free now (for a server spawned as a process).
-pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }

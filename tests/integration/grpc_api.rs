@@ -1,6 +1,6 @@
 //! `sea.v1.Affordance`, health and reflection over a real tonic client and server.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 
@@ -13,9 +13,7 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 
 async fn client(server: &sea_serve::server::Server) -> AffordanceClient<tonic::transport::Channel> {
-    AffordanceClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap()
+    AffordanceClient::new(common::channel(server.grpc_addr).await)
 }
 
 fn frame(image: Vec<u8>, id: u64) -> pb::PredictRequest {
@@ -37,7 +35,7 @@ async fn unary_matches_http_for_the_same_image() {
         .await
         .unwrap()
         .into_inner();
-    let h: serde_json::Value = reqwest::Client::new()
+    let h: serde_json::Value = common::http()
         .post(format!("{base}/v1/affordance?top_k=3"))
         .header("content-type", "image/jpeg")
         .body(img)
@@ -203,16 +201,23 @@ async fn errors_map_to_grpc_codes_and_deadlines_are_honoured() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_goes_not_serving_serving_not_serving() {
-    // Enough warm-up work that the watch below starts before the model is ready.
-    let mut server =
-        sea_serve::server::Server::start(&common::serve_args(&["--warmup-runs", "300"]))
-            .await
-            .unwrap();
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
+    // Not ready until the required model `beta` is loaded, which the test does.
+    let root = common::repository("health");
+    common::add_version(&root, "alpha", "1");
+    common::add_version(&root, "beta", "1");
+    let (server, base) = common::start_repository(
+        &root,
+        &[
+            "--model-control",
+            "explicit",
+            "--load-model",
+            "alpha",
+            "--require-models",
+            "beta",
+        ],
+    )
+    .await;
+    let channel = common::channel(server.grpc_addr).await;
     let mut health = HealthClient::new(channel);
     let mut watch = health
         .watch(HealthCheckRequest {
@@ -225,9 +230,14 @@ async fn health_goes_not_serving_serving_not_serving() {
     assert_eq!(
         first,
         ServingStatus::NotServing as i32,
-        "not serving while the model warms up"
+        "not serving while a required model is not loaded"
     );
-    server.wait_loaded().await.unwrap();
+    let load = common::http()
+        .post(format!("{base}/v2/repository/models/beta/load"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(load.status(), 200);
     let second = watch.next().await.unwrap().unwrap().status;
     assert_eq!(second, ServingStatus::Serving as i32);
     for service in ["sea.v1.Affordance", "inference.GRPCInferenceService"] {
@@ -250,6 +260,7 @@ async fn health_goes_not_serving_serving_not_serving() {
     drop(watch);
     drop(health);
     stopping.await.unwrap().unwrap();
+    let _ = std::fs::remove_dir_all(&root);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -260,11 +271,7 @@ async fn reflection_lists_every_service_on_v1_and_v1alpha() {
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
 
     let (server, _) = common::start(&[]).await;
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
+    let channel = common::channel(server.grpc_addr).await;
     let mut c = ServerReflectionClient::new(channel);
     let req = ServerReflectionRequest {
         host: String::new(),
@@ -291,11 +298,7 @@ async fn reflection_lists_every_service_on_v1_and_v1alpha() {
 
     // The older v1alpha interface (grpcio-reflection, grpcurl < 1.8, Postman) too.
     use tonic_reflection::pb::v1alpha;
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
+    let channel = common::channel(server.grpc_addr).await;
     let mut old = v1alpha::server_reflection_client::ServerReflectionClient::new(channel);
     let req = v1alpha::ServerReflectionRequest {
         host: String::new(),
@@ -348,9 +351,8 @@ async fn streams_stay_fresh_stale_and_superseded_frames_are_not_computed() {
     let answers = |frames: Vec<pb::PredictRequest>| {
         let server_addr = server.grpc_addr;
         async move {
-            let mut c = AffordanceClient::connect(format!("http://{server_addr}"))
-                .await
-                .unwrap();
+            let mut c =
+                AffordanceClient::new(common::channel(format!("http://{server_addr}")).await);
             let mut s = c
                 .predict_stream(tokio_stream::iter(frames))
                 .await
@@ -414,7 +416,7 @@ async fn streams_stay_fresh_stale_and_superseded_frames_are_not_computed() {
     let out = answers(vec![waits]).await;
     assert_eq!(code(&out[0]).as_deref(), Some("stale"), "{out:?}");
 
-    let c = reqwest::Client::new();
+    let c = common::http();
     let text = common::metrics_text(&c, &base).await;
     assert_eq!(
         common::metric(&text, r#"sea_rejected_total{reason="superseded"}"#),

@@ -1,13 +1,13 @@
 //! `--instances 2` runs two model threads over one queue, and `--vision-file vision_int8`
-//! serves the bundle's int8 network (alone in this binary: it counts the model threads of
-//! this process).
+//! serves the bundle's int8 network (a spawned server: its model threads are counted).
 
-mod common;
+use crate::common;
 
 use serde_json::Value;
 
-fn model_threads() -> usize {
-    std::fs::read_dir("/proc/self/task")
+/// The threads of process `pid` that run a model instance.
+fn model_threads(pid: u32) -> usize {
+    std::fs::read_dir(format!("/proc/{pid}/task"))
         .unwrap()
         .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
         .filter(|name| name.starts_with("sea-model-"))
@@ -33,15 +33,16 @@ async fn top1(c: &reqwest::Client, base: &str, img: &[u8]) -> (String, f64) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_int8_instances_serve_the_same_answers() {
-    assert_eq!(model_threads(), 0);
-    let (server, base) = common::start(&["--instances", "2", "--vision-file", "vision_int8"]).await;
-    // A thread names itself once it runs: wait for both (bounded) before counting.
-    let until = std::time::Instant::now() + std::time::Duration::from_secs(10);
-    while model_threads() < 2 && std::time::Instant::now() < until {
-        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-    }
-    assert_eq!(model_threads(), 2, "one thread per instance");
-    let c = reqwest::Client::new();
+    let server = common::Spawned::serve(&["--instances", "2", "--vision-file", "vision_int8"]);
+    server.wait_ready();
+    let base = server.base();
+    // Ready: the model is loaded and its batcher runs a named thread per instance.
+    assert_eq!(
+        model_threads(server.child.id()),
+        2,
+        "one thread per instance"
+    );
+    let c = common::http();
     let info = common::get_json(&c, format!("{base}/v1/model")).await;
     assert_eq!(info["vision_file"], "vision_int8");
     assert_eq!(info["device"], "cpu");
@@ -54,7 +55,7 @@ async fn two_int8_instances_serve_the_same_answers() {
             .all(|w| w[0].0 == w[1].0 && (w[0].1 - w[1].1).abs() < 1e-6),
         "{answers:?}"
     );
-    common::stop(server).await;
+    drop(server);
 
     let (fp32, base32) = common::start(&[]).await;
     let (caption, score) = top1(&c, &base32, &img).await;
