@@ -15,6 +15,7 @@ import numpy as np
 import onnxruntime as ort
 
 from . import tokenizer
+from .common import caption
 from .manifest import validate
 
 
@@ -44,7 +45,7 @@ class Bundle:
             raw = np.fromfile(self.path / m["text"]["caption_embeds"], dtype="<f4")
             self.text_embeds = raw.reshape(len(self.pairs), -1)
         else:
-            self.text_embeds = self.embed_texts([caption(m, a, o) for a, o in self.pairs])
+            self.text_embeds = self.embed_texts([caption(a, o, m) for a, o in self.pairs])
 
     def embed_texts(self, texts: list[str]) -> np.ndarray:
         if self.text is None:
@@ -54,13 +55,6 @@ class Bundle:
 
     def run_vision(self, x: np.ndarray):
         return self.vision.run(["action_logits", "object_logits", "patch_embeds"], {"image": x})
-
-
-def caption(manifest: dict, action: str, obj: str) -> str:
-    """The manifest's caption for a pair, with display phrases."""
-    phrase_a = {a["label"]: a["phrase"] for a in manifest["actions"]}
-    phrase_o = {o["label"]: o["phrase"] for o in manifest["objects"]}
-    return manifest["captions"]["template"].format(action=phrase_a[action], object=phrase_o[obj])
 
 
 def load_manifest(path: Path) -> dict:

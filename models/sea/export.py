@@ -25,7 +25,7 @@ from .config import load_config
 from .dataset import load_image, load_split, normalise
 from .manifest import sha256, validate
 from .model import SEA, TextEncoder
-from .train import TEMPLATE, build_tokenizer, load_checkpoint, seed_everything
+from .common import TEMPLATE, build_tokenizer, caption, load_checkpoint, seed_everything
 
 OPSET = 17
 PARITY_TOL = 1e-4
@@ -178,7 +178,7 @@ def export(model: SEA, tok, out: Path, actions, objects, pairs, provenance: dict
     cfg = model.cfg
     export_onnx(model, out)
     tokenizer.save(tok, out / "tokenizer.json")
-    captions = [TEMPLATE.format(action=world.phrase(a), object=world.phrase(o)) for a, o in pairs]
+    captions = [caption(a, o) for a, o in pairs]
     ids = np.asarray(tokenizer.encode(tok, captions), np.int64)
     with torch.no_grad():
         text_embeds = model.encode_text(torch.from_numpy(ids)).numpy()

@@ -18,7 +18,8 @@ from pathlib import Path
 from .bundle import Bundle
 from .config import load_config
 from .eval import evaluate
-from .train import load_checkpoint, train
+from .common import load_checkpoint
+from .train import train
 
 FIGURES = ("top1_KLD", "top1_SIM", "top1_NSS", "centre_KLD", "T_a@1", "T_o@1")
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import random
 import time
 from pathlib import Path
 
@@ -20,25 +19,12 @@ import torch
 import torch.nn.functional as F
 import yaml
 
-from . import losses, tokenizer, world
+from . import losses, tokenizer
+# load_checkpoint is re-exported: models/tests import it (and build_tokenizer) from here.
+from .common import build_tokenizer, caption, load_checkpoint, seed_everything  # noqa: F401
 from .config import load_config
 from .dataset import load_gt, load_image, load_split, normalise
 from .model import SEA, ViewFeatures, minmax, patch_similarity
-
-
-def seed_everything(seed: int, threads: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    torch.set_num_threads(threads)
-    torch.use_deterministic_algorithms(True)
-
-
-def caption(template: str, action: str, obj: str) -> str:
-    return template.format(action=world.phrase(action), object=world.phrase(obj))
-
-
-TEMPLATE = "I will {action} the {object}"
 
 
 class Prepared:
@@ -66,23 +52,9 @@ class Prepared:
         self.exo_by_pair: dict[int, list[int]] = {}
         for i, s in enumerate(exo):
             self.exo_by_pair.setdefault(pair_index[(s.action, s.obj)], []).append(i)
-        self.pair_ids = torch.tensor(tokenizer.encode(tok, [caption(TEMPLATE, a, o) for a, o in self.pairs]))
-        caps = [s.captions or [caption(TEMPLATE, s.action, s.obj)] for s in ego]
+        self.pair_ids = torch.tensor(tokenizer.encode(tok, [caption(a, o) for a, o in self.pairs]))
+        caps = [s.captions or [caption(s.action, s.obj)] for s in ego]
         self.caption_ids = [torch.tensor(tokenizer.encode(tok, c)) for c in caps]
-
-
-def build_tokenizer(cfg, split):
-    """The tokenizer of the training set's captions and pairs (never the test set's)."""
-    texts = []
-    for a, o in split.pairs:
-        texts.append(caption(TEMPLATE, a, o))
-    for s in split.train_ego:
-        texts.extend(s.captions)
-    for style in world.CAPTION_STYLES:  # the styles' words, with every part name
-        for a, o in split.pairs:
-            part = world.PAIRS.get((a, o), "part")
-            texts.append(style.format(action=world.phrase(a), object=world.phrase(o), part=world.phrase(part)))
-    return tokenizer.build(cfg.text.tokenizer, texts, cfg.text.context_length)
 
 
 def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=print,
@@ -184,22 +156,6 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
                 "train_seconds": time.time() - start}, out / "checkpoint.pt")
     (out / "train_log.json").write_text(json.dumps(history))
     return {"history": history, "seconds": time.time() - start}
-
-
-def load_checkpoint(path: Path):
-    """(model in eval mode, checkpoint dict, tokenizer) from a `checkpoint.pt`."""
-    from tokenizers import Tokenizer
-
-    from .config import Config, _ns
-
-    ck = torch.load(path, map_location="cpu", weights_only=False)
-    cfg = _ns(ck["config"])
-    cfg.raw = ck["config"]
-    assert isinstance(cfg, Config)
-    model = SEA(cfg, len(ck["actions"]), len(ck["objects"]))
-    model.load_state_dict(ck["state_dict"])
-    model.eval()
-    return model, ck, Tokenizer.from_str(ck["tokenizer"])
 
 
 def parser() -> argparse.ArgumentParser:
