@@ -120,10 +120,21 @@ pub fn http_request(data: &[u8]) {
 }
 
 /// A gRPC `PredictRequest` message → protobuf decode → engine options (tonic's framing is
-/// tonic's).
+/// tonic's). Oracle: options are refused whenever an enum value is undefined, and accepted
+/// ones carry the message's top_k (0: the default) and threshold unchanged.
 pub fn grpc_request(data: &[u8]) {
     if let Ok(req) = pb::PredictRequest::decode(data) {
-        let _ = request_options(&req);
+        let defined = pb::HeatmapEncoding::try_from(req.heatmap).is_ok()
+            && pb::HeatmapScope::try_from(req.heatmaps).is_ok();
+        // (An error may also be a bad heatmap_size or intent.)
+        if let Ok(opts) = request_options(&req) {
+            assert!(defined, "undefined heatmap enum accepted: {req:?}");
+            assert_eq!(opts.top_k, (req.top_k > 0).then_some(req.top_k as usize));
+            assert_eq!(
+                opts.threshold.map(f32::to_bits),
+                req.threshold.map(f32::to_bits)
+            );
+        }
         // Re-encoding is stable (compared as bytes: a NaN threshold is not equal to itself).
         let bytes = req.encode_to_vec();
         let again = pb::PredictRequest::decode(bytes.as_slice()).expect("re-decodes");
@@ -246,7 +257,15 @@ pub fn repository_request(data: &[u8]) {
     };
     match op % 3 {
         0 => {
-            let _ = parse_index(body);
+            // Accepted: an empty body (ready = false) or JSON whose `ready` is the answer.
+            if let Ok(ready) = parse_index(body) {
+                let v: serde_json::Value = match body.is_empty() {
+                    true => serde_json::json!({}),
+                    false => serde_json::from_slice(body)
+                        .expect("parse_index accepted a body that is not JSON"),
+                };
+                assert_eq!(ready, v["ready"].as_bool().unwrap_or(false), "{v}");
+            }
         }
         1 => {
             if parse_load(body).is_ok() && !body.is_empty() {

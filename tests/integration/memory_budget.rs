@@ -186,8 +186,8 @@ async fn heatmaps_are_capped_and_a_request_over_the_whole_budget_is_413() {
 }
 
 /// An answer holds its reservation until it has been sent: a client that has not read a
-/// 55 MB answer keeps its memory reserved (`sea_memory_reserved_bytes`), and reading it to
-/// the end releases it.
+/// 55 MB native answer (or a 20 MB OIP one) keeps its memory reserved
+/// (`sea_memory_reserved_bytes`), and reading it to the end releases it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_answer_holds_its_memory_until_the_client_has_read_it() {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -200,66 +200,214 @@ async fn an_answer_holds_its_memory_until_the_client_has_read_it() {
     );
     assert_eq!(budget, (400u64 << 20) as f64);
 
-    // Five raw 1080p heatmaps of the golden scene: ~11 MB of base64 each, far more than
-    // the loopback socket buffers hold.
+    // Five raw 1080p heatmaps of the golden scene: ~11 MB of base64 each; through OIP, one
+    // FP32 [1, 1080, 1920] tensor as JSON numbers (~20 MB): far more than the loopback socket
+    // buffers hold.
     let image = common::golden_image();
-    let head = format!(
-        "POST /v1/affordance?heatmap=raw&heatmaps=all&top_k=5&heatmap_size=1920x1080 HTTP/1.1\r\n\
-         host: x\r\ncontent-type: image/jpeg\r\ncontent-length: {}\r\n\r\n",
-        image.len()
-    );
-    let mut conn = tokio::net::TcpStream::connect(server.http_addr)
-        .await
-        .unwrap();
-    conn.write_all(head.as_bytes()).await.unwrap();
-    conn.write_all(&image).await.unwrap();
-    let mut first = [0u8; 12];
-    conn.read_exact(&mut first).await.unwrap();
-    assert_eq!(&first, b"HTTP/1.1 200");
-    // The answer is computed and being sent; the client reads nothing more for now.
-    let held = reserved(&common::metrics_text(&c, &base).await);
-    assert!(held > 200e6, "reserved while unread: {held}");
+    let oip = {
+        use base64::Engine as _;
+        let b64 = base64::engine::general_purpose::STANDARD.encode(&image);
+        serde_json::json!({"parameters": {"heatmap_size": "1920x1080"},
+            "inputs": [{"name": "image", "shape": [1], "datatype": "BYTES", "data": [b64]}],
+            "outputs": [{"name": "heatmap"}]})
+        .to_string()
+        .into_bytes()
+    };
+    let requests = [
+        (
+            "/v1/affordance?heatmap=raw&heatmaps=all&top_k=5&heatmap_size=1920x1080",
+            "image/jpeg",
+            image,
+            50_000_000,
+            200e6,
+        ),
+        // At least the tensor's 8 MB of floats.
+        (
+            "/v2/models/sea-tiny/infer",
+            "application/json",
+            oip,
+            15_000_000,
+            8e6,
+        ),
+    ];
+    for (path, ctype, body, at_least, held_at_least) in requests {
+        let head = format!(
+            "POST {path} HTTP/1.1\r\nhost: x\r\ncontent-type: {ctype}\r\ncontent-length: {}\r\n\r\n",
+            body.len()
+        );
+        let mut conn = tokio::net::TcpStream::connect(server.http_addr)
+            .await
+            .unwrap();
+        conn.write_all(head.as_bytes()).await.unwrap();
+        conn.write_all(&body).await.unwrap();
+        let mut first = [0u8; 12];
+        conn.read_exact(&mut first).await.unwrap();
+        assert_eq!(&first, b"HTTP/1.1 200", "{path}");
+        // The answer is computed and being sent; the client reads nothing more for now.
+        let held = reserved(&common::metrics_text(&c, &base).await);
+        assert!(
+            held > held_at_least,
+            "{path}: reserved while unread: {held}"
+        );
 
-    let mut rest = Vec::new();
-    let header_end = loop {
-        let mut buf = vec![0u8; 1 << 20];
-        let n = conn.read(&mut buf).await.unwrap();
-        assert!(n > 0, "closed before the headers ended");
-        rest.extend_from_slice(&buf[..n]);
-        if let Some(i) = rest.windows(4).position(|w| w == b"\r\n\r\n") {
-            break i + 4;
+        let mut rest = Vec::new();
+        let header_end = loop {
+            let mut buf = vec![0u8; 1 << 20];
+            let n = conn.read(&mut buf).await.unwrap();
+            assert!(n > 0, "closed before the headers ended");
+            rest.extend_from_slice(&buf[..n]);
+            if let Some(i) = rest.windows(4).position(|w| w == b"\r\n\r\n") {
+                break i + 4;
+            }
+        };
+        let headers = String::from_utf8_lossy(&rest[..header_end]).to_ascii_lowercase();
+        let length: usize = headers
+            .lines()
+            .find_map(|l| l.strip_prefix("content-length:"))
+            .expect("a content-length")
+            .trim()
+            .parse()
+            .unwrap();
+        assert!(length > at_least, "{path}: {length}");
+        let mut body = rest.split_off(header_end);
+        while body.len() < length {
+            let mut buf = vec![0u8; 1 << 20];
+            let n = conn.read(&mut buf).await.unwrap();
+            assert!(n > 0, "closed mid-answer");
+            body.extend_from_slice(&buf[..n]);
+        }
+        let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert!(
+            v["predictions"].is_array() || v["outputs"].is_array(),
+            "{path}"
+        );
+        // Released once the connection took the last frame (before the client read it all).
+        let until = Instant::now() + common::WAIT;
+        loop {
+            let now = reserved(&common::metrics_text(&c, &base).await);
+            if now == 0.0 {
+                break;
+            }
+            assert!(
+                Instant::now() < until,
+                "{path}: still reserved after the answer was read: {now}"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+    common::stop(server).await;
+}
+
+/// A gRPC call (`message` encoded) on a bare HTTP/2 connection that reads the answer only
+/// when asked: the response, once its headers arrived (the answer is computed).
+async fn grpc_unread(
+    addr: std::net::SocketAddr,
+    path: &str,
+    message: Vec<u8>,
+) -> hyper::Response<hyper::body::Incoming> {
+    use http_body_util::Full;
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    // HTTP/2's initial windows (64 KiB), fixed: what is not read is not sent.
+    let (mut sender, conn) =
+        hyper::client::conn::http2::Builder::new(hyper_util::rt::TokioExecutor::new())
+            .initial_stream_window_size(65_535)
+            .initial_connection_window_size(65_535)
+            .adaptive_window(false)
+            .handshake(hyper_util::rt::TokioIo::new(tcp))
+            .await
+            .unwrap();
+    tokio::spawn(conn);
+    // gRPC framing: uncompressed, length-prefixed.
+    let mut body = vec![0u8];
+    body.extend_from_slice(&(message.len() as u32).to_be_bytes());
+    body.extend_from_slice(&message);
+    let request = hyper::Request::post(format!("http://{addr}{path}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(Full::new(bytes::Bytes::from(body)))
+        .unwrap();
+    let answer = sender.send_request(request);
+    tokio::time::timeout(common::CLIENT_TIMEOUT, answer)
+        .await
+        .expect("the answer's headers")
+        .unwrap()
+}
+
+/// gRPC answers (native and OIP) hold their reservation until sent, as HTTP ones do: an
+/// unread answer of 1080p heatmaps keeps its memory reserved; reading it releases it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_answers_hold_their_memory_until_the_client_has_read_them() {
+    use http_body_util::BodyExt;
+    use prost::Message as _;
+    use sea_serve::api::native::grpc::pb;
+    use sea_serve::api::oip::grpc::pb as oip;
+    let (server, base) = common::start(&["--memory-budget-mb", "400"]).await;
+    let c = common::http();
+    let reserved = || {
+        let (c, base) = (c.clone(), base.clone());
+        async move {
+            common::metric(
+                &common::metrics_text(&c, &base).await,
+                "sea_memory_reserved_bytes",
+            )
         }
     };
-    let headers = String::from_utf8_lossy(&rest[..header_end]).to_ascii_lowercase();
-    let length: usize = headers
-        .lines()
-        .find_map(|l| l.strip_prefix("content-length:"))
-        .expect("a content-length")
-        .trim()
-        .parse()
-        .unwrap();
-    assert!(length > 50_000_000, "{length}");
-    let mut body = rest.split_off(header_end);
-    while body.len() < length {
-        let mut buf = vec![0u8; 1 << 20];
-        let n = conn.read(&mut buf).await.unwrap();
-        assert!(n > 0, "closed mid-answer");
-        body.extend_from_slice(&buf[..n]);
-    }
-    let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
-    assert_eq!(v["predictions"].as_array().unwrap().len(), 5);
-    // Released once the connection took the last frame (before the client read it all).
-    let until = Instant::now() + common::WAIT;
-    loop {
-        let now = reserved(&common::metrics_text(&c, &base).await);
-        if now == 0.0 {
-            break;
-        }
-        assert!(
-            Instant::now() < until,
-            "still reserved after the answer was read: {now}"
+    let image = common::golden_image();
+    let native = pb::PredictRequest {
+        image: image.clone(),
+        heatmap: pb::HeatmapEncoding::RawF32 as i32,
+        heatmap_size: "1920x1080".into(),
+        ..Default::default()
+    };
+    let mut raw = (image.len() as u32).to_le_bytes().to_vec();
+    raw.extend_from_slice(&image);
+    let size = oip::InferParameter {
+        parameter_choice: Some(oip::infer_parameter::ParameterChoice::StringParam(
+            "1920x1080".into(),
+        )),
+    };
+    let infer = oip::ModelInferRequest {
+        model_name: "sea-tiny".into(),
+        inputs: vec![oip::model_infer_request::InferInputTensor {
+            name: "image".into(),
+            datatype: "BYTES".into(),
+            shape: vec![1],
+            ..Default::default()
+        }],
+        parameters: [("heatmap_size".to_string(), size)].into(),
+        raw_input_contents: vec![raw],
+        ..Default::default()
+    };
+    // One raw 1080p map, one FP32 [1, 1080, 1920] tensor: 8 MB each (under the 16 MiB
+    // message limit), far over the stream's window.
+    for (path, message, at_least) in [
+        ("/sea.v1.Affordance/Predict", native.encode_to_vec(), 8e6),
+        (
+            "/inference.GRPCInferenceService/ModelInfer",
+            infer.encode_to_vec(),
+            8e6,
+        ),
+    ] {
+        let answer = grpc_unread(server.grpc_addr, path, message).await;
+        assert_eq!(answer.status(), 200, "{path}");
+        let held = reserved().await;
+        assert!(held > at_least, "{path}: reserved while unread: {held}");
+        let body = answer.into_body().collect().await.unwrap();
+        let trailers = body.trailers().cloned().unwrap_or_default();
+        assert_eq!(
+            trailers.get("grpc-status").map(|v| v.as_bytes()),
+            Some(&b"0"[..]),
+            "{path}"
         );
-        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert!(body.to_bytes().len() as f64 > at_least, "{path}");
+        let until = Instant::now() + common::WAIT;
+        while reserved().await != 0.0 {
+            assert!(
+                Instant::now() < until,
+                "{path}: still reserved after the answer was read"
+            );
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
     }
     common::stop(server).await;
 }

@@ -65,5 +65,5 @@ async fn unload_frees_the_sessions() {
 }
 
 /// The share of a load's memory that may stay resident after the unload (allocator
-/// retention; measured: see docs/repository.md).
-const RETAINED: f64 = 0.5;
+/// retention). Measured: 0.4 % (80.7 MiB before the load, 187.2 loaded, 81.1 after).
+const RETAINED: f64 = 0.1;
