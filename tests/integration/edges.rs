@@ -118,7 +118,7 @@ async fn connections_over_the_limit_are_turned_away_with_503() {
 }
 
 /// A self-signed certificate for `localhost` in PEM files; returns (cert path, key path, cert PEM).
-fn certificate(dir: &std::path::Path) -> (String, String, String) {
+pub(crate) fn certificate(dir: &std::path::Path) -> (String, String, String) {
     let c = rcgen::generate_simple_self_signed(vec!["localhost".into()]).unwrap();
     std::fs::create_dir_all(dir).unwrap();
     let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));

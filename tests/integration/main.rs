@@ -10,6 +10,7 @@ mod cli;
 mod deadlines;
 mod edges;
 mod eval_cli;
+mod flags;
 mod fuzz_regressions;
 mod golden;
 mod grpc_api;
