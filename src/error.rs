@@ -45,10 +45,12 @@ pub enum SeaError {
     /// The model is not loaded and warm yet, or the server is draining.
     #[error("{0}")]
     NotReady(String),
-    /// The request's deadline passed before it could be computed.
-    #[error("deadline exceeded after {waited_ms} ms (queued, not computed)")]
+    /// The request's deadline passed before its answer was ready: while it was queued (then
+    /// it is dropped, not computed), or while its batch or text query was computed.
+    #[error("deadline exceeded {waited_ms} ms after the request was queued")]
     DeadlineExceeded { waited_ms: u64 },
-    /// The frame was older than its `max_age_ms` when a model thread took it.
+    /// The frame was older than its `max_age_ms` on arrival or when a model thread took it
+    /// (not computed).
     #[error("stale frame: {age_ms} ms old, older than its max_age_ms {max_age_ms}")]
     Stale { age_ms: u64, max_age_ms: u64 },
     /// A newer frame of the same stream (`latest_only`) replaced this one in the queue.

@@ -101,8 +101,8 @@ pub fn upsample<T: Float>(grid: &[T], gw: usize, gh: usize, w: usize, h: usize) 
     out
 }
 
-/// Min-max normalisation (epsilon 1e-10), then values below `beta` set to 0.
-pub fn normalise_threshold(map: &mut [f32], beta: f32) {
+/// Min-max normalisation (epsilon 1e-10), then values below `threshold` set to 0.
+pub fn normalise_threshold(map: &mut [f32], threshold: f32) {
     let (lo, hi) = map
         .iter()
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
@@ -111,7 +111,7 @@ pub fn normalise_threshold(map: &mut [f32], beta: f32) {
     let span = hi - lo + 1e-10;
     for v in map.iter_mut() {
         let n = (*v - lo) / span;
-        *v = if n < beta { 0.0 } else { n };
+        *v = if n < threshold { 0.0 } else { n };
     }
 }
 
@@ -187,7 +187,7 @@ pub fn render(
     gh: usize,
     w: usize,
     h: usize,
-    beta: f32,
+    threshold: f32,
     gray8: bool,
 ) -> (MapPixels, MapStats) {
     let (sx, sy) = (gw as f32 / w as f32, gh as f32 / h as f32);
@@ -224,7 +224,7 @@ pub fn render(
     // below it, so each output row is computed only between the first and last column where
     // either of its two grid rows reaches it (less a margin for float rounding). Heatmaps
     // are mostly below β: this skips most pixels, and rows with no such column entirely.
-    let cut = lo + beta * span - (1e-4 * span + 1e-6);
+    let cut = lo + threshold * span - (1e-4 * span + 1e-6);
     let reach: Vec<Option<(usize, usize)>> = (0..gh)
         .map(|g| {
             let r = &rows[g * w..(g + 1) * w];
@@ -252,7 +252,7 @@ pub fn render(
         let live = &mut buf[x0..=x1];
         for v in live.iter_mut() {
             let n = (*v - lo) * inv;
-            *v = if n < beta { 0.0 } else { n };
+            *v = if n < threshold { 0.0 } else { n };
         }
         acc.add_row(live, x0, y, w);
         if gray8 {
@@ -410,15 +410,16 @@ mod tests {
                     (-(x * x + y * y) / 3.0).exp()
                 })
                 .collect();
-            for (g, beta) in [0.0, 0.5, 0.9, 1.5]
+            for (g, threshold) in [0.0, 0.5, 0.9, 1.5]
                 .into_iter()
                 .flat_map(|b| [(grid(gw, gh, i as u32 + 1), b), (blob.clone(), b)])
                 .chain([(vec![0.25; gw * gh], 0.5), (vec![0.25; gw * gh], 0.0)])
             {
                 let mut want = upsample(&g, gw, gh, w, h);
-                normalise_threshold(&mut want, beta);
+                normalise_threshold(&mut want, threshold);
                 let want_stats = stats(&want, w);
-                let (MapPixels::Values(got), got_stats) = render(&g, gw, gh, w, h, beta, false)
+                let (MapPixels::Values(got), got_stats) =
+                    render(&g, gw, gh, w, h, threshold, false)
                 else {
                     panic!("values asked for")
                 };
@@ -427,9 +428,9 @@ mod tests {
                     .zip(&want)
                     .map(|(a, b)| (a - b).abs())
                     // a value within rounding of β may fall on either side of the cut
-                    .filter(|d| *d < beta.max(1e-3) * 0.99 || beta == 0.0)
+                    .filter(|d| *d < threshold.max(1e-3) * 0.99 || threshold == 0.0)
                     .fold(0f32, f32::max);
-                assert!(diff < 2e-6, "{gw}x{gh} -> {w}x{h}, β {beta}: {diff}");
+                assert!(diff < 2e-6, "{gw}x{gh} -> {w}x{h}, β {threshold}: {diff}");
                 let (gp, wp) = (got_stats.peak, want_stats.peak);
                 let peak_value = |p: (u32, u32)| want[p.1 as usize * w + p.0 as usize];
                 assert!(
@@ -444,7 +445,7 @@ mod tests {
                     ),
                     (a, b) => assert_eq!(a, b),
                 }
-                let (MapPixels::Gray8(px), s8) = render(&g, gw, gh, w, h, beta, true) else {
+                let (MapPixels::Gray8(px), s8) = render(&g, gw, gh, w, h, threshold, true) else {
                     panic!("gray8 asked for")
                 };
                 assert_eq!(s8, got_stats);

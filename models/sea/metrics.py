@@ -1,7 +1,10 @@
-"""Heatmap and caption metrics, exactly as `shared/agd20k/README.md` defines them.
+"""Heatmap and caption metrics, exactly as `docs/evaluation.md` defines them (the field's
+protocol).
 
 Maps are compared at 224x224. A constant prediction (std 0) has no defined NSS: we score it
-0 (its z-scores are taken as 0), and KLD/SIM see it as a uniform map.
+0 (its z-scores are taken as 0); `kld` and `sim` see a positive constant map as uniform, but
+a scored map is min-max scaled first (`to_eval_map`), which turns a constant one into zeros
+(SIM 0, the worst KLD).
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The synthetic world: objects made of named parts, and which part each action touches.
 
-Every label is a real AGD20K name (`shared/agd20k/vocabulary.json`). Shapes are given in an
+Every label is a real AGD20K name (`sea/agd20k_vocabulary.json`; its sources are in
+`docs/evaluation.md`). Shapes are given in an
 object-local frame (x right, y down, the object roughly spans [-1, 1]); the renderer in
 `sea.synth` poses, colours and rasterises them.
 
@@ -273,8 +274,8 @@ def gesture(action: str) -> tuple[str, str]:
 
 
 # Long-tailed image counts, as AGD20K's: a pair's weight is its action's AGD20K test-image
-# count shared among the action's AGD20K pairs (`sea/agd20k_vocabulary.json`, a copy of
-# `shared/agd20k/vocabulary.json`).
+# count shared among the action's AGD20K pairs (`sea/agd20k_vocabulary.json`: AGD20K's public
+# label lists and counts, sources in `docs/evaluation.md`).
 _AGD20K = json.loads((Path(__file__).parent / "agd20k_vocabulary.json").read_text())
 
 

@@ -31,7 +31,7 @@ pub fn answer(
     spec: &ModelSpec,
     info: &ModelInfo,
     r: &Ranked,
-    beta: f32,
+    threshold: f32,
     options: &PredictOptions,
     max_heatmap_pixels: u64,
 ) -> Prediction {
@@ -44,11 +44,11 @@ pub fn answer(
     let scale = (raw.width as f32 / w as f32, raw.height as f32 / h as f32);
     let render = |text: &[f32]| {
         let png = options.heatmap == HeatmapFormat::Png;
-        let (pixels, s) = spec.render_heatmap(&out.patch_embeds, text, (w, h), beta, png);
+        let (pixels, s) = spec.render_heatmap(&out.patch_embeds, text, (w, h), threshold, png);
         Heatmap {
             width: w,
             height: h,
-            threshold: beta,
+            threshold,
             scale,
             data: match pixels {
                 MapPixels::Gray8(px) => HeatmapData::Png(pp::png_gray8(&px, w, h)),

@@ -228,11 +228,6 @@ impl<R: Runner> Batcher<R> {
         }
     }
 
-    /// Images waiting now.
-    pub fn depth(&self) -> usize {
-        self.depth.load(Ordering::SeqCst)
-    }
-
     /// Closes the queue and waits until every queued job is answered.
     pub fn shutdown(self) {
         drop(self.tx);

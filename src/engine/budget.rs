@@ -4,7 +4,8 @@
 //! one is not starved by a stream of small ones) for at most [`MEMORY_WAIT`] or their
 //! deadline, then get 503 `over_budget`; one that could never fit is 413. The reservation
 //! lives until the answer has been sent (`api::edge::held`), so it covers the edge's
-//! serialisation and the body on its way out too.
+//! serialisation and the body on its way out too — except a `PredictStream` frame's, which
+//! is released once its answer message is built (one body carries the whole stream).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};

@@ -1,9 +1,10 @@
-//! Heatmap metrics exactly as `shared/agd20k/README.md` defines them (the field's protocol):
+//! Heatmap metrics exactly as `docs/evaluation.md` defines them (the field's protocol):
 //! maps compared at 224×224, in f64, with eps = 1e-12 and natural logs.
 //!
 //! A constant prediction has no defined NSS (its standard deviation is 0): its z-scores are
-//! taken as 0, so NSS = 0; KLD and SIM see it as the uniform map. The Python toolchain
-//! (`models/sea/metrics.py`) does the same.
+//! taken as 0, so NSS = 0. KLD and SIM see a positive constant map as uniform, but a scored
+//! map is min-max scaled first ([`eval_map`]), which turns a constant one into zeros (SIM 0,
+//! the worst KLD). The Python toolchain (`models/sea/metrics.py`) does the same.
 
 use fast_image_resize::images::Image as FirImage;
 use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};

@@ -271,25 +271,26 @@ impl ModelSpec {
         patch_embeds: &[f32],
         text: &[f32],
         (width, height): (u32, u32),
-        beta: f32,
+        threshold: f32,
         gray8: bool,
     ) -> (pp::MapPixels, pp::MapStats) {
         let g = self.manifest.grid;
         let grid = pp::cosine_map(patch_embeds, self.embed_dim, text);
         let (w, h) = (width as usize, height as usize);
-        pp::render(&grid, g.width, g.height, w, h, beta, gray8)
+        pp::render(&grid, g.width, g.height, w, h, threshold, gray8)
     }
 
-    /// The heatmap's values alone (see [`ModelSpec::render_heatmap`]).
+    /// The heatmap's values alone, without stats (`sea-serve eval`'s pictures, the benchmark
+    /// and tests; the served path calls [`ModelSpec::render_heatmap`]).
     pub fn heatmap(
         &self,
         patch_embeds: &[f32],
         text: &[f32],
         width: u32,
         height: u32,
-        beta: f32,
+        threshold: f32,
     ) -> Vec<f32> {
-        match self.render_heatmap(patch_embeds, text, (width, height), beta, false) {
+        match self.render_heatmap(patch_embeds, text, (width, height), threshold, false) {
             (pp::MapPixels::Values(v), _) => v,
             (pp::MapPixels::Gray8(_), _) => unreachable!("values were asked for"),
         }

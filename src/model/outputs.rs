@@ -1,6 +1,7 @@
-//! The vision network's tensor interface in one place: input and output names, the
-//! per-image outputs, and splitting a batch's outputs into them. A new output is added
-//! here (and declared in the bundle's manifest), nowhere else below the engine.
+//! The vision network's tensor interface: input and output names, the per-image outputs,
+//! and checking and splitting a batch's outputs into them. A new output is named here,
+//! declared in the bundle's manifest, checked against that declaration at load
+//! (`model::load`) and taken from the session by name (`session::VisionSession::run_batch`).
 
 use crate::error::{Result, SeaError};
 

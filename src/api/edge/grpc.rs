@@ -1,6 +1,6 @@
 //! The gRPC edge shared by every gRPC service (native `sea.v1`, OIP): the one gRPC mapping
-//! of [`SeaError`] ([`status_of`]), the client's deadline from `grpc-timeout`, and the API
-//! key check.
+//! of [`SeaError`] ([`status_of`]), the client's time budget from `grpc-timeout`
+//! ([`client_budget`]), and the API key check.
 
 use std::time::Duration;
 

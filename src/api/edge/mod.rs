@@ -1,5 +1,6 @@
 //! What every surface of one transport shares: the one mapping of [`crate::SeaError`] per
-//! transport, reading bodies within limits, the client's deadline, answers that hold their
+//! transport, reading HTTP bodies within limits, the gRPC client's time budget
+//! (`grpc-timeout`; HTTP deadlines are options each surface parses), answers that hold their
 //! memory reservation until sent, and wire encodings of engine values.
 
 pub mod grpc;
