@@ -1,5 +1,5 @@
 import shutil
-import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -7,6 +7,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE = ROOT / "sea-tiny"
 REPO = ROOT.parent
+sys.path.append(str(REPO / "tests" / "python"))  # support.py, shared with the server's tests
+from support import Server, sea_serve_binary  # noqa: E402, F401
+from support import pytest_runtest_logstart, pytest_runtest_makereport  # noqa: E402, F401
 
 
 @pytest.fixture(scope="session")
@@ -24,13 +27,6 @@ def bundle_copy(tmp_path) -> Path:
     dst = tmp_path / "bundle"
     shutil.copytree(BUNDLE, dst)
     return dst
-
-
-@pytest.fixture(scope="session")
-def sea_serve_binary() -> Path:
-    """The debug sea-serve binary, built (or confirmed current) by cargo first."""
-    subprocess.run(["cargo", "build", "--bin", "sea-serve"], cwd=REPO, check=True)
-    return REPO / "target" / "debug" / "sea-serve"
 
 
 def export_run(run: Path, out: Path, data: Path, description: str, int8: bool, fp16: bool = False) -> dict:

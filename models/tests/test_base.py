@@ -59,12 +59,9 @@ def test_base_trains_exports_and_serves(small_data, tmp_path, sea_serve_binary):
     trained for two steps at 224 px, exported with ONNX Runtime parity, loaded as a bundle,
     and one request answered by the Rust server."""
     import json
-    import socket
-    import subprocess
-    import time
     import urllib.request
 
-    from conftest import export_run
+    from conftest import Server, export_run
     from sea.bundle import Bundle
     from sea.train import train
 
@@ -77,26 +74,11 @@ def test_base_trains_exports_and_serves(small_data, tmp_path, sea_serve_binary):
     manifest = Bundle(out).manifest
     assert manifest["preprocess"]["width"] == 224 and manifest["text"]["context_length"] == 77
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = subprocess.Popen([str(sea_serve_binary), "serve", "--model", str(out), "--http-addr", f"127.0.0.1:{port}",
-                               "--grpc-addr", "127.0.0.1:0"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        url = f"http://127.0.0.1:{port}"
-        for _ in range(600):
-            try:
-                urllib.request.urlopen(url + "/readyz")
-                break
-            except OSError:
-                assert server.poll() is None, server.stderr.read().decode()
-                time.sleep(0.2)
+    with Server(sea_serve_binary, bundle=out, timeout=300) as server:
         image = next((small_data / "Seen" / "testset" / "egocentric").glob("*/*/*.jpg")).read_bytes()
-        req = urllib.request.Request(url + "/v1/affordance?top_k=3", data=image, headers={"content-type": "image/jpeg"})
+        req = urllib.request.Request(f"http://{server.http}/v1/affordance?top_k=3", data=image,
+                                     headers={"content-type": "image/jpeg"})
         answer = json.load(urllib.request.urlopen(req, timeout=60))
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
     assert answer["model"]["name"] == manifest["name"] and len(answer["predictions"]) == 3
     top = answer["predictions"][0]
     assert top["heatmap"]["encoding"] == "png" and top["heatmap"]["data"]
