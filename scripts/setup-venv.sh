@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 VENV=${SEA_VENV:-.venv}
 PY=${PYTHON:-python3}
 stamp="$VENV/.sea-stamp"
-want=$(cat models/requirements-torch.txt models/requirements.txt models/requirements-nodeps.txt models/constraints.txt | sha256sum | cut -d' ' -f1)
+want=$(cat models/requirements-torch.txt models/requirements.txt models/requirements-nodeps.txt models/constraints.txt models/pyproject.toml | sha256sum | cut -d' ' -f1)
 if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" ]]; then
   exit 0
 fi

@@ -156,7 +156,7 @@ pub fn stats(map: &[f32], w: usize) -> MapStats {
 /// A rendered heatmap's pixels: the values, or their 8-bit quantisation (for PNG).
 #[derive(Debug, Clone, PartialEq)]
 pub enum MapPixels {
-    Values(Vec<f32>),
+    Raw(Vec<f32>),
     Gray8(Vec<u8>),
 }
 
@@ -266,7 +266,7 @@ pub fn render(
     let pixels = if gray8 {
         MapPixels::Gray8(gray)
     } else {
-        MapPixels::Values(values)
+        MapPixels::Raw(values)
     };
     (pixels, acc.finish(w, h))
 }
@@ -418,7 +418,7 @@ mod tests {
                 let mut want = upsample(&g, gw, gh, w, h);
                 normalise_threshold(&mut want, threshold);
                 let want_stats = stats(&want, w);
-                let (MapPixels::Values(got), got_stats) =
+                let (MapPixels::Raw(got), got_stats) =
                     render(&g, gw, gh, w, h, threshold, false)
                 else {
                     panic!("values asked for")

@@ -24,7 +24,7 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
             std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
         let options = PredictOptions {
             top_k: args.top_k,
-            heatmap: HeatmapFormat::Values,
+            heatmap: HeatmapFormat::Raw,
             ..Default::default()
         };
         let req = PredictRequest {
@@ -38,7 +38,7 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
             .await
             .with_context(|| format!("{}", path.display()))?;
         let top = pred.predictions.first().and_then(|p| p.heatmap.as_ref());
-        if let (Some(dir), Some(HeatmapData::Values(heat))) = (&args.overlay, top.map(|h| &h.data))
+        if let (Some(dir), Some(HeatmapData::Raw(heat))) = (&args.overlay, top.map(|h| &h.data))
         {
             let img = crate::imaging::decode(&bytes, engine.limits())?.to_rgb8();
             let out = dir.join(format!(

@@ -1,4 +1,4 @@
-"""KLD / SIM / NSS by hand on tiny maps (shared/agd20k/README.md definitions)."""
+"""KLD / SIM / NSS by hand on tiny maps (docs/evaluation.md definitions)."""
 
 import math
 

@@ -76,7 +76,7 @@ def test_layout_and_splits_follow_agd20k(small_data):
 def test_labels_are_real_agd20k_names():
     import pathlib
 
-    # A copy of shared/agd20k/vocabulary.json (AGD20K's public label lists).
+    # AGD20K's public label lists (sources: docs/evaluation.md).
     v = json.loads((pathlib.Path(synth.__file__).parent / "agd20k_vocabulary.json").read_text())
     assert set(world.ACTIONS) <= set(v["seen_actions"])
     assert set(world.OBJECT_NAMES) <= set(v["objects"])

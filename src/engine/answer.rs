@@ -52,7 +52,7 @@ pub fn answer(
             scale,
             data: match pixels {
                 MapPixels::Gray8(px) => HeatmapData::Png(pp::png_gray8(&px, w, h)),
-                MapPixels::Values(v) => HeatmapData::Values(v),
+                MapPixels::Raw(v) => HeatmapData::Raw(v),
             },
             peak: s.peak,
             bbox: s.bbox,

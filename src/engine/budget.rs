@@ -104,7 +104,7 @@ impl MemoryBudget {
 
 /// Bytes per heatmap pixel as answered: float32 values (4), their little-endian copy (4),
 /// base64 (16/3) and the JSON body holding it, up to twice that while it grows (32/3).
-pub const VALUES_BYTES_PER_PIXEL: u64 = 24;
+pub const RAW_BYTES_PER_PIXEL: u64 = 24;
 /// The same for PNG: the 8-bit map and its PNG (at most 1 + 1), base64 (4/3), JSON (8/3).
 pub const PNG_BYTES_PER_PIXEL: u64 = 6;
 
@@ -119,7 +119,7 @@ pub fn request_bytes(
     text_query: bool,
 ) -> u64 {
     let per_heatmap = match format {
-        HeatmapFormat::Values => heatmap * VALUES_BYTES_PER_PIXEL,
+        HeatmapFormat::Raw => heatmap * RAW_BYTES_PER_PIXEL,
         HeatmapFormat::Png => heatmap * PNG_BYTES_PER_PIXEL,
         HeatmapFormat::None => 0,
     };
@@ -183,7 +183,7 @@ mod tests {
         let fhd = 1920 * 1080;
         let png = request_bytes(fhd, fhd, HeatmapFormat::Png, HeatmapScope::Top1, 5, false);
         assert_eq!(png, fhd * 9 + fhd * 6);
-        let all = request_bytes(fhd, fhd, HeatmapFormat::Values, HeatmapScope::All, 10, true);
+        let all = request_bytes(fhd, fhd, HeatmapFormat::Raw, HeatmapScope::All, 10, true);
         assert_eq!(all, fhd * 9 + 11 * fhd * 24);
     }
 }

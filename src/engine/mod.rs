@@ -41,8 +41,8 @@ pub enum HeatmapFormat {
     /// An 8-bit grayscale PNG (encoded on the blocking pool).
     #[default]
     Png,
-    /// The float values, row-major.
-    Values,
+    /// The raw float values, row-major (the wire's `raw` / `RAW_F32`).
+    Raw,
     /// No heatmap.
     None,
 }
@@ -191,8 +191,8 @@ pub struct PredictRequest {
 /// A heatmap's pixels.
 #[derive(Debug, Clone)]
 pub enum HeatmapData {
-    /// Values in [0, 1] after min-max and β, row-major.
-    Values(Vec<f32>),
+    /// Raw values in [0, 1] after min-max and β, row-major.
+    Raw(Vec<f32>),
     /// The values quantised to an 8-bit grayscale PNG.
     Png(Vec<u8>),
 }

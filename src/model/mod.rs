@@ -291,7 +291,7 @@ impl ModelSpec {
         threshold: f32,
     ) -> Vec<f32> {
         match self.render_heatmap(patch_embeds, text, (width, height), threshold, false) {
-            (pp::MapPixels::Values(v), _) => v,
+            (pp::MapPixels::Raw(v), _) => v,
             (pp::MapPixels::Gray8(_), _) => unreachable!("values were asked for"),
         }
     }

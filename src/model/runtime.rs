@@ -1,7 +1,7 @@
 //! ONNX Runtime as an explicit value: the shared library (`ort` with `load-dynamic`), its
 //! process-wide environment and the execution provider sessions are built with (CPU, CUDA
-//! or TensorRT; a new provider is one [`Device`] variant and one arm in
-//! [`Runtime::providers`]). A requested GPU provider the library lacks is an error naming
+//! or TensorRT; a new provider is one [`Device`] variant with an arm in each of
+//! [`Device::name`], `DeviceChoice::from_str`, `providers` and `check_provider`). A requested GPU provider the library lacks is an error naming
 //! the library and the providers it has — never a silent fall back to the CPU; only
 //! `--device auto` falls back, and says so.
 //!

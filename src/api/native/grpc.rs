@@ -52,7 +52,7 @@ impl AffordanceService {
 pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaError> {
     let heatmap = match pb::HeatmapEncoding::try_from(r.heatmap) {
         Ok(pb::HeatmapEncoding::Png) => HeatmapFormat::Png,
-        Ok(pb::HeatmapEncoding::RawF32) => HeatmapFormat::Values,
+        Ok(pb::HeatmapEncoding::RawF32) => HeatmapFormat::Raw,
         Ok(pb::HeatmapEncoding::None) => HeatmapFormat::None,
         Err(_) => {
             return Err(SeaError::BadOptions(format!(
@@ -234,7 +234,7 @@ fn stamp(
 fn heatmap_data(data: HeatmapData) -> (pb::HeatmapEncoding, Vec<u8>) {
     match data {
         HeatmapData::Png(png) => (pb::HeatmapEncoding::Png, png),
-        HeatmapData::Values(v) => (pb::HeatmapEncoding::RawF32, f32_le_bytes(&v)),
+        HeatmapData::Raw(v) => (pb::HeatmapEncoding::RawF32, f32_le_bytes(&v)),
     }
 }
 

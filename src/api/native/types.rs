@@ -267,7 +267,7 @@ impl AffordanceOptions {
             threshold: self.threshold,
             heatmap: match self.heatmap.unwrap_or_default() {
                 HeatmapEncoding::Png => HeatmapFormat::Png,
-                HeatmapEncoding::Raw => HeatmapFormat::Values,
+                HeatmapEncoding::Raw => HeatmapFormat::Raw,
                 HeatmapEncoding::None => HeatmapFormat::None,
             },
             heatmaps: match self.heatmaps.unwrap_or_default() {
@@ -411,7 +411,7 @@ impl From<Heatmap> for HeatmapJson {
     fn from(h: Heatmap) -> Self {
         let (encoding, data) = match &h.data {
             HeatmapData::Png(png) => (HeatmapEncoding::Png, B64.encode(png)),
-            HeatmapData::Values(v) => (HeatmapEncoding::Raw, B64.encode(f32_le_bytes(v))),
+            HeatmapData::Raw(v) => (HeatmapEncoding::Raw, B64.encode(f32_le_bytes(v))),
         };
         HeatmapJson {
             width: h.width,

@@ -194,7 +194,7 @@ pub struct RequestParams {
 /// `binary_data_output`, `priority`, ...) are left to the protocol layer.
 pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result<RequestParams> {
     let mut o = PredictOptions {
-        heatmap: HeatmapFormat::Values,
+        heatmap: HeatmapFormat::Raw,
         heatmaps: HeatmapScope::Top1,
         ..PredictOptions::default()
     };
@@ -486,7 +486,7 @@ pub async fn infer(
                             false => p.predictions.first().and_then(|x| x.heatmap.as_ref()),
                         };
                         match map.map(|m| &m.data) {
-                            Some(HeatmapData::Values(v)) => v.as_slice(),
+                            Some(HeatmapData::Raw(v)) => v.as_slice(),
                             _ => &[],
                         }
                         .iter()
