@@ -125,6 +125,23 @@ def test_grpc_client(server):
     assert c.is_server_ready()
 
 
+def test_every_listed_output_can_be_requested(server):
+    """Generic OIP tools ask for every output the metadata lists: without a `text` parameter
+    `query_heatmap` comes back empty ([B, 0, 0]), on both transports, and the rest as usual."""
+    http, grpc_addr = server
+    hc, gc = thttp.InferenceServerClient(url=http), GrpcClient(grpc_addr)
+    names = [o["name"] for o in hc.get_model_metadata(MODEL)["outputs"]]
+    assert "query_heatmap" in names
+    assert next(o for o in hc.get_model_metadata(MODEL)["outputs"] if o["name"] == "query_heatmap")["shape"] == [-1, -1, -1]
+    for client, mod in ((hc, thttp), (gc, tgrpc)):
+        inp = mod.InferInput("image", [2], "BYTES")
+        inp.set_data_from_numpy(np.array(images(), dtype=np.object_))
+        r = client.infer(MODEL, [inp], outputs=[mod.InferRequestedOutput(n) for n in names], parameters={"top_k": 3})
+        assert r.as_numpy("query_heatmap").shape == (2, 0, 0), mod.__name__
+        assert r.as_numpy("heatmap").shape == (2, 128, 128), mod.__name__
+        assert r.as_numpy("captions").shape == (2, 3), mod.__name__
+
+
 @pytest.fixture(scope="module")
 def repository_server(sea_serve_binary, tmp_path_factory):
     """`--model-control explicit` over a repository of two copies of sea-tiny, alpha loaded."""
