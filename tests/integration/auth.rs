@@ -225,19 +225,7 @@ async fn api_key_guards_every_grpc_inference_call() {
     let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::new(
         common::channel(server.grpc_addr).await,
     );
-    let mut raw = (img.len() as u32).to_le_bytes().to_vec();
-    raw.extend_from_slice(&img);
-    let infer = || oip::ModelInferRequest {
-        model_name: "sea-tiny".into(),
-        inputs: vec![oip::model_infer_request::InferInputTensor {
-            name: "image".into(),
-            datatype: "BYTES".into(),
-            shape: vec![1],
-            ..Default::default()
-        }],
-        raw_input_contents: vec![raw.clone()],
-        ..Default::default()
-    };
+    let infer = || common::oip_grpc_request(&img);
     for auth in REFUSED {
         let e = o.model_infer(with_key(infer(), auth)).await.unwrap_err();
         assert_eq!(e.code(), Code::Unauthenticated, "ModelInfer, {auth:?}: {e}");

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use image::{DynamicImage, ImageFormat, Rgb, RgbImage};
+use sea_serve::api::oip::grpc::pb as oip;
 use sea_serve::config::{Cli, Command, ServeArgs};
 use sea_serve::server::Server;
 
@@ -244,6 +245,23 @@ pub fn status_mib(pid: u32, field: &str) -> f64 {
     kb / 1024.0
 }
 
+/// An OIP gRPC infer request of sea-tiny with one encoded image (Triton's raw form).
+pub fn oip_grpc_request(img: &[u8]) -> oip::ModelInferRequest {
+    let mut raw = (img.len() as u32).to_le_bytes().to_vec();
+    raw.extend_from_slice(img);
+    oip::ModelInferRequest {
+        model_name: "sea-tiny".into(),
+        inputs: vec![oip::model_infer_request::InferInputTensor {
+            name: "image".into(),
+            datatype: "BYTES".into(),
+            shape: vec![1],
+            ..Default::default()
+        }],
+        raw_input_contents: vec![raw],
+        ..Default::default()
+    }
+}
+
 /// The largest difference between two float slices of the same length.
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
@@ -425,6 +443,22 @@ pub async fn index(
         .collect()
 }
 
+/// `sea-serve serve` from the repository root on port 0 (HTTP and gRPC), without spinning;
+/// the caller adds its flags.
+pub fn serve_command() -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_sea-serve"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args([
+            "serve",
+            "--http-addr",
+            "127.0.0.1:0",
+            "--grpc-addr",
+            "127.0.0.1:0",
+        ])
+        .args(SPIN_OFF);
+    c
+}
+
 /// A `sea-serve serve` process on ports it picks itself (`127.0.0.1:0`, read back from its
 /// JSON log: no race with other tests for a free port), killed when dropped. Its whole log is
 /// kept and printed when the test fails; every wait fails at once, with that log, when the
@@ -459,17 +493,8 @@ impl Spawned {
     /// [`Spawned::serve`] with extra environment variables.
     pub fn command(args: &[&str], env: &[(&str, &str)]) -> Spawned {
         use std::io::BufRead;
-        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_sea-serve"))
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .args([
-                "serve",
-                "--http-addr",
-                "127.0.0.1:0",
-                "--grpc-addr",
-                "127.0.0.1:0",
-            ])
+        let mut child = serve_command()
             .args(["--log-format", "json"])
-            .args(SPIN_OFF)
             .args(args)
             .envs(env.iter().copied())
             .stderr(std::process::Stdio::piped())

@@ -23,22 +23,6 @@ fn oip_json(img: &[u8], params: serde_json::Value) -> serde_json::Value {
         "inputs": [{"name": "image", "shape": [1], "datatype": "BYTES", "data": [b64]}]})
 }
 
-fn oip_grpc_request(img: &[u8]) -> oip::ModelInferRequest {
-    let mut raw = (img.len() as u32).to_le_bytes().to_vec();
-    raw.extend_from_slice(img);
-    oip::ModelInferRequest {
-        model_name: "sea-tiny".into(),
-        inputs: vec![oip::model_infer_request::InferInputTensor {
-            name: "image".into(),
-            datatype: "BYTES".into(),
-            shape: vec![1],
-            ..Default::default()
-        }],
-        raw_input_contents: vec![raw],
-        ..Default::default()
-    }
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_default_deadline_applies_on_all_five_paths() {
     let mut args = SLOW_BATCHES.to_vec();
@@ -88,7 +72,10 @@ async fn the_default_deadline_applies_on_all_five_paths() {
     let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::new(
         common::channel(grpc).await,
     );
-    let e = o.model_infer(oip_grpc_request(&img)).await.unwrap_err();
+    let e = o
+        .model_infer(common::oip_grpc_request(&img))
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), Code::DeadlineExceeded, "OIP gRPC: {e}");
 
     // One metrics layer per transport counts all of it, streams included (with latency).
@@ -149,7 +136,7 @@ async fn client_deadlines_reach_the_engine_on_oip() {
     let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::new(
         common::channel(format!("http://{}", server.grpc_addr)).await,
     );
-    let mut req = tonic::Request::new(oip_grpc_request(&img));
+    let mut req = tonic::Request::new(common::oip_grpc_request(&img));
     req.set_timeout(Duration::from_millis(300));
     let e = o.model_infer(req).await.unwrap_err();
     assert_eq!(e.code(), Code::DeadlineExceeded, "grpc-timeout on OIP: {e}");

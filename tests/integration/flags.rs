@@ -223,16 +223,7 @@ async fn tls_on_oip_rest_oip_grpc_and_the_admin_listener() {
 /// `common::WAIT`; killed and failed otherwise): its exit status and stderr.
 fn exit_of(flags: &[&str]) -> (std::process::ExitStatus, String) {
     use std::io::Read;
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_sea-serve"))
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args([
-            "serve",
-            "--http-addr",
-            "127.0.0.1:0",
-            "--grpc-addr",
-            "127.0.0.1:0",
-        ])
-        .args(common::SPIN_OFF)
+    let mut child = common::serve_command()
         .args(flags)
         .stdin(std::process::Stdio::null())
         .stdout(std::process::Stdio::null())

@@ -359,24 +359,14 @@ async fn grpc_answers_hold_their_memory_until_the_client_has_read_them() {
         heatmap_size: "1920x1080".into(),
         ..Default::default()
     };
-    let mut raw = (image.len() as u32).to_le_bytes().to_vec();
-    raw.extend_from_slice(&image);
     let size = oip::InferParameter {
         parameter_choice: Some(oip::infer_parameter::ParameterChoice::StringParam(
             "1920x1080".into(),
         )),
     };
     let infer = oip::ModelInferRequest {
-        model_name: "sea-tiny".into(),
-        inputs: vec![oip::model_infer_request::InferInputTensor {
-            name: "image".into(),
-            datatype: "BYTES".into(),
-            shape: vec![1],
-            ..Default::default()
-        }],
         parameters: [("heatmap_size".to_string(), size)].into(),
-        raw_input_contents: vec![raw],
-        ..Default::default()
+        ..common::oip_grpc_request(&image)
     };
     // One raw 1080p map, one FP32 [1, 1080, 1920] tensor: 8 MB each (under the 16 MiB
     // message limit), far over the stream's window.
