@@ -60,7 +60,7 @@ pub struct Metrics {
     /// `sea_memory_budget_bytes`: the budget for request data (`--memory-budget-mb`).
     pub memory_budget: IntGauge,
     /// `sea_memory_reserved_bytes`: what requests hold of it now, until their answers are
-    /// sent (set when scraped).
+    /// sent (a stream frame's, until its answer message is built; set when scraped).
     pub memory_reserved: IntGauge,
     /// `sea_connections{listener}`: open connections.
     pub connections: IntGaugeVec,
