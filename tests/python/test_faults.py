@@ -49,8 +49,9 @@ def faulty(sea_serve_binary, tmp_path_factory):
     bundle = tmp_path_factory.mktemp("faulty") / "bundle"
     shutil.copytree(BUNDLE, bundle)
     fail_on_batches(bundle)
-    # Batches wait 400 ms for a second image, so two requests sent together share one.
-    with Server(sea_serve_binary, "--max-batch-size", "4", "--max-queue-delay-us", "400000", bundle=bundle) as server:
+    # A batch closes when it holds two images, or 5 s after its first: two requests sent
+    # together share one however loaded the machine (a lone request waits the 5 s).
+    with Server(sea_serve_binary, "--max-batch-size", "2", "--max-queue-delay-us", "5000000", bundle=bundle) as server:
         yield bundle, server.http
 
 
