@@ -418,8 +418,7 @@ mod tests {
                 let mut want = upsample(&g, gw, gh, w, h);
                 normalise_threshold(&mut want, threshold);
                 let want_stats = stats(&want, w);
-                let (MapPixels::Raw(got), got_stats) =
-                    render(&g, gw, gh, w, h, threshold, false)
+                let (MapPixels::Raw(got), got_stats) = render(&g, gw, gh, w, h, threshold, false)
                 else {
                     panic!("values asked for")
                 };

@@ -38,8 +38,7 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
             .await
             .with_context(|| format!("{}", path.display()))?;
         let top = pred.predictions.first().and_then(|p| p.heatmap.as_ref());
-        if let (Some(dir), Some(HeatmapData::Raw(heat))) = (&args.overlay, top.map(|h| &h.data))
-        {
+        if let (Some(dir), Some(HeatmapData::Raw(heat))) = (&args.overlay, top.map(|h| &h.data)) {
             let img = crate::imaging::decode(&bytes, engine.limits())?.to_rgb8();
             let out = dir.join(format!(
                 "{}.overlay.png",
