@@ -131,6 +131,11 @@ impl AppState {
         self.changed();
     }
 
+    /// The start-up models are warm (readiness may still wait for required ones).
+    pub fn is_started(&self) -> bool {
+        self.started.load(Ordering::SeqCst)
+    }
+
     /// Shutting down: no new predictions.
     pub fn is_draining(&self) -> bool {
         self.draining.load(Ordering::SeqCst)

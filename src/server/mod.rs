@@ -320,10 +320,10 @@ async fn serve(args: &ServeArgs, mut signals: signals::Signals) -> anyhow::Resul
                     return Err(e);
                 }
             },
+            // Reloadable as soon as the models are warm (and readiness says so), which may
+            // be a moment before this loop sees the load task end.
             signal = signals.next() => match signal {
-                signals::Received::Hangup => tracing::warn!(
-                    "SIGHUP before the start-up models are loaded: refused (the load in progress reads them from disk)"
-                ),
+                signals::Received::Hangup => signals::reload(&server.state).await,
                 signals::Received::Shutdown => return server.shutdown(drain).await,
             },
         }

@@ -59,23 +59,33 @@ impl Signals {
 
     /// Serves SIGHUP as "reload the models from disk" until SIGTERM / SIGINT arrives.
     pub async fn reload_on_hangup_until_shutdown(&mut self, state: &AppState) {
-        loop {
-            match self.next().await {
-                Received::Shutdown => return,
-                Received::Hangup => match state.reload(None, None).await {
-                    Ok(models) => {
-                        let names: Vec<String> = models
-                            .iter()
-                            .map(|m| format!("{} {}", m.name, m.version))
-                            .collect();
-                        tracing::info!(models = ?names, "SIGHUP: reloaded");
-                    }
-                    Err(e) => {
-                        tracing::error!(error = %e, "SIGHUP: reload failed; the previous versions keep serving")
-                    }
-                },
-            }
+        while self.next().await == Received::Hangup {
+            reload(state).await;
         }
+    }
+}
+
+/// SIGHUP: reloads every model from disk, or refuses while the start-up models are still
+/// loading (that load reads them from disk anyway); either way it is logged.
+pub async fn reload(state: &AppState) {
+    if !state.is_started() {
+        tracing::warn!(
+            "SIGHUP before the start-up models are loaded: refused (the load in progress reads them from disk)"
+        );
+        return;
+    }
+    match state.reload(None, None).await {
+        Ok(models) => {
+            let names: Vec<String> = models
+                .iter()
+                .map(|m| format!("{} {}", m.name, m.version))
+                .collect();
+            tracing::info!(models = ?names, "SIGHUP: reloaded");
+        }
+        Err(e) => tracing::error!(
+            error = %e,
+            "SIGHUP: reload failed; the previous versions keep serving"
+        ),
     }
 }
 

@@ -206,15 +206,22 @@ fn serve(bundle: &std::path::Path) -> common::Spawned {
     server
 }
 
-/// Sends SIGHUP and waits for the reload it starts to be logged as done (or refused):
-/// the log line.
+/// Sends SIGHUP to a ready server and waits for the reload it starts to be logged as done
+/// (or failed): the log line. Once the server is ready a SIGHUP is never refused (it was when
+/// it arrived between readiness and the start-up task's end).
 fn reload(server: &common::Spawned) -> serde_json::Value {
     let from = server.log_len();
     server.signal(libc::SIGHUP);
-    server.wait_log(from, "the SIGHUP reload", |v| {
+    let line = server.wait_log(from, "the SIGHUP reload", |v| {
         let m = v["fields"]["message"].as_str().unwrap_or("");
-        m.starts_with("SIGHUP: reload")
-    })
+        m.starts_with("SIGHUP")
+    });
+    let message = line["fields"]["message"].as_str().unwrap();
+    assert!(
+        message.starts_with("SIGHUP: reload"),
+        "a ready server refused SIGHUP: {line}"
+    );
+    line
 }
 
 /// SIGTERM, then the exit status must be a success.
