@@ -30,6 +30,21 @@ async fn native(server: &common::Spawned) -> AffordanceClient<tonic::transport::
     AffordanceClient::new(common::channel(format!("127.0.0.1:{}", server.grpc)).await)
 }
 
+/// Sends `frames` on one PredictStream and collects every answer (each must be a message,
+/// not a failed call).
+async fn answers_of(
+    g: &mut AffordanceClient<tonic::transport::Channel>,
+    frames: Vec<pb::PredictRequest>,
+) -> Vec<pb::PredictResponse> {
+    g.predict_stream(tokio_stream::iter(frames))
+        .await
+        .unwrap()
+        .into_inner()
+        .map(|r| r.unwrap())
+        .collect()
+        .await
+}
+
 /// An OIP gRPC client of a spawned server.
 async fn oip_client(
     server: &common::Spawned,
@@ -590,14 +605,7 @@ async fn raw_frames_on_predict_stream_and_bgra8_on_http_and_predict() {
         frame(3, Some(raw(pb::PixelFormat::Rgb8, 0, vec![0; 10])), vec![]),
         frame(4, None, common::golden_image()),
     ];
-    let answers: Vec<pb::PredictResponse> = g
-        .predict_stream(tokio_stream::iter(frames))
-        .await
-        .unwrap()
-        .into_inner()
-        .map(|r| r.unwrap())
-        .collect()
-        .await;
+    let answers = answers_of(&mut g, frames).await;
     assert_eq!(
         answers.iter().map(|r| r.frame_id).collect::<Vec<_>>(),
         [1, 2, 3, 4]
@@ -731,14 +739,7 @@ async fn predict_stream_freshness_max_age_ms_and_latest_only() {
         max_age_ms: 100,
         ..frame(1)
     };
-    let answers: Vec<pb::PredictResponse> = g
-        .predict_stream(tokio_stream::iter(vec![old]))
-        .await
-        .unwrap()
-        .into_inner()
-        .map(|r| r.unwrap())
-        .collect()
-        .await;
+    let answers = answers_of(&mut g, vec![old]).await;
     assert_eq!(answers.len(), 1);
     assert_eq!(code(&answers[0]).as_deref(), Some("stale"), "{answers:?}");
     let message = &answers[0].error.as_ref().unwrap().message;
@@ -751,14 +752,7 @@ async fn predict_stream_freshness_max_age_ms_and_latest_only() {
         max_age_ms: 1000,
         ..frame(2)
     };
-    let answers: Vec<pb::PredictResponse> = g
-        .predict_stream(tokio_stream::iter(vec![waits]))
-        .await
-        .unwrap()
-        .into_inner()
-        .map(|r| r.unwrap())
-        .collect()
-        .await;
+    let answers = answers_of(&mut g, vec![waits]).await;
     assert_eq!(code(&answers[0]).as_deref(), Some("stale"), "{answers:?}");
 
     // latest_only: frame 4 supersedes frame 3, sent once frame 3 is past its arrival check
@@ -795,14 +789,7 @@ async fn predict_stream_freshness_max_age_ms_and_latest_only() {
 
     // Without latest_only the same two frames are both computed, together (frame 6 is read
     // well within the 5 s that frame 5 waits for company).
-    let answers: Vec<pb::PredictResponse> = g
-        .predict_stream(tokio_stream::iter(vec![frame(5), frame(6)]))
-        .await
-        .unwrap()
-        .into_inner()
-        .map(|r| r.unwrap())
-        .collect()
-        .await;
+    let answers = answers_of(&mut g, vec![frame(5), frame(6)]).await;
     assert!(answers.iter().all(|r| r.error.is_none()), "{answers:?}");
     assert_eq!(answers[1].batch_size, 2, "{answers:?}");
 
