@@ -85,13 +85,13 @@ fn ranked(r: &pb::PredictResponse) -> Vec<(String, f64)> {
         .collect()
 }
 
-/// `got` ranks the same captions as `want` with the same scores (a JSON float comes back
-/// within an ulp: serde_json's default parser is not exact).
+/// `got` ranks the same captions as `want` with the same scores, to float32 precision (gRPC
+/// carries scores as float32, JSON as float64).
 fn assert_same(got: &[(String, f64)], want: &[(String, f64)], what: &str) {
     assert_eq!(got.len(), want.len(), "{what}: {got:?} vs {want:?}");
     for ((gc, gs), (wc, ws)) in got.iter().zip(want) {
         assert_eq!(gc, wc, "{what}");
-        assert!((gs - ws).abs() < 1e-12, "{what}: {gs} vs {ws}");
+        assert!((gs - ws).abs() < 1e-6, "{what}: {gs} vs {ws}");
     }
 }
 
