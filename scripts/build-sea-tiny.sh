@@ -10,7 +10,7 @@ cd "$(dirname "$0")/../models"
 PY=../.venv/bin/python
 DATA=data/synth-agd20k
 B=build
-if ! grep -qs 'synth-agd20k/2' $DATA/README.txt; then
+if ! grep -qs 'synth-agd20k/3' $DATA/README.txt; then
   rm -rf $DATA
   $PY -m sea.synth --out $DATA
 fi

@@ -6,6 +6,9 @@
     <root>/<Seen|Unseen>/captions.json        (optional SEA captions; templates otherwise)
     <root>/<Seen|Unseen>/trainset/GT/...      (optional training masks; synthetic data has them)
     <root>/Seen/valset/{egocentric,GT}/...     (optional validation set, the test set's layout)
+    <root>/<split>/<testset|valset>/masks/{object,part}/<action>/<object>/<stem>.png
+                                               (optional oracle maps; synthetic data has them)
+    <root>/<split>/parts.json                  (optional: the part each pair touches)
 
 The vocabulary (actions, objects, pairs) is the training set's only, as AGD20K's protocol has
 it: on the Unseen split the test objects are not in it.
@@ -32,6 +35,7 @@ class Sample:
     obj: str
     gt: Path | None = None
     captions: list[str] = field(default_factory=list)
+    masks: dict[str, Path] = field(default_factory=dict)  # "object"/"part" oracle maps (test only)
 
 
 def _scan(folder: Path, gt_root: Path | None) -> list[Sample]:
@@ -61,6 +65,7 @@ class Split:
     actions: list[str]
     objects: list[str]
     pairs: list[tuple[str, str]]
+    parts: dict[tuple[str, str], str] = field(default_factory=dict)  # pair -> touched part, if known
 
 
 def load_split(root: Path, name: str, test_subset: str = "testset") -> Split:
@@ -72,6 +77,11 @@ def load_split(root: Path, name: str, test_subset: str = "testset") -> Split:
     train_ego = _scan(base / "trainset" / "egocentric", base / "trainset" / "GT")
     train_exo = _scan(base / "trainset" / "exocentric", None)
     test = _scan(base / test_subset / "egocentric", base / test_subset / "GT")
+    for s in test:
+        for kind in ("object", "part"):
+            m = base / test_subset / "masks" / kind / s.action / s.obj / f"{s.path.stem}.png"
+            if m.exists():
+                s.masks[kind] = m
     caps_file = base / "captions.json"
     if caps_file.exists():
         caps = {e["image"]: e["captions"] for e in json.loads(caps_file.read_text())["images"]}
@@ -81,7 +91,11 @@ def load_split(root: Path, name: str, test_subset: str = "testset") -> Split:
     actions = sorted({s.action for s in train})
     objects = sorted({s.obj for s in train})
     pairs = sorted({(s.action, s.obj) for s in train})
-    return Split(Path(root), name, train_ego, train_exo, test, actions, objects, pairs)
+    parts_file = base / "parts.json"
+    parts = {}
+    if parts_file.exists():
+        parts = {tuple(k.split("/", 1)): v for k, v in json.loads(parts_file.read_text())["pairs"].items()}
+    return Split(Path(root), name, train_ego, train_exo, test, actions, objects, pairs, parts)
 
 
 def load_image(path: Path, size: int) -> np.ndarray:

@@ -6,8 +6,13 @@ Reports KLD / SIM / NSS of the map of the model's own top-1 (action, object) pre
 (SEA's protocol), of the ground-truth pair's map when the model knows the pair, of the map of
 the best-ranked pair with the ground-truth action (LOCATE's protocol: the action is given;
 on Unseen the only one, as the test objects are not in the vocabulary), T_a@1/5 and T_o@1/5
-(rankings of the action and object heads), and a centre-Gaussian baseline map's scores.
-Maps are compared before the β threshold (continuous maps, as the field scores them).
+(rankings of the action and object heads), and baselines that tell chance from localisation:
+a uniform map, the centre Gaussian, and (where the split has them) the object-mask and
+part-mask oracles. Part discrimination (where the split has `parts.json`): on images of
+objects with actions on different parts, how often the map of the ground-truth action scores
+a lower KLD against the GT than the map of another of the object's actions on another part
+(chance 0.5). Maps are compared before the β threshold (continuous maps, as the field scores
+them).
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ def evaluate(bundle: Bundle, data: Path, split: str, batch: int = 32, limit: int
             m = np.where(m >= beta, m, 0.0)
         return metrics.heatmap_metrics(m, gt)
 
+    uniform = metrics.uniform()
     rows = []
     for start in range(0, len(test), batch):
         chunk = test[start:start + batch]
@@ -56,15 +62,35 @@ def evaluate(bundle: Bundle, data: Path, split: str, batch: int = 32, limit: int
             scores = predict.pair_scores(la[i], lo[i], bundle.pair_index)
             best = predict.top_k(scores, 1)[0]
             gt = load_gt(s.gt, metrics.SIZE)
+
+            def pair_of(action):
+                """The map a robot gets for `action` on this object: the pair if known, else the
+                best-ranked pair with the action (None when no pair has it)."""
+                if (action, s.obj) in bundle.pair_lookup:
+                    return bundle.pair_lookup[(action, s.obj)]
+                return max(by_action[action], key=lambda j: (scores[j], -j)) if by_action.get(action) else None
+
             row = {"image": str(s.path), "action": s.action, "object": s.obj,
                    "pred_action": bundle.pairs[best][0], "pred_object": bundle.pairs[best][1],
                    **{f"top1_{k}": v for k, v in score_map(patches[i], best, gt).items()},
+                   **{f"uniform_{k}": v for k, v in metrics.heatmap_metrics(uniform, gt).items()},
                    **{f"centre_{k}": v for k, v in metrics.heatmap_metrics(centre, gt).items()}}
+            for kind, path in sorted(s.masks.items()):
+                row.update({f"{kind}_mask_{k}": v for k, v in metrics.heatmap_metrics(load_gt(path, metrics.SIZE), gt).items()})
             if (s.action, s.obj) in bundle.pair_lookup:
                 row.update({f"gt_{k}": v for k, v in score_map(patches[i], bundle.pair_lookup[(s.action, s.obj)], gt).items()})
             if by_action.get(s.action):
                 act = max(by_action[s.action], key=lambda j: (scores[j], -j))
                 row.update({f"action_{k}": v for k, v in score_map(patches[i], act, gt).items()})
+            rivals = [a for (a, o), part in sp.parts.items()
+                      if o == s.obj and a != s.action and part != sp.parts.get((s.action, s.obj))]
+            own = pair_of(s.action)
+            if rivals and own is not None:
+                kld_own = score_map(patches[i], own, gt)["KLD"]
+                wins = [metrics.win(kld_own, score_map(patches[i], j, gt)["KLD"])
+                        for j in (pair_of(a) for a in rivals) if j is not None]
+                if wins:
+                    row["part_discrimination"] = float(np.mean(wins))
             ra = [actions[j] for j in np.argsort(-la[i], kind="stable")]
             ro = [objects[j] for j in np.argsort(-lo[i], kind="stable")]
             for k in (1, 5):
@@ -79,9 +105,8 @@ def _mean(rows, key):
     return float(np.mean(vals)) if vals else None
 
 
-KEYS = ["top1_KLD", "top1_SIM", "top1_NSS", "gt_KLD", "gt_SIM", "gt_NSS", "action_KLD", "action_SIM", "action_NSS",
-        "centre_KLD", "centre_SIM", "centre_NSS",
-        "T_a@1", "T_a@5", "T_o@1", "T_o@5"]
+MAPS = ["top1", "gt", "action", "uniform", "centre", "object_mask", "part_mask"]
+KEYS = [f"{m}_{k}" for m in MAPS for k in ("KLD", "SIM", "NSS")] + ["part_discrimination", "T_a@1", "T_a@5", "T_o@1", "T_o@5"]
 
 
 def summarise(rows: list[dict], split: str, data: str) -> dict:
@@ -99,9 +124,12 @@ def format_table(res: dict) -> str:
     lines = [f"{res['split']}: {res['images']} images ({res['data']})",
              f"{'map':<22}{'KLD↓':>8}{'SIM↑':>8}{'NSS↑':>8}"]
     for name, p in (("top-1 prediction", "top1"), ("ground-truth pair", "gt"), ("best pair of GT action", "action"),
-                    ("centre Gaussian", "centre")):
+                    ("uniform", "uniform"), ("centre Gaussian", "centre"), ("object mask (oracle)", "object_mask"),
+                    ("part mask (oracle)", "part_mask")):
         if o[f"{p}_KLD"] is not None:
             lines.append(f"{name:<22}{o[p + '_KLD']:>8.3f}{o[p + '_SIM']:>8.3f}{o[p + '_NSS']:>8.3f}")
+    if o["part_discrimination"] is not None:
+        lines.append(f"part discrimination {100 * o['part_discrimination']:.1f} % (chance 50 %)")
     lines.append(f"T_a@1 {100 * o['T_a@1']:.1f}  T_a@5 {100 * o['T_a@5']:.1f}  T_o@1 {100 * o['T_o@1']:.1f}  T_o@5 {100 * o['T_o@5']:.1f}")
     return "\n".join(lines)
 

@@ -2,9 +2,10 @@
 protocol).
 
 Maps are compared at 224x224. A constant prediction (std 0) has no defined NSS: we score it
-0 (its z-scores are taken as 0); `kld` and `sim` see a positive constant map as uniform, but
-a scored map is min-max scaled first (`to_eval_map`), which turns a constant one into zeros
-(SIM 0, the worst KLD).
+0 (its z-scores are taken as 0); `kld` and `sim` see a positive constant map as uniform (the
+`uniform` baseline is one, passed to them directly). A model's map is min-max scaled first
+(`to_eval_map`), which turns a constant one into zeros (SIM 0, the worst KLD): a model that
+says nothing scores worse than the uniform baseline, not the same.
 """
 
 from __future__ import annotations
@@ -55,6 +56,16 @@ def centre_gaussian(size: int = SIZE, sigma_frac: float = 0.25) -> np.ndarray:
     c = (np.arange(size) + 0.5) - size / 2
     g = np.exp(-(c[None, :] ** 2 + c[:, None] ** 2) / (2 * (sigma_frac * size) ** 2))
     return (g - g.min()) / (g.max() - g.min() + 1e-10)
+
+
+def uniform(size: int = SIZE) -> np.ndarray:
+    """The chance baseline: a constant map (every pixel equally likely)."""
+    return np.ones((size, size))
+
+
+def win(own: float, other: float) -> float:
+    """One part-discrimination comparison of two KLDs: 1 if `own` is lower, 0.5 on a tie."""
+    return 1.0 if own < other else 0.5 if own == other else 0.0
 
 
 def topk_hit(ranked: list, truth, k: int) -> float:

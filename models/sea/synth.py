@@ -4,9 +4,14 @@
 
 Writes exactly AGD20K's layout (`<Seen|Unseen>/trainset/{egocentric,exocentric}/<action>/<object>/*.jpg`,
 `<Seen|Unseen>/testset/{egocentric,GT}/...`) plus `<split>/captions.json` (SEA captions), a
-Seen validation set (`Seen/valset/`, same layout as the test set, for tuning) and, as an
-extension real AGD20K does not have, `trainset/GT/` part masks (only the labelled dense-
-supervision variant uses them).
+Seen validation set (`Seen/valset/`, same layout as the test set, for tuning) and, as
+extensions real AGD20K does not have, `trainset/GT/` part masks (only the labelled dense-
+supervision variant uses them), `<testset|valset>/masks/{object,part}/` (the whole object's
+and the touched part's masks, blurred as the GT is: the evaluation's oracle baselines) and
+`<split>/parts.json` (which part each pair touches: the part-discrimination figure).
+
+Parts of one kind (`world.part_kind`) share a colour family and a texture across objects,
+varied per object, so that what is learnt about a handle can reach an unseen object's handle.
 
 As in AGD20K, egocentric images show the object alone: nothing in them says which of the
 object's actions is meant. Exocentric images add a person's arm and hand touching the action's
@@ -25,10 +30,11 @@ import zlib
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw, ImageFilter
+from PIL import Image, ImageChops, ImageDraw, ImageFilter
 
 from . import world
 
+FORMAT = "synth-agd20k/3"
 SIZES = [(320, 240), (288, 288), (240, 320), (352, 264)]
 TOOLS = {"knife", "scissors", "axe", "hammer", "tennis_racket", "baseball_bat", "toothbrush"}
 SKIN = [(224, 172, 140), (198, 134, 66), (141, 85, 36), (255, 205, 170), (170, 110, 80)]
@@ -77,12 +83,44 @@ def _draw_primitive(draw: ImageDraw.ImageDraw, prim, pose: _Pose, fill, outline=
         raise ValueError(f"unknown primitive {kind}")
 
 
+def _hash_bytes(key: str) -> np.ndarray:
+    return np.frombuffer(zlib.crc32(key.encode()).to_bytes(4, "little"), np.uint8).astype(int)
+
+
 def _part_colour(rng, obj: str, part: str):
-    """The part's typical colour (fixed per object class and part, as real objects have
-    typical colours) with per-image jitter."""
-    base = np.frombuffer(zlib.crc32(f"{obj}/{part}".encode()).to_bytes(4, "little"), np.uint8)[:3].astype(int)
-    base = 40 + base * 175 // 255
-    return tuple(int(v) for v in np.clip(base + rng.integers(-22, 23, 3), 0, 255))
+    """The part's colour: its kind's colour family (`world.part_kind`: a handle looks like a
+    handle on every object), shifted per object class, with per-image jitter."""
+    base = 40 + _hash_bytes(world.part_kind(part))[:3] * 175 // 255
+    shift = _hash_bytes(f"{obj}/{part}")[:3] * 56 // 255 - 28
+    return tuple(int(v) for v in np.clip(base + shift + rng.integers(-22, 23, 3), 0, 255))
+
+
+# A kind's surface texture: plain, stripes (a handle's grip pattern) or dots; fixed per kind.
+TEXTURES = ("plain", "stripes", "dots")
+
+
+def part_texture(part: str) -> str:
+    kind = world.part_kind(part)
+    return "stripes" if kind == "handle" else TEXTURES[int(_hash_bytes(kind + "/texture")[0]) % len(TEXTURES)]
+
+
+def _texture(img: Image.Image, part_mask: Image.Image, pose: "_Pose", texture: str, colour) -> None:
+    """Draws the `texture` pattern (in the object's frame, so it turns with the object) in a darker
+    shade of `colour`, inside `part_mask`."""
+    if texture == "plain":
+        return
+    w, h = img.size
+    pattern = Image.new("L", (w, h), 0)
+    pd = ImageDraw.Draw(pattern)
+    if texture == "stripes":
+        for x in np.arange(-1.2, 1.2, 0.14):
+            pd.polygon(pose([(x, -1.2), (x + 0.05, -1.2), (x + 0.05, 1.2), (x, 1.2)]), fill=255)
+    else:
+        for x in np.arange(-1.1, 1.1, 0.16):
+            for y in np.arange(-1.1, 1.1, 0.16):
+                pd.polygon(pose(_ellipse_pts(x, y, 0.035, 0.035, 8)), fill=255)
+    dark = tuple(int(c * 0.62) for c in colour)
+    img.paste(dark, (0, 0, w, h), ImageChops.multiply(pattern, part_mask))
 
 
 def _background(rng, w, h) -> Image.Image:
@@ -136,9 +174,12 @@ def point_gt(rng, part_mask: np.ndarray, sigma: float) -> np.ndarray:
     return gt / gt.max()
 
 
-def render(rng: np.random.Generator, action: str, obj: str, exo: bool, points: bool = False) -> tuple[Image.Image, np.ndarray]:
+def render(rng: np.random.Generator, action: str, obj: str, exo: bool, points: bool = False,
+           oracles: bool = False):
     """One scene of `action` on `obj`: (RGB image, GT in [0,1]: the touched part's blurred mask,
-    or with `points` blurred points on it)."""
+    or with `points` blurred points on it); with `oracles` also {"object", "part"}: the whole
+    object's and the touched part's masks blurred as the point GT is (the evaluation's oracle
+    baselines; no model reads them)."""
     w, h = SIZES[int(rng.integers(len(SIZES)))]
     img = _background(rng, w, h)
     draw = ImageDraw.Draw(img)
@@ -157,6 +198,7 @@ def render(rng: np.random.Generator, action: str, obj: str, exo: bool, points: b
         for prim in prims:
             _draw_primitive(draw, prim, pose, col)
             _draw_primitive(md, prim, pose, 255)
+        _texture(img, m, pose, part_texture(part), col)
         for other in masks.values():  # later parts occlude earlier ones
             np.minimum(other, 255 - np.asarray(m), out=other)
         masks[part] = np.asarray(m).copy()
@@ -172,12 +214,18 @@ def render(rng: np.random.Generator, action: str, obj: str, exo: bool, points: b
         draw.line([(ex, ey), (hx, hy)], fill=skin, width=max(4, int(0.07 * min(w, h))))
         _hand(draw, rng, form, hx, hy, 0.06 * min(w, h), skin)
 
-    if points:
-        return img, point_gt(rng, part_mask, 0.04 * min(w, h))
-    soft = Image.fromarray(part_mask).filter(ImageFilter.GaussianBlur(0.03 * min(w, h)))
-    gt = np.asarray(soft, np.float32)
-    gt /= max(gt.max(), 1e-6)
-    return img, gt
+    sigma = 0.04 * min(w, h)
+    gt = point_gt(rng, part_mask, sigma) if points else _blur(part_mask, 0.03 * min(w, h))
+    if not oracles:
+        return img, gt
+    whole = np.maximum.reduce(list(masks.values()))
+    return img, gt, {"object": _blur(whole, sigma), "part": _blur(part_mask, sigma)}
+
+
+def _blur(mask: np.ndarray, sigma: float) -> np.ndarray:
+    """A uint8 mask Gaussian-blurred, in [0,1] with max 1."""
+    soft = np.asarray(Image.fromarray(mask).filter(ImageFilter.GaussianBlur(sigma)), np.float32)
+    return soft / max(soft.max(), 1e-6)
 
 
 def captions_for(action: str, obj: str, rng: np.random.Generator) -> list[str]:
@@ -222,21 +270,28 @@ def generate(out: Path, seed: int, train_per_pair: int, exo_per_pair: int, test_
                     for i in range(count):
                         rng = _rng(seed, split, subset, view, action, obj, i)
                         ego = view == "egocentric"
-                        img, gt = render(rng, action, obj, exo=not ego, points=ego and subset != "trainset")
+                        scored = ego and subset != "trainset"
+                        img, gt, *oracle = render(rng, action, obj, exo=not ego, points=scored, oracles=scored)
                         counter[obj] = counter.get(obj, 0) + 1
                         stem = f"{obj}_{counter[obj]:06d}"
                         img.save(folder / f"{stem}.jpg", quality=90)
                         if ego:
-                            gt_dir = out / split / subset / "GT" / action / obj
-                            gt_dir.mkdir(parents=True, exist_ok=True)
-                            Image.fromarray((gt * 255).round().astype(np.uint8)).save(gt_dir / f"{stem}.png")
+                            maps = {"GT": gt, **{f"masks/{k}": v for k, v in (oracle[0] if oracle else {}).items()}}
+                            for name, m in maps.items():
+                                gt_dir = out / split / subset / name / action / obj
+                                gt_dir.mkdir(parents=True, exist_ok=True)
+                                Image.fromarray((m * 255).round().astype(np.uint8)).save(gt_dir / f"{stem}.png")
                             rel = f"{subset}/{view}/{action}/{obj}/{stem}.jpg"
                             captions.append({"image": rel, "action": action, "object": obj,
                                              "captions": captions_for(action, obj, rng)})
         (out / split / "captions.json").write_text(json.dumps({"format": "sea-captions/1", "images": captions}, indent=1))
+        # Which part each pair touches (labels for the part-discrimination figure; no model reads them).
+        parts = {f"{a}/{o}": world.PAIRS[(a, o)] for a, o in sorted({p for sub in SUBSETS for p in world.split_pairs(split, sub)})}
+        (out / split / "parts.json").write_text(json.dumps({"format": "sea-parts/1", "pairs": parts}, indent=1))
     (out / "README.txt").write_text(
         "Synthetic AGD20K-layout data generated by `python -m sea.synth` (sea-serve). Not real images.\n"
-        "format synth-agd20k/2 (no egocentric props, point GT, long-tailed counts)\n"
+        f"format {FORMAT} (no egocentric props, point GT, long-tailed counts, part kinds that look alike\n"
+        "across objects, test object/part masks for oracle baselines)\n"
         f"seed={seed} mean per pair: train={means['train']} exo={means['exo']} test={means['test']} val={means['val']}\n")
 
 

@@ -257,6 +257,19 @@ PAIRS: dict[tuple[str, str], str] = {
     ("carry", "skis"): "skis", ("hold", "skis"): "skis", ("jump", "skis"): "bindings", ("pick_up", "skis"): "skis",
 }
 
+# Part kinds: parts that look alike across objects, as real ones do (a handle looks like a
+# handle: the renderer gives a kind one colour family and texture, varied per object). A part
+# is its own kind unless listed here. What an Unseen model can transfer rests on this.
+PART_KINDS: dict[str, str] = {"handles": "handle", "grip": "handle", "handlebar": "handle",
+                              "blades": "blade", "tines": "blade", "mattress": "seat", "skis": "deck",
+                              "leaves": "leaf"}
+
+
+def part_kind(part: str) -> str:
+    """The kind of a part name ("handles" -> "handle")."""
+    return PART_KINDS.get(part, part)
+
+
 ACTIONS: list[str] = sorted({a for a, _ in PAIRS})
 OBJECT_NAMES: list[str] = sorted(OBJECTS)
 

@@ -27,7 +27,8 @@ def rust_eval(binary: Path, data: Path) -> dict:
 def lossless_split(small_data, tmp_path_factory) -> Path:
     """The synthetic Seen test split with each image stored as a PNG at the model's input size
     (resized once, by PIL): both sides then decode and resize to identical pixels, so the
-    comparison isolates everything after the decoder. GT maps are copied untouched."""
+    comparison isolates everything after the decoder. GT maps, the oracle masks and
+    `parts.json` are copied untouched."""
     size = Bundle(BUNDLE).manifest["preprocess"]["width"]
     src, dst = small_data / "Seen" / "testset", tmp_path_factory.mktemp("lossless") / "Seen" / "testset"
     for img in sorted((src / "egocentric").glob("*/*/*.jpg")):
@@ -36,6 +37,8 @@ def lossless_split(small_data, tmp_path_factory) -> Path:
         with Image.open(img) as im:
             im.convert("RGB").resize((size, size), Image.BILINEAR).save(out)
     shutil.copytree(src / "GT", dst / "GT")
+    shutil.copytree(src / "masks", dst / "masks")
+    shutil.copy(src.parent / "parts.json", dst.parent / "parts.json")
     return dst.parents[1]
 
 
@@ -45,17 +48,23 @@ def test_rust_and_python_agree_to_2e5(sea_serve_binary, lossless_split):
     py = sea_eval.evaluate(Bundle(BUNDLE), lossless_split, "Seen")
     rs = rust_eval(sea_serve_binary, lossless_split)
     assert rs["images"] == py["images"] == 207
-    for k in KEYS:
+    assert sorted(rs["overall"]) == sorted(py["overall"]) == sorted(KEYS)
+    for k in KEYS:  # every key, the baselines, oracles and part discrimination included
+        assert py["overall"][k] is not None and rs["overall"][k] is not None, k
         assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=2e-5), k
     rows = {r["image"]: r for r in rs["rows"]}
     for p in py["rows"]:
         r = rows[p["image"]]
         assert (r["pred_action"], r["pred_object"]) == (p["pred_action"], p["pred_object"])
         for k in KEYS:
-            assert r[k] == pytest.approx(p[k], abs=2e-5), (p["image"], k)
+            assert (k in r) == (k in p), (p["image"], k)
+            if k in p:
+                assert r[k] == pytest.approx(p[k], abs=2e-5), (p["image"], k)
     for a, g in py["per_action"].items():
         for k in KEYS:
-            assert rs["per_action"][a][k] == pytest.approx(g[k], abs=2e-5), (a, k)
+            assert (rs["per_action"][a][k] is None) == (g[k] is None), (a, k)
+            if g[k] is not None:
+                assert rs["per_action"][a][k] == pytest.approx(g[k], abs=2e-5), (a, k)
 
 
 def test_jpeg_split_agrees_within_decoder_differences(sea_serve_binary, small_data):
@@ -65,5 +74,8 @@ def test_jpeg_split_agrees_within_decoder_differences(sea_serve_binary, small_da
     py = sea_eval.evaluate(Bundle(BUNDLE), small_data, "Seen")
     rs = rust_eval(sea_serve_binary, small_data)
     for k in KEYS:
+        if k == "part_discrimination":  # a win flips where two maps' KLDs are close
+            assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=0.02)
+            continue
         tol = 1e-9 if k.startswith("T_") else 0.02 if k.endswith("NSS") else 5e-3
         assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=tol), k

@@ -80,3 +80,35 @@ def test_labels_are_real_agd20k_names():
     v = json.loads((pathlib.Path(synth.__file__).parent / "agd20k_vocabulary.json").read_text())
     assert set(world.ACTIONS) <= set(v["seen_actions"])
     assert set(world.OBJECT_NAMES) <= set(v["objects"])
+
+
+def test_unseen_parts_look_like_parts_seen_in_training():
+    """Unseen transfer is possible in principle: for most Unseen test pairs, the touched part's
+    kind is touched by the same action on some training object, and a kind looks alike across
+    objects (one colour family and texture)."""
+    train = {(a, world.part_kind(world.PAIRS[(a, o)])) for a, o in world.split_pairs("Unseen", "trainset")}
+    test = world.split_pairs("Unseen", "testset")
+    hits = [p for p in test if (p[0], world.part_kind(world.PAIRS[p])) in train]
+    assert len(hits) >= 0.75 * len(test), sorted(set(test) - set(hits))
+    handles = [o for o, parts in world.OBJECTS.items() if "handle" in parts]
+    assert len(handles) >= 8
+    colours = np.array([synth._part_colour(synth._rng(0, o), o, "handle") for o in handles], float)
+    others = np.array([synth._part_colour(synth._rng(0, o), o, "body") for o in handles if "body" in world.OBJECTS[o]], float)
+    # Handles are closer to one another than to bodies, and all wear the grip stripes.
+    spread = np.linalg.norm(colours - colours.mean(0), axis=1).mean()
+    assert spread < np.linalg.norm(others.mean(0) - colours.mean(0)), (spread, colours, others)
+    assert {synth.part_texture(p) for p in ("handle", "handles", "grip", "handlebar")} == {"stripes"}
+
+
+def test_test_sets_carry_oracle_masks_and_the_parts_of_pairs(small_data):
+    seen = load_split(small_data, "Seen")
+    assert seen.parts == world.PAIRS
+    assert all(set(s.masks) == {"object", "part"} for s in seen.test)
+    unseen = load_split(small_data, "Unseen")
+    assert set(unseen.parts) == set(world.split_pairs("Unseen", "trainset")) | set(world.split_pairs("Unseen", "testset"))
+    s = seen.test[0]
+    from sea.dataset import load_gt
+    gt, part, whole = load_gt(s.gt, 64), load_gt(s.masks["part"], 64), load_gt(s.masks["object"], 64)
+    # The points lie on the part, the part inside the object.
+    assert part[np.unravel_index(gt.argmax(), gt.shape)] > 0.3
+    assert (whole >= part - 0.05).all() and whole.sum() > part.sum()

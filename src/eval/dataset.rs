@@ -1,9 +1,12 @@
 //! AGD20K's test layout (real or synthetic):
 //! `<root>/<Seen|Unseen>/testset/egocentric/<action>/<object>/<stem>.{jpg,jpeg,png}` with
 //! ground truth at `.../testset/GT/<action>/<object>/<stem>.png`, plus SEA's optional
-//! `<root>/<split>/captions.json` (`{"images": [{"image", "action", "object", "captions"}]}`).
+//! `<root>/<split>/captions.json` (`{"images": [{"image", "action", "object", "captions"}]}`),
+//! the optional oracle maps of the synthetic generator at
+//! `.../testset/masks/{object,part}/<action>/<object>/<stem>.png` and the optional
+//! `<root>/<split>/parts.json` (`{"format": "sea-parts/1", "pairs": {"action/object": part}}`).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
@@ -20,7 +23,16 @@ pub struct Sample {
     /// The GT heatmap; samples without one are not scored (the protocol).
     pub gt: Option<PathBuf>,
     pub captions: Vec<String>,
+    /// Oracle maps by kind (`"object"`, `"part"`), where the dataset has them (synthetic
+    /// data does, real AGD20K does not).
+    pub masks: BTreeMap<&'static str, PathBuf>,
 }
+
+/// The part each (action, object) pair touches, from `parts.json`.
+pub type Parts = BTreeMap<(String, String), String>;
+
+/// Kinds of oracle map, as the folders under `testset/masks/` name them.
+pub const MASK_KINDS: [&str; 2] = ["object", "part"];
 
 /// The test split of one dataset.
 #[derive(Debug)]
@@ -28,6 +40,14 @@ pub struct TestSplit {
     /// `<root>/<Seen|Unseen>`, as found on disk.
     pub dir: PathBuf,
     pub samples: Vec<Sample>,
+    /// `parts.json`'s pairs; empty when the split has no such file.
+    pub parts: Parts,
+}
+
+#[derive(Deserialize)]
+struct PartsFile {
+    format: String,
+    pairs: BTreeMap<String, String>,
 }
 
 #[derive(Deserialize)]
@@ -80,6 +100,7 @@ pub fn load(root: &Path, split: &str) -> anyhow::Result<TestSplit> {
     let dir = split_dir(root, split)?;
     let ego = dir.join("testset").join("egocentric");
     let gt_root = dir.join("testset").join("GT");
+    let masks_root = dir.join("testset").join("masks");
     if !ego.is_dir() {
         bail!(
             "{}: missing (expected <action>/<object>/*.jpg)",
@@ -112,17 +133,60 @@ pub fn load(root: &Path, split: &str) -> anyhow::Result<TestSplit> {
                     Some(c) => c.captions.clone(),
                     None => Vec::new(),
                 };
+                let masks = MASK_KINDS
+                    .iter()
+                    .map(|&kind| {
+                        let p = masks_root
+                            .join(kind)
+                            .join(&action)
+                            .join(&object)
+                            .join(format!("{stem}.png"));
+                        (kind, p)
+                    })
+                    .filter(|(_, p)| p.is_file())
+                    .collect();
                 samples.push(Sample {
                     image: img.clone(),
                     action: action.clone(),
                     object: object.clone(),
                     gt: gt.is_file().then_some(gt),
                     captions: caps,
+                    masks,
                 });
             }
         }
     }
-    Ok(TestSplit { dir, samples })
+    let parts = load_parts(&dir.join("parts.json"))?;
+    Ok(TestSplit {
+        dir,
+        samples,
+        parts,
+    })
+}
+
+/// Reads `parts.json` (empty when there is none).
+pub fn load_parts(path: &Path) -> anyhow::Result<Parts> {
+    if !path.is_file() {
+        return Ok(Parts::new());
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let file: PartsFile = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a SEA parts file", path.display()))?;
+    if file.format != "sea-parts/1" {
+        bail!(
+            "{}: format {:?}, expected \"sea-parts/1\"",
+            path.display(),
+            file.format
+        );
+    }
+    file.pairs
+        .into_iter()
+        .map(|(k, part)| match k.split_once('/') {
+            Some((a, o)) => Ok(((a.to_string(), o.to_string()), part)),
+            None => bail!("{}: pair {k:?} is not \"action/object\"", path.display()),
+        })
+        .collect()
 }
 
 fn load_captions(path: &Path) -> anyhow::Result<HashMap<String, CaptionEntry>> {
@@ -138,4 +202,79 @@ fn load_captions(path: &Path) -> anyhow::Result<HashMap<String, CaptionEntry>> {
         .into_iter()
         .map(|e| (e.image.clone(), e))
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("sea-eval-ds-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    fn touch(p: &Path) {
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, b"").unwrap();
+    }
+
+    #[test]
+    fn parts_json_is_parsed_by_pair() {
+        let d = scratch("parts");
+        let f = d.join("parts.json");
+        std::fs::write(
+            &f,
+            r#"{"format": "sea-parts/1", "pairs": {"cut_with/knife": "blade", "hold/knife": "handle"}}"#,
+        )
+        .unwrap();
+        let parts = load_parts(&f).unwrap();
+        assert_eq!(parts.len(), 2);
+        assert_eq!(parts[&("cut_with".into(), "knife".into())], "blade");
+        assert_eq!(parts[&("hold".into(), "knife".into())], "handle");
+        // no file: no parts
+        assert!(load_parts(&d.join("none.json")).unwrap().is_empty());
+        std::fs::write(&f, r#"{"format": "sea-parts/2", "pairs": {}}"#).unwrap();
+        assert!(format!("{:#}", load_parts(&f).unwrap_err()).contains("sea-parts/1"));
+        std::fs::write(
+            &f,
+            r#"{"format": "sea-parts/1", "pairs": {"knife": "blade"}}"#,
+        )
+        .unwrap();
+        assert!(format!("{:#}", load_parts(&f).unwrap_err()).contains("action/object"));
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn masks_and_parts_are_attached_where_they_exist() {
+        let d = scratch("masks");
+        let t = d.join("Seen/testset");
+        for stem in ["a", "b"] {
+            touch(&t.join(format!("egocentric/hold/cup/{stem}.jpg")));
+            touch(&t.join(format!("GT/hold/cup/{stem}.png")));
+        }
+        // no masks folder, no parts.json: nothing attached
+        let split = load(&d, "seen").unwrap();
+        assert!(split.samples.iter().all(|s| s.masks.is_empty()));
+        assert!(split.parts.is_empty());
+        touch(&t.join("masks/object/hold/cup/a.png"));
+        touch(&t.join("masks/part/hold/cup/a.png"));
+        touch(&t.join("masks/part/hold/cup/b.png"));
+        std::fs::write(
+            d.join("Seen/parts.json"),
+            r#"{"format": "sea-parts/1", "pairs": {"hold/cup": "handle"}}"#,
+        )
+        .unwrap();
+        let split = load(&d, "seen").unwrap();
+        let kinds = |i: usize| split.samples[i].masks.keys().copied().collect::<Vec<_>>();
+        assert_eq!(kinds(0), ["object", "part"]);
+        assert_eq!(kinds(1), ["part"]);
+        assert_eq!(
+            split.samples[1].masks["part"],
+            t.join("masks/part/hold/cup/b.png")
+        );
+        assert_eq!(split.parts.len(), 1);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
 }

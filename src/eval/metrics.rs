@@ -2,9 +2,11 @@
 //! maps compared at 224×224, in f64, with eps = 1e-12 and natural logs.
 //!
 //! A constant prediction has no defined NSS (its standard deviation is 0): its z-scores are
-//! taken as 0, so NSS = 0. KLD and SIM see a positive constant map as uniform, but a scored
-//! map is min-max scaled first ([`eval_map`]), which turns a constant one into zeros (SIM 0,
-//! the worst KLD). The Python toolchain (`models/sea/metrics.py`) does the same.
+//! taken as 0, so NSS = 0. KLD and SIM see a positive constant map as uniform (the
+//! [`uniform`] baseline is one, scored directly). A model's map is min-max scaled first
+//! ([`eval_map`]), which turns a constant one into zeros (SIM 0, the worst KLD): a model that
+//! says nothing scores worse than the uniform baseline. The Python toolchain
+//! (`models/sea/metrics.py`) does the same.
 
 use fast_image_resize::images::Image as FirImage;
 use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
@@ -67,6 +69,23 @@ pub fn centre_gaussian() -> Vec<f64> {
         .collect();
     let (lo, hi) = min_max(&g);
     g.iter().map(|v| (v - lo) / (hi - lo + 1e-10)).collect()
+}
+
+/// The chance baseline: a constant map of ones (every pixel equally likely), scored as it is
+/// (not through [`eval_map`], which would turn it into zeros).
+pub fn uniform() -> Vec<f64> {
+    vec![1.0; SIZE * SIZE]
+}
+
+/// One part-discrimination comparison of two KLDs: 1 if `own` is lower, 0.5 on a tie, else 0.
+pub fn win(own: f64, other: f64) -> f64 {
+    if own < other {
+        1.0
+    } else if own == other {
+        0.5
+    } else {
+        0.0
+    }
 }
 
 fn min_max(v: &[f64]) -> (f64, f64) {
@@ -173,6 +192,36 @@ mod tests {
         close(kld(&flat, &GT), 2f64.ln());
         // all-zero prediction: P = 0 → KLD = Σ G ln(G/eps) = ln(.5e12)
         close(kld(&[0.0; 4], &GT), (0.5e12f64).ln());
+    }
+
+    #[test]
+    fn uniform_baseline_has_the_closed_form() {
+        // GT: ones on k of the N = 224² pixels, so G = 1/k there. P = 1/N everywhere:
+        // KLD = ln(N / k), SIM = k · min(1/N, 1/k) = k / N, NSS = 0 (std 0).
+        let n = SIZE * SIZE;
+        let k = 1000;
+        let gt: Vec<f64> = (0..n)
+            .map(|i| if i % 7 == 0 && i / 7 < k { 1.0 } else { 0.0 })
+            .collect();
+        let s = score(&uniform(), &gt);
+        assert!(
+            (s.kld - (n as f64 / k as f64).ln()).abs() < 1e-6,
+            "{}",
+            s.kld
+        );
+        close(s.sim, k as f64 / n as f64);
+        assert_eq!(s.nss, 0.0);
+        // unlike a constant model map, which min-max turns into zeros (the worst KLD)
+        let flat = eval_map(&[0.5; 4], 2, 2);
+        assert!(kld(&flat, &gt) > s.kld + 10.0);
+        assert_eq!(sim(&flat, &gt), 0.0);
+    }
+
+    #[test]
+    fn win_counts_a_tie_as_half() {
+        assert_eq!(win(1.0, 2.0), 1.0);
+        assert_eq!(win(2.0, 1.0), 0.0);
+        assert_eq!(win(1.5, 1.5), 0.5);
     }
 
     #[test]

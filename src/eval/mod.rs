@@ -19,7 +19,7 @@ use crate::engine::{Engine, RawOutput, intent};
 use crate::model::ModelSpec;
 use crate::postprocess as pp;
 use crate::telemetry::Metrics;
-use dataset::Sample;
+use dataset::{Parts, Sample};
 use report::{Report, ReportHead, Row};
 
 /// Runs the command: prints the table (or the JSON report with `--json`).
@@ -48,7 +48,12 @@ pub async fn run(args: EvalArgs) -> anyhow::Result<()> {
         gt_pair: args.gt_intent,
         action: args.intent == Some(EvalIntent::Action),
     };
-    let rows = score_all(&engine, &samples, asks).await?;
+    let fixed = Arc::new(Fixed {
+        centre: metrics::centre_gaussian(),
+        uniform: metrics::uniform(),
+        parts: split.parts.clone(),
+    });
+    let rows = score_all(&engine, &samples, asks, fixed).await?;
     let seconds = started.elapsed().as_secs_f64();
     let m = &engine.spec.manifest;
     let mut protocol =
@@ -59,7 +64,13 @@ pub async fn run(args: EvalArgs) -> anyhow::Result<()> {
     if asks.action {
         protocol += ", of the best pair given the ground-truth action (`action_*`)";
     }
-    protocol += ", before β";
+    protocol += ", before β; baselines: uniform, centre Gaussian";
+    if samples.iter().any(|s| !s.masks.is_empty()) {
+        protocol += ", object / part mask oracles";
+    }
+    if !split.parts.is_empty() {
+        protocol += "; part discrimination (parts.json)";
+    }
     let head = ReportHead {
         split: name_of(&split.dir),
         data: args.data.display().to_string(),
@@ -114,24 +125,31 @@ struct Asks {
     action: bool,
 }
 
+/// What every image is scored with besides its own files.
+struct Fixed {
+    centre: Vec<f64>,
+    uniform: Vec<f64>,
+    /// The split's `parts.json` (empty without one).
+    parts: Parts,
+}
+
 /// Scores every sample, keeping enough images in flight to fill the batches.
 async fn score_all(
     engine: &Arc<Engine>,
     samples: &[Sample],
     asks: Asks,
+    fixed: Arc<Fixed>,
 ) -> anyhow::Result<Vec<Row>> {
     let inflight = engine.inflight_capacity();
-    let centre = Arc::new(metrics::centre_gaussian());
     let bar = progress(samples.len());
     let rows: Vec<anyhow::Result<Row>> = futures::stream::iter(samples.iter().cloned())
         .map(|s| {
-            let (engine, centre, bar) = (engine.clone(), centre.clone(), bar.clone());
+            let (engine, fixed, bar) = (engine.clone(), fixed.clone(), bar.clone());
             async move {
                 let raw = infer_file(&engine, &s.image).await?;
                 let spec = engine.spec.clone();
-                let row =
-                    tokio::task::spawn_blocking(move || score(&spec, &raw, &s, &centre, asks))
-                        .await??;
+                let row = tokio::task::spawn_blocking(move || score(&spec, &raw, &s, &fixed, asks))
+                    .await??;
                 bar.inc(1);
                 Ok(row)
             }
@@ -157,6 +175,81 @@ fn read_gt(path: &Path) -> anyhow::Result<image::GrayImage> {
     Ok(image::open(path)
         .with_context(|| format!("cannot read GT map {}", path.display()))?
         .to_luma8())
+}
+
+/// A GT-like map file (GT or oracle mask) as the protocol reads it, at 224×224.
+fn load_map(path: &Path) -> anyhow::Result<Vec<f64>> {
+    let gray = read_gt(path)?;
+    Ok(metrics::gt_map(gray.as_raw(), gray.width(), gray.height()))
+}
+
+/// The row keys of a map's three scores.
+fn keys_of(map: &str) -> Option<&'static [&'static str; 3]> {
+    Some(match map {
+        "top1" => &["top1_KLD", "top1_SIM", "top1_NSS"],
+        "gt" => &["gt_KLD", "gt_SIM", "gt_NSS"],
+        "action" => &["action_KLD", "action_SIM", "action_NSS"],
+        "uniform" => &["uniform_KLD", "uniform_SIM", "uniform_NSS"],
+        "centre" => &["centre_KLD", "centre_SIM", "centre_NSS"],
+        "object" => &["object_mask_KLD", "object_mask_SIM", "object_mask_NSS"],
+        "part" => &["part_mask_KLD", "part_mask_SIM", "part_mask_NSS"],
+        _ => return None,
+    })
+}
+
+fn put(scores: &mut BTreeMap<&'static str, f64>, map: &str, v: metrics::MapScores) {
+    let k = keys_of(map).expect("a known map");
+    scores.insert(k[0], v.kld);
+    scores.insert(k[1], v.sim);
+    scores.insert(k[2], v.nss);
+}
+
+/// Scores of the oracle maps the sample has (`object_mask_*`, `part_mask_*`), each read like
+/// a GT map and scored as the prediction against `gt`; none without mask files.
+fn mask_scores(s: &Sample, gt: &[f64]) -> anyhow::Result<BTreeMap<&'static str, f64>> {
+    let mut scores = BTreeMap::new();
+    for (kind, path) in &s.masks {
+        put(&mut scores, kind, metrics::score(&load_map(path)?, gt));
+    }
+    Ok(scores)
+}
+
+/// The actions of `object` in `parts` that touch another part than `action` does (every
+/// other action of the object when `action`'s pair is not listed), in pair order.
+fn rivals<'a>(parts: &'a Parts, action: &str, object: &str) -> Vec<&'a str> {
+    let own = parts.get(&(action.to_string(), object.to_string()));
+    parts
+        .iter()
+        .filter(|((a, o), part)| o == object && a != action && Some(*part) != own)
+        .map(|((a, _), _)| a.as_str())
+        .collect()
+}
+
+/// The best-ranked pair with `action` (the engine's own `action=` ranking: highest pair
+/// score, ties to the lower pair index); `None` when the bundle has no pair with it.
+fn best_pair_of_action(
+    spec: &ModelSpec,
+    probs: &crate::model::Scores,
+    action: &str,
+) -> Option<usize> {
+    let given = intent::Resolved {
+        action: Some(spec.manifest.action_index(action)?),
+        ..Default::default()
+    };
+    intent::rank(spec, probs, &given, 1)
+        .first()
+        .and_then(|c| c.pair)
+}
+
+/// The map a robot gets for `action` on `object`: the pair if the bundle knows it, else the
+/// best-ranked pair with the action.
+fn pair_for(
+    spec: &ModelSpec,
+    probs: &crate::model::Scores,
+    action: &str,
+    object: &str,
+) -> Option<usize> {
+    pair_of(spec, action, object).or_else(|| best_pair_of_action(spec, probs, action))
 }
 
 /// Indices sorted by descending value, ties to the lower index (numpy's stable argsort).
@@ -190,54 +283,50 @@ fn score(
     spec: &ModelSpec,
     raw: &RawOutput,
     s: &Sample,
-    centre: &[f64],
+    fixed: &Fixed,
     asks: Asks,
 ) -> anyhow::Result<Row> {
     let gt_path = s.gt.as_deref().expect("only samples with GT are scored");
-    let gray = read_gt(gt_path)?;
-    let gt = metrics::gt_map(gray.as_raw(), gray.width(), gray.height());
+    let gt = load_map(gt_path)?;
     let out = &raw.inference.output;
     let probs = spec.scores(&out.action_logits, &out.object_logits);
     let best = pp::top_k(&probs.pairs, 1)[0];
     let m = &spec.manifest;
     let mut scores = BTreeMap::new();
-    let mut put = |prefix: &'static [&'static str; 3], v: metrics::MapScores| {
-        scores.insert(prefix[0], v.kld);
-        scores.insert(prefix[1], v.sim);
-        scores.insert(prefix[2], v.nss);
-    };
-    put(
-        &["top1_KLD", "top1_SIM", "top1_NSS"],
-        metrics::score(&grid_map(spec, raw, best), &gt),
-    );
-    put(
-        &["centre_KLD", "centre_SIM", "centre_NSS"],
-        metrics::score(centre, &gt),
-    );
+    let map_scores = |pair: usize| metrics::score(&grid_map(spec, raw, pair), &gt);
+    put(&mut scores, "top1", map_scores(best));
+    put(&mut scores, "uniform", metrics::score(&fixed.uniform, &gt));
+    put(&mut scores, "centre", metrics::score(&fixed.centre, &gt));
+    scores.extend(mask_scores(s, &gt)?);
     // The GT pair's map exists only where the bundle knows that pair.
     if asks.gt_pair
         && let Some(p) = pair_of(spec, &s.action, &s.object)
     {
-        put(
-            &["gt_KLD", "gt_SIM", "gt_NSS"],
-            metrics::score(&grid_map(spec, raw, p), &gt),
-        );
+        put(&mut scores, "gt", map_scores(p));
     }
     // The engine's own `action=` ranking picks the pair.
     if asks.action
-        && let Some(a) = m.action_index(&s.action)
+        && let Some(pair) = best_pair_of_action(spec, &probs, &s.action)
     {
-        let given = intent::Resolved {
-            action: Some(a),
-            ..Default::default()
-        };
-        if let Some(pair) = intent::rank(spec, &probs, &given, 1)
-            .first()
-            .and_then(|c| c.pair)
-        {
-            put(
-                &["action_KLD", "action_SIM", "action_NSS"],
-                metrics::score(&grid_map(spec, raw, pair), &gt),
+        put(&mut scores, "action", map_scores(pair));
+    }
+    // Part discrimination: the GT action's map against those of the object's actions on
+    // other parts, by KLD against the GT.
+    let rivals = rivals(&fixed.parts, &s.action, &s.object);
+    if !rivals.is_empty()
+        && let Some(own) = pair_for(spec, &probs, &s.action, &s.object)
+    {
+        let kld = |pair: usize| metrics::kld(&grid_map(spec, raw, pair), &gt);
+        let own = kld(own);
+        let wins: Vec<f64> = rivals
+            .iter()
+            .filter_map(|a| pair_for(spec, &probs, a, &s.object))
+            .map(|p| metrics::win(own, kld(p)))
+            .collect();
+        if !wins.is_empty() {
+            scores.insert(
+                "part_discrimination",
+                wins.iter().sum::<f64>() / wins.len() as f64,
             );
         }
     }
@@ -347,5 +436,68 @@ mod tests {
     #[test]
     fn ranking_is_descending_and_stable() {
         assert_eq!(ranking(&[0.1, 0.9, 0.5, 0.9]), vec![1, 3, 2, 0]);
+    }
+
+    fn sample(masks: BTreeMap<&'static str, PathBuf>) -> Sample {
+        Sample {
+            image: "x.jpg".into(),
+            action: "hold".into(),
+            object: "cup".into(),
+            gt: None,
+            captions: vec![],
+            masks,
+        }
+    }
+
+    #[test]
+    fn oracle_keys_are_absent_without_mask_files() {
+        let gt = metrics::uniform();
+        assert!(
+            mask_scores(&sample(BTreeMap::new()), &gt)
+                .unwrap()
+                .is_empty()
+        );
+        // a mask file: scored like a GT map, as the prediction
+        let dir = std::env::temp_dir().join(format!("sea-eval-mask-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("m.png");
+        image::GrayImage::from_fn(64, 48, |x, _| image::Luma([if x < 32 { 255 } else { 0 }]))
+            .save(&path)
+            .unwrap();
+        let s = mask_scores(
+            &sample([("part", path.clone())].into()),
+            &load_map(&path).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(
+            s.keys().copied().collect::<Vec<_>>(),
+            ["part_mask_KLD", "part_mask_NSS", "part_mask_SIM"]
+        );
+        assert!(s["part_mask_KLD"].abs() < 1e-6, "{s:?}");
+        assert!((s["part_mask_SIM"] - 1.0).abs() < 1e-9, "{s:?}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn rivals_are_the_object_s_actions_on_other_parts() {
+        let parts: Parts = [
+            ("cut_with", "knife", "blade"),
+            ("stick", "knife", "blade"),
+            ("hold", "knife", "handle"),
+            ("wash", "knife", "handle"),
+            ("hold", "cup", "handle"),
+        ]
+        .iter()
+        .map(|(a, o, p)| ((a.to_string(), o.to_string()), p.to_string()))
+        .collect();
+        assert_eq!(rivals(&parts, "cut_with", "knife"), ["hold", "wash"]);
+        assert_eq!(rivals(&parts, "hold", "knife"), ["cut_with", "stick"]);
+        // an unlisted pair: every other listed action of the object
+        assert_eq!(
+            rivals(&parts, "pick_up", "knife"),
+            ["cut_with", "hold", "stick", "wash"]
+        );
+        assert!(rivals(&parts, "hold", "cup").is_empty());
+        assert!(rivals(&Parts::new(), "hold", "cup").is_empty());
     }
 }

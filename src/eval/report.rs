@@ -5,10 +5,12 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-/// Every averaged quantity: maps of the top-1 prediction, of the ground-truth pair
-/// (`--gt-intent`), of the best pair given the ground-truth action (`--intent action`) and
-/// of the centre baseline; caption hit rates.
-pub const KEYS: [&str; 16] = [
+/// Every averaged quantity, in `sea.eval.KEYS`'s order: KLD / SIM / NSS of the maps of the
+/// top-1 prediction, of the ground-truth pair (`--gt-intent`), of the best pair given the
+/// ground-truth action (`--intent action`), of the uniform and centre baselines and of the
+/// object-mask and part-mask oracles (where the dataset has them); part discrimination
+/// (where it has `parts.json`); caption hit rates.
+pub const KEYS: [&str; 26] = [
     "top1_KLD",
     "top1_SIM",
     "top1_NSS",
@@ -18,9 +20,19 @@ pub const KEYS: [&str; 16] = [
     "action_KLD",
     "action_SIM",
     "action_NSS",
+    "uniform_KLD",
+    "uniform_SIM",
+    "uniform_NSS",
     "centre_KLD",
     "centre_SIM",
     "centre_NSS",
+    "object_mask_KLD",
+    "object_mask_SIM",
+    "object_mask_NSS",
+    "part_mask_KLD",
+    "part_mask_SIM",
+    "part_mask_NSS",
+    "part_discrimination",
     "T_a@1",
     "T_a@5",
     "T_o@1",
@@ -131,7 +143,10 @@ impl Report {
             ("top-1 prediction", "top1"),
             ("ground-truth pair", "gt"),
             ("best pair of GT action", "action"),
+            ("uniform", "uniform"),
             ("centre Gaussian", "centre"),
+            ("object mask (oracle)", "object_mask"),
+            ("part mask (oracle)", "part_mask"),
         ] {
             if let (Some(k), Some(s), Some(n)) = (
                 get(&format!("{p}_KLD")),
@@ -140,6 +155,9 @@ impl Report {
             ) {
                 out += &format!("{label:<22}{k:>8.3}{s:>8.3}{n:>8.3}\n");
             }
+        }
+        if let Some(d) = get("part_discrimination") {
+            out += &format!("part discrimination {:.1} % (chance 50 %)\n", 100.0 * d);
         }
         out += &format!(
             "\nT_a@1 {}  T_a@5 {}  T_o@1 {}  T_o@5 {}\n\n",
@@ -189,6 +207,12 @@ mod tests {
     use super::*;
 
     fn row(action: &str, kld: f64, hit: f64) -> Row {
+        let mut r = plain(action, kld, hit);
+        r.scores.insert("part_discrimination", hit);
+        r
+    }
+
+    fn plain(action: &str, kld: f64, hit: f64) -> Row {
         Row {
             image: "x.jpg".into(),
             action: action.into(),
@@ -220,16 +244,28 @@ mod tests {
                 row("hold", 1.0, 1.0),
                 row("hold", 2.0, 0.0),
                 row("cut", 4.0, 1.0),
+                plain("cut", 4.0, 1.0),
             ],
         );
-        assert_eq!(r.overall["top1_KLD"], Some(7.0 / 3.0));
-        assert_eq!(r.overall["T_a@1"], Some(2.0 / 3.0));
+        assert_eq!(r.overall["top1_KLD"], Some(11.0 / 4.0));
+        assert_eq!(r.overall["T_a@1"], Some(3.0 / 4.0));
         assert_eq!(r.overall["gt_KLD"], None);
+        // a mean over the rows that have it
+        assert_eq!(r.overall["part_discrimination"], Some(2.0 / 3.0));
         assert_eq!(r.per_action["hold"].images, 2);
         assert_eq!(r.per_action["hold"].means["top1_KLD"], Some(1.5));
-        assert!(r.table().contains("hold"));
+        assert_eq!(r.per_action["cut"].means["part_discrimination"], Some(1.0));
+        let table = r.table();
+        assert!(table.contains("hold"));
+        assert!(
+            table.contains("part discrimination 66.7 % (chance 50 %)"),
+            "{table}"
+        );
+        assert!(!table.contains("part mask"), "{table}");
         let j = serde_json::to_value(&r).unwrap();
         assert_eq!(j["rows"][2]["top1_KLD"], 4.0);
+        assert!(j["rows"][3].get("part_discrimination").is_none());
         assert!(j["overall"]["gt_KLD"].is_null());
+        assert_eq!(j["overall"].as_object().unwrap().len(), KEYS.len());
     }
 }

@@ -117,10 +117,16 @@ fn eval_reports_metrics_per_image_and_writes_the_worst() {
             "top1_SIM",
             "top1_NSS",
             "gt_KLD",
+            "uniform_KLD",
             "centre_KLD",
             "T_a@1",
         ] {
             assert!(row[k].as_f64().unwrap().is_finite(), "{name} {k}");
+        }
+        // no masks/ folder and no parts.json here: no oracle rows, no part discrimination
+        for k in ["object_mask_KLD", "part_mask_SIM", "part_discrimination"] {
+            assert!(row.get(k).is_none(), "{name} {k}");
+            assert!(r["overall"][k].is_null(), "{k}");
         }
         // Where the model's own top pair has the GT action, it is also the best pair of it.
         if row["pred_action"] == row["action"] {
@@ -163,12 +169,18 @@ fn eval_reports_metrics_per_image_and_writes_the_worst() {
     assert!(table.status.success());
     let text = String::from_utf8_lossy(&table.stdout);
     assert!(
-        text.contains("top-1 prediction") && text.contains("T_a@1"),
+        text.contains("top-1 prediction")
+            && text.lines().any(|l| l.starts_with("uniform "))
+            && text.contains("T_a@1"),
         "{text}"
     );
     assert!(
         !text.contains("ground-truth pair"),
         "--gt-intent was not asked for"
+    );
+    assert!(
+        !text.contains("part discrimination") && !text.contains("oracle"),
+        "{text}"
     );
     std::fs::remove_dir_all(&root).unwrap();
 }
