@@ -3,9 +3,13 @@
     python -m sea.export --checkpoint models/build/sea-tiny/checkpoint.pt --out models/sea-tiny \
         --golden-data models/data/synth-agd20k [--int8] [--metrics "MODEL=eval.json" ...]
     python -m sea.export --config base --random-init --out models/build/sea-base   # paper shapes
+    python -m sea.export --samples-only --out models/sea-tiny --golden-data models/data/synth-agd20k
 
-Writes vision.onnx, text.onnx, tokenizer.json, manifest.json and golden/ (a few images with
-their preprocessed tensors and PyTorch's outputs), then checks ONNX Runtime against PyTorch.
+Writes vision.onnx, text.onnx, tokenizer.json, manifest.json, golden/ (a few images with
+their preprocessed tensors and PyTorch's outputs) and samples/ (a few test images the web
+page offers, listed in the manifest's `samples`), then checks ONNX Runtime against PyTorch.
+`--samples-only` (re)writes samples/ of an existing bundle and its manifest entry alone,
+the rest of the manifest byte for byte as it was.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -23,7 +28,7 @@ import torch
 from . import predict, tokenizer, world
 from .config import load_config
 from .dataset import load_image, load_split, normalise
-from .manifest import sha256, validate
+from .manifest import MAX_SAMPLE_BYTES, MAX_SAMPLES, sha256, validate
 from .model import SEA, TextEncoder
 from .common import TEMPLATE, build_tokenizer, caption, load_checkpoint, seed_everything
 
@@ -172,6 +177,98 @@ def write_golden(model: SEA, out: Path, data: Path, split: str, actions, objects
     (gdir / "index.json").write_text(json.dumps({"beta": cfg.beta, "cases": cases}, indent=2) + "\n")
 
 
+SAMPLES_DIR = "samples"
+SAMPLE_COUNT = 4
+
+
+def _parts(data: Path, split: str) -> dict[tuple[str, str], str]:
+    """`<data>/<split>/parts.json` ({"format": "sea-parts/1", "pairs": {"action/object": part}}):
+    the part each pair touches; empty when the data has none."""
+    f = Path(data) / split / "parts.json"
+    if not f.exists():
+        return {}
+    doc = json.loads(f.read_text())
+    return {tuple(k.split("/", 1)): v for k, v in doc.get("pairs", {}).items()}
+
+
+def pick_samples(test, pairs, parts: dict, count: int = SAMPLE_COUNT) -> list:
+    """`count` test images for the web page, deterministically, one per object (distinct
+    objects). Objects whose test images show two or more actions on different parts come
+    first (where the explanation matters); among them, greedily, the object adding the most
+    actions not covered by the objects already chosen, then the one with more parts, then
+    by name. Each object's image is of its first action (sorted) not yet covered, the pair's
+    first file by name. Only JPEGs of pairs the bundle lists."""
+    known = set(map(tuple, pairs))
+    by_pair: dict[tuple[str, str], list] = {}
+    for s in test:
+        if (s.action, s.obj) in known and s.path.suffix.lower() in (".jpg", ".jpeg"):
+            by_pair.setdefault((s.action, s.obj), []).append(s)
+    actions_of: dict[str, list[str]] = {}
+    for a, o in sorted(by_pair):
+        actions_of.setdefault(o, []).append(a)
+    n_parts = {o: len({parts[(a, o)] for a in acts if (a, o) in parts}) for o, acts in actions_of.items()}
+    chosen, covered = [], set()
+    while len(chosen) < count and actions_of:
+        def key(o):
+            return (n_parts[o] < 2, -len(set(actions_of[o]) - covered), -n_parts[o], o)
+
+        obj = min(actions_of, key=key)
+        acts = actions_of.pop(obj)
+        action = next((a for a in acts if a not in covered), acts[0])
+        covered.update(acts)
+        chosen.append(min(by_pair[(action, obj)], key=lambda s: s.path.name))
+    return chosen
+
+
+def write_samples(out: Path, data: Path, split: str, manifest: dict, count: int = SAMPLE_COUNT) -> list[dict]:
+    """samples/: `count` egocentric test images of `data`'s `split` (see `pick_samples`), their
+    JPEG bytes copied unchanged, each labelled with the pair it shows in the manifest's phrases
+    ("cup (drink with)"); returns the manifest's `samples` entries. Replaces any samples/."""
+    out = Path(out)
+    act = {x["label"]: x["phrase"] for x in manifest["actions"]}
+    obj = {x["label"]: x["phrase"] for x in manifest["objects"]}
+    chosen = pick_samples(load_split(data, split).test, manifest["pairs"], _parts(data, split), count)
+    sdir = out / SAMPLES_DIR
+    if sdir.exists():
+        shutil.rmtree(sdir)
+    entries = []
+    if not chosen:
+        return entries
+    sdir.mkdir()
+    for s in chosen:
+        size = s.path.stat().st_size
+        if size > MAX_SAMPLE_BYTES:
+            raise SystemExit(f"{s.path}: {size} bytes, over the {MAX_SAMPLE_BYTES} a sample may have")
+        name = re.sub(r"[^A-Za-z0-9_-]+", "_", f"{s.obj}-{s.action}") + ".jpg"
+        shutil.copyfile(s.path, sdir / name)
+        entries.append({"file": f"{SAMPLES_DIR}/{name}",
+                        "label": f"{obj.get(s.obj, world.phrase(s.obj))} ({act.get(s.action, world.phrase(s.action))})",
+                        "action": s.action, "object": s.obj})
+    return entries
+
+
+def add_samples(bundle: Path, data: Path, split: str | None = None, count: int = SAMPLE_COUNT) -> list[dict]:
+    """Writes samples/ into the bundle at `bundle` and lists them as the manifest's last key,
+    `samples` (dropped when none fit); every other key keeps its bytes. `split`: the
+    manifest's provenance split by default. Validates the bundle afterwards."""
+    if not 0 <= count <= MAX_SAMPLES:
+        raise SystemExit(f"{count} samples: a bundle has 0 to {MAX_SAMPLES}")
+    bundle = Path(bundle)
+    path = bundle / "manifest.json"
+    text = path.read_text()
+    manifest = json.loads(text)
+    if json.dumps(manifest, indent=2) + "\n" != text:
+        raise SystemExit(f"{path}: not in this exporter's layout (json.dumps, indent 2); "
+                         "rewriting it would change more than its samples")
+    manifest.pop("samples", None)
+    entries = write_samples(bundle, data, split or manifest["provenance"].get("split", "Seen"), manifest, count)
+    if entries:
+        manifest["samples"] = entries
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    validate(bundle)
+    return entries
+
+
 def export(model: SEA, tok, out: Path, actions, objects, pairs, provenance: dict, golden_data: Path | None,
            golden_split: str, int8: bool, fp16: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
@@ -197,6 +294,7 @@ def export(model: SEA, tok, out: Path, actions, objects, pairs, provenance: dict
     write_manifest(out, cfg, actions, objects, pairs, provenance, extra)
     if golden_data:
         write_golden(model, out, golden_data, golden_split, actions, objects, pairs, text_embeds)
+        add_samples(out, golden_data, golden_split)
     validate(out)
     return diffs
 
@@ -217,6 +315,8 @@ def main(argv=None) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=Path)
     src.add_argument("--random-init", action="store_true", help="export the config's architecture untrained")
+    src.add_argument("--samples-only", action="store_true",
+                     help="only (re)write samples/ of the bundle at --out from --golden-data (no model needed)")
     p.add_argument("--config", default="base", help="with --random-init")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--golden-data", type=Path, help="AGD20K-layout data to pick golden images from")
@@ -225,7 +325,15 @@ def main(argv=None) -> None:
     p.add_argument("--metrics", nargs="*", default=[], metavar="MODEL=EVAL_JSON",
                    help="figures to record in the provenance: which model they are of, and its eval JSON")
     p.add_argument("--version", default="0.1.0")
+    p.add_argument("--samples", type=int, default=SAMPLE_COUNT, metavar="N", help="example images in samples/")
+    p.add_argument("--split", help="with --samples-only: the data split (default: the manifest's provenance split)")
     a = p.parse_args(argv)
+    if a.samples_only:
+        if not a.golden_data:
+            p.error("--samples-only needs --golden-data")
+        entries = add_samples(a.out, a.golden_data, a.split, a.samples)
+        print(f"{a.out}: {len(entries)} samples: " + "; ".join(f"{e['file']} \"{e['label']}\"" for e in entries))
+        return
     if a.checkpoint:
         model, ck, tok = load_checkpoint(a.checkpoint)
         actions, objects, pairs = ck["actions"], ck["objects"], [tuple(x) for x in ck["pairs"]]

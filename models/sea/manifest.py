@@ -14,6 +14,10 @@ import jsonschema
 
 SCHEMA = json.loads((Path(__file__).parent / "manifest.schema.json").read_text())
 ONNX_DTYPES = {1: "float32", 7: "int64"}
+# The server's bounds on `samples` (src/model/manifest.rs): entries, bytes per file.
+MAX_SAMPLES = 16
+MAX_SAMPLE_BYTES = 1 << 20
+IMAGE_SIGNATURES = (b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n")
 
 
 class BundleError(ValueError):
@@ -57,6 +61,7 @@ def problems(bundle: Path, manifest: dict) -> list[str]:
         errs.append("manifest.json: files/text is missing (a bundle without a text encoder needs text/caption_embeds)")
     if embeds is not None and not (bundle / embeds).is_file():
         errs.append(f"{embeds}: missing (text/caption_embeds)")
+    errs += _sample_problems(bundle, manifest, actions, objects)
     expect = {
         "vision": {"image": ("float32", None), "action_logits": ("float32", len(actions)),
                    "object_logits": ("float32", len(objects)), "patch_embeds": ("float32", None)},
@@ -90,6 +95,34 @@ def problems(bundle: Path, manifest: dict) -> list[str]:
                 errs.append(f"manifest.json: files/{key}: must declare tensor {name!r}")
             elif last is not None and declared[name]["shape"][-1] != last:
                 errs.append(f"manifest.json: files/{key}: {name} last dimension {declared[name]['shape'][-1]} != {last}")
+    return errs
+
+
+def _sample_problems(bundle: Path, manifest: dict, actions: list[str], objects: list[str]) -> list[str]:
+    """`samples`: each file inside the bundle (also after symbolic links), present, at most
+    MAX_SAMPLE_BYTES, a JPEG, PNG or WebP image; its pair in the vocabularies."""
+    errs = []
+    root = Path(bundle).resolve()
+    for i, s in enumerate(manifest.get("samples", [])):
+        where = f"{s['file']} (samples/{i})"
+        f = (root / s["file"]).resolve()
+        if not f.is_relative_to(root):
+            errs.append(f"{where}: outside the bundle")
+            continue
+        if not f.is_file():
+            errs.append(f"{where}: missing")
+            continue
+        size = f.stat().st_size
+        if size > MAX_SAMPLE_BYTES:
+            errs.append(f"{where}: {size} bytes, at most {MAX_SAMPLE_BYTES}")
+            continue
+        head = f.read_bytes()[:12]
+        if not (head.startswith(IMAGE_SIGNATURES) or (head[:4] == b"RIFF" and head[8:12] == b"WEBP")):
+            errs.append(f"{where}: not a JPEG, PNG or WebP image")
+        if "action" in s and s["action"] not in actions:
+            errs.append(f"manifest.json: samples/{i}: action {s['action']!r} is not in the vocabulary")
+        if "object" in s and s["object"] not in objects:
+            errs.append(f"manifest.json: samples/{i}: object {s['object']!r} is not in the vocabulary")
     return errs
 
 

@@ -58,3 +58,44 @@ def test_strip_text_keeps_the_captions_embeddings(bundle_copy, tmp_path):
     np.testing.assert_array_equal(stripped.text_embeds, full.text_embeds.astype(np.float32))
     with pytest.raises(ValueError, match="no text encoder"):
         stripped.embed_texts(["I will hold the cup"])
+
+
+def test_shipped_bundle_lists_its_samples(bundle_copy):
+    m = validate(bundle_copy)
+    assert 1 <= len(m["samples"]) <= 16
+    assert len({s["object"] for s in m["samples"]}) == len(m["samples"])
+    for s in m["samples"]:
+        assert s["file"].startswith("samples/") and (bundle_copy / s["file"]).read_bytes()[:3] == b"\xff\xd8\xff"
+        assert s["label"] and [s["action"], s["object"]] in m["pairs"]
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda m: m["samples"][0].update(file="../manifest.json"), "samples/0/file"),
+    (lambda m: m["samples"][0].update(file="/etc/passwd"), "samples/0/file"),
+    (lambda m: m["samples"][0].update(file="samples/./x.jpg"), "samples/0/file"),
+    (lambda m: m["samples"][0].update(file="samples/none.jpg"), "samples/none.jpg (samples/0): missing"),
+    (lambda m: m["samples"][0].update(file="tokenizer.json"), "not a JPEG, PNG or WebP image"),
+    (lambda m: m["samples"][0].update(object="unicorn"), "object 'unicorn' is not in the vocabulary"),
+    (lambda m: m["samples"][0].update(label=""), "samples/0/label"),
+    (lambda m: m["samples"][0].pop("label"), "'label' is a required property"),
+    (lambda m: m.update(samples=m["samples"] * 5), "samples: "),
+])
+def test_broken_samples_are_rejected(bundle_copy, mutate, message):
+    _edit(bundle_copy, mutate)
+    with pytest.raises(BundleError) as e:
+        validate(bundle_copy)
+    assert message in str(e.value), str(e.value)
+
+
+def test_samples_that_escape_or_are_too_large_are_rejected(bundle_copy, tmp_path):
+    outside = tmp_path / "outside.jpg"
+    first = json.loads((bundle_copy / "manifest.json").read_text())["samples"][0]["file"]
+    outside.write_bytes((bundle_copy / first).read_bytes())
+    (bundle_copy / "samples" / "link.jpg").symlink_to(outside)
+    _edit(bundle_copy, lambda m: m["samples"][0].update(file="samples/link.jpg"))
+    with pytest.raises(BundleError, match=r"samples/link.jpg \(samples/0\): outside the bundle"):
+        validate(bundle_copy)
+    _edit(bundle_copy, lambda m: m["samples"][0].update(file=first))
+    (bundle_copy / first).write_bytes(b"\xff\xd8\xff" + bytes(1 << 20))
+    with pytest.raises(BundleError, match="1048579 bytes, at most 1048576"):
+        validate(bundle_copy)

@@ -1,10 +1,13 @@
 //! The served model's metadata, built once per load and translated by every transport
 //! (native HTTP and gRPC, OIP REST and gRPC) — never assembled per edge.
 
+use std::sync::Arc;
+
 use serde::Serialize;
 
 use crate::model::ModelSpec;
 use crate::model::manifest::{Grid, HeatmapSpec, Label, Preprocess};
+use crate::model::samples::Sample;
 
 /// One valid (action, object) pair and its caption.
 #[derive(Debug, Clone, Serialize)]
@@ -40,6 +43,9 @@ pub struct ModelInfo {
     pub text_queries: bool,
     /// How it is batched and how many instances run it.
     pub serving: Serving,
+    /// The bundle's example images (`GET /v1/models/{name}/samples`), bytes in memory.
+    #[serde(skip)]
+    pub samples: Arc<[Sample]>,
 }
 
 /// The batcher's settings and the instances of a loaded model (the flags, with the model's
@@ -80,6 +86,7 @@ impl ModelInfo {
             device_fallback: spec.device_fallback.clone(),
             text_queries: spec.has_text_encoder,
             serving: Serving::default(),
+            samples: spec.samples.clone(),
         }
     }
 

@@ -27,7 +27,32 @@ pub struct Manifest {
     pub heatmap: HeatmapSpec,
     pub text: TextSpec,
     pub files: BTreeMap<String, FileSpec>,
+    /// Example images shipped with the bundle (`samples/`, for the web page); absent in
+    /// most bundles.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub samples: Vec<SampleSpec>,
 }
+
+/// One example image of the bundle: a file inside it and the label the page shows.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SampleSpec {
+    /// Relative to the bundle (`samples/cup-drink_with.jpg`); never leaves it.
+    pub file: String,
+    /// What it shows, for a person (`cup (drink with)`).
+    pub label: String,
+    /// The (action, object) pair the image was taken for, when known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object: Option<String>,
+}
+
+/// At most this many samples per bundle.
+pub const MAX_SAMPLES: usize = 16;
+/// At most this many bytes per sample file.
+pub const MAX_SAMPLE_BYTES: u64 = 1 << 20;
+/// At most this many characters per sample label.
+pub const MAX_SAMPLE_LABEL: usize = 120;
 
 pub use crate::imaging::Preprocess;
 
@@ -117,6 +142,17 @@ impl FileSpec {
     }
 }
 
+/// A relative path made of plain names only (no root, no `.` or `..`, no backslash, no
+/// empty segment): it names something inside the bundle's folder, lexically. Symbolic links
+/// are checked where the file is opened.
+pub fn is_inner_path(p: &str) -> bool {
+    !p.is_empty()
+        && !p.contains('\\')
+        && !p.contains('\0')
+        && p.split('/')
+            .all(|seg| !seg.is_empty() && seg != "." && seg != "..")
+}
+
 fn bad(problem: impl Into<String>) -> SeaError {
     SeaError::Bundle(format!("manifest.json: {}", problem.into()))
 }
@@ -185,6 +221,43 @@ impl Manifest {
             return Err(bad(
                 "files.text is missing (a bundle without a text encoder needs text.caption_embeds)",
             ));
+        }
+        self.check_samples()
+    }
+
+    /// `samples`: bounded, labelled, each file a relative path inside the bundle, the pair
+    /// (when given) in the vocabularies. The files themselves are read by
+    /// [`crate::model::samples`].
+    fn check_samples(&self) -> Result<()> {
+        if self.samples.len() > MAX_SAMPLES {
+            return Err(bad(format!(
+                "samples: {} entries, at most {MAX_SAMPLES}",
+                self.samples.len()
+            )));
+        }
+        for (i, s) in self.samples.iter().enumerate() {
+            let label = s.label.trim();
+            if label.is_empty() || label.chars().count() > MAX_SAMPLE_LABEL {
+                return Err(bad(format!(
+                    "samples[{i}].label must have 1 to {MAX_SAMPLE_LABEL} characters"
+                )));
+            }
+            if !is_inner_path(&s.file) {
+                return Err(bad(format!(
+                    "samples[{i}].file {:?} is not a relative path inside the bundle",
+                    s.file
+                )));
+            }
+            if let Some(a) = &s.action
+                && self.action_index(a).is_none()
+            {
+                return Err(bad(format!("samples[{i}].action {a:?} is not an action")));
+            }
+            if let Some(o) = &s.object
+                && self.object_index(o).is_none()
+            {
+                return Err(bad(format!("samples[{i}].object {o:?} is not an object")));
+            }
         }
         Ok(())
     }

@@ -9,6 +9,7 @@
 pub mod manifest;
 pub mod outputs;
 pub mod runtime;
+pub mod samples;
 pub mod session;
 pub mod text;
 
@@ -66,6 +67,8 @@ pub struct ModelSpec {
     pub tokenizer: Tokenizer,
     /// Whether the bundle ships `text.onnx` (free-text queries need it).
     pub has_text_encoder: bool,
+    /// The bundle's example images (`manifest.samples`), read at load.
+    pub samples: std::sync::Arc<[samples::Sample]>,
 }
 
 /// How many sessions to open and with which threads.
@@ -131,6 +134,7 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
         )));
     }
 
+    let samples = samples::load(dir, &manifest)?;
     let tokenizer = Tokenizer::open(dir, &manifest)?;
     let mut text = TextEncoder::open(runtime, dir, &manifest)?;
     let pairs = match &mut text {
@@ -179,6 +183,7 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
         device_fallback: runtime.fallback().map(str::to_string),
         tokenizer,
         has_text_encoder: text.is_some(),
+        samples: samples.into(),
     };
     Ok(Loaded {
         spec,

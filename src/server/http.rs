@@ -54,6 +54,19 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
                 "/v1/models/{name}/affordance",
                 post(native::http::model_affordance),
             )
+            .route("/v1/models/{name}/samples", get(native::samples::list))
+            .route(
+                "/v1/models/{name}/samples/{index}",
+                get(native::samples::image),
+            )
+            .route(
+                "/v1/models/{name}/versions/{version}/samples",
+                get(native::samples::version_list),
+            )
+            .route(
+                "/v1/models/{name}/versions/{version}/samples/{index}",
+                get(native::samples::version_image),
+            )
             .route(
                 "/v1/models/{name}/versions/{version}/affordance",
                 post(native::http::version_affordance),

@@ -385,13 +385,27 @@ pub fn copy_bundle(name: &str) -> PathBuf {
     let dst = std::env::temp_dir().join(format!("sea-bundle-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dst);
     std::fs::create_dir_all(&dst).unwrap();
+    copy_bundle_files(&dst);
+    dst
+}
+
+/// Copies the default bundle's top-level files and its `samples/` (the manifest lists them;
+/// `golden/` is the tests' own and stays behind) into `dst`.
+pub fn copy_bundle_files(dst: &std::path::Path) {
     for entry in std::fs::read_dir(bundle()).unwrap() {
         let p = entry.unwrap().path();
         if p.is_file() {
             std::fs::copy(&p, dst.join(p.file_name().unwrap())).unwrap();
         }
     }
-    dst
+    let samples = bundle().join("samples");
+    if samples.is_dir() {
+        std::fs::create_dir_all(dst.join("samples")).unwrap();
+        for entry in std::fs::read_dir(samples).unwrap() {
+            let p = entry.unwrap().path();
+            std::fs::copy(&p, dst.join("samples").join(p.file_name().unwrap())).unwrap();
+        }
+    }
 }
 
 /// An empty model repository folder (removed first if a previous run left it).
@@ -407,12 +421,7 @@ pub fn repository(name: &str) -> PathBuf {
 pub fn add_version(root: &std::path::Path, model: &str, version: &str) -> PathBuf {
     let stage = root.join(format!(".stage-{model}-{version}"));
     std::fs::create_dir_all(&stage).unwrap();
-    for entry in std::fs::read_dir(bundle()).unwrap() {
-        let p = entry.unwrap().path();
-        if p.is_file() {
-            std::fs::copy(&p, stage.join(p.file_name().unwrap())).unwrap();
-        }
-    }
+    copy_bundle_files(&stage);
     let dst = root.join(model).join(version);
     std::fs::create_dir_all(root.join(model)).unwrap();
     std::fs::rename(&stage, &dst).unwrap();

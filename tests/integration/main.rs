@@ -27,4 +27,5 @@ mod readme;
 mod reload;
 mod repository;
 mod repository_memory;
+mod samples;
 mod traces;

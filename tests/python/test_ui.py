@@ -177,6 +177,67 @@ def test_upload_draws_the_apis_answer_and_beta_redraws_without_a_request(browser
         browser.set_window_size(1280, 1000)
 
 
+def get(base: str, path: str) -> bytes:
+    return urllib.request.urlopen(f"{base}{path}", timeout=TIMEOUT).read()
+
+
+def sample_buttons(driver) -> list:
+    return driver.find_elements(By.CSS_SELECTOR, "#samples button")
+
+
+def test_an_example_image_runs_the_prediction_of_its_file(browser, server):
+    listing = json.loads(get(server, "/v1/models/sea-tiny/samples"))["samples"]
+    assert len(listing) >= 2
+    open_page(browser, server)
+    # One button per example, labelled, enabled once its picture has arrived.
+    WebDriverWait(browser, WAIT).until(lambda d: len(sample_buttons(d)) == len(listing)
+                                       and all(b.is_enabled() for b in sample_buttons(d)))
+    buttons = sample_buttons(browser)
+    assert [b.text for b in buttons] == [s["label"] for s in listing]
+    assert all(browser.execute_script("return arguments[0].querySelector('img').naturalWidth", b) > 0 for b in buttons)
+    # Beside "choose a file", before the drop hint and the camera.
+    file_box, samples_box, camera = boxes(browser, "file", "samples-box", "camera-start")
+    assert file_box[1] < samples_box[1] < camera[1], (file_box, samples_box, camera)
+
+    for i, how in ((0, "click"), (1, "keyboard")):
+        want = api(server, get(server, listing[i]["url"]))
+        if how == "click":
+            buttons[i].click()
+        else:  # Tab-reachable, Enter runs it
+            browser.execute_script("arguments[0].focus();", buttons[i])
+            browser.switch_to.active_element.send_keys(Keys.ENTER)
+        wait_captions(browser, [p["caption"] for p in want["predictions"]])
+        assert [b.get_attribute("aria-pressed") for b in sample_buttons(browser)] == [
+            str(k == i).lower() for k in range(len(listing))]
+        top = want["predictions"][0]["heatmap"]
+        w, h = top["width"], top["height"]
+        assert (w, h) == (listing[i]["width"], listing[i]["height"])
+        WebDriverWait(browser, WAIT).until(lambda d: d.execute_script(
+            "const c = document.getElementById('overlay'); return [c.width, c.height];") == [w, h])
+        assert alpha_at(browser, top["peak"]["x"], top["peak"]["y"]) > 0
+        x, y = zero_far_from(floats(top), w, h, 12)
+        assert alpha_at(browser, x, y) == 0
+
+    # Choosing a file instead: no example is marked.
+    upload(browser, GOLDEN)
+    wait_captions(browser, [p["caption"] for p in api(server, GOLDEN.read_bytes())["predictions"]])
+    assert all(b.get_attribute("aria-pressed") == "false" for b in sample_buttons(browser))
+
+    # Phone width: every thumbnail within the screen, none overlapping another.
+    browser.set_window_size(390, 1000)
+    try:
+        WebDriverWait(browser, WAIT).until(lambda d: d.execute_script("return window.innerWidth") < 500)
+        width = browser.execute_script("return document.documentElement.clientWidth")
+        rects = browser.execute_script(
+            "return [...document.querySelectorAll('#samples button')].map((b) => { const r = b.getBoundingClientRect();"
+            " return [r.left, r.top, r.right, r.bottom]; });")
+        assert all(0 <= r[0] and r[2] <= width and r[2] - r[0] >= 44 for r in rects), (width, rects)
+        for a, b in zip(rects, rects[1:]):
+            assert a[2] <= b[0] or a[3] <= b[1] or b[3] <= a[1], (a, b)
+    finally:
+        browser.set_window_size(1280, 1000)
+
+
 def test_an_intent_query_filters_the_list(browser, server):
     image = GOLDEN.read_bytes()
     want = api(server, image, action="hold", text="I will hold the bottle", top_k=5)

@@ -8,7 +8,6 @@ use utoipa::OpenApi;
 use crate::api::admin::{self, ProbeStatus, ReloadRequest};
 use crate::api::edge::http::{ErrorBody, ErrorDetail};
 
-use super::http;
 use super::model::{
     GridJson, HeatmapDefaultsJson, LabelJson, ModelJson, PairJson, PreprocessJson, ServingJson,
 };
@@ -17,6 +16,7 @@ use super::types::{
     HeatmapJson, HeatmapsParam, ModelRef, NearestJson, Point, PredictionJson, QueryJson, Size,
     TimingMs,
 };
+use super::{http, samples};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -33,6 +33,10 @@ use super::types::{
         http::version_model_info,
         http::version_affordance,
         http::list_models,
+        samples::list,
+        samples::version_list,
+        samples::image,
+        samples::version_image,
         admin::reload,
         admin::healthz,
         admin::readyz,
@@ -44,7 +48,7 @@ use super::types::{
         HeatmapEncoding, HeatmapsParam, ErrorBody, ErrorDetail, ProbeStatus, AffordanceJson,
         AffordanceForm, AffordanceOptions, ReloadRequest, http::ModelList,
         crate::repository::IndexEntry, ModelJson, LabelJson, PairJson, PreprocessJson, GridJson,
-        HeatmapDefaultsJson, ServingJson
+        HeatmapDefaultsJson, ServingJson, samples::SampleList, samples::SampleJson
     )),
     tags(
         (name = "affordance", description = "Predictions"),

@@ -15,6 +15,8 @@ const state = {
   inFlight: false,
   live: false,
   stream: null,
+  sample: -1,       // the example image shown (index into samples), -1: another image
+  samples: [],      // the model's example images: {label, url, file (once fetched)}
 };
 
 // ---- talking to the server -------------------------------------------------------------
@@ -63,6 +65,19 @@ async function call(url, init = {}) {
   return body;
 }
 
+/** An image's bytes, as a Blob (counted in flight like every call). */
+async function fetchBlob(url) {
+  pending++;
+  window.seaMaxInFlight = Math.max(window.seaMaxInFlight, pending);
+  try {
+    const r = await fetch(url, { headers: headers() });
+    if (!r.ok) throw new ApiError(`The server answered ${r.status}.`);
+    return await r.blob();
+  } finally {
+    pending--;
+  }
+}
+
 async function loadModel() {
   try {
     state.model = await call("/v1/model");
@@ -83,6 +98,68 @@ async function loadModel() {
   $("beta").value = m.heatmap.beta;
   showBeta();
   $("ask").disabled = !state.image;
+  loadSamples(m);
+}
+
+/** The bundle's example images as buttons beside "choose a file": the list, then each
+ *  picture in turn (a button is enabled once its picture is here). A server or bundle
+ *  without samples shows none. */
+async function loadSamples(m) {
+  const box = $("samples-box"), list = $("samples");
+  state.samples.forEach((s) => s.src && URL.revokeObjectURL(s.src));
+  state.samples = [];
+  list.replaceChildren();
+  box.hidden = true;
+  let listing;
+  try {
+    listing = await call(`/v1/models/${encodeURIComponent(m.name)}/versions/${encodeURIComponent(m.version)}/samples`);
+  } catch {
+    return;
+  }
+  state.samples = listing.samples.map((s, i) => {
+    const b = document.createElement("button");
+    b.type = "button";
+    b.disabled = true;
+    b.title = `Run the model on this example: ${s.label}`;
+    b.setAttribute("aria-pressed", "false");
+    const img = document.createElement("img");
+    img.alt = "";
+    img.width = s.width;
+    img.height = s.height;
+    const label = document.createElement("span");
+    label.className = "sample-label";
+    label.textContent = s.label;
+    b.append(img, label);
+    b.addEventListener("click", () => {
+      const f = state.samples[i].file;
+      if (!f) return;
+      // On a narrow screen the picture is above the examples: bring it into view.
+      const r = $("stage").getBoundingClientRect();
+      if (r.bottom < 0 || r.top > window.innerHeight) $("stage").scrollIntoView({ block: "start" });
+      send(f, i);
+    });
+    const li = document.createElement("li");
+    li.append(b);
+    list.append(li);
+    return { ...s, button: b, img };
+  });
+  box.hidden = state.samples.length === 0;
+  for (const [i, s] of state.samples.entries()) {
+    try {
+      const blob = await fetchBlob(s.url);
+      s.file = new File([blob], `sample-${i}${s.url.endsWith(".png") ? ".png" : ".jpg"}`, { type: blob.type || s.content_type });
+      s.src = URL.createObjectURL(blob);
+      s.img.src = s.src;
+      s.button.disabled = false;
+    } catch {
+      s.button.title = "This example could not be loaded.";
+    }
+  }
+}
+
+function markSample(i) {
+  state.sample = i;
+  state.samples.forEach((s, k) => s.button.setAttribute("aria-pressed", String(k === i)));
 }
 
 function fill(select, labels, any) {
@@ -101,11 +178,13 @@ async function pollReady() {
   }
 }
 
-/** Sends `blob` with the intent form's options; never more than one request in flight. */
-async function send(blob) {
+/** Sends `blob` (the example image `sample`, or -1) with the intent form's options; never
+ *  more than one request in flight. */
+async function send(blob, sample = -1) {
   if (state.inFlight) return;
   state.inFlight = true;
   state.image = blob;
+  markSample(sample);
   $("ask").disabled = false;
   const q = new URLSearchParams({
     top_k: "5", heatmap: "raw", heatmaps: "all", heatmap_size: "grid", threshold: "0",
@@ -332,7 +411,7 @@ document.addEventListener("paste", (e) => {
   const item = [...e.clipboardData.items].find((i) => i.kind === "file");
   if (item) send(item.getAsFile());
 });
-$("intent").addEventListener("submit", (e) => { e.preventDefault(); if (state.image) send(state.image); });
+$("intent").addEventListener("submit", (e) => { e.preventDefault(); if (state.image) send(state.image, state.sample); });
 $("beta").addEventListener("input", () => { showBeta(); if (state.answer) drawOverlay(); });
 $("camera-start").addEventListener("click", startCamera);
 $("camera-capture").addEventListener("click", async () => { const b = await frame(); if (b) send(b); });
