@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# Reproduces models/sea-tiny (v0.2): synthetic data, then four trainings of the tiny config —
-# the shipped model (weak supervision, the paper's losses, Seen split), its Unseen-split twin
-# (trained on the Unseen train split), and the labelled dense-supervision variant (L_map = 1)
-# on both splits for comparison — each evaluated on its split's test set; then the export of
-# the shipped bundle with golden outputs, the int8 variant and every figure in its provenance.
-# Deterministic for a given seed, thread count, data and code. ~42 minutes on 2 cores.
+# Reproduces models/sea-tiny (v0.3): synthetic data, then four trainings of the tiny config —
+# the shipped model (weak supervision, LOCATE's recipe, Seen split), its Unseen-split twin
+# (trained on the Unseen train split), and the labelled dense-supervision variant (0.2.0's
+# recipe plus L_map = 1) on both splits for comparison — each evaluated on its split's test
+# set; then the export of the shipped bundle with golden outputs, samples, the int8 and
+# float16 variants and every figure in its provenance. Deterministic for a given seed,
+# thread count, data and code (models/README.md says how that was checked).
 set -euo pipefail
 cd "$(dirname "$0")/../models"
 PY=../.venv/bin/python
@@ -14,7 +15,7 @@ if ! grep -qs 'synth-agd20k/3' $DATA/README.txt; then
   rm -rf $DATA
   $PY -m sea.synth --out $DATA
 fi
-DENSE=(--set loss.weights.map=1.0)
+DENSE=(--set loss.recipe=paper --set train.exo_per_ego=1 --set train.epochs=10 --set loss.weights.cos=0.5 --set loss.weights.map=1.0)
 run() {  # run NAME SPLIT [train args...]: train, export (with int8), evaluate on SPLIT's test set
   local name=$1 split=$2; shift 2
   $PY -m sea.train --config tiny --data $DATA --split "$split" --out $B/$name "$@"
@@ -30,12 +31,12 @@ if [[ "${SEA_SKIP_VARIANTS:-0}" != 1 ]]; then
   run sea-tiny-dense-unseen Unseen "${DENSE[@]}"
 fi
 rm -rf sea-tiny
-metrics=("sea-tiny 0.2.0 (this bundle; weak supervision)=$B/sea-tiny/eval.json"
-         "sea-tiny 0.2.0 (this bundle), int8 vision=$B/sea-tiny/eval-int8.json")
+metrics=("sea-tiny 0.3.0 (this bundle; weak supervision)=$B/sea-tiny/eval.json"
+         "sea-tiny 0.3.0 (this bundle), int8 vision=$B/sea-tiny/eval-int8.json")
 [[ -f $B/sea-tiny-unseen/eval.json ]] && metrics+=(
   "sea-tiny-unseen (NOT this bundle: same recipe trained on the Unseen train split)=$B/sea-tiny-unseen/eval.json"
-  "sea-tiny-dense (NOT this bundle: dense-supervision variant, L_map 1, Seen train split)=$B/sea-tiny-dense/eval.json"
-  "sea-tiny-dense-unseen (NOT this bundle: dense-supervision variant, Unseen train split)=$B/sea-tiny-dense-unseen/eval.json")
-$PY -m sea.export --checkpoint $B/sea-tiny/checkpoint.pt --out sea-tiny --golden-data $DATA --int8 --fp16 --version 0.2.0 \
+  "sea-tiny-dense (NOT this bundle: dense-supervision variant, trained with masks, Seen train split)=$B/sea-tiny-dense/eval.json"
+  "sea-tiny-dense-unseen (NOT this bundle: dense-supervision variant, trained with masks, Unseen train split)=$B/sea-tiny-dense-unseen/eval.json")
+$PY -m sea.export --checkpoint $B/sea-tiny/checkpoint.pt --out sea-tiny --golden-data $DATA --int8 --fp16 --version 0.3.0 \
   --metrics "${metrics[@]}"
 du -sh sea-tiny

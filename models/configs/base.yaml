@@ -24,15 +24,25 @@ model:
   fusion_heads: 6
   fusion_layers: 1
 loss:
+  recipe: locate               # LOCATE's weak supervision (see tiny.yaml and models/README.md)
+  cam_scale: 10.0
+  cam_top: 0.25
+  cam_threshold: 0.6
+  descriptors: stem            # clustered and pooled under stop-gradient: the patch embedding's outputs
+  saliency: attention          # picks the part cluster: the SEF [CLS] attention, or object_cam
+  clusters: 3
+  part_threshold: 0.6          # LOCATE's values, for pretrained backbones (tiny.yaml: from scratch)
+  prototype_margin: 0.5
+  prototype_after_epochs: 1
   alpha: 0.2
   con_eps: 1.0e-6
   con_temperature: 0.07
-  weights: {action: 1.0, object: 1.0, cos: 1.0, con: 1.0, map: 0.0}
+  weights: {action: 1.0, object: 1.0, exo_cam: 1.0, ego_cam: 1.0, cos: 1.0, concentration: 0.5, con: 0.0, map: 0.0}
 train:
   split: Seen
   epochs: 20
   batch_size: 16
-  exo_per_ego: 1
+  exo_per_ego: 3               # LOCATE's
   optimizer: sgd               # the paper: SGD, lr 1e-3, weight decay 5e-4, batch 16, 20 epochs
   lr: 1.0e-3
   weight_decay: 5.0e-4

@@ -31,18 +31,31 @@ model:
   fusion_heads: 3
   fusion_layers: 1
 loss:
-  alpha: 0.2                   # L_cos margin
-  con_eps: 1.0e-6              # L_con epsilon
+  # `locate`: LOCATE's weak supervision (image-level labels, exocentric views; no masks, no
+  # points; sea/train.py `locate_losses`). `paper`: the losses as the paper's prose gives
+  # them (0.2.0's recipe, which does not localise here; models/README.md).
+  recipe: locate
+  cam_scale: 10.0              # CAM logits: scale x mean of the top `cam_top` share of patches
+  cam_top: 0.25
+  cam_threshold: 0.6           # exocentric CAM region clustered for the part prototype (LOCATE's)
+  descriptors: stem            # clustered and pooled under stop-gradient: the patch embedding's outputs
+  saliency: attention          # picks the part cluster: the SEF [CLS] attention, or object_cam
+  clusters: 3                  # k-means clusters: hand, part, rest (LOCATE's)
+  part_threshold: 0.0          # LOCATE's 0.6 gates every image out here (part scores 0.38-0.45 from epoch 2)
+  prototype_margin: 0.0        # LOCATE's 0.5 is met by any object-wide map here (measured: the loss stays 0)
+  prototype_after_epochs: 1    # the prototype loss waits for the CAMs to form (LOCATE's warm-up)
+  alpha: 0.2                   # `paper`: L_cos margin
+  con_eps: 1.0e-6              # `paper`: L_con epsilon
   con_temperature: 0.07
-  # The paper's losses only (weak supervision: image-level labels, exocentric views). `map` is
-  # a dense per-pixel loss the paper does not have; `--set loss.weights.map=1.0` trains the
-  # labelled dense-supervision variant (synthetic data has training masks, AGD20K has none).
-  weights: {action: 1.0, object: 1.0, cos: 0.5, con: 0.2, map: 0.0}
+  # `map` is a dense per-pixel loss the paper does not have; with `--set loss.recipe=paper
+  # --set loss.weights.map=1.0` it trains the labelled dense-supervision variant (synthetic
+  # data has training masks, AGD20K has none).
+  weights: {action: 1.0, object: 1.0, exo_cam: 1.0, ego_cam: 1.0, cos: 3.0, concentration: 1.0, con: 0.2, map: 0.0}
 train:
   split: Seen
-  epochs: 10
+  epochs: 6                    # 0.2.0: 10 epochs at k = 1; k = 3 costs twice as much per epoch
   batch_size: 32
-  exo_per_ego: 1
+  exo_per_ego: 3               # LOCATE's three exocentric images per egocentric one
   optimizer: adamw             # from scratch; the paper's SGD 1e-3 is for frozen pretrained backbones
   lr: 1.0e-3
   weight_decay: 0.05

@@ -111,11 +111,14 @@ class Block(nn.Module):
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, int(dim * mlp_ratio)), nn.GELU(), nn.Linear(int(dim * mlp_ratio), dim))
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None, weights: bool = False):
+        """The block's output; with `weights`, also the attention weights (mean over heads)."""
         q = self.norm_q(x)
         kv = q if context is None else self.norm_kv(context)
-        x = x + self.attn(q, kv, kv, need_weights=False)[0]
-        return x + self.mlp(self.norm_mlp(x))
+        a, w = self.attn(q, kv, kv, need_weights=weights)
+        x = x + a
+        x = x + self.mlp(self.norm_mlp(x))
+        return (x, w) if weights else x
 
 
 class PixelFusionFormer(nn.Module):
@@ -149,9 +152,14 @@ class SelfExplainableFormer(nn.Module):
         self.cross = Block(dim, heads)
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, views: list[torch.Tensor]) -> torch.Tensor:
+    def forward(self, views: list[torch.Tensor], attention: bool = False):
+        """f_cls [B,dim]; with `attention`, also the [CLS] token's cross-attention over every
+        view's tokens [B, ΣN] (mean over heads)."""
         tokens = torch.cat([self.self_attn(v) for v in views], 1)
         cls = self.cls.expand(tokens.shape[0], -1, -1)
+        if attention:
+            x, w = self.cross(cls, tokens, weights=True)
+            return self.norm(x)[:, 0], w[:, 0]
         return self.norm(self.cross(cls, tokens))[:, 0]
 
 
@@ -161,6 +169,7 @@ class ViewFeatures:
 
     dino: torch.Tensor  # [B, N, dim]
     patches: torch.Tensor  # [B, N, D]
+    local: torch.Tensor | None = None  # [B, N, C] the DINO patch embedding's output (local reach)
 
 
 class SEA(nn.Module):
@@ -199,16 +208,21 @@ class SEA(nn.Module):
 
     def view(self, image: torch.Tensor) -> ViewFeatures:
         """Backbones + fusion for one batch of images."""
-        fd = self.dino.forward_features(image)[:, self.dino.num_prefix_tokens:]
+        d = self.dino
+        local = d.patch_embed(image)  # timm's forward_features, step by step, to keep this output
+        fd = d.norm(d.blocks(d.norm_pre(d.patch_drop(d._pos_embed(local)))))[:, d.num_prefix_tokens:]
         _, fc = self.clip.visual(image * self.clip_scale + self.clip_shift)
         gd, gc = self.pff(fd, fc)
         patches = fc @ self.clip.visual.proj + self.to_clip(gc)
-        return ViewFeatures(gd, patches)
+        return ViewFeatures(gd, patches, local)
 
-    def classify(self, views: list[ViewFeatures]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Action and object logits from the [CLS] token over the given views."""
-        f_cls = self.sef([v.dino for v in views])
-        return self.action_head(f_cls), self.object_head(f_cls)
+    def classify(self, views: list[ViewFeatures], attention: bool = False):
+        """Action and object logits from the [CLS] token over the given views; with
+        `attention`, also the [CLS] token's attention over their patches [B, ΣN]."""
+        out = self.sef([v.dino for v in views], attention)
+        f_cls, attn = out if attention else (out, None)
+        logits = self.action_head(f_cls), self.object_head(f_cls)
+        return (*logits, attn) if attention else logits
 
     def encode_text(self, input_ids: torch.Tensor) -> torch.Tensor:
         """CLIP text embeddings [N, D] (not normalised)."""

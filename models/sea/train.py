@@ -53,6 +53,8 @@ class Prepared:
         for i, s in enumerate(exo):
             self.exo_by_pair.setdefault(pair_index[(s.action, s.obj)], []).append(i)
         self.pair_ids = torch.tensor(tokenizer.encode(tok, [caption(a, o) for a, o in self.pairs]))
+        # [O,P]: which pairs are each object's (the egocentric CAM's object classifier).
+        self.object_pairs = torch.tensor([[o == po for _, po in self.pairs] for o in self.objects])
         caps = [s.captions or [caption(s.action, s.obj)] for s in ego]
         self.caption_ids = [torch.tensor(tokenizer.encode(tok, c)) for c in caps]
 
@@ -85,6 +87,8 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
     decay = (lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total) / total))) if t.schedule == "cosine" else (lambda s: 1.0)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, t.warmup_steps)) * decay(s))
     w = cfg.loss.weights
+    recipe = getattr(cfg.loss, "recipe", "paper")
+    assert recipe in ("paper", "locate"), recipe
     gen = torch.Generator().manual_seed(cfg.seed)
     mean, std = cfg.preprocess.mean, cfg.preprocess.std
     history = []
@@ -101,41 +105,16 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
             ego = torch.from_numpy(normalise(prep.ego[idx.numpy()], mean, std))
             ego = torch.where(flip.view(-1, 1, 1, 1), ego.flip(-1), ego)
             pair = prep.ego_pair[idx]
-            v_ego = model.view(ego)
-            la, lo = model.classify([v_ego])
-            loss_a = F.cross_entropy(la, prep.ego_action[idx])
-            loss_o = F.cross_entropy(lo, prep.ego_object[idx])
-            text_pairs = model.encode_text(prep.pair_ids)
-            t_gt = text_pairs[pair]
-            h_ego = minmax(patch_similarity(v_ego.patches, t_gt))
-            e_ego = losses.heatmap_weighted_embedding(h_ego, v_ego.patches)
-            loss_cos = torch.zeros(())
+            k = t.exo_per_ego
+            exo_idx = None
             if prep.exo is not None:
                 # k exocentric images per egocentric one (drawn with replacement from its pair's),
                 # ego-major: image b*k + j is the j-th of ego b.
-                k = t.exo_per_ego
                 exo_idx = [prep.exo_by_pair[int(p)][int(j)] for p in pair
                            for j in torch.randint(len(prep.exo_by_pair[int(p)]), (k,), generator=gen)]
-                exo = torch.from_numpy(normalise(prep.exo[exo_idx], mean, std))
-                v_exo = model.view(exo)
-                per_ego = lambda x: x.view(len(idx), k, *x.shape[1:])  # noqa: E731
-                views = [ViewFeatures(per_ego(v_exo.dino)[:, j], per_ego(v_exo.patches)[:, j]) for j in range(k)]
-                ja, jo = model.classify([*views, v_ego])
-                loss_a = 0.5 * (loss_a + F.cross_entropy(ja, prep.ego_action[idx]))
-                loss_o = 0.5 * (loss_o + F.cross_entropy(jo, prep.ego_object[idx]))
-                h_exo = minmax(patch_similarity(v_exo.patches, t_gt.repeat_interleave(k, 0)))
-                # The paper's averaging: the k exocentric embeddings' mean is e_exo.
-                e_exo = per_ego(losses.heatmap_weighted_embedding(h_exo, v_exo.patches)).mean(1)
-                loss_cos = losses.cosine_margin(e_exo, e_ego, cfg.loss.alpha)
-            caps = torch.stack([prep.caption_ids[int(i)][int(torch.randint(len(prep.caption_ids[int(i)]), (1,), generator=gen))] for i in idx])
-            loss_con = losses.contrastive(e_ego, model.encode_text(caps), pair[:, None] == pair[None, :], cfg.loss.con_temperature, cfg.loss.con_eps)
-            loss_map = torch.zeros(())
-            if prep.has_mask and w.map > 0:
-                g = int(math.isqrt(h_ego.shape[1]))
-                mask = prep.mask[idx].view(-1, g, g)
-                mask = torch.where(flip.view(-1, 1, 1), mask.flip(-1), mask).flatten(1)
-                loss_map = losses.map_loss(h_ego, mask)
-            loss = w.action * loss_a + w.object * loss_o + w.cos * loss_cos + w.con * loss_con + w.map * loss_map
+            step_losses = locate_losses if recipe == "locate" else paper_losses
+            parts, stats = step_losses(model, prep, cfg, idx, ego, flip, pair, exo_idx, gen, epoch)
+            loss = sum(getattr(w, name) * value for name, value in parts.items())
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if t.clip_grad_norm > 0:
@@ -143,13 +122,11 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
             opt.step()
             sched.step()
             step += 1
-            parts = dict(loss=loss, action=loss_a, object=loss_o, cos=loss_cos, con=loss_con, map=loss_map)
-            rec = dict(step=step, epoch=epoch, **{k: float(v.detach()) for k, v in parts.items()})
+            rec = dict(step=step, epoch=epoch, loss=float(loss.detach()), **{k: float(v.detach()) for k, v in parts.items()}, **stats)
             history.append(rec)
             if step % 20 == 0 or step == total:
-                log(f"epoch {epoch + 1}/{t.epochs} step {step}/{total} loss {rec['loss']:.3f} "
-                    f"(act {rec['action']:.3f} obj {rec['object']:.3f} cos {rec['cos']:.3f} con {rec['con']:.3f} "
-                    f"map {rec['map']:.3f}) {time.time() - start:.0f}s")
+                terms = " ".join(f"{k} {v:.3f}" for k, v in rec.items() if k not in ("step", "epoch", "loss"))
+                log(f"epoch {epoch + 1}/{t.epochs} step {step}/{total} loss {rec['loss']:.3f} ({terms}) {time.time() - start:.0f}s")
     out.mkdir(parents=True, exist_ok=True)
     torch.save({"state_dict": model.state_dict(), "config": cfg.raw, "actions": prep.actions, "objects": prep.objects,
                 "pairs": prep.pairs, "tokenizer": tok.to_str(), "data": str(data), "split": cfg.train.split,
@@ -157,6 +134,127 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
     (out / "train_log.json").write_text(json.dumps(history))
     return {"history": history, "seconds": time.time() - start}
 
+
+def _exo_views(prep, cfg, exo_idx):
+    mean, std = cfg.preprocess.mean, cfg.preprocess.std
+    return torch.from_numpy(normalise(prep.exo[exo_idx], mean, std))
+
+
+def paper_losses(model, prep, cfg, idx, ego, flip, pair, exo_idx, gen, epoch) -> dict:
+    """The paper's losses as its prose gives them (0.2.0's recipe; the dense variant adds L_map):
+    L_cos between heatmap-pooled exocentric and egocentric embeddings, L_con between the
+    egocentric one and the captions."""
+    v_ego = model.view(ego)
+    la, lo = model.classify([v_ego])
+    loss_a = F.cross_entropy(la, prep.ego_action[idx])
+    loss_o = F.cross_entropy(lo, prep.ego_object[idx])
+    text_pairs = model.encode_text(prep.pair_ids)
+    t_gt = text_pairs[pair]
+    h_ego = minmax(patch_similarity(v_ego.patches, t_gt))
+    e_ego = losses.heatmap_weighted_embedding(h_ego, v_ego.patches)
+    loss_cos = torch.zeros(())
+    if exo_idx is not None:
+        k = cfg.train.exo_per_ego
+        v_exo = model.view(_exo_views(prep, cfg, exo_idx))
+        per_ego = lambda x: x.view(len(idx), k, *x.shape[1:])  # noqa: E731
+        views = [ViewFeatures(per_ego(v_exo.dino)[:, j], per_ego(v_exo.patches)[:, j]) for j in range(k)]
+        ja, jo = model.classify([*views, v_ego])
+        loss_a = 0.5 * (loss_a + F.cross_entropy(ja, prep.ego_action[idx]))
+        loss_o = 0.5 * (loss_o + F.cross_entropy(jo, prep.ego_object[idx]))
+        h_exo = minmax(patch_similarity(v_exo.patches, t_gt.repeat_interleave(k, 0)))
+        # The paper's averaging: the k exocentric embeddings' mean is e_exo.
+        e_exo = per_ego(losses.heatmap_weighted_embedding(h_exo, v_exo.patches)).mean(1)
+        loss_cos = losses.cosine_margin(e_exo, e_ego, cfg.loss.alpha)
+    caps = torch.stack([prep.caption_ids[int(i)][int(torch.randint(len(prep.caption_ids[int(i)]), (1,), generator=gen))] for i in idx])
+    loss_con = losses.contrastive(e_ego, model.encode_text(caps), pair[:, None] == pair[None, :], cfg.loss.con_temperature, cfg.loss.con_eps)
+    loss_map = torch.zeros(())
+    if prep.has_mask and cfg.loss.weights.map > 0:
+        g = int(math.isqrt(h_ego.shape[1]))
+        mask = prep.mask[idx].view(-1, g, g)
+        mask = torch.where(flip.view(-1, 1, 1), mask.flip(-1), mask).flatten(1)
+        loss_map = losses.map_loss(h_ego, mask)
+    return dict(action=loss_a, object=loss_o, cos=loss_cos, con=loss_con, map=loss_map), {}
+
+
+def locate_losses(model, prep, cfg, idx, ego, flip, pair, exo_idx, gen, epoch) -> dict:
+    """LOCATE's weak supervision (models/README.md), keeping the paper's heatmap: the CAM of a
+    caption is cos(text embedding, fused patch features).
+
+    - `exo_cam`: pair cross-entropy of the exocentric CAMs (top-k pooled); `ego_cam`: object
+      cross-entropy of the egocentric CAMs (log-sum-exp over each object's pairs);
+    - `cos`: the part prototype: k-means (`loss.clusters`) over the descriptors where the
+      exocentric CAM of the pair exceeds `loss.cam_threshold`, the cluster whose similarity map
+      on the egocentric image best matches its saliency (the SEF [CLS] attention) — then the
+      hinge between it and the egocentric CAM-pooled descriptors. Descriptors are the DINO
+      patch embedding's outputs (local), under stop-gradient: only the map can move;
+    - `concentration`: the egocentric CAM's spatial variance;
+    - `action`/`object`: the SEF heads, as in the paper (the captions).
+    No mask or point label is read."""
+    L = cfg.loss
+    k = cfg.train.exo_per_ego
+    n = len(idx)
+    v_ego = model.view(ego)
+    la, lo, attn = model.classify([v_ego], attention=True)
+    loss_a = F.cross_entropy(la, prep.ego_action[idx])
+    loss_o = F.cross_entropy(lo, prep.ego_object[idx])
+    text_pairs = model.encode_text(prep.pair_ids)
+    maps_ego = losses.cam(v_ego.patches, text_pairs)  # [B,N,P]
+    ego_logits = losses.group_logits(losses.cam_logits(maps_ego, L.cam_scale, L.cam_top), prep.object_pairs)
+    loss_ego_cam = F.cross_entropy(ego_logits, prep.ego_object[idx])
+    h_ego = minmax(maps_ego[torch.arange(n), :, pair])  # the served map of the caption, before β
+    loss_exo_cam = loss_proto = torch.zeros(())
+    stats = {}
+    if exo_idx is not None:
+        v_exo = model.view(_exo_views(prep, cfg, exo_idx))
+        per_ego = lambda x: x.view(n, k, *x.shape[1:])  # noqa: E731
+        views = [ViewFeatures(per_ego(v_exo.dino)[:, j], per_ego(v_exo.patches)[:, j]) for j in range(k)]
+        ja, jo = model.classify([*views, v_ego])
+        loss_a = 0.5 * (loss_a + F.cross_entropy(ja, prep.ego_action[idx]))
+        loss_o = 0.5 * (loss_o + F.cross_entropy(jo, prep.ego_object[idx]))
+        maps_exo = losses.cam(v_exo.patches, text_pairs)
+        pair_k = pair.repeat_interleave(k)
+        loss_exo_cam = F.cross_entropy(losses.cam_logits(maps_exo, L.cam_scale, L.cam_top), pair_k)
+        if epoch >= L.prototype_after_epochs:
+            # Descriptors: the patch embedding's outputs (`stem`, local reach) or the DINO
+            # branch's last tokens (`tokens`, which mix the whole image; the ablation).
+            # Standardised per channel over the step's patches, then L2-normalised, so that a
+            # cosine says "looks alike" (raw, every patch's descriptor is alike: cos > 0.5).
+            raw_ego, raw_exo = (v_ego.local, v_exo.local) if L.descriptors == "stem" else (v_ego.dino, v_exo.dino)
+            with torch.no_grad():
+                both = torch.cat([raw_ego.flatten(0, 1), raw_exo.flatten(0, 1)])
+                mu, sd = both.mean(0), both.std(0) + 1e-6
+                desc_ego, desc_exo = (F.normalize((r - mu) / sd, dim=-1) for r in (raw_ego, raw_exo))
+            if L.saliency == "attention":  # the SEF [CLS] token's attention over the egocentric patches
+                saliency = attn.detach()
+            else:  # "object_cam": the mean CAM of the object's pairs (what the object CE trains)
+                groups = prep.object_pairs[prep.ego_object[idx]].float()  # [B,P]
+                saliency = (maps_ego.detach() * groups[:, None]).sum(-1) / groups.sum(-1, keepdim=True)
+            protos, rows, best = part_prototypes(cfg, maps_exo, pair_k, desc_exo, desc_ego, saliency)
+            stats = {"prototypes": len(rows) / n, "part_score": float(best.mean())}
+            if rows:
+                e = losses.pooled(h_ego[rows], desc_ego[rows])
+                loss_proto = losses.prototype_hinge(e, protos, L.prototype_margin)
+    return dict(action=loss_a, object=loss_o, exo_cam=loss_exo_cam, ego_cam=loss_ego_cam, cos=loss_proto,
+                concentration=losses.concentration(h_ego, model.grid)), stats
+
+
+@torch.no_grad()
+def part_prototypes(cfg, maps_exo, pair_k, desc_exo, desc_ego, saliency):
+    """One part prototype per egocentric image whose exocentric CAM region clusters into a part
+    that scores ≥ `loss.part_threshold` (LOCATE's selection); returns (prototypes [R,C], rows,
+    every image's best part score [B])."""
+    L = cfg.loss
+    cam_exo = minmax(maps_exo[torch.arange(len(pair_k)), :, pair_k])  # [B*k,N]
+    n = len(desc_ego)
+    c = cam_exo.view(n, -1)  # each egocentric image's k exocentric CAMs, side by side
+    d = desc_exo.reshape(n, c.shape[1], -1)
+    valid = c > L.cam_threshold
+    enough = valid.sum(1) >= L.clusters
+    cent = losses.kmeans(d, valid, c.argmax(1), L.clusters)
+    score = losses.part_score(cent, desc_ego, saliency)  # [B,clusters]
+    best = score.max(1)
+    rows = (enough & (best.values >= L.part_threshold)).nonzero().flatten()
+    return cent[rows, best.indices[rows]], rows.tolist(), best.values
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

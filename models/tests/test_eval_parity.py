@@ -70,12 +70,21 @@ def test_rust_and_python_agree_to_2e5(sea_serve_binary, lossless_split):
 def test_jpeg_split_agrees_within_decoder_differences(sea_serve_binary, small_data):
     """On the JPEG originals both sides decode with libjpeg-turbo but resize differently
     (≤ 1 level; see docs/evaluation.md), so only the summary is compared, at the size of that
-    effect."""
+    effect: maps that do not depend on a ranking within the resize's effect; where a near-tie
+    between two pairs flips (a few images), the figures that follow the ranking (top-1 maps,
+    the GT action's best pair, T_*, part discrimination) may move by those images' share of
+    the mean, times the most one image can move the figure."""
     py = sea_eval.evaluate(Bundle(BUNDLE), small_data, "Seen")
     rs = rust_eval(sea_serve_binary, small_data)
+    rows = {r["image"]: r for r in rs["rows"]}
+    assert rows.keys() == {p["image"] for p in py["rows"]}
+    flips = [p["image"] for p in py["rows"]
+             if (rows[p["image"]]["pred_action"], rows[p["image"]]["pred_object"]) != (p["pred_action"], p["pred_object"])]
+    assert len(flips) <= 0.03 * len(rows), flips
+    share = (len(flips) + 1) / len(rows)
     for k in KEYS:
-        if k == "part_discrimination":  # a win flips where two maps' KLDs are close
-            assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=0.02)
-            continue
-        tol = 1e-9 if k.startswith("T_") else 0.02 if k.endswith("NSS") else 5e-3
-        assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=tol), k
+        base = 0.02 if k.endswith("NSS") else 5e-3
+        ranked = k.startswith(("top1_", "action_", "T_")) or k == "part_discrimination"
+        span = 1.0 if k.startswith("T_") or k == "part_discrimination" else 5.0 if k.endswith(("KLD", "NSS")) else 1.0
+        tol = base + share * span if ranked else base
+        assert rs["overall"][k] == pytest.approx(py["overall"][k], abs=tol), (k, len(flips))

@@ -1,6 +1,8 @@
 """A short training run on tiny synthetic data: the loss falls, export matches PyTorch."""
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 
@@ -29,6 +31,8 @@ def test_training_smoke_run_loss_falls_and_export_is_exact(small_data, tmp_path)
     assert all(v <= 1e-4 for v in diffs.values()), diffs
     index = json.loads((out / "golden" / "index.json").read_text())
     assert len(index["cases"]) == 4
+    samples = json.loads((out / "manifest.json").read_text())["samples"]  # for the web page
+    assert len(samples) == 4 and all((out / s["file"]).is_file() for s in samples)
     res = evaluate(Bundle(out), small_data, "Seen")
     # The smoke run learns: object accuracy above chance (measured T_o@1 0.097, int8 0.092,
     # after 6 epochs on this data; chance is 1/37 ≈ 0.027). (Actions are not in the
@@ -67,3 +71,94 @@ def test_exo_per_ego_feeds_k_exocentric_images_per_egocentric_one(small_data, tm
     # Each step: one egocentric batch, then 3× as many exocentric images.
     ego, exo = sizes[0::2], sizes[1::2]
     assert len(ego) == len(h) and [3 * e for e in ego] == exo, sizes
+
+
+def test_weak_configs_read_no_mask_and_no_point_label(small_data, tmp_path, monkeypatch):
+    """Weak supervision means image-level labels only: a weak training run opens training
+    images and nothing else (no `trainset/GT` masks, no test or validation file); the dense
+    variant, which is labelled, does open the masks (so the spy sees what it should)."""
+    from PIL import Image
+
+    from sea import dataset
+    from sea.common import build_tokenizer
+    from sea.train import Prepared
+
+    opened = []
+    real_open = Image.open
+    monkeypatch.setattr(Image, "open", lambda fp, *a, **k: opened.append(str(fp)) or real_open(fp, *a, **k))
+    labelled = lambda: [p for p in opened if "/GT/" in p or "/masks/" in p or "/testset/" in p or "/valset/" in p]  # noqa: E731
+    for name in ("tiny", "base"):
+        cfg = load_config(name)
+        assert cfg.loss.recipe == "locate" and cfg.loss.weights.map == 0, name
+        split = dataset.load_split(small_data, "Seen")
+        Prepared(split, cfg, build_tokenizer(cfg, split))
+        assert opened and not labelled(), (name, labelled()[:3])
+    train(load_config("tiny", {"train.batch_size": 16}), small_data, tmp_path / "weak", log=lambda s: None, max_steps=2)
+    assert not labelled(), labelled()[:3]
+    dense = load_config("tiny", {"loss.recipe": "paper", "loss.weights.map": 1.0, "train.exo_per_ego": 1})
+    split = dataset.load_split(small_data, "Seen")
+    Prepared(split, dense, build_tokenizer(dense, split))
+    assert any("/trainset/GT/" in p for p in labelled())
+
+
+def test_samples_only_gives_a_bundle_examples_and_keeps_the_rest_of_its_manifest(small_data, bundle_copy):
+    from sea import export as ex
+    from sea.manifest import validate
+
+    path = bundle_copy / "manifest.json"
+    m = json.loads(path.read_text())
+    m.pop("samples", None)
+    without = json.dumps(m, indent=2) + "\n"
+    path.write_text(without)
+    shutil.rmtree(bundle_copy / "samples", ignore_errors=True)
+
+    ex.main(["--samples-only", "--out", str(bundle_copy), "--golden-data", str(small_data)])
+    text = path.read_text()
+    got = validate(bundle_copy)
+    # Every other key byte for byte; `samples` appended last.
+    assert text.startswith(without[:-3]) and text[len(without) - 3:].startswith(',\n  "samples": ['), text[-400:]
+    assert list(got) == list(m) + ["samples"]
+    samples = got["samples"]
+    assert len(samples) == ex.SAMPLE_COUNT
+    assert len({s["object"] for s in samples}) == len(samples)
+    parts = ex._parts(small_data, "Seen")
+    for s in samples:
+        a, o = s["action"], s["object"]
+        assert [a, o] in got["pairs"]
+        assert s["label"] == f"{o.replace('_', ' ')} ({a.replace('_', ' ')})"
+        # The test image's bytes, unchanged.
+        folder = small_data / "Seen" / "testset" / "egocentric" / a / o
+        data = (bundle_copy / s["file"]).read_bytes()
+        assert any(f.read_bytes() == data for f in folder.glob("*.jpg")), s
+        # Objects with actions on different parts come first (the data has enough of them).
+        if parts:
+            assert len({p for (pa, po), p in parts.items() if po == o}) >= 2, s
+    # Deterministic: a second run writes the same.
+    files = {f.name: f.read_bytes() for f in (bundle_copy / "samples").iterdir()}
+    ex.main(["--samples-only", "--out", str(bundle_copy), "--golden-data", str(small_data)])
+    assert path.read_text() == text
+    assert {f.name: f.read_bytes() for f in (bundle_copy / "samples").iterdir()} == files
+
+
+def test_pick_samples_prefers_objects_with_actions_on_different_parts():
+    from types import SimpleNamespace
+
+    from sea.export import pick_samples
+
+    def img(a, o, name="0001.jpg"):
+        return SimpleNamespace(action=a, obj=o, path=Path(f"/d/{a}/{o}/{name}"))
+
+    test = [img("hold", "apple"), img("eat", "apple"),  # one part for both actions
+            img("hold", "cup", "b.jpg"), img("hold", "cup", "a.jpg"), img("drink_with", "cup"),
+            img("hold", "knife"), img("cut_with", "knife"), img("hold", "ghost"),
+            img("open", "book", "x.png")]  # not a JPEG
+    pairs = [["hold", "apple"], ["eat", "apple"], ["hold", "cup"], ["drink_with", "cup"], ["hold", "knife"],
+             ["cut_with", "knife"], ["open", "book"]]  # ("hold", "ghost") is not the bundle's
+    parts = {("hold", "apple"): "body", ("eat", "apple"): "body", ("hold", "cup"): "handle",
+             ("drink_with", "cup"): "rim", ("hold", "knife"): "handle", ("cut_with", "knife"): "blade"}
+    chosen = pick_samples(test, pairs, parts, count=3)
+    # cup and knife (two parts each) before apple; cup first by name; knife's first action
+    # not shown yet; the first file by name.
+    assert [(s.obj, s.action, s.path.name) for s in chosen] == [
+        ("cup", "drink_with", "0001.jpg"), ("knife", "cut_with", "0001.jpg"), ("apple", "eat", "0001.jpg")]
+    assert pick_samples(test, pairs, parts, count=10)[-1].obj == "apple"

@@ -163,6 +163,12 @@ def test_upload_draws_the_apis_answer_and_beta_redraws_without_a_request(browser
     assert predicts(server) == before
 
     if os.environ.get("SEA_UI_SCREENSHOTS"):
+        # The screenshots show the bundle's first example image, as a newcomer sees it.
+        listing = json.loads(get(server, "/v1/models/sea-tiny/samples"))["samples"]
+        want = api(server, get(server, listing[0]["url"]))
+        WebDriverWait(browser, WAIT).until(lambda d: len(sample_buttons(d)) == len(listing))
+        sample_buttons(browser)[0].click()
+        wait_captions(browser, [p["caption"] for p in want["predictions"]])
         out = REPO / "docs" / "ui"
         out.mkdir(exist_ok=True)
         browser.set_window_size(1280, 1150)
