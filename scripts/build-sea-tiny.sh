@@ -18,18 +18,29 @@ fi
 DENSE=(--set loss.recipe=paper --set train.exo_per_ego=1 --set train.epochs=10 --set loss.weights.cos=0.5 --set loss.weights.map=1.0)
 run() {  # run NAME SPLIT [train args...]: train, export (with int8), evaluate on SPLIT's test set
   local name=$1 split=$2; shift 2
-  $PY -m sea.train --config tiny --data $DATA --split "$split" --out $B/$name "$@"
-  $PY -m sea.export --checkpoint $B/$name/checkpoint.pt --out $B/$name/bundle --int8
-  $PY -m sea.eval --bundle $B/$name/bundle --data $DATA --split "$split" --json $B/$name/eval.json
+  $PY -m sea.train --config tiny --data $DATA --split "$split" --out $B/$name "$@" &&
+    $PY -m sea.export --checkpoint $B/$name/checkpoint.pt --out $B/$name/bundle --int8 &&
+    $PY -m sea.eval --bundle $B/$name/bundle --data $DATA --split "$split" --json $B/$name/eval.json
 }
-run sea-tiny Seen
+# Two trainings at a time, one thread each (the tiny config's `train.threads: 1`): on 2 cores
+# that is faster than one at a time on two threads. Each job's output is in $B/<name>.log.
+mkdir -p $B
+job() {  # job NAME SPLIT [train args...]: `run` in the background, its output in $B/NAME.log
+  run "$@" > "$B/$1.log" 2>&1 &
+}
+finish() {  # finish PID NAME: wait for a job; on failure show its log and stop
+  wait "$1" || { tail -n 40 "$B/$2.log"; echo "build-sea-tiny: $2 failed (log: models/$B/$2.log)" >&2; exit 1; }
+}
+job sea-tiny Seen; shipped=$!
+if [[ "${SEA_SKIP_VARIANTS:-0}" != 1 ]]; then
+  (run sea-tiny-unseen Unseen && run sea-tiny-dense-unseen Unseen "${DENSE[@]}" && run sea-tiny-dense Seen "${DENSE[@]}") \
+    > $B/variants.log 2>&1 &
+  variants=$!
+fi
+finish $shipped sea-tiny
 $PY -m sea.eval --bundle $B/sea-tiny/bundle --data $DATA --split Seen --vision vision.int8.onnx \
   --json $B/sea-tiny/eval-int8.json
-if [[ "${SEA_SKIP_VARIANTS:-0}" != 1 ]]; then
-  run sea-tiny-unseen Unseen
-  run sea-tiny-dense Seen "${DENSE[@]}"
-  run sea-tiny-dense-unseen Unseen "${DENSE[@]}"
-fi
+[[ -n "${variants:-}" ]] && finish $variants variants
 rm -rf sea-tiny
 metrics=("sea-tiny 0.3.0 (this bundle; weak supervision)=$B/sea-tiny/eval.json"
          "sea-tiny 0.3.0 (this bundle), int8 vision=$B/sea-tiny/eval-int8.json")

@@ -53,7 +53,7 @@ loss:
   weights: {action: 1.0, object: 1.0, exo_cam: 1.0, ego_cam: 1.0, cos: 3.0, concentration: 1.0, con: 0.2, map: 0.0}
 train:
   split: Seen
-  epochs: 6                    # 0.2.0: 10 epochs at k = 1; k = 3 costs twice as much per epoch
+  epochs: 5                    # 0.2.0: 10 epochs at k = 1; k = 3 costs twice as much per epoch
   batch_size: 32
   exo_per_ego: 3               # LOCATE's three exocentric images per egocentric one
   optimizer: adamw             # from scratch; the paper's SGD 1e-3 is for frozen pretrained backbones
@@ -63,5 +63,5 @@ train:
   schedule: cosine             # additions to the paper's recipe, needed from scratch:
   clip_grad_norm: 1.0          #   warm-up, cosine decay, gradient clipping
   momentum: 0.0                # (SGD only)
-  threads: 2
+  threads: 1                   # make model trains two at a time on 2 cores
 beta: 0.5
