@@ -2,10 +2,11 @@
 # Reproduces models/sea-tiny (v0.3): synthetic data, then four trainings of the tiny config —
 # the shipped model (weak supervision, LOCATE's recipe, Seen split), its Unseen-split twin
 # (trained on the Unseen train split), and the labelled dense-supervision variant (0.2.0's
-# recipe plus L_map = 1) on both splits for comparison — each evaluated on its split's test
-# set; then the export of the shipped bundle with golden outputs, samples, the int8 and
-# float16 variants and every figure in its provenance. Deterministic for a given seed,
-# thread count, data and code (models/README.md says how that was checked).
+# recipe plus L_map = 1, 5 epochs) on both splits for comparison — each evaluated on its
+# split's test set; the shipped bundle (golden outputs, samples, int8 and float16 variants,
+# its own and its twin's figures in its provenance) is exported before the dense variants.
+# Deterministic for a given seed, thread count, data and code (models/README.md says how
+# that was checked).
 set -euo pipefail
 cd "$(dirname "$0")/../models"
 PY=../.venv/bin/python
@@ -15,15 +16,17 @@ if ! grep -qs 'synth-agd20k/3' $DATA/README.txt; then
   rm -rf $DATA
   $PY -m sea.synth --out $DATA
 fi
-DENSE=(--set loss.recipe=paper --set train.exo_per_ego=1 --set train.epochs=10 --set loss.weights.cos=0.5 --set loss.weights.map=1.0)
+DENSE=(--set loss.recipe=paper --set train.exo_per_ego=1 --set train.epochs=5 --set loss.weights.cos=0.5 --set loss.weights.map=1.0)
 run() {  # run NAME SPLIT [train args...]: train, export (with int8), evaluate on SPLIT's test set
   local name=$1 split=$2; shift 2
   $PY -m sea.train --config tiny --data $DATA --split "$split" --out $B/$name "$@" &&
     $PY -m sea.export --checkpoint $B/$name/checkpoint.pt --out $B/$name/bundle --int8 &&
     $PY -m sea.eval --bundle $B/$name/bundle --data $DATA --split "$split" --json $B/$name/eval.json
 }
-# Two trainings at a time, one thread each (the tiny config's `train.threads: 1`): on 2 cores
-# that is faster than one at a time on two threads. Each job's output is in $B/<name>.log.
+# Two trainings at a time, one thread each (the tiny config's `train.threads: 1`). Each
+# job's output is in $B/<name>.log. First the bundle: the shipped model and its Unseen twin
+# (whose figures its provenance carries); then, for comparison in models/README.md only, the
+# dense variant on both splits.
 mkdir -p $B
 job() {  # job NAME SPLIT [train args...]: `run` in the background, its output in $B/NAME.log
   run "$@" > "$B/$1.log" 2>&1 &
@@ -32,22 +35,20 @@ finish() {  # finish PID NAME: wait for a job; on failure show its log and stop
   wait "$1" || { tail -n 40 "$B/$2.log"; echo "build-sea-tiny: $2 failed (log: models/$B/$2.log)" >&2; exit 1; }
 }
 job sea-tiny Seen; shipped=$!
-if [[ "${SEA_SKIP_VARIANTS:-0}" != 1 ]]; then
-  (run sea-tiny-unseen Unseen && run sea-tiny-dense-unseen Unseen "${DENSE[@]}" && run sea-tiny-dense Seen "${DENSE[@]}") \
-    > $B/variants.log 2>&1 &
-  variants=$!
-fi
+job sea-tiny-unseen Unseen; twin=$!
 finish $shipped sea-tiny
+finish $twin sea-tiny-unseen
 $PY -m sea.eval --bundle $B/sea-tiny/bundle --data $DATA --split Seen --vision vision.int8.onnx \
   --json $B/sea-tiny/eval-int8.json
-[[ -n "${variants:-}" ]] && finish $variants variants
 rm -rf sea-tiny
-metrics=("sea-tiny 0.3.0 (this bundle; weak supervision)=$B/sea-tiny/eval.json"
-         "sea-tiny 0.3.0 (this bundle), int8 vision=$B/sea-tiny/eval-int8.json")
-[[ -f $B/sea-tiny-unseen/eval.json ]] && metrics+=(
-  "sea-tiny-unseen (NOT this bundle: same recipe trained on the Unseen train split)=$B/sea-tiny-unseen/eval.json"
-  "sea-tiny-dense (NOT this bundle: dense-supervision variant, trained with masks, Seen train split)=$B/sea-tiny-dense/eval.json"
-  "sea-tiny-dense-unseen (NOT this bundle: dense-supervision variant, trained with masks, Unseen train split)=$B/sea-tiny-dense-unseen/eval.json")
 $PY -m sea.export --checkpoint $B/sea-tiny/checkpoint.pt --out sea-tiny --golden-data $DATA --int8 --fp16 --version 0.3.0 \
-  --metrics "${metrics[@]}"
+  --metrics "sea-tiny 0.3.0 (this bundle; weak supervision)=$B/sea-tiny/eval.json" \
+            "sea-tiny 0.3.0 (this bundle), int8 vision=$B/sea-tiny/eval-int8.json" \
+            "sea-tiny-unseen (NOT this bundle: same recipe trained on the Unseen train split)=$B/sea-tiny-unseen/eval.json"
+if [[ "${SEA_SKIP_VARIANTS:-0}" != 1 ]]; then
+  job sea-tiny-dense Seen "${DENSE[@]}"; dense=$!
+  job sea-tiny-dense-unseen Unseen "${DENSE[@]}"; dense_unseen=$!
+  finish $dense sea-tiny-dense
+  finish $dense_unseen sea-tiny-dense-unseen
+fi
 du -sh sea-tiny

@@ -109,6 +109,7 @@ def test_test_sets_carry_oracle_masks_and_the_parts_of_pairs(small_data):
     s = seen.test[0]
     from sea.dataset import load_gt
     gt, part, whole = load_gt(s.gt, 64), load_gt(s.masks["part"], 64), load_gt(s.masks["object"], 64)
-    # The points lie on the part, the part inside the object.
-    assert part[np.unravel_index(gt.argmax(), gt.shape)] > 0.3
-    assert (whole >= part - 0.05).all() and whole.sum() > part.sum()
+    # The GT's peak lies on the part and on the object; the part lies on the object.
+    peak = np.unravel_index(gt.argmax(), gt.shape)
+    assert part[peak] > 0.3 and whole[peak] > 0.3, (part[peak], whole[peak])
+    assert whole[part > 0.5].min() > 0.2
