@@ -221,12 +221,13 @@ async fn an_answer_holds_its_memory_until_the_client_has_read_it() {
             50_000_000,
             200e6,
         ),
-        // At least the tensor's 8 MB of floats.
+        // At least the tensor's 8 MB of floats (as JSON text, longer: its length follows the
+        // model's values, 14.4 MB with sea-tiny 0.3.0, 15+ MB with 0.2.0).
         (
             "/v2/models/sea-tiny/infer",
             "application/json",
             oip,
-            15_000_000,
+            10_000_000,
             8e6,
         ),
     ];
