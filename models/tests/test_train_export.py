@@ -17,13 +17,17 @@ def test_training_smoke_run_loss_falls_and_export_is_exact(small_data, tmp_path)
     cfg = load_config("tiny", {"train.epochs": 6, "train.batch_size": 16, "train.warmup_steps": 5})
     r = train(cfg, small_data, tmp_path / "run", log=lambda s: None)
     h = r["history"]
-    # Weak supervision learns slowly from 306 images: measured (deterministic) total loss
-    # 9.55 → 8.60, action CE 3.67 → 2.98, object CE 3.75 → 3.70 over the first and last 4 steps.
+    # Weak supervision learns slowly from 306 images: measured (deterministic) over the first
+    # and last 4 steps, action CE 3.68 → 3.25, object 3.74 → 3.32, exocentric CAM 4.77 → 4.53,
+    # egocentric CAM 3.57 → 3.31. (The total is no guide: the prototype loss, weight 3,
+    # joins after the first epoch: 15.91 → 15.75.)
     def mean(key, steps):
         return np.mean([x[key] for x in steps])
 
-    assert mean("loss", h[-4:]) < 0.95 * mean("loss", h[:4]), h
-    assert mean("action", h[-4:]) < 0.9 * mean("action", h[:4]), h
+    ce = lambda steps: sum(mean(k, steps) for k in ("action", "object", "exo_cam", "ego_cam"))  # noqa: E731
+    assert ce(h[-4:]) < 0.95 * ce(h[:4]), h
+    assert mean("action", h[-4:]) < 0.92 * mean("action", h[:4]), h
+    assert mean("cos", h[-4:]) > 0, "the prototype loss never joined"
 
     _, ck, _ = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     out = tmp_path / "bundle"
