@@ -15,7 +15,8 @@ fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
     std::fs::write(path, serde_json::to_string(&m).unwrap()).unwrap();
 }
 
-fn load_error(dir: &Path) -> String {
+/// Why loading the bundle in `dir` fails (it must); removes `dir`.
+pub(crate) fn load_error(dir: &Path) -> String {
     let runtime = Runtime::init(&common::runtime_options()).expect("ONNX Runtime");
     let opts = LoadOptions {
         instances: 1,

@@ -10,10 +10,7 @@ use reqwest::header;
 use serde_json::Value;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-use sea_serve::model::runtime::Runtime;
-use sea_serve::model::{self, LoadOptions};
-
-use crate::common;
+use crate::{bundle_errors, common};
 
 fn manifest(dir: &Path) -> Value {
     serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap()
@@ -230,20 +227,6 @@ async fn a_bundle_without_samples_lists_none_and_the_key_guards_them() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
-fn load_error(dir: &Path) -> String {
-    let runtime = Runtime::init(&common::runtime_options()).expect("ONNX Runtime");
-    let opts = LoadOptions {
-        instances: 1,
-        intra_threads: 1,
-        vision_file: "vision".into(),
-        warmup_runs: 1,
-    };
-    model::load(&runtime, dir, &opts)
-        .err()
-        .expect("the bundle must be refused")
-        .to_string()
-}
-
 #[test]
 fn samples_outside_the_bundle_missing_large_or_not_images_are_refused() {
     let outside = std::env::temp_dir().join(format!("sea-outside-{}.jpg", std::process::id()));
@@ -338,8 +321,7 @@ fn samples_outside_the_bundle_missing_large_or_not_images_are_refused() {
     for (name, breakage, needles) in cases {
         let dir = common::copy_bundle(&format!("samples-{name}"));
         breakage(&dir);
-        let err = load_error(&dir);
-        let _ = std::fs::remove_dir_all(&dir);
+        let err = bundle_errors::load_error(&dir);
         for needle in needles {
             assert!(err.contains(needle), "{name}: {err:?} lacks {needle:?}");
         }
