@@ -128,7 +128,8 @@ pub struct Batcher<R: Runner> {
 }
 
 impl<R: Runner> Batcher<R> {
-    /// Starts one thread per runner (model instance).
+    /// Starts one thread per runner (model instance), and returns once each one runs (with
+    /// its name set, so a ready server's model threads can be seen and counted).
     pub fn start(runners: Vec<R>, cfg: BatcherConfig, metrics: ModelMetrics) -> Result<Self> {
         let (tx, rx) = std::sync::mpsc::sync_channel(cfg.max_queue_size.max(1));
         let rx = Arc::new(Mutex::new(rx));
@@ -140,6 +141,7 @@ impl<R: Runner> Batcher<R> {
         });
         metrics.instances_up.set(runners.len() as i64);
         let mut workers = Vec::with_capacity(runners.len());
+        let (running, started) = std::sync::mpsc::channel();
         for (i, runner) in runners.into_iter().enumerate() {
             let worker = Worker {
                 index: i,
@@ -150,11 +152,21 @@ impl<R: Runner> Batcher<R> {
                 cfg,
                 runner,
             };
+            let running = running.clone();
             let thread = std::thread::Builder::new()
                 .name(format!("sea-model-{i}"))
-                .spawn(move || worker.run())
+                .spawn(move || {
+                    let _ = running.send(());
+                    worker.run()
+                })
                 .map_err(|e| SeaError::Internal(format!("cannot start a model thread: {e}")))?;
             workers.push(thread);
+        }
+        drop(running);
+        for _ in &workers {
+            started
+                .recv()
+                .map_err(|_| SeaError::Internal("a model thread ended as it started".into()))?;
         }
         Ok(Batcher {
             tx,
