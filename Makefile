@@ -72,11 +72,11 @@ test-dist: setup-build setup-ort
 
 # Python tests of the server: gRPC client example, tritonclient (OIP), schemathesis, deploy/.
 test-server-python: setup-ort setup-test-venv setup-browser
-	cd tests/python && ../../$(TEST_PY) -m pytest -q
+	cd tests/python && ../../$(TEST_PY) -m pytest -q --durations=8
 
 # Python tests of the model toolchain (train, export, eval parity with the server).
 test-python: setup-venv
-	cd models && ../$(PY) -m pytest -q
+	cd models && ../$(PY) -m pytest -q --durations=8
 
 # Rebuild models/sea-tiny from scratch (synthetic data → train → eval → export, both
 # splits); about 40 minutes on 2 cores.

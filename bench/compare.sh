@@ -17,24 +17,25 @@ THREADS=${SEA_BENCH_THREADS:-$(nproc)}
 BENCH=${SEA_BENCH_BIN:-target/perf/sea-bench}
 [[ -n ${SEA_BENCH_BIN:-} ]] || cargo build --profile perf -p sea-bench --bins
 IMG=$(mktemp --suffix .jpg)
-trap 'rm -f "$IMG"' EXIT
+LOG=$(mktemp)
+trap 'rm -f "$IMG" "$LOG"' EXIT
 # The request image of bench/run.sh: a synthetic scene from the bundle, upscaled to 640x480.
 .venv/bin/python - "$IMG" <<'PYEOF'
 import sys
 from PIL import Image
 Image.open("models/sea-tiny/golden/case0.jpg").convert("RGB").resize((640, 480), Image.BICUBIC).save(sys.argv[1], quality=90)
 PYEOF
-wait_ready() { for _ in $(seq 600); do curl -sf "$1" >/dev/null && return 0; sleep 0.1; done; echo "not ready: $1" >&2; return 1; }
+. scripts/sea-ready.sh
 echo "round,binary,system,model,protocol,concurrency,requests,errors,throughput_rps,p50_ms,p90_ms,p99_ms,server_cpu_cores,peak_rss_mb" > "$OUT"
 for round in $(seq "$ROUNDS"); do
   for side in A B; do
     bin=$A; [[ $side == B ]] && bin=$B
-    SEA_LOG_FORMAT=json "$bin" serve --model models/sea-tiny --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
-      --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2>/dev/null &
+    SEA_LOG_FORMAT=json "$bin" serve --model models/sea-tiny --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0 \
+      --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2> "$LOG" &
     pid=$!
-    wait_ready http://127.0.0.1:18080/readyz
+    sea_ready $pid "$LOG"
     for proto in http grpc; do
-      url=http://127.0.0.1:18080/v1/affordance; [[ $proto == grpc ]] && url=http://127.0.0.1:15051
+      url=http://$http/v1/affordance; [[ $proto == grpc ]] && url=http://$grpc
       "$BENCH" load --url "$url" --protocol "$proto" --image "$IMG" --concurrency "$LEVELS" \
         --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label tiny | tail -n +2 | sed "s/^/$round,$side,/" >> "$OUT"
     done

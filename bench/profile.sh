@@ -26,10 +26,13 @@ from PIL import Image
 Image.open("models/sea-tiny/golden/case0.jpg").convert("RGB").resize((640, 480), Image.BICUBIC).save(sys.argv[1], quality=90)
 PYEOF
 fi
-target/perf/sea-serve serve --model "$MODEL" --http-addr 127.0.0.1:18081 --grpc-addr 127.0.0.1:15052 --max-batch-size 16 2>/dev/null &
+. scripts/sea-ready.sh
+log=$(mktemp)
+SEA_LOG_FORMAT=json target/perf/sea-serve serve --model "$MODEL" --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0 \
+  --max-batch-size 16 2> "$log" &
 pid=$!
-for _ in $(seq 300); do curl -sf http://127.0.0.1:18081/readyz >/dev/null && break; sleep 0.1; done
-target/perf/sea-bench load --url http://127.0.0.1:18081/v1/affordance --image "$IMG" --concurrency "$CONC" --seconds 14 --label sea-serve >/dev/null &
+sea_ready $pid "$log"
+target/perf/sea-bench load --url http://$http/v1/affordance --image "$IMG" --concurrency "$CONC" --seconds 14 --label sea-serve >/dev/null &
 load=$!
 sleep 3
 data=$(mktemp)
@@ -44,5 +47,5 @@ perf report -i "$data" --no-children --sort dso,symbol --stdio -g none > "$repor
 grep -E '^ +[0-9]' "$report" | head -25 || true
 rm -f "$report"
 perf script -i "$data" 2>/dev/null | inferno-collapse-perf | inferno-flamegraph --title "sea-serve $name, HTTP, $CONC clients" > "docs/benchmarks/flamegraph-$name.svg"
-rm -f "$data" "$IMG"
+rm -f "$data" "$IMG" "$log"
 echo "wrote docs/benchmarks/flamegraph-$name.svg"

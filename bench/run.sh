@@ -30,6 +30,11 @@ fi
 declare -A DIRS=([tiny]=models/sea-tiny [base]=models/build/sea-base [base-int8]=models/build/sea-base)
 declare -A FILES=([tiny]=vision [base]=vision [base-int8]=vision_int8)
 MODELS=${SEA_BENCH_MODELS:-tiny base base-int8}
+# sea-serve binds port 0 and reports it (scripts/sea-ready.sh); the Python baseline keeps a
+# fixed port (uvicorn does not report a bound port 0).
+. scripts/sea-ready.sh
+LOG=$(mktemp)
+trap 'rm -f "$LOG"' EXIT
 wait_ready() { for _ in $(seq 600); do curl -sf "$1" >/dev/null && return 0; sleep 0.1; done; echo "not ready: $1" >&2; return 1; }
 for m in $MODELS; do
   : > "$OUT/$m-ceiling.csv"; : > "$OUT/$m-load.csv"
@@ -37,12 +42,12 @@ for m in $MODELS; do
   echo "== $m: raw ONNX Runtime ceiling" >&2
   $BIN/sea-bench ceiling --model "$dir" --vision-file "$vf" --threads "$THREADS" --seconds "$SECONDS_PER" --label raw-ort | sed "s/,sea-[a-z]*,/,$m,/" >> "$OUT/$m-ceiling.csv"
   echo "== $m: sea-serve" >&2
-  SEA_LOG_FORMAT=json $BIN/sea-serve serve --model "$dir" --vision-file "$vf" --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
-    --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2>/dev/null &
+  SEA_LOG_FORMAT=json $BIN/sea-serve serve --model "$dir" --vision-file "$vf" --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0 \
+    --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2> "$LOG" &
   pid=$!
-  wait_ready http://127.0.0.1:18080/readyz
-  $BIN/sea-bench load --url http://127.0.0.1:18080/v1/affordance --protocol http --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/$m-load.csv"
-  $BIN/sea-bench load --url http://127.0.0.1:15051 --protocol grpc --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/$m-load.csv"
+  sea_ready $pid "$LOG"
+  $BIN/sea-bench load --url http://$http/v1/affordance --protocol http --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/$m-load.csv"
+  $BIN/sea-bench load --url http://$grpc --protocol grpc --image "$IMG" --concurrency "$LEVELS" --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$m" >> "$OUT/$m-load.csv"
   kill -TERM $pid; wait $pid || true
   echo "== $m: Python baseline" >&2
   SEA_MODEL=$dir SEA_VISION_FILE=$vf SEA_INTRA_THREADS=$THREADS $PY -m uvicorn server:app --app-dir bench/python_baseline \
@@ -63,25 +68,25 @@ if [[ " $MODELS " == *" tiny "* ]]; then
     $BIN/sea-bench ceiling --model models/sea-tiny --threads "$THREADS" --seconds "$SECONDS_PER" --batches 1,16 \
       --width "${res%x*}" --height "${res#*x}" --label "raw-ort-$res" >> "$OUT/photos-ceiling.csv"
   done
-  SEA_LOG_FORMAT=json $BIN/sea-serve serve --model models/sea-tiny --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
-    --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2>/dev/null &
+  SEA_LOG_FORMAT=json $BIN/sea-serve serve --model models/sea-tiny --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0 \
+    --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2> "$LOG" &
   pid=$!
-  wait_ready http://127.0.0.1:18080/readyz
+  sea_ready $pid "$LOG"
   for photo in "$PHOTOS"/*.jpg; do
     name=$(basename "$photo" .jpg)
-    $BIN/sea-bench load --url http://127.0.0.1:18080/v1/affordance --protocol http --image "$photo" --concurrency 1,16 \
+    $BIN/sea-bench load --url http://$http/v1/affordance --protocol http --image "$photo" --concurrency 1,16 \
       --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "tiny/$name" >> "$OUT/photos-load.csv"
   done
   # The same 640x480 photo as a raw rgb8 frame (no JPEG decode).
   RAW=$(mktemp --suffix .rgb)
   $PY -c "import sys; from PIL import Image; open(sys.argv[2], 'wb').write(Image.open(sys.argv[1]).convert('RGB').tobytes())" \
     "$PHOTOS/cups-640x480.jpg" "$RAW"
-  $BIN/sea-bench load --url 'http://127.0.0.1:18080/v1/affordance?pixel_format=rgb8&width=640&height=480' --protocol http \
+  $BIN/sea-bench load --url "http://$http/v1/affordance?pixel_format=rgb8&width=640&height=480" --protocol http \
     --content-type application/octet-stream --image "$RAW" --concurrency 1,16 \
     --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "tiny/cups-640x480-raw-rgb8" >> "$OUT/photos-load.csv"
   rm -f "$RAW"
-  $PY bench/stages.py http://127.0.0.1:18080/v1/affordance "$PHOTOS"/*.jpg --label default >> "$OUT/photos-stages.csv"
-  $PY bench/stages.py http://127.0.0.1:18080/v1/affordance "$PHOTOS"/*.jpg --label heatmap_size=grid \
+  $PY bench/stages.py http://$http/v1/affordance "$PHOTOS"/*.jpg --label default >> "$OUT/photos-stages.csv"
+  $PY bench/stages.py http://$http/v1/affordance "$PHOTOS"/*.jpg --label heatmap_size=grid \
     --query '?heatmap_size=grid' | tail -n +2 >> "$OUT/photos-stages.csv"
   kill -TERM $pid; wait $pid || true
   for f in photos-load photos-ceiling; do

@@ -19,19 +19,21 @@ IMG=$(./bench/photos.sh)/cups-1280x720.jpg
 declare -A DIRS=([tiny]=models/sea-tiny [base]=models/build/sea-base)
 MODELS=${SEA_BENCH_MODELS:-tiny base}
 TEXT="I%20will%20hold%20the%20knife"   # words sea-tiny's vocabulary knows
-URL=http://127.0.0.1:18080/v1/affordance
-wait_ready() { for _ in $(seq 600); do curl -sf "$1" >/dev/null && return 0; sleep 0.1; done; echo "not ready: $1" >&2; return 1; }
+. scripts/sea-ready.sh
+LOG=$(mktemp)
+trap 'rm -f "$LOG"' EXIT
 # A metric's value, summed over its series (model-path families carry {model,version}).
-metric() { curl -s http://127.0.0.1:18080/metrics | awk -v k="$1" '{n = $1; sub(/\{.*/, "", n)} n == k {t += $2} END {print t + 0}'; }
+metric() { curl -s "http://$http/metrics" | awk -v k="$1" '{n = $1; sub(/\{.*/, "", n)} n == k {t += $2} END {print t + 0}'; }
 CSV=$OUT/text-query.csv
 echo "model,case,errors,latency_ms_p50,latency_ms_p99,req_per_s,encoder_ms_per_run" > "$CSV"
 for m in $MODELS; do
   dir=${DIRS[$m]}
   for cache in 1024 0; do
-    $BIN/sea-serve serve --model "$dir" --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
-      --intra-threads "$THREADS" --text-cache-size $cache 2>/dev/null &
+    SEA_LOG_FORMAT=json $BIN/sea-serve serve --model "$dir" --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0 \
+      --intra-threads "$THREADS" --text-cache-size $cache 2> "$LOG" &
     pid=$!
-    wait_ready http://127.0.0.1:18080/readyz
+    sea_ready $pid "$LOG"
+    URL=http://$http/v1/affordance
     cases=("no-text|$URL")
     if [[ $cache == 0 ]]; then cases=("text-cold|$URL?text=$TEXT"); else cases+=("text-cached|$URL?text=$TEXT"); fi
     for c in "${cases[@]}"; do

@@ -19,7 +19,9 @@ KEYS = sea_eval.KEYS
 
 def rust_eval(binary: Path, data: Path) -> dict:
     out = subprocess.run([str(binary), "eval", "--bundle", str(BUNDLE), "--data", str(data), "--split", "seen",
-                          "--gt-intent", "--intent", "action", "--json"], cwd=REPO, check=True, capture_output=True, text=True)
+                          "--gt-intent", "--intent", "action", "--json"], cwd=REPO, capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, f"sea-serve eval exited {out.returncode}; its stderr:\n{out.stderr}"
     return json.loads(out.stdout)
 
 

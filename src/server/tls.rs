@@ -24,6 +24,7 @@ pub fn load(cert: &Path, key: &Path) -> anyhow::Result<TlsAcceptors> {
     if chain.is_empty() {
         anyhow::bail!("{}: no certificate in the file", cert.display());
     }
+    let (cert_path, key_path) = (cert, key);
     let key = PrivateKeyDer::from_pem_file(key)
         .with_context(|| format!("cannot read a PEM private key from {}", key.display()))?;
     // ring rather than aws-lc-rs: it builds without cmake or a C++ toolchain. rustls 0.23.48
@@ -36,7 +37,13 @@ pub fn load(cert: &Path, key: &Path) -> anyhow::Result<TlsAcceptors> {
             .with_safe_default_protocol_versions()?
             .with_no_client_auth()
             .with_single_cert(chain.clone(), key.clone_key())
-            .context("the TLS certificate and key do not form a usable pair")?;
+            .with_context(|| {
+                format!(
+                    "the TLS certificate {} and key {} do not form a usable pair",
+                    cert_path.display(),
+                    key_path.display()
+                )
+            })?;
         c.alpn_protocols = alpn.iter().map(|p| p.to_vec()).collect();
         Ok(TlsAcceptor::from(Arc::new(c)))
     };

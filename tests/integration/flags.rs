@@ -298,12 +298,14 @@ fn a_bad_certificate_or_key_stops_start_up_with_a_clear_message() {
             "cannot read a PEM private key from",
             Some(&cert),
         ),
+        // A pair that does not match: both files named.
         (
             &cert,
             &other_key,
-            "the TLS certificate and key do not form a usable pair",
-            None,
+            "do not form a usable pair",
+            Some(&other_key),
         ),
+        (&cert, &other_key, "do not form a usable pair", Some(&cert)),
     ] {
         let (status, stderr) = exit_of(&["--tls-cert", cert, "--tls-key", key]);
         let case = format!("--tls-cert {cert} --tls-key {key}");

@@ -11,7 +11,6 @@ cd "$(dirname "$0")/../.."
 what=${1:-all}
 SOAK_SECONDS=${SOAK_SECONDS:-600}
 OVERLOAD_SECONDS=${OVERLOAD_SECONDS:-30}
-HTTP=127.0.0.1:18080 GRPC=127.0.0.1:18051
 IMG=models/sea-tiny/golden/case0.jpg
 OUT=tests/load/results
 SUFFIX=${SUFFIX:-}
@@ -23,18 +22,19 @@ cargo build --profile perf --bin sea-serve
 cargo build --profile perf -p sea-bench
 BIN=target/perf/sea-serve BENCH=target/perf/sea-bench
 
-PID=
+# Each server binds port 0 and reports its addresses (scripts/sea-ready.sh) as $HTTP and
+# $GRPC; its log joins $OUT/server$SUFFIX.log when it stops.
+. scripts/sea-ready.sh
+PID= HTTP= GRPC=
+LOG=$(mktemp)
 start() {
-  "$BIN" serve --http-addr "$HTTP" --grpc-addr "$GRPC" --log-format json "${EXTRA[@]}" "$@" 2>>"$OUT/server$SUFFIX.log" &
+  "$BIN" serve --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0 --log-format json "${EXTRA[@]}" "$@" 2>"$LOG" &
   PID=$!
-  for _ in $(seq 300); do
-    curl -sf "http://$HTTP/readyz" >/dev/null && return 0
-    sleep 0.1
-  done
-  echo "server did not become ready" >&2; exit 1
+  sea_ready "$PID" "$LOG" 30 || exit 1
+  HTTP=$http GRPC=$grpc
 }
-stop() { kill -TERM "$PID" 2>/dev/null || true; wait "$PID" || true; }
-trap 'kill -9 $PID 2>/dev/null || true' EXIT
+stop() { kill -TERM "$PID" 2>/dev/null || true; wait "$PID" || true; cat "$LOG" >> "$OUT/server$SUFFIX.log"; }
+trap 'kill -9 $PID 2>/dev/null || true; rm -f "$LOG"' EXIT
 
 capacity() {
   # Closed loop, 16 clients, 10 s: the sustainable rate of this machine.

@@ -39,7 +39,9 @@ def render(kdir: Path) -> list[dict]:
 
 
 def render_kubectl(kdir: Path) -> list[dict]:
-    out = subprocess.run([KUBECTL, "kustomize", str(kdir)], check=True, capture_output=True, text=True).stdout
+    run = subprocess.run([KUBECTL, "kustomize", str(kdir)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, f"kubectl kustomize {kdir} exited {run.returncode}: {run.stderr}"
+    out = run.stdout
     return [d for d in yaml.safe_load_all(out) if d]
 
 
@@ -126,7 +128,8 @@ def sea_settings_in_deploy() -> set[str]:
 
 
 def test_every_setting_is_a_real_flag(sea_serve_binary):
-    help_text = subprocess.run([str(sea_serve_binary), "serve", "--help"], capture_output=True, text=True, check=True).stdout
+    help_text = subprocess.run([str(sea_serve_binary), "serve", "--help"], capture_output=True, text=True, check=True,
+                               timeout=60).stdout
     known = set(re.findall(r"env: (SEA_[A-Z0-9_]+)", help_text))
     used = sea_settings_in_deploy()
     assert used and used <= known, f"not flags of sea-serve serve: {sorted(used - known)}"
