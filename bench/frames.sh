@@ -20,15 +20,16 @@ cargo build --profile perf -p sea-bench --bins
 BENCH=target/perf/sea-bench
 PHOTOS=$(./bench/photos.sh)
 RAW=$(mktemp --suffix .rgb)
-trap 'rm -f "$RAW"' EXIT
 $PY -c "import sys; from PIL import Image; open(sys.argv[2], 'wb').write(Image.open(sys.argv[1]).convert('RGB').tobytes())" \
   "$PHOTOS/cups-640x480.jpg" "$RAW"
 mkdir -p "$OUT"
 LOAD=$OUT/frames-load.csv CEIL=$OUT/frames-ceiling.csv STAGES=$OUT/frames-stages.csv
 echo "round,binary,system,model,protocol,concurrency,requests,errors,throughput_rps,p50_ms,p90_ms,p99_ms,server_cpu_cores,peak_rss_mb" > "$LOAD"
 echo "round,system,model,batch,latency_ms_p50,latency_ms_p99,images_per_s" > "$CEIL"
-echo "round,binary,label,image,preprocess_ms,queue_ms,inference_ms,postprocess_ms" > "$STAGES"
-wait_ready() { for _ in $(seq 600); do curl -sf "$1" >/dev/null && return 0; sleep 0.1; done; echo "not ready: $1" >&2; return 1; }
+echo "round,binary,label,image,preprocess_ms,queue_ms,inference_ms,postprocess_ms,answer_bytes,coverage" > "$STAGES"
+. scripts/sea-ready.sh
+LOG=$(mktemp)
+trap 'rm -f "$RAW" "$LOG"' EXIT
 ceiling() {
   "$BENCH" ceiling --model models/sea-tiny --threads "$THREADS" --seconds "$SECONDS_PER" --batches 16 \
     --width 8 --height 8 --label raw-ort | tail -n +2 | sed "s/^/$1,/" >> "$CEIL"
@@ -37,19 +38,19 @@ for round in $(seq "$ROUNDS"); do
   ceiling "$round"
   for side in A B; do
     bin=$A; [[ $side == B ]] && bin=$B
-    SEA_LOG_FORMAT=json "$bin" serve --model models/sea-tiny --http-addr 127.0.0.1:18080 --grpc-addr 127.0.0.1:15051 \
-      --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2>/dev/null &
+    SEA_LOG_FORMAT=json "$bin" serve --model models/sea-tiny --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0 \
+      --intra-threads "$THREADS" --max-batch-size 16 --max-queue-size 256 2> "$LOG" &
     pid=$!
-    wait_ready http://127.0.0.1:18080/readyz
+    sea_ready $pid "$LOG"
     for photo in "$PHOTOS"/*.jpg; do
-      "$BENCH" load --url http://127.0.0.1:18080/v1/affordance --protocol http --image "$photo" --concurrency 1,16 \
+      "$BENCH" load --url http://$http/v1/affordance --protocol http --image "$photo" --concurrency 1,16 \
         --seconds "$SECONDS_PER" --pid $pid --label sea-serve --model-label "$(basename "$photo" .jpg)" \
         | tail -n +2 | sed "s/^/$round,$side,/" >> "$LOAD"
     done
-    "$BENCH" load --url 'http://127.0.0.1:18080/v1/affordance?pixel_format=rgb8&width=640&height=480' --protocol http \
+    "$BENCH" load --url "http://$http/v1/affordance?pixel_format=rgb8&width=640&height=480" --protocol http \
       --content-type application/octet-stream --image "$RAW" --concurrency 1,16 --seconds "$SECONDS_PER" --pid $pid \
       --label sea-serve --model-label cups-640x480-raw-rgb8 | tail -n +2 | sed "s/^/$round,$side,/" >> "$LOAD"
-    $PY bench/stages.py http://127.0.0.1:18080/v1/affordance "$PHOTOS"/*.jpg --n 30 --label default \
+    $PY bench/stages.py http://$http/v1/affordance "$PHOTOS"/*.jpg --n 30 --label default \
       | tail -n +2 | sed "s/^/$round,$side,/" >> "$STAGES"
     kill -TERM $pid; wait $pid || true
   done

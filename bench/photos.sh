@@ -18,7 +18,8 @@ trap 'rm -rf "$tmp"' EXIT
 (cd "$tmp" && apt-get download plasma-workspace-wallpapers >/dev/null)
 dpkg -x "$tmp"/plasma-workspace-wallpapers_*.deb "$tmp/x"
 src="$tmp/x/usr/share/wallpapers"
-.venv/bin/python - "$src" "$OUT" <<'PY'
+./scripts/setup-test-venv.sh >&2 # Pillow
+.venv-test/bin/python - "$src" "$OUT" <<'PY'
 import sys
 from pathlib import Path
 from PIL import Image

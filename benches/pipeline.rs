@@ -96,11 +96,6 @@ fn bench(c: &mut Criterion) {
         },
     );
     let grid = pp::cosine_map(&patches, d, &text);
-    let mut map = pp::upsample(&grid, gw, gh, 640, 480);
-    pp::normalise_threshold(&mut map, 0.5);
-    c.bench_function("postprocess/png_encode640x480", |b| {
-        b.iter(|| black_box(pp::png_gray(black_box(&map), 640, 480)))
-    });
     let blob: Vec<f32> = (0..gw * gh)
         .map(|k| {
             let (x, y) = (
@@ -110,40 +105,40 @@ fn bench(c: &mut Criterion) {
             0.6 * (-(x * x + y * y) / 4.0).exp() - 0.1
         })
         .collect();
-    let (pp::MapPixels::Gray8(blob_px), _) = pp::render(&blob, gw, gh, 1920, 1080, 0.5, true)
-    else {
-        unreachable!()
-    };
-    c.bench_function("postprocess/png_encode1920x1080_blob", |b| {
-        b.iter(|| black_box(pp::png_gray8(black_box(&blob_px), 1920, 1080)))
-    });
+    // Lit over most of the frame (79 % above β = 0.3), as real photographs often give.
+    let wide: Vec<f32> = (0..gw * gh)
+        .map(|k| {
+            let (x, y) = (
+                (k % gw) as f32 - (gw as f32 - 1.0) / 2.0,
+                (k / gw) as f32 - (gh as f32 - 1.0) / 2.0,
+            );
+            (-(x * x + y * y) / 30.0).exp()
+        })
+        .collect();
     for (w, h) in [(640usize, 480usize), (1920, 1080)] {
         c.bench_function(
-            &format!("postprocess/heatmap{w}x{h}_png_separate_passes"),
+            &format!("postprocess/heatmap{w}x{h}_separate_passes"),
             |b| {
                 b.iter(|| {
                     let mut map = pp::upsample(black_box(&grid), gw, gh, w, h);
                     pp::normalise_threshold(&mut map, 0.5);
                     black_box(pp::stats(&map, w));
-                    black_box(pp::png_gray(&map, w as u32, h as u32))
                 })
             },
         );
-        // `grid` is noise (β leaves scattered cells); `blob` is shaped like a heatmap.
-        for (kind, g) in [("", &grid), ("_blob", &blob)] {
-            c.bench_function(
-                &format!("postprocess/heatmap{w}x{h}_png_rendered{kind}"),
-                |b| {
-                    b.iter(|| {
-                        let (px, s) = pp::render(black_box(g), gw, gh, w, h, 0.5, true);
-                        let pp::MapPixels::Gray8(px) = px else {
-                            unreachable!()
-                        };
-                        black_box(s);
-                        black_box(pp::png_gray8(&px, w as u32, h as u32))
-                    })
-                },
-            );
+        // `grid` is noise (β leaves scattered cells); `blob` is shaped like a heatmap;
+        // `wide` is lit almost everywhere.
+        for (kind, g, beta) in [
+            ("", &grid, 0.5),
+            ("_blob", &blob, 0.5),
+            ("_wide", &wide, 0.3),
+        ] {
+            for (how, pixels) in [("raw", pp::PixelsAs::Raw), ("png", pp::PixelsAs::Png)] {
+                c.bench_function(
+                    &format!("postprocess/heatmap{w}x{h}_{how}_rendered{kind}"),
+                    |b| b.iter(|| black_box(pp::render(black_box(g), gw, gh, w, h, beta, pixels))),
+                );
+            }
         }
     }
     photos(c, &spec, limits);

@@ -9,7 +9,7 @@ use super::{
     QueryAnswer, RawOutput, Timing, ms,
 };
 use crate::model::{ModelSpec, Scores};
-use crate::postprocess::{self as pp, MapPixels};
+use crate::postprocess::{MapPixels, PixelsAs};
 
 /// Captions nearest to a text query.
 const NEAREST: usize = 5;
@@ -43,15 +43,18 @@ pub fn answer(
         .resolve((raw.width, raw.height), spec, max_heatmap_pixels);
     let scale = (raw.width as f32 / w as f32, raw.height as f32 / h as f32);
     let render = |text: &[f32]| {
-        let png = options.heatmap == HeatmapFormat::Png;
-        let (pixels, s) = spec.render_heatmap(&out.patch_embeds, text, (w, h), threshold, png);
+        let pixels = match options.heatmap {
+            HeatmapFormat::Png => PixelsAs::Png,
+            _ => PixelsAs::Raw,
+        };
+        let (pixels, s) = spec.render_heatmap(&out.patch_embeds, text, (w, h), threshold, pixels);
         Heatmap {
             width: w,
             height: h,
             threshold,
             scale,
             data: match pixels {
-                MapPixels::Gray8(px) => HeatmapData::Png(pp::png_gray8(&px, w, h)),
+                MapPixels::Png(file) => HeatmapData::Png(file),
                 MapPixels::Raw(v) => HeatmapData::Raw(v),
             },
             peak: s.peak,

@@ -62,6 +62,37 @@ pub fn decode_for(bytes: &[u8], limits: ImageLimits, need: Option<(u32, u32)>) -
             "empty image: the request carried no image bytes".into(),
         ));
     }
+    match decode_jpeg(bytes, limits, need) {
+        Some(decoded) => Ok(decoded),
+        None => decode_any(bytes, limits, need),
+    }
+}
+
+/// A well-formed JPEG within the limits, its header read once ([`jpeg::scan`]) and its
+/// pixels decoded by libjpeg-turbo. `None` for anything else, including every input that
+/// is refused: the general path ([`decode_any`]) then decodes it or says why, exactly as it
+/// always has.
+fn decode_jpeg(bytes: &[u8], limits: ImageLimits, need: Option<(u32, u32)>) -> Option<Decoded> {
+    let header = jpeg::scan(bytes)?;
+    let (w, h) = (header.width, header.height);
+    if !has_jpeg_eoi(bytes) || check_size(w, h, limits).is_err() {
+        return None;
+    }
+    let need = need.map(|n| turned(n, header.orientation));
+    let denom = need.map_or(1, |n| jpeg::scale_for((w, h), n));
+    let rgb = jpeg::decode_rgb(bytes, (w, h), denom)
+        .inspect_err(|why| tracing::debug!(%why, "libjpeg-turbo declined; general path"))
+        .ok()?;
+    Some(upright(
+        DynamicImage::ImageRgb8(rgb),
+        header.orientation,
+        (w, h),
+    ))
+}
+
+/// Any supported format, through the `image` crate's headers (and, for a JPEG,
+/// libjpeg-turbo's pixels where it takes them, else the pure-Rust decoder's).
+fn decode_any(bytes: &[u8], limits: ImageLimits, need: Option<(u32, u32)>) -> Result<Decoded> {
     let reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| SeaError::BadImage(format!("cannot read image: {e}")))?;
@@ -96,16 +127,8 @@ pub fn decode_for(bytes: &[u8], limits: ImageLimits, need: Option<(u32, u32)>) -
         .set_limits(lim)
         .map_err(|e| SeaError::TooLarge(format!("image exceeds limits: {e}")))?;
     let orientation = decoder.orientation().unwrap_or(Orientation::NoTransforms);
-    let turns = matches!(
-        orientation,
-        Orientation::Rotate90
-            | Orientation::Rotate270
-            | Orientation::Rotate90FlipH
-            | Orientation::Rotate270FlipH
-    );
     let turbo = if is_jpeg {
-        // `need` is upright; the stored image is before the orientation.
-        let need = need.map(|(nw, nh)| if turns { (nh, nw) } else { (nw, nh) });
+        let need = need.map(|n| turned(n, orientation));
         let denom = need.map_or(1, |n| jpeg::scale_for((w, h), n));
         jpeg::decode_rgb(bytes, (w, h), denom)
             .inspect_err(|why| tracing::debug!(%why, "libjpeg-turbo declined; pure-Rust decoder"))
@@ -113,20 +136,42 @@ pub fn decode_for(bytes: &[u8], limits: ImageLimits, need: Option<(u32, u32)>) -
     } else {
         None
     };
-    let mut image = match turbo {
+    let image = match turbo {
         Some(rgb) => DynamicImage::ImageRgb8(rgb),
         None => contained(|| {
             DynamicImage::from_decoder(decoder)
                 .map_err(|e| SeaError::BadImage(format!("cannot decode image: {e}")))
         })?,
     };
+    Ok(upright(image, orientation, (w, h)))
+}
+
+/// Whether `orientation` swaps width and height.
+fn turns(orientation: Orientation) -> bool {
+    matches!(
+        orientation,
+        Orientation::Rotate90
+            | Orientation::Rotate270
+            | Orientation::Rotate90FlipH
+            | Orientation::Rotate270FlipH
+    )
+}
+
+/// A size with width and height swapped where `orientation` turns the image: the stored
+/// size of an upright one, and the upright size of a stored one.
+fn turned((w, h): (u32, u32), orientation: Orientation) -> (u32, u32) {
+    if turns(orientation) { (h, w) } else { (w, h) }
+}
+
+/// The decoded pixels of a `size` (stored) image, turned upright, as 8-bit RGB.
+fn upright(mut image: DynamicImage, orientation: Orientation, size: (u32, u32)) -> Decoded {
     image.apply_orientation(orientation);
-    let (width, height) = if turns { (h, w) } else { (w, h) };
-    Ok(Decoded {
+    let (width, height) = turned(size, orientation);
+    Decoded {
         image: DynamicImage::ImageRgb8(image.into_rgb8()),
         width,
         height,
-    })
+    }
 }
 
 /// Runs a third-party decoder so that a panic on malformed data is a bad image, not a failed
@@ -243,11 +288,14 @@ impl From<Vec<u8>> for ImageInput {
 pub fn declared_size(input: &ImageInput) -> Option<(u32, u32)> {
     match input {
         ImageInput::Raw(raw) => Some((raw.width, raw.height)),
-        ImageInput::Encoded(bytes) => ImageReader::new(Cursor::new(bytes))
-            .with_guessed_format()
-            .ok()?
-            .into_dimensions()
-            .ok(),
+        ImageInput::Encoded(bytes) => match jpeg::scan(bytes) {
+            Some(header) => Some((header.width, header.height)),
+            None => ImageReader::new(Cursor::new(bytes))
+                .with_guessed_format()
+                .ok()?
+                .into_dimensions()
+                .ok(),
+        },
     }
 }
 

@@ -269,20 +269,20 @@ pub struct Scores {
 
 impl ModelSpec {
     /// The served heatmap of a unit text embedding at `width × height`: cosine with every
-    /// patch, bilinear upsampling, min-max and β, with its stats (`gray8`: pixels quantised
-    /// for PNG).
+    /// patch, bilinear upsampling, min-max and β, with its stats; the pixels as values or
+    /// as a PNG.
     pub fn render_heatmap(
         &self,
         patch_embeds: &[f32],
         text: &[f32],
         (width, height): (u32, u32),
         threshold: f32,
-        gray8: bool,
+        pixels: pp::PixelsAs,
     ) -> (pp::MapPixels, pp::MapStats) {
         let g = self.manifest.grid;
         let grid = pp::cosine_map(patch_embeds, self.embed_dim, text);
         let (w, h) = (width as usize, height as usize);
-        pp::render(&grid, g.width, g.height, w, h, threshold, gray8)
+        pp::render(&grid, g.width, g.height, w, h, threshold, pixels)
     }
 
     /// The heatmap's values alone, without stats (`sea-serve eval`'s pictures, the benchmark
@@ -295,9 +295,10 @@ impl ModelSpec {
         height: u32,
         threshold: f32,
     ) -> Vec<f32> {
-        match self.render_heatmap(patch_embeds, text, (width, height), threshold, false) {
+        let raw = pp::PixelsAs::Raw;
+        match self.render_heatmap(patch_embeds, text, (width, height), threshold, raw) {
             (pp::MapPixels::Raw(v), _) => v,
-            (pp::MapPixels::Gray8(_), _) => unreachable!("values were asked for"),
+            (pp::MapPixels::Png(_), _) => unreachable!("values were asked for"),
         }
     }
 

@@ -1,11 +1,10 @@
 //! Pure functions from model outputs to answers: pair scores, top-k, cosine maps, bilinear
-//! upsampling, min-max normalisation, β threshold, peak / bbox / coverage, PNG encoding.
-//! `models/sea/predict.py` is the reference these match (tested against golden outputs).
+//! upsampling, min-max normalisation, β threshold, peak / bbox / coverage, PNG encoding
+//! ([`png`]). `models/sea/predict.py` is the reference these match (tested against golden
+//! outputs).
 
-use std::io::Cursor;
+mod png;
 
-use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use image::{ExtendedColorType, ImageEncoder};
 use num_traits::Float;
 
 /// `v / |v|` (zero vector stays zero).
@@ -153,11 +152,32 @@ pub fn stats(map: &[f32], w: usize) -> MapStats {
     }
 }
 
-/// A rendered heatmap's pixels: the values, or their 8-bit quantisation (for PNG).
+/// How [`render`] hands out a heatmap's pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PixelsAs {
+    /// The values.
+    Raw,
+    /// An 8-bit grayscale PNG of the values (value · 255, rounded half up).
+    Png,
+}
+
+/// A rendered heatmap's pixels, as [`PixelsAs`] asked.
 #[derive(Debug, Clone, PartialEq)]
 pub enum MapPixels {
     Raw(Vec<f32>),
-    Gray8(Vec<u8>),
+    Png(Vec<u8>),
+}
+
+/// The 8-bit level of a value in [0, 1]: value · 255, rounded half up; below 0 (or NaN)
+/// it is 0 and above 1 it is 255, as `(v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8` gives.
+/// Written so that it vectorises: that form's saturating conversion took half of a
+/// 1080p heatmap's time (measured).
+fn level(v: f32) -> u8 {
+    #[allow(clippy::manual_clamp)] // `clamp` keeps a NaN; `max(0.0)` makes it 0
+    let q = (v * 255.0 + 0.5).max(0.0).min(255.0);
+    // SAFETY: `q` is in [0, 255] — `f32::max` gives 0 for a NaN — so it converts to i32
+    // exactly, which `to_int_unchecked` requires.
+    unsafe { q.to_int_unchecked::<i32>() as u8 }
 }
 
 /// The first and last index of each run of equal source cells: where a bilinear sample can
@@ -178,8 +198,8 @@ fn run_ends(src: &[(usize, usize, f32)]) -> Vec<usize> {
 /// intermediate maps: bilinear upsampling with half-pixel centres (as [`upsample`]),
 /// min-max normalisation over the *upsampled* values (their extremes are found exactly from
 /// the grid: a bilinear sample is linear in each weight, so within a cell the extremes sit
-/// at the cell's first and last samples on each axis), β, and the [`MapStats`]. With
-/// `gray8` the pixels come out quantised for [`png_gray8`]. Equal to `upsample` +
+/// at the cell's first and last samples on each axis), β, and the [`MapStats`]. As a PNG,
+/// each row goes to the encoder as it is computed. Equal to `upsample` +
 /// [`normalise_threshold`] + [`stats`] up to float rounding (tested).
 pub fn render(
     grid: &[f32],
@@ -188,7 +208,7 @@ pub fn render(
     w: usize,
     h: usize,
     threshold: f32,
-    gray8: bool,
+    pixels: PixelsAs,
 ) -> (MapPixels, MapStats) {
     let (sx, sy) = (gw as f32 / w as f32, gh as f32 / h as f32);
     let xs: Vec<(usize, usize, f32)> = (0..w).map(|x| source(x, sx, gw)).collect();
@@ -234,42 +254,67 @@ pub fn render(
             ))
         })
         .collect();
-    let mut values = if gray8 { Vec::new() } else { vec![0f32; w * h] };
-    let mut gray = if gray8 { vec![0u8; w * h] } else { Vec::new() };
     let mut acc = StatsAcc::default();
-    for y in 0..h {
-        let (y0, y1, _) = ys[y];
-        let cols = match (reach[y0], reach[y1]) {
-            (None, None) => None,
-            (Some(a), None) | (None, Some(a)) => Some(a),
-            (Some(a), Some(b)) => Some((a.0.min(b.0), a.1.max(b.1))),
-        };
-        let Some((x0, x1)) = cols else {
-            acc.add_zero_row(y);
-            continue;
-        };
-        row(y, &mut buf);
-        let live = &mut buf[x0..=x1];
-        for v in live.iter_mut() {
-            let n = (*v - lo) * inv;
-            *v = if n < threshold { 0.0 } else { n };
-        }
-        acc.add_row(live, x0, y, w);
-        if gray8 {
-            for (g, v) in gray[y * w + x0..=y * w + x1].iter_mut().zip(live.iter()) {
-                *g = (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+    // Each output row in turn, as the columns `x0..` that are not zero (`None`: all zero).
+    let mut each_row = |emit: &mut dyn FnMut(Live)| {
+        for (y, &(y0, y1, ly)) in ys.iter().enumerate() {
+            let cols = match (reach[y0], reach[y1]) {
+                (None, None) => None,
+                (Some(a), None) | (None, Some(a)) => Some(a),
+                (Some(a), Some(b)) => Some((a.0.min(b.0), a.1.max(b.1))),
+            };
+            let Some((x0, x1)) = cols else {
+                acc.add_zero_row(y);
+                emit(None);
+                continue;
+            };
+            let (r0, r1) = (
+                &rows[y0 * w + x0..=y0 * w + x1],
+                &rows[y1 * w + x0..=y1 * w + x1],
+            );
+            let live = &mut buf[x0..=x1];
+            // Upsampled (as `row`), normalised and cut at β in one pass that vectorises.
+            for ((v, &a), &b) in live.iter_mut().zip(r0).zip(r1) {
+                let n = ((1.0 - ly) * a + ly * b - lo) * inv;
+                *v = if n < threshold { 0.0 } else { n };
             }
-        } else {
-            values[y * w + x0..=y * w + x1].copy_from_slice(live);
+            acc.add_row(live, x0, y, w);
+            emit(Some((x0, live)));
         }
-    }
-    let pixels = if gray8 {
-        MapPixels::Gray8(gray)
-    } else {
-        MapPixels::Raw(values)
+    };
+    let pixels = match pixels {
+        PixelsAs::Raw => {
+            let mut values = vec![0f32; w * h];
+            let mut out = values.chunks_exact_mut(w);
+            each_row(&mut |live| {
+                let out = out.next().expect("one chunk per row");
+                if let Some((x0, live)) = live {
+                    out[x0..x0 + live.len()].copy_from_slice(live);
+                }
+            });
+            MapPixels::Raw(values)
+        }
+        PixelsAs::Png => {
+            let mut levels = vec![0u8; w];
+            MapPixels::Png(png::gray(w as u32, h as u32, |write| {
+                each_row(&mut |live| {
+                    levels.fill(0);
+                    if let Some((x0, live)) = live {
+                        for (l, &v) in levels[x0..].iter_mut().zip(live) {
+                            *l = level(v);
+                        }
+                    }
+                    write(&levels);
+                })
+            }))
+        }
     };
     (pixels, acc.finish(w, h))
 }
+
+/// One output row of [`render`]: its first column that may be non-zero and the values from
+/// there (the rest of the row is zero); `None`: the whole row is zero.
+type Live<'a> = Option<(usize, &'a [f32])>;
 
 /// [`MapStats`] gathered row by row.
 #[derive(Default)]
@@ -294,7 +339,8 @@ impl StatsAcc {
         {
             self.peak = Some((x0 + x, y, max));
         }
-        let n = live.iter().filter(|&&v| v > 0.0).count();
+        // (Counted in u32 lanes: four to a vector where usize gets two.)
+        let n = live.iter().map(|&v| u32::from(v > 0.0)).sum::<u32>() as usize;
         if n == 0 {
             return;
         }
@@ -326,31 +372,6 @@ impl StatsAcc {
             },
         }
     }
-}
-
-/// 8-bit grayscale PNG of already quantised pixels ([`render`] with `gray8`). Fast
-/// compression and no row filter: heatmaps are mostly zeros, so filters buy little size
-/// and cost most of the encoding time.
-pub fn png_gray8(px: &[u8], w: u32, h: u32) -> Vec<u8> {
-    let mut out = Cursor::new(Vec::new());
-    // Encoding an in-memory buffer of the right length cannot fail.
-    let _ = PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::NoFilter)
-        .write_image(px, w, h, ExtendedColorType::L8);
-    out.into_inner()
-}
-
-/// 8-bit grayscale PNG of a [0,1] map (value · 255, rounded). Fast compression: heatmaps
-/// are mostly zeros, so it costs little size and saves most of the encoding time.
-pub fn png_gray(map: &[f32], w: u32, h: u32) -> Vec<u8> {
-    let px: Vec<u8> = map
-        .iter()
-        .map(|v| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8) // round half up, without a libm call
-        .collect();
-    let mut out = Cursor::new(Vec::new());
-    // Encoding an in-memory buffer of the right length cannot fail.
-    let _ = PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive)
-        .write_image(&px, w, h, ExtendedColorType::L8);
-    out.into_inner()
 }
 
 #[cfg(test)]
@@ -418,7 +439,8 @@ mod tests {
                 let mut want = upsample(&g, gw, gh, w, h);
                 normalise_threshold(&mut want, threshold);
                 let want_stats = stats(&want, w);
-                let (MapPixels::Raw(got), got_stats) = render(&g, gw, gh, w, h, threshold, false)
+                let (MapPixels::Raw(got), got_stats) =
+                    render(&g, gw, gh, w, h, threshold, PixelsAs::Raw)
                 else {
                     panic!("values asked for")
                 };
@@ -444,28 +466,72 @@ mod tests {
                     ),
                     (a, b) => assert_eq!(a, b),
                 }
-                let (MapPixels::Gray8(px), s8) = render(&g, gw, gh, w, h, threshold, true) else {
-                    panic!("gray8 asked for")
+                let (MapPixels::Png(file), s8) = render(&g, gw, gh, w, h, threshold, PixelsAs::Png)
+                else {
+                    panic!("a PNG asked for")
                 };
                 assert_eq!(s8, got_stats);
-                let quantised: Vec<u8> = got
-                    .iter()
-                    .map(|v| (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8)
-                    .collect();
-                assert_eq!(px, quantised);
+                // The same 8-bit pixels as before the row-streamed encoder: it quantised the
+                // values the same way into an image, then encoded that.
+                let quantised: Vec<u8> = got.iter().map(|&v| level(v)).collect();
+                assert_eq!(
+                    decode_gray(&file, w, h),
+                    quantised,
+                    "{gw}x{gh} -> {w}x{h}, β {threshold}"
+                );
             }
         }
     }
 
+    /// The pixels of a gray PNG, checked by the `png` crate's strict decoder (complete
+    /// stream, end chunk present).
+    fn decode_gray(file: &[u8], w: usize, h: usize) -> Vec<u8> {
+        assert!(file.ends_with(&[0, 0, 0, 0, b'I', b'E', b'N', b'D', 0xAE, 0x42, 0x60, 0x82]));
+        let mut reader = ::png::Decoder::new(std::io::Cursor::new(file))
+            .read_info()
+            .unwrap();
+        let mut px = vec![0u8; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut px).unwrap();
+        assert_eq!((info.width as usize, info.height as usize), (w, h));
+        assert_eq!(info.color_type, ::png::ColorType::Grayscale);
+        px.truncate(info.buffer_size());
+        px
+    }
+
     #[test]
-    fn gray8_png_round_trips() {
-        let (MapPixels::Gray8(px), _) = render(&grid(8, 8, 9), 8, 8, 64, 48, 0.5, true) else {
-            panic!()
+    fn level_rounds_half_up_and_saturates_as_a_clamped_cast() {
+        let edges = [
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            -0.0,
+            1.0,
+            1.0 + f32::EPSILON,
+        ];
+        let steps = (0..=100_000).map(|i| i as f32 / 90_000.0 - 0.05);
+        let halves = (0..=255).map(|k| (k as f32 + 0.5) / 255.0); // ties, and their neighbours
+        let near = halves.flat_map(|v| [v.next_down(), v, v.next_up()]);
+        for v in edges.into_iter().chain(steps).chain(near) {
+            assert_eq!(level(v), (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8, "{v}");
+        }
+    }
+
+    #[test]
+    fn a_wide_map_compresses_like_a_narrow_one() {
+        // A heatmap lit over most of a 1080p frame: its PNG stays small, because the bytes
+        // follow the bilinear ramp (not because most of the map is zero).
+        let wide: Vec<f32> = (0..64)
+            .map(|k| {
+                let (x, y) = ((k % 8) as f32 - 3.5, (k / 8) as f32 - 3.5);
+                (-(x * x + y * y) / 30.0).exp()
+            })
+            .collect();
+        let (MapPixels::Png(file), stats) = render(&wide, 8, 8, 1920, 1080, 0.3, PixelsAs::Png)
+        else {
+            panic!("a PNG asked for")
         };
-        let img = image::load_from_memory(&png_gray8(&px, 64, 48))
-            .unwrap()
-            .to_luma8();
-        assert_eq!(img.as_raw(), &px);
+        assert!(stats.coverage > 0.7, "coverage {}", stats.coverage);
+        assert!(file.len() < 200_000, "{} bytes", file.len());
     }
 
     #[test]
