@@ -21,6 +21,7 @@ use crate::imaging::ImageLimits;
 use crate::model::LoadOptions;
 use crate::model::runtime::{ConvSearch, DeviceChoice, GpuOptions, RuntimeOptions};
 use crate::repository::{ModelControl, RepositorySettings, Source};
+use crate::telemetry::request::AccessLog;
 use crate::telemetry::traces::{OtlpProtocol, TraceSettings};
 
 /// sea-serve: Self-Explainable Affordance inference server.
@@ -449,8 +450,10 @@ impl ServeArgs {
             protect_metrics: self.protect_metrics,
             cors_origins: self.cors_origins.clone(),
             ui: self.ui,
-            access_log: self.access_log,
-            access_log_probes: self.access_log_probes,
+            access_log: AccessLog {
+                on: self.access_log,
+                probes: self.access_log_probes,
+            },
             admin_separate: self.admin_addr.is_some(),
         }
     }

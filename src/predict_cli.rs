@@ -33,7 +33,7 @@ pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
             deadline: None,
             freshness: Default::default(),
         };
-        let pred = engine
+        let (pred, _) = engine
             .predict(req)
             .await
             .with_context(|| format!("{}", path.display()))?;

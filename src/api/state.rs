@@ -11,6 +11,7 @@ use crate::engine::{Engine, ModelInfo};
 use crate::error::{Result, SeaError};
 use crate::repository::{Repository, RepositorySettings};
 use crate::telemetry::Metrics;
+use crate::telemetry::request::AccessLog;
 
 /// Settings every edge applies to a request before the engine sees it.
 #[derive(Clone, Default)]
@@ -28,8 +29,7 @@ pub struct EdgeConfig {
     /// Whether the web page and the API docs are served.
     pub ui: bool,
     /// Whether each request gets an access-log line, and probes too.
-    pub access_log: bool,
-    pub access_log_probes: bool,
+    pub access_log: AccessLog,
     /// Whether the admin routes have their own address (`--admin-addr`).
     pub admin_separate: bool,
 }

@@ -1,12 +1,11 @@
-//! Postprocessing of one image's raw outputs into a [`Prediction`] (runs on the blocking
-//! pool): captions and heatmaps of the ranked candidates, and the text query's answer.
+//! Postprocessing of one image's raw outputs (runs on the blocking pool): captions and
+//! heatmaps of the ranked candidates, and the text query's answer.
 
-use super::ModelInfo;
 use super::intent::{self, Candidate};
 use super::texts::Embedding;
-use super::{
-    Heatmap, HeatmapData, HeatmapFormat, Nearest, PairPrediction, PredictOptions, Prediction,
-    QueryAnswer, RawOutput, Timing, ms,
+use super::types::{
+    Heatmap, HeatmapData, HeatmapFormat, Nearest, PairPrediction, PredictOptions, QueryAnswer,
+    RawOutput,
 };
 use crate::model::{ModelSpec, Scores};
 use crate::postprocess::{MapPixels, PixelsAs};
@@ -26,15 +25,20 @@ pub struct Ranked {
     pub query: Option<(String, Embedding)>,
 }
 
-/// The prediction of one image, with heatmaps at β as `options` ask.
+/// What postprocessing gives: the ranked intentions and the text query's answer.
+pub struct Answered {
+    pub predictions: Vec<PairPrediction>,
+    pub query: Option<QueryAnswer>,
+}
+
+/// The intentions of one image, with heatmaps at β as `options` ask.
 pub fn answer(
     spec: &ModelSpec,
-    info: &ModelInfo,
     r: &Ranked,
     threshold: f32,
     options: &PredictOptions,
     max_heatmap_pixels: u64,
-) -> Prediction {
+) -> Answered {
     let m = &spec.manifest;
     let raw = &r.raw;
     let out = &raw.inference.output;
@@ -102,19 +106,5 @@ pub fn answer(
             })
             .collect(),
     });
-    Prediction {
-        model_name: info.name.clone(),
-        model_version: info.version.clone(),
-        width: raw.width,
-        height: raw.height,
-        predictions,
-        query,
-        batch_size: raw.inference.batch_size,
-        reservation: Default::default(),
-        timing: Timing {
-            queue: ms(raw.inference.queue),
-            inference: ms(raw.inference.compute),
-            ..Timing::default()
-        },
-    }
+    Answered { predictions, query }
 }

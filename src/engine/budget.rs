@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
-use super::{HeatmapFormat, HeatmapScope};
+use super::types::{HeatmapFormat, HeatmapScope};
 use crate::error::{Result, SeaError};
 
 /// Bytes per decoded pixel budgeted for, the larger of the decoders' peaks: libjpeg-turbo

@@ -9,7 +9,6 @@ use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
 use http_body::{Body, Frame};
-use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::server::TcpConnectInfo;
@@ -24,7 +23,7 @@ use crate::api::native::grpc::{AffordanceService, pb};
 use crate::api::oip::grpc::{InferenceService, pb as oip_pb};
 use crate::api::state::AppState;
 use crate::telemetry::Metrics;
-use crate::telemetry::request::{self, Access, REQUEST_ID_HEADER, RequestScope};
+use crate::telemetry::request::{self, Access, AccessLog, REQUEST_ID_HEADER, RequestScope};
 use crate::telemetry::traces;
 
 /// Services whose methods get their own metric label (anything else is `grpc:unknown`).
@@ -68,7 +67,8 @@ fn reflection() -> tonic_reflection::server::Builder<'static> {
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
 }
 
-/// Serves gRPC on `incoming` until `stop`; returns the health reporter (not serving yet).
+/// The gRPC server on `incoming` until `stop` (to run as a `Transport`), and its health
+/// reporter (not serving yet).
 pub async fn serve(
     cfg: GrpcConfig,
     state: Arc<AppState>,
@@ -76,7 +76,7 @@ pub async fn serve(
     stop: CancellationToken,
 ) -> anyhow::Result<(
     HealthReporter,
-    JoinHandle<Result<(), tonic::transport::Error>>,
+    impl Future<Output = Result<(), tonic::transport::Error>> + Send + 'static,
 )> {
     let (health, health_service) = tonic_health::server::health_reporter();
     set_health(&health, false).await;
@@ -101,15 +101,17 @@ pub async fn serve(
         .http2_keepalive_timeout(Some(cfg.keepalive_timeout))
         .layer(ObserveLayer {
             metrics: state.metrics.clone(),
-            access_log: (state.edge.access_log, state.edge.access_log_probes),
+            access_log: state.edge.access_log,
         })
         .add_service(health_service)
         .add_service(reflection().build_v1()?)
         .add_service(reflection().build_v1alpha()?)
         .add_service(InterceptedService::new(native, key.clone()))
         .add_service(InterceptedService::new(oip, key));
-    let task = tokio::spawn(router.serve_with_incoming_shutdown(incoming, stop.cancelled_owned()));
-    Ok((health, task))
+    Ok((
+        health,
+        router.serve_with_incoming_shutdown(incoming, stop.cancelled_owned()),
+    ))
 }
 
 /// The metric label of a gRPC path (`/sea.v1.Affordance/Predict` → `grpc:Predict`).
@@ -142,8 +144,7 @@ fn status_label(code: &[u8]) -> String {
 #[derive(Clone)]
 struct ObserveLayer {
     metrics: Arc<Metrics>,
-    /// Access-log lines for calls, and for health checks too.
-    access_log: (bool, bool),
+    access_log: AccessLog,
 }
 
 impl<S> Layer<S> for ObserveLayer {
@@ -242,23 +243,23 @@ impl Call {
     fn record(self, fallback: &str) {
         let status = self.status.as_deref().unwrap_or(fallback);
         self.span.record("rpc.grpc.status", status);
-        self.layer
-            .metrics
-            .record_request(&self.route, status, self.started);
-        let (on, probes) = self.layer.access_log;
-        if on && (probes || !request::is_probe(&self.route)) {
-            let access = Access {
-                transport: "grpc",
-                route: &self.route,
-                status,
-                latency: self.started.elapsed(),
-                client: self.client,
-                bytes_in: None,
-                bytes_out: None,
-            };
-            self.span
-                .in_scope(|| request::log_access(&self.scope, &access));
-        }
+        let access = Access {
+            transport: "grpc",
+            route: &self.route,
+            status,
+            latency: self.started.elapsed(),
+            client: self.client,
+            bytes_in: None,
+            bytes_out: None,
+        };
+        let layer = &self.layer;
+        request::finish(
+            &layer.metrics,
+            layer.access_log,
+            &self.scope,
+            &self.span,
+            &access,
+        );
     }
 }
 

@@ -17,7 +17,7 @@ use tower_http::cors::{AllowOrigin, Any, CorsLayer};
 use tracing::Instrument as _;
 
 use crate::api::edge::held;
-use crate::api::native::http::DEADLINE_HEADER;
+use crate::api::edge::http::DEADLINE_HEADER;
 use crate::api::native::openapi;
 use crate::api::state::AppState;
 use crate::api::{admin, native, oip};
@@ -157,21 +157,22 @@ async fn observe(State(state): State<Arc<AppState>>, req: Request, next: Next) -
     let bytes_out = resp.body().size_hint().exact();
     span.record("http.response.status_code", status.as_u16());
     span.record("bytes_out", bytes_out);
-    state
-        .metrics
-        .record_request(&route, status.as_str(), started);
-    if state.edge.access_log && (state.edge.access_log_probes || !request::is_probe(&route)) {
-        let access = Access {
-            transport: "http",
-            route: &route,
-            status: status.as_str(),
-            latency: started.elapsed(),
-            client,
-            bytes_in,
-            bytes_out,
-        };
-        span.in_scope(|| request::log_access(&scope, &access));
-    }
+    let access = Access {
+        transport: "http",
+        route: &route,
+        status: status.as_str(),
+        latency: started.elapsed(),
+        client,
+        bytes_in,
+        bytes_out,
+    };
+    request::finish(
+        &state.metrics,
+        state.edge.access_log,
+        &scope,
+        &span,
+        &access,
+    );
     held::hold_http(resp)
 }
 

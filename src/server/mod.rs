@@ -1,6 +1,8 @@
-//! Process wiring for `sea-serve serve`: state, listeners (`listener`, `tls`), the HTTP
-//! router (`http`) and gRPC server (`grpc`), model loading in the background, signals
-//! (`signals`) and graceful shutdown (readiness off → finish in-flight → exit 0).
+//! Process wiring for `sea-serve serve`: state, listeners (`listener`, `tls`), the
+//! transports — the HTTP router (`http`) and the gRPC server (`grpc`), each a [`Transport`]
+//! the server runs and drains alike — model loading in the background, signals (`signals`)
+//! and graceful shutdown (readiness off → transports finish what is in flight → queued work
+//! completes → exit 0).
 
 pub mod grpc;
 pub mod http;
@@ -33,8 +35,7 @@ pub struct Server {
     pub admin_addr: Option<SocketAddr>,
     pub state: Arc<AppState>,
     stop: CancellationToken,
-    http: Vec<JoinHandle<std::io::Result<()>>>,
-    grpc: JoinHandle<Result<(), tonic::transport::Error>>,
+    transports: Vec<Transport>,
     health: tonic_health::server::HealthReporter,
     loader: JoinHandle<anyhow::Result<()>>,
 }
@@ -56,7 +57,7 @@ impl Server {
             _ => None,
         };
         let stop = CancellationToken::new();
-        let mut http = Vec::new();
+        let mut transports = Vec::new();
         let (admin_addr, public) = match args.admin_addr {
             Some(a) => {
                 let (addr, task) = serve_http(
@@ -69,7 +70,7 @@ impl Server {
                     Surface::Admin,
                 )
                 .await?;
-                http.push(task);
+                transports.push(task);
                 (Some(addr), Surface::Public)
             }
             None => (None, Surface::All),
@@ -84,7 +85,7 @@ impl Server {
             public,
         )
         .await?;
-        http.push(task);
+        transports.push(task);
         let tcp = tokio::net::TcpListener::bind(args.grpc_addr)
             .await
             .with_context(|| format!("cannot bind gRPC on {}", args.grpc_addr))?;
@@ -93,6 +94,7 @@ impl Server {
         let incoming = listener::incoming(tcp, cfg, metrics.clone(), stop.clone());
         let (health, grpc) =
             grpc::serve(grpc_config(args), state.clone(), incoming, stop.clone()).await?;
+        transports.push(Transport::spawn("grpc", grpc));
         tokio::spawn(follow_readiness(state.watch_ready(), health.clone()));
         tokio::spawn(follow_instances(state.clone()));
         let st = state.clone();
@@ -120,8 +122,7 @@ impl Server {
             admin_addr,
             state,
             stop,
-            http,
-            grpc,
+            transports,
             health,
             loader,
         })
@@ -139,17 +140,17 @@ impl Server {
         grpc::set_health(&self.health, false).await;
         self.stop.cancel();
         self.loader.abort();
-        let servers = async {
-            let mut http = Ok(Ok(()));
-            for task in self.http {
-                let r = task.await;
-                if http.as_ref().is_ok_and(|r| r.is_ok()) {
-                    http = r;
+        let transports = async {
+            let mut first = Ok(());
+            for t in self.transports {
+                let r = t.finished().await;
+                if first.is_ok() {
+                    first = r;
                 }
             }
-            (http, self.grpc.await)
+            first
         };
-        let finished = tokio::time::timeout(drain, servers).await;
+        let finished = tokio::time::timeout(drain, transports).await;
         // After the HTTP drain no request holds an engine; queued work completes here.
         for engine in self.state.models.take_all() {
             if let Ok(engine) = Arc::try_unwrap(engine) {
@@ -157,15 +158,42 @@ impl Server {
             }
         }
         match finished {
-            Ok((http, grpc)) => {
-                http??;
-                grpc??;
-                Ok(())
-            }
+            Ok(transports) => transports,
             Err(_) => {
                 anyhow::bail!("drain timeout of {drain:?} passed with requests still in flight")
             }
         }
+    }
+}
+
+/// One transport the server runs until its stop token is cancelled and then drains (it
+/// finishes what is in flight and returns): an HTTP listener, the gRPC server.
+pub struct Transport {
+    name: &'static str,
+    task: JoinHandle<anyhow::Result<()>>,
+}
+
+impl Transport {
+    /// Runs `serve` (which returns once stopped and drained) as the transport `name`.
+    pub fn spawn<E>(
+        name: &'static str,
+        serve: impl std::future::Future<Output = Result<(), E>> + Send + 'static,
+    ) -> Transport
+    where
+        E: Into<anyhow::Error>,
+    {
+        let task = tokio::spawn(async move { serve.await.map_err(Into::into) });
+        Transport { name, task }
+    }
+
+    /// Waits for it to have drained.
+    async fn finished(self) -> anyhow::Result<()> {
+        let name = self.name;
+        self.task
+            .await
+            .map_err(anyhow::Error::from)
+            .and_then(|r| r)
+            .with_context(|| format!("the {name} transport"))
     }
 }
 
@@ -277,21 +305,21 @@ async fn serve_http(
     addr: SocketAddr,
     name: &'static str,
     surface: Surface,
-) -> anyhow::Result<(SocketAddr, JoinHandle<std::io::Result<()>>)> {
+) -> anyhow::Result<(SocketAddr, Transport)> {
     let tcp = tokio::net::TcpListener::bind(addr)
         .await
         .with_context(|| format!("cannot bind {name} on {addr}"))?;
     let local = tcp.local_addr()?;
     let cfg = listener_config(args, name, Protocol::Http, tls.map(|t| &t.http));
     let incoming = listener::incoming(tcp, cfg, state.metrics.clone(), stop.clone());
-    let task = tokio::spawn(listener::serve_http(
+    let serve = listener::serve_http(
         incoming,
         http::router(state.clone(), surface),
         Duration::from_secs(args.header_read_timeout_s),
         Duration::from_millis(args.drain_grace_ms),
         stop.clone(),
-    ));
-    Ok((local, task))
+    );
+    Ok((local, Transport::spawn(name, serve)))
 }
 
 /// `sea-serve serve`: runs until SIGTERM / SIGINT, then drains and returns.

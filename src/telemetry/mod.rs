@@ -346,13 +346,13 @@ impl Metrics {
         }
     }
 
-    /// Counts one finished request of `route` with its status and latency since `started`
-    /// (called by the transports' observe layers only).
-    pub fn record_request(&self, route: &str, status: &str, started: std::time::Instant) {
+    /// Counts one finished request of `route` with its status and latency (through
+    /// [`request::finish`] only).
+    fn record_request(&self, route: &str, status: &str, latency: std::time::Duration) {
         self.requests.with_label_values(&[route, status]).inc();
         self.request_seconds
             .with_label_values(&[route])
-            .observe(started.elapsed().as_secs_f64());
+            .observe(latency.as_secs_f64());
     }
 
     /// Prometheus text exposition.

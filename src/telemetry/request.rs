@@ -1,7 +1,8 @@
 //! One request as operators follow it: its id (the client's `x-request-id`, or a generated
-//! one), what the engine did for it, and its access-log line. Each transport's layer opens a
-//! [`RequestScope`] around the call (`server::http`, `server::grpc`); the engine records
-//! into the current scope ([`record_served`]); error bodies read the id ([`current_id`]).
+//! one), what the engine did for it, its count and latency, and its access-log line. Each
+//! transport opens a [`RequestScope`] around the call (`server::http` and `server::grpc` in
+//! their layers) and ends it with [`finish`]; the engine records into the current scope
+//! ([`record_served`]); error bodies read the id ([`current_id`]).
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -110,8 +111,30 @@ pub struct Access<'a> {
     pub bytes_out: Option<u64>,
 }
 
+/// Which requests get an access-log line (`--access-log`, `--access-log-probes`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct AccessLog {
+    pub on: bool,
+    pub probes: bool,
+}
+
+/// The end of one request, on any transport: its count and latency by route and status,
+/// and its access-log line (in `span`) when `log` asks for one.
+pub fn finish(
+    metrics: &super::Metrics,
+    log: AccessLog,
+    scope: &RequestScope,
+    span: &tracing::Span,
+    a: &Access<'_>,
+) {
+    metrics.record_request(a.route, a.status, a.latency);
+    if log.on && (log.probes || !is_probe(a.route)) {
+        span.in_scope(|| log_access(scope, a));
+    }
+}
+
 /// Writes the request's access-log line (target `sea_serve::access`, level info).
-pub fn log_access(scope: &RequestScope, a: &Access<'_>) {
+fn log_access(scope: &RequestScope, a: &Access<'_>) {
     let served = scope.served();
     tracing::info!(
         target: "sea_serve::access",

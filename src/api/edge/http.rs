@@ -1,6 +1,9 @@
 //! The HTTP edge shared by every HTTP surface (native API, OIP REST, admin): the one HTTP
-//! mapping of [`SeaError`] ([`status_of`]), the native error body, body reading within the
-//! size limit and read timeout, and the content type.
+//! mapping of [`SeaError`] ([`status_of`]), the native error body, the client's time budget
+//! ([`client_budget`]), body reading within the size limit and read timeout, and the
+//! content type.
+
+use std::time::Duration;
 
 use axum::Json;
 use axum::body::Body;
@@ -13,6 +16,23 @@ use utoipa::ToSchema;
 
 use crate::api::state::EdgeConfig;
 use crate::error::SeaError;
+
+/// The header carrying an HTTP client's time budget, in milliseconds (`grpc-timeout`'s
+/// twin; every HTTP surface reads it).
+pub const DEADLINE_HEADER: &str = "x-sea-deadline-ms";
+
+/// The client's time budget from [`DEADLINE_HEADER`], for
+/// [`crate::engine::Engine::deadline`].
+pub fn client_budget(headers: &HeaderMap) -> Result<Option<Duration>, SeaError> {
+    let Some(v) = headers.get(DEADLINE_HEADER) else {
+        return Ok(None);
+    };
+    v.to_str()
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .map(|ms| Some(Duration::from_millis(ms)))
+        .ok_or_else(|| SeaError::BadOptions(format!("{DEADLINE_HEADER} must be milliseconds")))
+}
 
 /// The HTTP status of each error.
 pub fn status_of(e: &SeaError) -> StatusCode {

@@ -4,19 +4,18 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use futures::{Stream, StreamExt};
+use futures::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::api::edge::f32_le_bytes;
 use crate::api::edge::grpc::{client_budget, code_label, status_of};
 use crate::api::state::AppState;
-use crate::engine::budget::Reservation;
+use crate::engine::stream::{Arrival, Frame, Stream, Work};
 use crate::engine::{
-    Freshness, Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, Intent, PredictOptions,
-    PredictRequest, Prediction, QueryAnswer, Ranking,
+    Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, Intent, PredictOptions, Prediction,
+    QueryAnswer, Ranking, deadline_for,
 };
 use crate::error::SeaError;
 use crate::imaging::{ImageInput, PixelFormat, RawImage};
@@ -139,96 +138,48 @@ fn image_input(image: Vec<u8>, raw: Option<pb::RawImage>) -> Result<ImageInput, 
     }))
 }
 
-/// How one message arrived: the call's budget and deadline (a stream's own deadline bounds
-/// each of its frames), when it was read, and its place in its stream.
-struct Arrival {
-    call_budget: Option<Duration>,
-    call_deadline: Option<Instant>,
-    received: (SystemTime, Instant),
-    /// The stream's latest frame number and this frame's.
-    stream_seq: Option<(Arc<AtomicU64>, u64)>,
+/// The work of one message: its model's engine, its image and its options.
+fn work(state: &AppState, r: pb::PredictRequest) -> Result<Work, SeaError> {
+    let engine = state.engine(&r.model_name, &r.model_version)?;
+    let options = request_options(&r)?;
+    Ok(Work {
+        engine,
+        image: image_input(r.image, r.raw)?,
+        options,
+    })
 }
 
-impl Arrival {
-    /// A unary call's message: it arrived with its call.
-    fn unary(call_budget: Option<Duration>) -> Self {
-        Arrival {
-            call_budget,
-            call_deadline: None,
-            received: (SystemTime::now(), crate::telemetry::request::arrived()),
-            stream_seq: None,
-        }
-    }
+/// A message's capture time (`capture_time_us`, 0: none) and `max_age_ms` (0: none).
+fn freshness_fields(r: &pb::PredictRequest) -> (Option<SystemTime>, Option<Duration>) {
+    let captured =
+        (r.capture_time_us > 0).then(|| UNIX_EPOCH + Duration::from_micros(r.capture_time_us));
+    let max_age = (r.max_age_ms > 0).then(|| Duration::from_millis(u64::from(r.max_age_ms)));
+    (captured, max_age)
+}
 
-    /// The frame's freshness: stale `max_age_ms` after its capture time (or its arrival).
-    fn freshness(&self, r: &pb::PredictRequest) -> Freshness {
-        let (wall, at) = self.received;
-        let stale_after = (r.max_age_ms > 0).then(|| {
-            let max_age = Duration::from_millis(u64::from(r.max_age_ms));
-            let captured = UNIX_EPOCH + Duration::from_micros(r.capture_time_us);
-            let age = match r.capture_time_us {
-                0 => Duration::ZERO,
-                _ => wall.duration_since(captured).unwrap_or(Duration::ZERO),
-            };
-            let limit = if age <= max_age {
-                at + (max_age - age)
-            } else {
-                at.checked_sub(age - max_age).unwrap_or(at)
-            };
-            (limit, max_age)
-        });
-        Freshness {
-            stale_after,
-            superseded: self.stream_seq.clone(),
-        }
+/// A stream's message as the engine's frame (tagged with its id and capture time).
+fn frame(state: &AppState, r: pb::PredictRequest) -> Frame<(u64, u64)> {
+    let (captured, max_age) = freshness_fields(&r);
+    Frame {
+        tag: (r.frame_id, r.capture_time_us),
+        latest_only: r.latest_only,
+        max_age,
+        captured,
+        work: work(state, r),
     }
+}
+
+/// The times echoed on every answer: the client's capture time and the server's receive
+/// and reply times.
+struct Times {
+    capture_time_us: u64,
+    received: SystemTime,
+    replied: SystemTime,
 }
 
 fn unix_us(t: SystemTime) -> u64 {
     t.duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_micros() as u64)
-}
-
-/// Answers one message, with the memory its answer holds; the deadline is the engine's rule
-/// over the call's budget, no later than the call's own deadline.
-async fn predict_one(
-    state: &AppState,
-    r: pb::PredictRequest,
-    arrival: &Arrival,
-) -> Result<(pb::PredictResponse, Reservation), SeaError> {
-    let engine = state.engine(&r.model_name, &r.model_version)?;
-    let options = request_options(&r)?;
-    let deadline = match (
-        engine.deadline(arrival.call_budget, arrival.received.1),
-        arrival.call_deadline,
-    ) {
-        (Some(a), Some(b)) => Some(a.min(b)),
-        (a, b) => a.or(b),
-    };
-    let freshness = arrival.freshness(&r);
-    let frame_id = r.frame_id;
-    let mut p = engine
-        .predict(PredictRequest {
-            image: image_input(r.image, r.raw)?,
-            options,
-            deadline,
-            freshness,
-        })
-        .await?;
-    let reservation = std::mem::take(&mut p.reservation);
-    Ok((response(frame_id, p), reservation))
-}
-
-/// The frame's times on an answer (or an error frame).
-fn stamp(
-    mut resp: pb::PredictResponse,
-    capture_time_us: u64,
-    arrival: &Arrival,
-) -> pb::PredictResponse {
-    resp.capture_time_us = capture_time_us;
-    resp.received_time_us = unix_us(arrival.received.0);
-    resp.reply_time_us = unix_us(SystemTime::now());
-    resp
 }
 
 fn heatmap_data(data: HeatmapData) -> (pb::HeatmapEncoding, Vec<u8>) {
@@ -274,7 +225,7 @@ fn query(q: QueryAnswer) -> pb::Query {
     }
 }
 
-fn response(frame_id: u64, p: Prediction) -> pb::PredictResponse {
+fn response(frame_id: u64, p: Prediction, times: &Times) -> pb::PredictResponse {
     pb::PredictResponse {
         frame_id,
         model_name: p.model_name,
@@ -282,10 +233,9 @@ fn response(frame_id: u64, p: Prediction) -> pb::PredictResponse {
         width: p.width,
         height: p.height,
         batch_size: p.batch_size as u32,
-        // Set by `stamp`.
-        capture_time_us: 0,
-        received_time_us: 0,
-        reply_time_us: 0,
+        capture_time_us: times.capture_time_us,
+        received_time_us: unix_us(times.received),
+        reply_time_us: unix_us(times.replied),
         timing: Some(pb::Timing {
             queue_ms: p.timing.queue,
             preprocess_ms: p.timing.preprocess,
@@ -312,19 +262,24 @@ fn response(frame_id: u64, p: Prediction) -> pb::PredictResponse {
     }
 }
 
-fn error_frame(frame_id: u64, e: &SeaError) -> pb::PredictResponse {
+/// A stream's answer to a frame that failed (the stream goes on).
+fn error_frame(frame_id: u64, e: &SeaError, times: &Times) -> pb::PredictResponse {
     pb::PredictResponse {
         frame_id,
         error: Some(pb::Error {
             code: e.code().to_string(),
             message: e.to_string(),
         }),
+        capture_time_us: times.capture_time_us,
+        received_time_us: unix_us(times.received),
+        reply_time_us: unix_us(times.replied),
         ..Default::default()
     }
 }
 
 /// Response stream of `PredictStream`.
-pub type FrameStream = Pin<Box<dyn Stream<Item = Result<pb::PredictResponse, Status>> + Send>>;
+pub type FrameStream =
+    Pin<Box<dyn futures::Stream<Item = Result<pb::PredictResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl Affordance for AffordanceService {
@@ -332,66 +287,66 @@ impl Affordance for AffordanceService {
         &self,
         request: Request<pb::PredictRequest>,
     ) -> Result<Response<pb::PredictResponse>, Status> {
-        let arrival = Arrival::unary(client_budget(request.metadata()));
+        let budget = client_budget(request.metadata());
+        let arrival = Arrival::of_call();
         let r = request.into_inner();
-        let capture = r.capture_time_us;
-        predict_one(&self.state, r, &arrival)
+        let (frame_id, capture_time_us) = (r.frame_id, r.capture_time_us);
+        let (captured, max_age) = freshness_fields(&r);
+        let work = work(&self.state, r).map_err(status_of)?;
+        let deadline = work.engine.deadline(budget, arrival.at);
+        let (p, reservation) = work
+            .predict(deadline, arrival.freshness(captured, max_age))
             .await
-            .map(|(resp, reservation)| {
-                let mut resp = Response::new(stamp(resp, capture, &arrival));
-                resp.extensions_mut().insert(reservation);
-                resp
-            })
-            .map_err(status_of)
+            .map_err(status_of)?;
+        let times = Times {
+            capture_time_us,
+            received: arrival.wall,
+            replied: SystemTime::now(),
+        };
+        let mut resp = Response::new(response(frame_id, p, &times));
+        resp.extensions_mut().insert(reservation);
+        Ok(resp)
     }
 
     type PredictStreamStream = FrameStream;
 
+    /// Translation only: messages become the engine's frames (`engine::stream` keeps the
+    /// stream's rules) and its answers become messages, in order.
     async fn predict_stream(
         &self,
         request: Request<Streaming<pb::PredictRequest>>,
     ) -> Result<Response<FrameStream>, Status> {
+        // The call's own deadline (if any) bounds every frame.
+        let deadline = client_budget(request.metadata())
+            .map(|budget| deadline_for(budget, crate::telemetry::request::arrived()));
+        let stream = Stream {
+            deadline,
+            max_inflight: self.max_inflight,
+        };
         let state = self.state.clone();
-        // The call's own deadline (if any) bounds every frame; each frame also gets the
-        // server's default budget from when it is read.
-        let call_deadline = client_budget(request.metadata()).map(|budget| {
-            crate::engine::deadline_for(budget, crate::telemetry::request::arrived())
-        });
-        // Frames are numbered as they are read; a `latest_only` frame raises the stream's
-        // latest number, which supersedes its frames still queued.
-        let latest = Arc::new(AtomicU64::new(0));
-        let mut seq = 0u64;
-        let frames = request.into_inner().map(move |frame| {
-            seq += 1;
-            let arrival = Arrival {
-                call_budget: None,
-                call_deadline,
-                received: (SystemTime::now(), Instant::now()),
-                stream_seq: Some((latest.clone(), seq)),
+        let frames = request
+            .into_inner()
+            .map(move |message| message.map(|r| frame(&state, r)));
+        let metrics = self.state.metrics.clone();
+        let answers = stream.answers(frames).map(move |answered| {
+            let a = answered?;
+            metrics
+                .stream_frames
+                .with_label_values(&[&code_label(&a.result)])
+                .inc();
+            let (frame_id, capture_time_us) = a.tag;
+            let times = Times {
+                capture_time_us,
+                received: a.received,
+                replied: a.replied,
             };
-            if let Ok(f) = &frame
-                && f.latest_only
-            {
-                latest.fetch_max(seq, Ordering::SeqCst);
-            }
-            let state = state.clone();
-            async move {
-                let frame = frame?;
-                let (id, capture) = (frame.frame_id, frame.capture_time_us);
-                // A frame's memory is released once its answer message is built: one body
-                // carries the whole stream, so it cannot hold a reservation per message.
-                let result = predict_one(&state, frame, &arrival).await.map(|(r, _)| r);
-                state
-                    .metrics
-                    .stream_frames
-                    .with_label_values(&[&code_label(&result)])
-                    .inc();
-                let resp = result.unwrap_or_else(|e| error_frame(id, &e));
-                Ok(stamp(resp, capture, &arrival))
-            }
+            Ok(match a.result {
+                Ok(p) => response(frame_id, p, &times),
+                Err(e) => error_frame(frame_id, &e, &times),
+            })
+            // `a.reservation` is released here, with the message built.
         });
-        // `buffered` keeps order and stops pulling frames while `max_inflight` are computing.
-        Ok(Response::new(Box::pin(frames.buffered(self.max_inflight))))
+        Ok(Response::new(Box::pin(answers)))
     }
 
     async fn get_model(

@@ -21,15 +21,12 @@ use super::types::{
     parse_pairs,
 };
 use crate::api::edge::held::with_reservation;
-use crate::api::edge::http::{ErrorBody, content_type, read_body};
+use crate::api::edge::http::{ErrorBody, client_budget, content_type, read_body};
 use crate::api::state::{AppState, EdgeConfig};
 use crate::engine::PredictRequest;
 use crate::error::SeaError;
 use crate::imaging::ImageInput;
 use crate::repository::IndexEntry;
-
-/// Header carrying a per-request deadline in milliseconds.
-pub const DEADLINE_HEADER: &str = "x-sea-deadline-ms";
 
 /// The served model: name, version, description, vocabularies, valid pairs with their
 /// captions, preprocessing, patch grid, heatmap β, provenance, vision file and device.
@@ -194,7 +191,7 @@ async fn predict(state: &AppState, model: &ModelPath, req: Request) -> Result<Re
         options.deadline_ms.map(Duration::from_millis),
         crate::telemetry::request::arrived(),
     );
-    let mut prediction = engine
+    let (prediction, reservation) = engine
         .predict(PredictRequest {
             image,
             options: options.to_engine()?,
@@ -202,14 +199,26 @@ async fn predict(state: &AppState, model: &ModelPath, req: Request) -> Result<Re
             freshness: Default::default(),
         })
         .await?;
-    let reservation = std::mem::take(&mut prediction.reservation);
     let answer = Json(AffordanceResponse::from(prediction));
     Ok(with_reservation(reservation, answer))
 }
 
 /// Image bytes and options from any of the three body forms plus the query string and the
-/// deadline header (public for the fuzz target).
+/// deadline header, which wins over a `deadline_ms` option (public for the fuzz target).
 pub async fn parse_request(
+    edge: &EdgeConfig,
+    req: Request,
+) -> Result<(ImageInput, AffordanceOptions), SeaError> {
+    let budget = client_budget(req.headers())?;
+    let (image, mut opts) = parse_body(edge, req).await?;
+    if let Some(budget) = budget {
+        opts.deadline_ms = Some(budget.as_millis() as u64);
+    }
+    Ok((image, opts))
+}
+
+/// Image bytes and options from any of the three body forms plus the query string.
+async fn parse_body(
     edge: &EdgeConfig,
     req: Request,
 ) -> Result<(ImageInput, AffordanceOptions), SeaError> {
@@ -218,11 +227,7 @@ pub async fn parse_request(
         .query()
         .map(|q| form_urlencoded::parse(q.as_bytes()).into_owned().collect())
         .unwrap_or_default();
-    let mut opts = parse_pairs(query.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
-    if let Some(v) = req.headers().get(DEADLINE_HEADER) {
-        let v = v.to_str().unwrap_or_default();
-        opts = opts.merge(parse_pairs([("deadline_ms", v)])?);
-    }
+    let opts = parse_pairs(query.iter().map(|(k, v)| (k.as_str(), v.as_str())))?;
     let ctype = content_type(req.headers());
     let (parts, body) = req.into_parts();
     let bytes = read_body(edge, body).await?;
@@ -281,4 +286,46 @@ async fn multipart_body(req: Request) -> Result<AffordanceForm, SeaError> {
     let image =
         image.ok_or_else(|| SeaError::BadRequest("multipart body has no `image` field".into()))?;
     Ok(AffordanceForm { image, options })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(header: Option<&str>, query: &str) -> Request {
+        let mut r = Request::builder()
+            .method("POST")
+            .uri(format!("/v1/affordance?{query}"))
+            .header("content-type", "image/jpeg");
+        if let Some(h) = header {
+            r = r.header("x-sea-deadline-ms", h);
+        }
+        r.body(Body::from(vec![0u8; 4])).unwrap()
+    }
+
+    #[tokio::test]
+    async fn the_deadline_header_wins_over_the_option_and_must_be_milliseconds() {
+        let edge = EdgeConfig {
+            max_body_bytes: 1 << 10,
+            body_read_timeout: Duration::from_secs(5),
+            ..EdgeConfig::default()
+        };
+        let deadline = |header: Option<&'static str>, query: &'static str| {
+            let edge = edge.clone();
+            async move {
+                parse_request(&edge, request(header, query))
+                    .await
+                    .map(|(_, o)| o.deadline_ms)
+            }
+        };
+        assert_eq!(deadline(None, "deadline_ms=300").await.unwrap(), Some(300));
+        assert_eq!(
+            deadline(Some("100"), "deadline_ms=300").await.unwrap(),
+            Some(100)
+        );
+        assert_eq!(deadline(Some("100"), "").await.unwrap(), Some(100));
+        let e = deadline(Some("soon"), "").await.unwrap_err();
+        assert!(matches!(e, SeaError::BadOptions(_)), "{e:?}");
+        assert!(e.to_string().contains("x-sea-deadline-ms"), "{e}");
+    }
 }

@@ -445,11 +445,15 @@ pub async fn infer(
             freshness: Default::default(),
         })
     });
-    let mut predictions = futures::future::try_join_all(rows).await?;
     let mut reservation = Reservation::default();
-    for p in &mut predictions {
-        reservation.join(std::mem::take(&mut p.reservation));
-    }
+    let predictions: Vec<_> = futures::future::try_join_all(rows)
+        .await?
+        .into_iter()
+        .map(|(p, held)| {
+            reservation.join(held);
+            p
+        })
+        .collect();
     let b = predictions.len() as i64;
     let k = predictions.first().map_or(0, |p| p.predictions.len()) as i64;
     let text = |f: fn(&crate::engine::PairPrediction) -> &str| {

@@ -4,7 +4,6 @@
 //! with the status of the one HTTP mapping (`api::edge::http::status_of`).
 
 use std::sync::Arc;
-use std::time::Duration;
 
 use axum::body::Body;
 use axum::extract::{Path, Request, State};
@@ -21,8 +20,7 @@ use serde_json::{Map, Value, json};
 
 use super::{Data, Output, Param};
 use crate::api::edge::held::with_reservation;
-use crate::api::edge::http::{read_body, retry_after, status_of};
-use crate::api::native::http::DEADLINE_HEADER;
+use crate::api::edge::http::{client_budget, read_body, retry_after, status_of};
 use crate::api::state::AppState;
 use crate::error::SeaError;
 use crate::imaging::ImageInput;
@@ -479,18 +477,6 @@ async fn infer_v(
     run_infer(&s, &name, &version, req).await
 }
 
-/// The client's budget from the `x-sea-deadline-ms` header (milliseconds).
-fn header_budget(headers: &HeaderMap) -> Result<Option<Duration>, SeaError> {
-    let Some(v) = headers.get(DEADLINE_HEADER) else {
-        return Ok(None);
-    };
-    v.to_str()
-        .ok()
-        .and_then(|s| s.trim().parse().ok())
-        .map(|ms| Some(Duration::from_millis(ms)))
-        .ok_or_else(|| SeaError::BadOptions(format!("{DEADLINE_HEADER} must be milliseconds")))
-}
-
 async fn run_infer(
     state: &AppState,
     name: &str,
@@ -499,7 +485,7 @@ async fn run_infer(
 ) -> Result<Response, OipError> {
     let engine = state.engine(name, version)?;
     let (parts, body) = req.into_parts();
-    let header_budget = header_budget(&parts.headers)?;
+    let header_budget = client_budget(&parts.headers)?;
     let body = read_body(&state.edge, Body::new(body)).await?;
     let Infer {
         request,
