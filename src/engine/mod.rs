@@ -8,8 +8,8 @@
 //! [`stream::Stream`]); `sea-serve eval` calls [`Engine::infer`]. Answers are values
 //! ([`types`]): wire encodings (base64, little-endian floats, schemas) belong to the edges.
 //!
-//! Arrows run one way: `pipeline` and `stream` use the other parts; `types` (a leaf) is
-//! used by all of them.
+//! Arrows run one way: `stream` uses `pipeline`, which uses the other parts; `types` (the
+//! values) sits below all of them but `batcher` and `intent`.
 
 mod answer;
 pub mod batcher;
@@ -24,9 +24,8 @@ mod types;
 pub use batcher::Freshness;
 pub use info::{ModelInfo, PairInfo, Serving};
 pub use intent::{Intent, Ranking};
-pub use pipeline::{Engine, deadline_for};
+pub use pipeline::{Engine, EngineConfig, ModelSettings, Shared, deadline_for};
 pub use types::{
-    EngineConfig, Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, HeatmapSize, ModelId,
-    ModelSettings, Nearest, PairPrediction, PredictOptions, PredictRequest, Prediction,
-    QueryAnswer, RawOutput, Shared, Timing,
+    Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, HeatmapSize, ModelId, Nearest,
+    PairPrediction, PredictOptions, PredictRequest, Prediction, QueryAnswer, RawOutput, Timing,
 };

@@ -1,5 +1,5 @@
-//! [`Engine`]: a loaded model with its batcher and text encoder, and the order of work for
-//! one image (see the module above).
+//! [`Engine`]: a loaded model with its batcher and text encoder, the settings it is loaded
+//! with, and the order of work for one image (see the module above).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -9,21 +9,56 @@ use tokio::sync::oneshot;
 use tracing::Instrument as _;
 
 use super::answer;
+use super::batcher::BatcherConfig;
 use super::batcher::{Batcher, Freshness, Job};
 use super::budget::{self, MemoryBudget, Reservation};
 use super::info::{ModelInfo, Serving};
 use super::intent;
 use super::texts::{self, TextQueries};
 use super::types::{
-    EngineConfig, HeatmapSize, ModelId, ModelSettings, PredictOptions, PredictRequest, Prediction,
-    RawOutput, Shared, Timing,
+    HeatmapSize, ModelId, PredictOptions, PredictRequest, Prediction, RawOutput, Timing,
 };
 use crate::error::{Result, SeaError};
 use crate::imaging::{self, ImageInput, ImageLimits};
-use crate::model::runtime::Runtime;
+use crate::model::runtime::{Runtime, RuntimeOptions};
 use crate::model::session::VisionSession;
 use crate::model::{self, LoadOptions, ModelSpec};
 use crate::telemetry::{self, Metrics, ModelMetrics};
+
+/// Engine settings beyond the model's.
+#[derive(Debug, Clone, Copy)]
+pub struct EngineConfig {
+    pub limits: ImageLimits,
+    pub batcher: BatcherConfig,
+    pub default_top_k: usize,
+    pub max_top_k: usize,
+    /// Deadline of requests that bring none.
+    pub default_deadline: Option<Duration>,
+    /// Text embeddings kept (intent queries; 0: no cache).
+    pub text_cache_size: usize,
+    /// Longest `text` accepted, in bytes.
+    pub max_text_bytes: usize,
+    /// Largest heatmap rendered, in pixels: image-sized ones are scaled down to it.
+    pub max_heatmap_pixels: u64,
+}
+
+/// Everything needed to load a bundle into an engine (built once from the flags).
+#[derive(Debug, Clone)]
+pub struct ModelSettings {
+    pub runtime: RuntimeOptions,
+    pub load: LoadOptions,
+    pub engine: EngineConfig,
+    /// What every model of the server shares.
+    pub shared: Shared,
+}
+
+/// What the engines of one server share: the memory budget, and a signal that an
+/// instance went down or came back (readiness is recomputed on it).
+#[derive(Debug, Clone, Default)]
+pub struct Shared {
+    pub budget: Arc<MemoryBudget>,
+    pub instances_changed: Arc<tokio::sync::Notify>,
+}
 
 /// A loaded model with its batcher.
 pub struct Engine {

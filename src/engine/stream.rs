@@ -11,7 +11,8 @@
 //! - at most `max_inflight` frames compute at once, and no frame is read while they do;
 //! - a frame's memory is held by its [`Answered`], released when the transport has built
 //!   its message and drops it (one transport body carries the whole stream, so it cannot
-//!   hold a reservation per message until sent).
+//!   hold a reservation per message until sent); answers leave in frame order, so one that
+//!   finishes early holds its memory until those before it are answered.
 //!
 //! A unary call's message follows the same freshness rule ([`Arrival::freshness`]).
 

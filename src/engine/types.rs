@@ -1,18 +1,16 @@
 //! The engine's values, shared by its parts and by every transport: request options and
-//! requests, answers (predictions, heatmaps, query answers, timings), settings and model
-//! identity. A leaf: it names nothing of the engine above it.
+//! requests, answers (predictions, heatmaps, query answers, timings) and model identity.
+//! Below everything but `batcher` and `intent` (whose `Freshness`, `Inference` and `Intent`
+//! it holds): nothing it imports imports it.
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use super::batcher::{BatcherConfig, Freshness, Inference};
-use super::budget::MemoryBudget;
+use super::batcher::{Freshness, Inference};
 use super::intent::Intent;
 use crate::error::{Result, SeaError};
-use crate::imaging::{ImageInput, ImageLimits};
+use crate::imaging::ImageInput;
+use crate::model::ModelSpec;
 use crate::model::outputs::ImageOutput;
-use crate::model::runtime::RuntimeOptions;
-use crate::model::{LoadOptions, ModelSpec};
 
 /// Which form heatmaps come back in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -234,41 +232,6 @@ pub struct RawOutput {
     pub width: u32,
     pub height: u32,
     pub preprocess: Duration,
-}
-
-/// Engine settings beyond the model's.
-#[derive(Debug, Clone, Copy)]
-pub struct EngineConfig {
-    pub limits: ImageLimits,
-    pub batcher: BatcherConfig,
-    pub default_top_k: usize,
-    pub max_top_k: usize,
-    /// Deadline of requests that bring none.
-    pub default_deadline: Option<Duration>,
-    /// Text embeddings kept (intent queries; 0: no cache).
-    pub text_cache_size: usize,
-    /// Longest `text` accepted, in bytes.
-    pub max_text_bytes: usize,
-    /// Largest heatmap rendered, in pixels: image-sized ones are scaled down to it.
-    pub max_heatmap_pixels: u64,
-}
-
-/// Everything needed to load a bundle into an engine (built once from the flags).
-#[derive(Debug, Clone)]
-pub struct ModelSettings {
-    pub runtime: RuntimeOptions,
-    pub load: LoadOptions,
-    pub engine: EngineConfig,
-    /// What every model of the server shares.
-    pub shared: Shared,
-}
-
-/// What the engines of one server share: the memory budget, and a signal that an
-/// instance went down or came back (readiness is recomputed on it).
-#[derive(Debug, Clone, Default)]
-pub struct Shared {
-    pub budget: Arc<MemoryBudget>,
-    pub instances_changed: Arc<tokio::sync::Notify>,
 }
 
 /// The name and version a model is served under (a repository's folder names; for a

@@ -1,7 +1,7 @@
 //! What every surface of one transport shares: the one mapping of [`crate::SeaError`] per
-//! transport, reading HTTP bodies within limits, the gRPC client's time budget
-//! (`grpc-timeout`; HTTP deadlines are options each surface parses), answers that hold their
-//! memory reservation until sent, and wire encodings of engine values.
+//! transport, reading HTTP bodies within limits, the client's time budget (`grpc-timeout`,
+//! `x-sea-deadline-ms`), answers that hold their memory reservation until sent, and wire
+//! encodings of engine values.
 
 pub mod grpc;
 pub mod held;

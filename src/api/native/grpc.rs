@@ -151,8 +151,9 @@ fn work(state: &AppState, r: pb::PredictRequest) -> Result<Work, SeaError> {
 
 /// A message's capture time (`capture_time_us`, 0: none) and `max_age_ms` (0: none).
 fn freshness_fields(r: &pb::PredictRequest) -> (Option<SystemTime>, Option<Duration>) {
-    let captured =
-        (r.capture_time_us > 0).then(|| UNIX_EPOCH + Duration::from_micros(r.capture_time_us));
+    let captured = (r.capture_time_us > 0)
+        .then(|| UNIX_EPOCH.checked_add(Duration::from_micros(r.capture_time_us)))
+        .flatten();
     let max_age = (r.max_age_ms > 0).then(|| Duration::from_millis(u64::from(r.max_age_ms)));
     (captured, max_age)
 }

@@ -113,7 +113,7 @@ pub async fn list_models(State(state): State<Arc<AppState>>) -> Json<ModelList> 
         ("height" = Option<u32>, Query, description = "Raw frame height"),
         ("row_stride" = Option<u32>, Query, description = "Raw frame bytes per row (default: packed)"),
         ("deadline_ms" = Option<u64>, Query, description = "Give up after this many milliseconds (504)"),
-        ("x-sea-deadline-ms" = Option<u64>, Header, description = "Same as deadline_ms"),
+        ("x-sea-deadline-ms" = Option<u64>, Header, description = "The time budget in milliseconds; wins over deadline_ms"),
     ),
     request_body(description = "The image: encoded bytes (or a raw frame with pixel_format, width, height), multipart field `image`, or JSON with base64", content(
         (Vec<u8> = "image/jpeg"), (Vec<u8> = "image/png"), (Vec<u8> = "application/octet-stream"),

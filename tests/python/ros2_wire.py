@@ -1,0 +1,121 @@
+"""The ROS 2 wire facts sea-serve's Rust side is tested against, computed independently of
+it with rosbags (a pure-Python CDR serializer with ROS 2 Jazzy's standard message types):
+the RIHS01 type hashes of the messages sea-serve reads and writes, and the CDR bytes of
+sample messages, including ros/sea_msgs's own types registered from their .msg files (the
+.srv file is checked to parse).
+
+`python tests/python/ros2_wire.py` rewrites tests/fixtures/ros2/wire.json; the test
+`test_ros2_wire.py` checks the committed file equals what this computes, and the Rust unit
+tests (`api::ros2`) check their encodings and constants against the file.
+"""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+REPO = Path(__file__).resolve().parents[2]
+MSGS = REPO / "ros" / "sea_msgs"
+FIXTURE = REPO / "tests" / "fixtures" / "ros2" / "wire.json"
+
+STANDARD = [
+    "std_msgs/msg/Header",
+    "sensor_msgs/msg/Image",
+    "sensor_msgs/msg/CompressedImage",
+    "sensor_msgs/msg/RegionOfInterest",
+]
+OURS = ["sea_msgs/msg/Intention", "sea_msgs/msg/Affordances"]
+
+
+def typestore():
+    """Jazzy's types plus sea_msgs from its files (a service as its _Request/_Response)."""
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    types = {}
+    for path in sorted((MSGS / "msg").glob("*.msg")):
+        types.update(get_types_from_msg(path.read_text(), f"sea_msgs/msg/{path.stem}"))
+    request, response = (MSGS / "srv" / "Query.srv").read_text().split("\n---\n")
+    # (Checked to parse; a service's RIHS01 hash covers its request, response and event
+    # types together, which rosbags does not compute.)
+    # (Registered as the package's messages, so that names resolve as rosidl resolves them.)
+    types.update(get_types_from_msg(request, "sea_msgs/msg/Query_Request"))
+    types.update(get_types_from_msg(response, "sea_msgs/msg/Query_Response"))
+    ts.register(types)
+    return ts
+
+
+def samples(ts):
+    """Sample messages (the Rust tests build the same values)."""
+    t = ts.types
+    Time = t["builtin_interfaces/msg/Time"]
+    Header = t["std_msgs/msg/Header"]
+    header = Header(stamp=Time(sec=1_765_000_000, nanosec=123_456_789), frame_id="camera_optical")
+    image = t["sensor_msgs/msg/Image"](
+        header=header,
+        height=2,
+        width=3,
+        encoding="rgb8",
+        is_bigendian=0,
+        step=9,
+        data=np.arange(18, dtype=np.uint8),
+    )
+    compressed = t["sensor_msgs/msg/CompressedImage"](
+        header=header, format="jpeg", data=np.array([0xFF, 0xD8, 0xFF, 0xD9], dtype=np.uint8)
+    )
+    roi = t["sensor_msgs/msg/RegionOfInterest"]
+    intention = t["sea_msgs/msg/Intention"](
+        rank=1,
+        action="cut_with",
+        object="knife",
+        caption="I will cut with the knife",
+        score=0.75,
+        action_score=0.5,
+        object_score=0.875,
+        known_pair=True,
+        has_heatmap=True,
+        peak_x=10,
+        peak_y=20,
+        bbox=roi(x_offset=4, y_offset=8, height=16, width=12, do_rectify=False),
+        coverage=0.25,
+        scale_x=2.0,
+        scale_y=1.5,
+    )
+    affordances = t["sea_msgs/msg/Affordances"](
+        header=header,
+        model_name="sea-tiny",
+        model_version="0.3.0",
+        outcome=0,
+        error_code="",
+        error_message="",
+        intentions=[intention],
+        image_width=640,
+        image_height=480,
+        queue_ms=0.5,
+        preprocess_ms=1.25,
+        inference_ms=6.0,
+        postprocess_ms=0.75,
+    )
+    return {
+        "sensor_msgs/msg/Image": image,
+        "sensor_msgs/msg/CompressedImage": compressed,
+        "sea_msgs/msg/Affordances": affordances,
+    }
+
+
+def compute():
+    ts = typestore()
+    hashes = {name: ts.hash_rihs01(name) for name in STANDARD + OURS}
+    messages = {
+        name: bytes(ts.serialize_cdr(msg, name)).hex() for name, msg in samples(ts).items()
+    }
+    return {"hashes": hashes, "messages": messages}
+
+
+def main():
+    FIXTURE.write_text(json.dumps(compute(), indent=2, sort_keys=True) + "\n")
+    print(f"wrote {FIXTURE}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
