@@ -1,0 +1,264 @@
+//! ROS 2 messages ↔ the engine's values: camera images in (`sensor_msgs/msg/Image` onto the
+//! raw-frame path, `step` as the row stride; `CompressedImage` onto the encoded path) and
+//! answers out (`sea_msgs/msg/Affordances`, the input's header copied, every error an
+//! outcome with sea-serve's error code).
+
+use super::msgs::outcome;
+use super::msgs::{Affordances, CompressedImage, Header, Image, Intention, RegionOfInterest};
+use crate::engine::Prediction;
+use crate::error::SeaError;
+use crate::imaging::{ImageInput, PixelFormat, RawImage};
+
+/// An `Image` as a raw frame (its sizes are checked exactly where every raw frame's are).
+/// 8-bit RGB, BGR, RGBA, BGRA and mono; other encodings are refused by name.
+pub fn image_input(m: Image) -> Result<ImageInput, SeaError> {
+    let format = m.encoding.parse::<PixelFormat>().map_err(|_| {
+        let e = m.encoding.as_str();
+        let why = if e.starts_with("bayer_") {
+            "Bayer mosaics are not accepted: debayer first (image_proc)"
+        } else if e.contains("16") || e.contains("32") || e.contains("64") {
+            "only 8-bit encodings are accepted"
+        } else if e.starts_with("yuv") || e.starts_with("nv") || e.starts_with("uyvy") {
+            "YUV encodings are not accepted yet: publish rgb8 or a CompressedImage"
+        } else {
+            "not an encoding sea-serve knows"
+        };
+        SeaError::BadOptions(format!(
+            "image encoding {e:?}: {why} (accepted: rgb8, bgr8, rgba8, bgra8, mono8)"
+        ))
+    })?;
+    Ok(ImageInput::Raw(RawImage {
+        width: m.width,
+        height: m.height,
+        format,
+        row_stride: m.step,
+        data: m.data.into(),
+    }))
+}
+
+/// A `CompressedImage` (image_transport's `format`: `jpeg`, `png`, or the longer
+/// `rgb8; jpeg compressed bgr8`) as encoded bytes; other codecs are refused by name.
+pub fn compressed_input(m: CompressedImage) -> Result<ImageInput, SeaError> {
+    let format = m.format.to_ascii_lowercase();
+    let codec = format.rsplit(';').next().unwrap_or_default();
+    if format.contains("compresseddepth") || !(codec.contains("jpeg") || codec.contains("png")) {
+        return Err(SeaError::UnsupportedMediaType(format!(
+            "compressed image format {:?}: JPEG or PNG expected",
+            m.format
+        )));
+    }
+    Ok(ImageInput::Encoded(m.data.into()))
+}
+
+/// The answer message of one frame: `header` is the input's, `model` the name and version the
+/// input is served by (an error carries no prediction to take them from).
+pub fn affordances(
+    header: Header,
+    model: (&str, &str),
+    result: Result<Prediction, SeaError>,
+) -> Affordances {
+    let p = match result {
+        Ok(p) => p,
+        Err(e) => {
+            return Affordances {
+                header,
+                model_name: model.0.into(),
+                model_version: model.1.into(),
+                outcome: match e {
+                    SeaError::Stale { .. } => outcome::STALE,
+                    SeaError::Superseded => outcome::SUPERSEDED,
+                    _ => outcome::ERROR,
+                },
+                error_code: e.code().into(),
+                error_message: e.to_string(),
+                ..Affordances::default()
+            };
+        }
+    };
+    let intentions = p
+        .predictions
+        .into_iter()
+        .map(|q| {
+            let h = q.heatmap.as_ref();
+            let bbox = h.and_then(|h| h.bbox).map_or_else(
+                RegionOfInterest::default,
+                |[x0, y0, x1, y1]| RegionOfInterest {
+                    x_offset: x0,
+                    y_offset: y0,
+                    width: x1 - x0 + 1,
+                    height: y1 - y0 + 1,
+                    do_rectify: false,
+                },
+            );
+            Intention {
+                rank: q.rank as u32,
+                action: q.action,
+                object: q.object,
+                caption: q.caption,
+                score: q.score,
+                action_score: q.action_score,
+                object_score: q.object_score,
+                known_pair: q.known_pair,
+                has_heatmap: h.is_some(),
+                peak_x: h.map_or(0, |h| h.peak.0),
+                peak_y: h.map_or(0, |h| h.peak.1),
+                bbox,
+                coverage: h.map_or(0.0, |h| h.coverage),
+                scale_x: h.map_or(0.0, |h| h.scale.0),
+                scale_y: h.map_or(0.0, |h| h.scale.1),
+            }
+        })
+        .collect();
+    Affordances {
+        header,
+        model_name: p.model_name,
+        model_version: p.model_version,
+        outcome: outcome::OK,
+        error_code: String::new(),
+        error_message: String::new(),
+        intentions,
+        image_width: p.width,
+        image_height: p.height,
+        queue_ms: p.timing.queue,
+        preprocess_ms: p.timing.preprocess,
+        inference_ms: p.timing.inference,
+        postprocess_ms: p.timing.postprocess,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::{Heatmap, HeatmapData, PairPrediction, Timing};
+    use crate::imaging::{ImageLimits, raw_to_rgb};
+
+    const LIMITS: ImageLimits = ImageLimits {
+        max_pixels: 1 << 20,
+        max_dimension: 4096,
+    };
+
+    fn image(encoding: &str, width: u32, height: u32, step: u32, len: usize) -> Image {
+        Image {
+            encoding: encoding.into(),
+            width,
+            height,
+            step,
+            data: (0..len).map(|i| i as u8).collect(),
+            ..Image::default()
+        }
+    }
+
+    #[test]
+    fn images_take_the_raw_frame_path_with_step_as_the_row_stride() {
+        // 2×2 bgr8 rows padded to 8 bytes: the padding is skipped, the channels swapped.
+        let ImageInput::Raw(raw) = image_input(image("bgr8", 2, 2, 8, 16)).unwrap() else {
+            panic!("not a raw frame");
+        };
+        let rgb = raw_to_rgb(&raw, LIMITS).unwrap().to_rgb8();
+        assert_eq!(rgb.get_pixel(1, 1).0, [13, 12, 11]);
+        // A step that disagrees with the data is refused where every raw frame's is.
+        let ImageInput::Raw(short) = image_input(image("rgb8", 2, 2, 6, 11)).unwrap() else {
+            panic!("not a raw frame");
+        };
+        assert!(raw_to_rgb(&short, LIMITS).is_err());
+    }
+
+    #[test]
+    fn unaccepted_encodings_are_refused_by_name() {
+        for (encoding, says) in [
+            ("mono16", "only 8-bit"),
+            ("32FC1", "only 8-bit"),
+            ("bayer_rggb8", "Bayer"),
+            ("yuv422_yuy2", "YUV"),
+            ("hsv8", "not an encoding"),
+        ] {
+            let e = image_input(image(encoding, 2, 2, 6, 12)).unwrap_err();
+            assert!(e.to_string().contains(says), "{encoding}: {e}");
+            assert!(e.to_string().contains(encoding), "{e}");
+        }
+        let compressed = |format: &str| CompressedImage {
+            format: format.into(),
+            data: vec![1, 2, 3],
+            ..CompressedImage::default()
+        };
+        for ok in ["jpeg", "png", "rgb8; jpeg compressed bgr8", "JPEG"] {
+            assert!(compressed_input(compressed(ok)).is_ok(), "{ok}");
+        }
+        for bad in ["theora", "16UC1; compressedDepth png", ""] {
+            assert!(compressed_input(compressed(bad)).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn answers_copy_the_header_and_every_error_is_an_outcome() {
+        let header = Header {
+            frame_id: "camera".into(),
+            ..Header::default()
+        };
+        let heatmap = Heatmap {
+            width: 64,
+            height: 48,
+            threshold: 0.5,
+            scale: (10.0, 10.0),
+            data: HeatmapData::Raw(vec![]),
+            peak: (5, 6),
+            bbox: Some([2, 3, 9, 7]),
+            coverage: 0.25,
+        };
+        let p = Prediction {
+            model_name: "sea-tiny".into(),
+            model_version: "0.3.0".into(),
+            width: 640,
+            height: 480,
+            predictions: vec![PairPrediction {
+                rank: 1,
+                action: "cut_with".into(),
+                object: "knife".into(),
+                caption: "I will cut with the knife".into(),
+                score: 0.9,
+                action_score: 0.8,
+                object_score: 0.95,
+                known_pair: true,
+                heatmap: Some(heatmap),
+            }],
+            query: None,
+            batch_size: 1,
+            timing: Timing::default(),
+        };
+        let a = affordances(header.clone(), ("sea-tiny", "0.3.0"), Ok(p));
+        assert_eq!(
+            (a.header.frame_id.as_str(), a.outcome),
+            ("camera", outcome::OK)
+        );
+        let i = &a.intentions[0];
+        assert!(i.has_heatmap);
+        assert_eq!((i.peak_x, i.peak_y), (5, 6));
+        assert_eq!(
+            (
+                i.bbox.x_offset,
+                i.bbox.y_offset,
+                i.bbox.width,
+                i.bbox.height
+            ),
+            (2, 3, 8, 5)
+        );
+        for (e, want) in [
+            (
+                SeaError::Stale {
+                    age_ms: 90,
+                    max_age_ms: 50,
+                },
+                outcome::STALE,
+            ),
+            (SeaError::Superseded, outcome::SUPERSEDED),
+            (SeaError::BadImage("truncated".into()), outcome::ERROR),
+        ] {
+            let code = e.code();
+            let a = affordances(header.clone(), ("sea-tiny", "0.3.0"), Err(e));
+            assert_eq!((a.outcome, a.error_code.as_str()), (want, code));
+            assert_eq!(a.header, header);
+            assert!(a.intentions.is_empty());
+            assert_eq!(a.model_name, "sea-tiny");
+        }
+    }
+}
