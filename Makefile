@@ -40,6 +40,8 @@ setup-browser:
 lint: setup-build setup-test-venv
 	cargo fmt --all -- --check
 	cargo clippy --workspace --all-targets -- -D warnings
+	# The server without the ROS 2 transport (no Zenoh) builds and lints clean too.
+	cargo clippy --lib --bins --no-default-features -- -D warnings
 	.venv-test/bin/hadolint Dockerfile
 
 # Supply chain: licences, banned crates, sources (offline). cargo-deny is installed if missing.

@@ -1,7 +1,8 @@
 """A camera on gRPC: one PredictStream that sends the same JPEG as frames at a fixed rate
 (30 fps by default), as a robot's camera does, and measures each frame's latency from
 leaving the client to its answer (p50 / p99 ms, after 10 warm-up frames).
-    python bench/stream.py ADDR IMAGE [--frames 150] [--fps 30] [--heatmap-size grid] [--label L]"""
+With --raw the frames are the photograph's RGB pixels (`raw`, RGB8) instead of its JPEG bytes.
+    python bench/stream.py ADDR IMAGE [--frames 150] [--fps 30] [--heatmap-size grid] [--raw] [--label L]"""
 
 import argparse
 import statistics
@@ -25,10 +26,19 @@ def main() -> None:
     p.add_argument("--heatmap-size", default="")
     p.add_argument("--label", default="")
     p.add_argument("--header", action="store_true")
+    p.add_argument("--raw", action="store_true")
     a = p.parse_args()
     pb, rpc = load_stubs()
     stub = rpc.AffordanceStub(grpc.insecure_channel(a.addr))
     data = a.image.read_bytes()
+    raw = None
+    if a.raw:
+        from PIL import Image
+
+        px = Image.open(a.image).convert("RGB")
+        raw = pb.RawImage(width=px.width, height=px.height, pixel_format=pb.PixelFormat.Value("PIXEL_FORMAT_RGB8"),
+                          row_stride=px.width * 3, data=px.tobytes())
+        data = b""
     sent: dict[int, float] = {}
     lock = threading.Lock()
     start = time.perf_counter() + 0.1
@@ -38,7 +48,7 @@ def main() -> None:
             time.sleep(max(0.0, start + i / a.fps - time.perf_counter()))
             with lock:
                 sent[i] = time.perf_counter()
-            yield pb.PredictRequest(image=data, frame_id=i, heatmap_size=a.heatmap_size)
+            yield pb.PredictRequest(image=data, raw=raw, frame_id=i, heatmap_size=a.heatmap_size)
 
     latencies, errors = [], 0
     for r in stub.PredictStream(frames(), timeout=a.frames / a.fps + 60):

@@ -13,6 +13,7 @@ use std::time::Duration;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::api::auth::ApiKey;
+use crate::api::ros2::settings::Ros2Args;
 use crate::api::state::EdgeConfig;
 use crate::engine::batcher::BatcherConfig;
 use crate::engine::budget::{MemoryBudget, request_bytes};
@@ -250,6 +251,8 @@ pub struct ServeArgs {
     /// Fraction of new traces sampled, 0..=1 (a client's sampled `traceparent` is followed).
     #[arg(long, env = "SEA_TRACE_SAMPLE_RATIO", default_value_t = 1.0)]
     pub trace_sample_ratio: f64,
+    #[command(flatten)]
+    pub ros2: Ros2Args,
 }
 
 /// `sea-serve predict`.

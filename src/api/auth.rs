@@ -14,6 +14,11 @@ impl ApiKey {
         ApiKey(key.filter(|k| !k.is_empty()).map(|k| k.as_bytes().to_vec()))
     }
 
+    /// Whether a key is required.
+    pub fn is_set(&self) -> bool {
+        self.0.is_some()
+    }
+
     /// Checks an `Authorization` header / metadata value (`Bearer <key>`) in constant time.
     pub fn check(&self, authorization: Option<&str>) -> Result<()> {
         let Some(want) = &self.0 else { return Ok(()) };

@@ -95,6 +95,12 @@ impl Server {
         let (health, grpc) =
             grpc::serve(grpc_config(args), state.clone(), incoming, stop.clone()).await?;
         transports.push(Transport::spawn("grpc", grpc));
+        if let Some(ros2) = args
+            .ros2
+            .settings(args.stream_max_inflight, args.grpc_max_message_bytes)?
+        {
+            transports.push(ros2_transport(ros2, &state, &stop).await?);
+        }
         tokio::spawn(follow_readiness(state.watch_ready(), health.clone()));
         tokio::spawn(follow_instances(state.clone()));
         let st = state.clone();
@@ -195,6 +201,31 @@ impl Transport {
             .and_then(|r| r)
             .with_context(|| format!("the {name} transport"))
     }
+}
+
+/// The ROS 2 transport, in the graph before the server answers anything else.
+#[cfg(feature = "ros2")]
+async fn ros2_transport(
+    settings: crate::api::ros2::settings::Ros2Settings,
+    state: &Arc<AppState>,
+    stop: &CancellationToken,
+) -> anyhow::Result<Transport> {
+    if state.edge.api_key.is_set() {
+        tracing::warn!(
+            "--api-key does not cover the ROS 2 transport: secure Zenoh itself (docs/ros2.md)"
+        );
+    }
+    let serve = crate::api::ros2::start(settings, state.clone(), stop.clone()).await?;
+    Ok(Transport::spawn("ros2", serve))
+}
+
+#[cfg(not(feature = "ros2"))]
+async fn ros2_transport(
+    _: crate::api::ros2::settings::Ros2Settings,
+    _: &Arc<AppState>,
+    _: &CancellationToken,
+) -> anyhow::Result<Transport> {
+    anyhow::bail!("--ros2: this sea-serve was built without the `ros2` feature")
 }
 
 /// Raises the soft open-files limit to the hard one (every connection is a descriptor, as is

@@ -18,7 +18,8 @@ pub struct Metrics {
     /// `sea_requests_total{route,status}`: HTTP by matched route (`/v2/models/{name}/infer`),
     /// gRPC by method (`grpc:Predict`); a stream counts once, with its final status.
     pub requests: IntCounterVec,
-    /// `sea_stream_frames_total{status}`: frames answered on `PredictStream`.
+    /// `sea_stream_frames_total{transport,status}`: frames of streams (gRPC `PredictStream`,
+    /// ROS 2 cameras) by outcome; `DROPPED`: replaced unread by a newer frame (ROS 2).
     pub stream_frames: IntCounterVec,
     /// `sea_request_duration_seconds{route}`: whole request, as the edge sees it.
     pub request_seconds: HistogramVec,
@@ -132,8 +133,8 @@ impl Metrics {
         .expect("valid histogram");
         let stream_frames = counter(
             "sea_stream_frames_total",
-            "Frames answered on PredictStream, by status",
-            &["status"],
+            "Frames of streams (gRPC PredictStream, ROS 2 cameras), by transport and status",
+            &["transport", "status"],
         );
         let batch_size = HistogramVec::new(
             HistogramOpts::new("sea_batch_size", "Images per executed batch").buckets(vec![
@@ -266,7 +267,7 @@ impl Metrics {
             m.requests.with_label_values(&[route, ok]);
             m.request_seconds.with_label_values(&[route]);
         }
-        m.stream_frames.with_label_values(&["OK"]);
+        m.stream_frames.with_label_values(&["grpc", "OK"]);
         for listener in ["http", "grpc"] {
             m.connections.with_label_values(&[listener]);
             m.connections_rejected.with_label_values(&[listener]);

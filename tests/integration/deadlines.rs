@@ -97,7 +97,10 @@ async fn the_default_deadline_applies_on_all_five_paths() {
             r#"sea_requests_total{route="grpc:ModelInfer",status="DeadlineExceeded"}"#,
             1.0,
         ),
-        (r#"sea_stream_frames_total{status="DeadlineExceeded"}"#, 1.0),
+        (
+            r#"sea_stream_frames_total{transport="grpc",status="DeadlineExceeded"}"#,
+            1.0,
+        ),
     ] {
         assert_eq!(common::metric(&text, series), want, "{series}");
     }

@@ -96,10 +96,30 @@ def samples(ts):
         inference_ms=6.0,
         postprocess_ms=0.75,
     )
+    empty = t["sensor_msgs/msg/Image"](
+        header=Header(stamp=Time(sec=0, nanosec=0), frame_id=""),
+        height=0,
+        width=0,
+        encoding="",
+        is_bigendian=0,
+        step=0,
+        data=np.zeros(0, dtype=np.uint8),
+    )
+    query = t["sea_msgs/msg/Query_Request"](
+        image=empty,
+        compressed_image=compressed,
+        action="pour",
+        object="",
+        text="hold the cup by its handle",
+        top_k=3,
+        threshold=-1.0,
+    )
     return {
         "sensor_msgs/msg/Image": image,
         "sensor_msgs/msg/CompressedImage": compressed,
         "sea_msgs/msg/Affordances": affordances,
+        "sea_msgs/srv/Query_Request": query,
+        "sea_msgs/srv/Query_Response": t["sea_msgs/msg/Query_Response"](affordances=affordances),
     }
 
 
@@ -107,7 +127,8 @@ def compute():
     ts = typestore()
     hashes = {name: ts.hash_rihs01(name) for name in STANDARD + OURS}
     messages = {
-        name: bytes(ts.serialize_cdr(msg, name)).hex() for name, msg in samples(ts).items()
+        name: bytes(ts.serialize_cdr(msg, name.replace("/srv/", "/msg/"))).hex()
+        for name, msg in samples(ts).items()
     }
     return {"hashes": hashes, "messages": messages}
 

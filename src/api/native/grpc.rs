@@ -333,7 +333,7 @@ impl Affordance for AffordanceService {
             let a = answered?;
             metrics
                 .stream_frames
-                .with_label_values(&[&code_label(&a.result)])
+                .with_label_values(&["grpc", &code_label(&a.result)])
                 .inc();
             let (frame_id, capture_time_us) = a.tag;
             let times = Times {

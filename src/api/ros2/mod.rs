@@ -1,14 +1,72 @@
-//! The ROS 2 wire, as robots running `rmw_zenoh_cpp` (Jazzy or later) speak it over Zenoh:
+//! The ROS 2 transport, speaking rmw_zenoh's wire (ROS 2 Jazzy and later) over Zenoh:
 //! `wire` holds the names and framing (key expressions, liveliness tokens for the ROS graph,
 //! QoS strings, the per-message attachment, RIHS01 type hashes), `msgs` the messages
-//! sea-serve reads and writes (`sensor_msgs` images in, `ros/sea_msgs` out) as CDR, and
-//! `translate` turns them into the engine's values and back. `wire` and `msgs` are tested
-//! against `tests/fixtures/ros2/wire.json`, which rosbags computes from ROS 2's standard
-//! types and the `.msg` files of `ros/sea_msgs` (`tests/python/ros2_wire.py`).
+//! sea-serve reads and writes (`sensor_msgs` images in, `ros/sea_msgs` out) as CDR,
+//! `translate` turns them into the engine's values and back, and `settings` the flags. With
+//! the `ros2` cargo feature (the default), `node` is sea-serve's node on a Zenoh session,
+//! `camera` answers each input topic and `service` the `sea_msgs/srv/Query` service.
 //!
-//! The transport that uses them (subscribing to cameras, publishing answers, the query
-//! service) is not built yet; nothing here opens a Zenoh session.
+//! `wire` and `msgs` are tested against `tests/fixtures/ros2/wire.json`, which rosbags
+//! computes from ROS 2's standard types and the `.msg` files of `ros/sea_msgs`
+//! (`tests/python/ros2_wire.py`).
 
 pub mod msgs;
+pub mod settings;
 pub mod translate;
 pub mod wire;
+
+#[cfg(feature = "ros2")]
+pub mod camera;
+#[cfg(feature = "ros2")]
+pub mod node;
+#[cfg(feature = "ros2")]
+pub mod service;
+
+#[cfg(feature = "ros2")]
+pub use transport::start;
+
+#[cfg(feature = "ros2")]
+mod transport {
+    use std::sync::Arc;
+
+    use tokio_util::sync::CancellationToken;
+
+    use super::settings::Ros2Settings;
+    use super::{camera, node, service};
+    use crate::api::state::AppState;
+
+    /// Joins the ROS graph (the session open, every entity declared) and returns the
+    /// transport, which answers until `stop`, finishes what it has read, leaves the graph
+    /// and returns.
+    pub async fn start(
+        settings: Ros2Settings,
+        state: Arc<AppState>,
+        stop: CancellationToken,
+    ) -> anyhow::Result<impl Future<Output = anyhow::Result<()>> + Send + 'static> {
+        let settings = Arc::new(settings);
+        let node = node::open(&settings).await?;
+        let mut parts = Vec::new();
+        for input in &settings.inputs {
+            let camera =
+                camera::Camera::declare(&node, input.clone(), settings.clone(), state.clone())
+                    .await?;
+            parts.push(tokio::spawn(camera.serve(stop.clone())));
+        }
+        if !settings.query_service.is_empty() {
+            let service = service::Service::declare(&node, settings.clone(), state.clone()).await?;
+            parts.push(tokio::spawn(service.serve(stop.clone())));
+        }
+        tracing::info!(node = %node.name(), zid = %node.session.zid(), connect = ?settings.connect, listen = ?settings.listen, "ROS 2 node on Zenoh");
+        Ok(async move {
+            let mut first = Ok(());
+            for part in parts {
+                let r = part.await.map_err(anyhow::Error::from).and_then(|r| r);
+                if first.is_ok() {
+                    first = r;
+                }
+            }
+            node.close().await?;
+            first
+        })
+    }
+}

@@ -105,6 +105,25 @@ pub struct Affordances {
     pub postprocess_ms: f64,
 }
 
+/// `sea_msgs/srv/Query`'s request: `image` or `compressed_image` (the other left empty),
+/// an intent, and options.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct QueryRequest {
+    pub image: Image,
+    pub compressed_image: CompressedImage,
+    pub action: String,
+    pub object: String,
+    pub text: String,
+    pub top_k: u32,
+    pub threshold: f32,
+}
+
+/// `sea_msgs/srv/Query`'s response.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct QueryResponse {
+    pub affordances: Affordances,
+}
+
 /// `message` as a ROS 2 payload: the encapsulation header, then little-endian CDR (writing
 /// into a `Vec` fails only for types CDR cannot express, none of the above).
 pub fn encode<T: Serialize>(message: &T) -> Result<Vec<u8>, SeaError> {
@@ -231,6 +250,33 @@ mod tests {
         let bytes = fixture("sea_msgs/msg/Affordances");
         assert_eq!(encode(&a).unwrap(), bytes);
         assert_eq!(decode::<Affordances>(&bytes, "affordances").unwrap(), a);
+        let response = QueryResponse { affordances: a };
+        let bytes = fixture("sea_msgs/srv/Query_Response");
+        assert_eq!(encode(&response).unwrap(), bytes);
+        assert_eq!(decode::<QueryResponse>(&bytes, "query").unwrap(), response);
+    }
+
+    #[test]
+    fn query_requests_encode_and_decode_as_rosbags_does_from_the_srv_file() {
+        let request = QueryRequest {
+            image: Image {
+                header: Header::default(),
+                ..Image::default()
+            },
+            compressed_image: CompressedImage {
+                header: header(),
+                format: "jpeg".into(),
+                data: vec![0xFF, 0xD8, 0xFF, 0xD9],
+            },
+            action: "pour".into(),
+            object: String::new(),
+            text: "hold the cup by its handle".into(),
+            top_k: 3,
+            threshold: -1.0,
+        };
+        let bytes = fixture("sea_msgs/srv/Query_Request");
+        assert_eq!(encode(&request).unwrap(), bytes);
+        assert_eq!(decode::<QueryRequest>(&bytes, "query").unwrap(), request);
     }
 
     #[test]

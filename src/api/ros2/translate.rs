@@ -5,6 +5,8 @@
 
 use super::msgs::outcome;
 use super::msgs::{Affordances, CompressedImage, Header, Image, Intention, RegionOfInterest};
+use super::settings::HeatmapImage;
+use crate::api::edge::f32_le_bytes;
 use crate::engine::Prediction;
 use crate::error::SeaError;
 use crate::imaging::{ImageInput, PixelFormat, RawImage};
@@ -123,6 +125,36 @@ pub fn affordances(
         preprocess_ms: p.timing.preprocess,
         inference_ms: p.timing.inference,
         postprocess_ms: p.timing.postprocess,
+    }
+}
+
+/// A heatmap (values in [0, 1], row-major) as a `sensor_msgs/Image` under the frame's
+/// header: `mono8` (0–255) or `32FC1` (the values, little endian).
+pub fn heatmap_image(
+    header: Header,
+    width: u32,
+    height: u32,
+    values: &[f32],
+    encoding: HeatmapImage,
+) -> Image {
+    let (step, data) = match encoding {
+        HeatmapImage::Float32 => (width * 4, f32_le_bytes(values)),
+        _ => (
+            width,
+            values
+                .iter()
+                .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+                .collect(),
+        ),
+    };
+    Image {
+        header,
+        height,
+        width,
+        encoding: encoding.encoding().into(),
+        is_bigendian: 0,
+        step,
+        data,
     }
 }
 

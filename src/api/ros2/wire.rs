@@ -172,6 +172,13 @@ impl Qos {
         history: History::KeepLast(5),
     };
 
+    /// What a camera subscription asks for: best effort, volatile, keep last 1.
+    pub const SENSOR_LAST_1: Qos = Qos {
+        reliability: Reliability::BestEffort,
+        durability: Durability::Volatile,
+        history: History::KeepLast(1),
+    };
+
     /// ROS's default (`rclcpp::QoS(10)`): reliable, volatile, keep last 10.
     pub const DEFAULT: Qos = Qos {
         reliability: Reliability::Reliable,
@@ -298,6 +305,7 @@ mod tests {
         };
         assert!(namespaced.token().ends_with("/NN/%/%robot1/talker"));
         assert_eq!(Qos::SENSOR_DATA.key(), "2::,5:,:,:,,");
+        assert_eq!(Qos::SENSOR_LAST_1.key(), "2::,1:,:,:,,");
         let latched = Qos {
             durability: Durability::TransientLocal,
             history: History::KeepLast(1),

@@ -1,0 +1,321 @@
+"""The ROS 2 transport against an independent peer: eclipse-zenoh (scouting off, loopback
+only) plays the robot's side, as rmw_zenoh would, and rosbags builds and parses every message.
+The peer listens like rmw_zenoh's router, on a port the OS picks (read back with psutil), and
+sea-serve connects to it. Checked: the graph's liveliness tokens as rmw_zenoh's design
+document spells them, answers to rgb8 and compressed frames equal to the HTTP answers for the
+same pixels with the frame's header copied, a 30 fps camera for 10 s (every answer carries
+its frame's stamp, in order; frames beyond what computes are dropped or superseded and
+counted), the query service, bad messages refused with an error outcome while the node keeps
+serving, and SIGTERM draining the transport."""
+
+import io
+import json
+import signal
+import threading
+import time
+import urllib.request
+
+import numpy as np
+import psutil
+import pytest
+import zenoh
+from conftest import REPO, TIMEOUT, metric, status, wait_for
+from PIL import Image as PILImage
+from ros2_wire import typestore
+from support import Server
+
+IMAGE_HASH = "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47"
+COMPRESSED_HASH = "RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a"
+AFFORDANCES_HASH = "RIHS01_df29165bb210ea325f0edd26c06a48fe296471c4057b9cf06d349cbd7cd86f55"
+PHOTO = REPO / "models" / "sea-tiny" / "golden" / "case0.jpg"
+OK, STALE, SUPERSEDED, ERROR = 0, 1, 2, 3
+
+TS = typestore()
+T = TS.types
+
+
+def key(topic: str, ros_type: str, hash_: str, domain: int = 0) -> str:
+    pkg, kind, name = ros_type.split("/")
+    return f"{domain}/{topic.strip('/')}/{pkg}::{kind}::dds_::{name}_/{hash_}"
+
+
+def attachment(seq: int, gid: bytes) -> bytes:
+    """rmw_zenoh's attachment: sequence number, source timestamp (int64 LE), GID (16 bytes
+    after their length)."""
+    return seq.to_bytes(8, "little", signed=True) + time.time_ns().to_bytes(8, "little") + bytes([16]) + gid
+
+
+def header(sec: int, nanosec: int, frame_id: str = "camera_optical"):
+    return T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id)
+
+
+def rgb8(pixels: np.ndarray, h) -> bytes:
+    height, width, _ = pixels.shape
+    msg = T["sensor_msgs/msg/Image"](header=h, height=height, width=width, encoding="rgb8",
+                                     is_bigendian=0, step=width * 3, data=pixels.reshape(-1))
+    return bytes(TS.serialize_cdr(msg, "sensor_msgs/msg/Image"))
+
+
+def compressed(data: bytes, h) -> bytes:
+    msg = T["sensor_msgs/msg/CompressedImage"](header=h, format="jpeg",
+                                               data=np.frombuffer(data, dtype=np.uint8))
+    return bytes(TS.serialize_cdr(msg, "sensor_msgs/msg/CompressedImage"))
+
+
+def affordances(payload: bytes):
+    return TS.deserialize_cdr(payload, "sea_msgs/msg/Affordances")
+
+
+class Robot:
+    """The robot's side: a Zenoh peer listening on a loopback port the OS picks."""
+
+    def __init__(self):
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        self.session = zenoh.open(conf)
+        ports = {c.laddr.port for c in psutil.Process().net_connections(kind="tcp")
+                 if c.status == psutil.CONN_LISTEN and c.laddr.ip == "127.0.0.1"}
+        assert len(ports) == 1, f"expected the Zenoh peer's one listening port, found {ports}"
+        self.endpoint = f"tcp/127.0.0.1:{ports.pop()}"
+        self.answers = []  # (Affordances, attachment bytes)
+        self.heatmaps = []
+        self.lock = threading.Lock()
+        self.gid = bytes(range(16))
+        self.seq = 0
+        self.subs = {}
+
+    def listen(self, output: str):
+        """Collects the answers (and heatmaps) published on `output` (once per topic)."""
+        if output in self.subs:
+            return
+
+        def on_answer(sample):
+            with self.lock:
+                self.answers.append((affordances(bytes(sample.payload.to_bytes())),
+                                     bytes(sample.attachment.to_bytes())))
+
+        def on_heatmap(sample):
+            with self.lock:
+                self.heatmaps.append(TS.deserialize_cdr(bytes(sample.payload.to_bytes()), "sensor_msgs/msg/Image"))
+
+        self.subs[output] = [
+            self.session.declare_subscriber(key(output, "sea_msgs/msg/Affordances", AFFORDANCES_HASH), on_answer),
+            self.session.declare_subscriber(key(output + "/heatmap", "sensor_msgs/msg/Image", IMAGE_HASH), on_heatmap),
+        ]
+
+    def publisher(self, topic: str, ros_type: str, hash_: str):
+        return self.session.declare_publisher(key(topic, ros_type, hash_))
+
+    def put(self, publisher, payload: bytes):
+        self.seq += 1
+        publisher.put(payload, attachment=attachment(self.seq, self.gid))
+
+    def tokens(self) -> list[str]:
+        return [str(r.ok.key_expr) for r in self.session.liveliness().get("@ros2_lv/**", timeout=5) if r.ok]
+
+    def wait_answers(self, n: int, what: str) -> list:
+        wait_for(lambda: len(self.answers) >= n, what)
+        with self.lock:
+            return list(self.answers)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    r = Robot()
+    yield r
+    r.session.close()
+
+
+@pytest.fixture(scope="module")
+def ros_server(sea_serve_binary, robot):
+    with Server(sea_serve_binary, "--ros2", "--zenoh-connect", robot.endpoint,
+                "--ros-input", "/camera/image_raw;/camera/image_raw/compressed,output=/camera/jpeg_answers",
+                "--ros-top-k", "3", "--stream-max-inflight", "1") as server:
+        yield server
+
+
+def http_answer(server, body: bytes, content_type: str) -> dict:
+    req = urllib.request.Request(f"http://{server.http}/v1/affordance?top_k=3", data=body,
+                                 headers={"Content-Type": content_type})
+    return json.load(urllib.request.urlopen(req, timeout=TIMEOUT))
+
+
+def same_answer(msg, http: dict) -> None:
+    assert msg.outcome == OK, (msg.error_code, msg.error_message)
+    got = [(i.caption, round(i.score, 4)) for i in msg.intentions]
+    want = [(p["caption"], round(p["score"], 4)) for p in http["predictions"]]
+    assert got == want
+    top = http["predictions"][0]["heatmap"]
+    assert (msg.intentions[0].peak_x, msg.intentions[0].peak_y) == (top["peak"]["x"], top["peak"]["y"])
+    assert (msg.image_width, msg.image_height) == (http["image"]["width"], http["image"]["height"])
+
+
+def test_the_node_and_its_entities_are_in_the_graph_as_rmw_zenoh_spells_them(ros_server, robot):
+    def ours():
+        return [t for t in robot.tokens() if "/sea_serve" in t]
+
+    wait_for(lambda: len(ours()) >= 8, "sea-serve's liveliness tokens")
+    tokens = ours()
+    node = next(t for t in tokens if "/NN/" in t)
+    _, domain, zid, nid, eid, kind, enclave, ns, name = node.split("/")
+    assert (domain, nid, eid, kind, enclave, ns, name) == ("0", "0", "0", "NN", "%", "%", "sea_serve")
+    prefix = f"@ros2_lv/0/{zid}/0/"
+    suffixes = {t[len(prefix):].split("/", 1)[1] for t in tokens if t != node}
+    assert suffixes == {
+        f"MS/%/%/sea_serve/%camera%image_raw/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}/2::,1:,:,:,,",
+        f"MP/%/%/sea_serve/%camera%image_raw%affordances/sea_msgs::msg::dds_::Affordances_/{AFFORDANCES_HASH}/::,10:,:,:,,",
+        f"MP/%/%/sea_serve/%camera%image_raw%affordances%heatmap/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}/::,10:,:,:,,",
+        f"MS/%/%/sea_serve/%camera%image_raw%compressed/sensor_msgs::msg::dds_::CompressedImage_/{COMPRESSED_HASH}/2::,1:,:,:,,",
+        f"MP/%/%/sea_serve/%camera%jpeg_answers/sea_msgs::msg::dds_::Affordances_/{AFFORDANCES_HASH}/::,10:,:,:,,",
+        f"MP/%/%/sea_serve/%camera%jpeg_answers%heatmap/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}/::,10:,:,:,,",
+        "SS/%/%/sea_serve/%sea_serve%query/sea_msgs::srv::dds_::Query_/RIHS01_" + "0" * 64 + "/::,10:,:,:,,",
+    }
+
+
+def test_frames_are_answered_as_http_answers_the_same_pixels_with_the_header_copied(ros_server, robot):
+    robot.listen("/camera/image_raw/affordances")
+    raw = robot.publisher("/camera/image_raw", "sensor_msgs/msg/Image", IMAGE_HASH)
+    wait_for(lambda: raw.matching_status.matching, "sea-serve's camera subscription matching")
+    pixels = np.asarray(PILImage.open(PHOTO).convert("RGB"))
+    robot.put(raw, rgb8(pixels, header(1_765_000_000, 42)))
+    [(msg, att)] = robot.wait_answers(1, "the answer to an rgb8 frame")
+    png = io.BytesIO()
+    PILImage.fromarray(pixels).save(png, format="PNG")
+    same_answer(msg, http_answer(ros_server, png.getvalue(), "image/png"))
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (1_765_000_000, 42, "camera_optical")
+    assert msg.model_name == "sea-tiny"
+    assert len(att) == 33 and att[16] == 16 and int.from_bytes(att[:8], "little") == 1
+    wait_for(lambda: len(robot.heatmaps) >= 1, "the heatmap image")
+    h = robot.heatmaps[0]
+    assert (h.encoding, h.width, h.height, h.step) == ("mono8", pixels.shape[1], pixels.shape[0], pixels.shape[1])
+    assert h.header.stamp.nanosec == 42 and int(np.asarray(h.data).max()) == 255
+
+
+def test_compressed_frames_are_answered_as_http_answers_the_same_jpeg(ros_server, robot):
+    robot.listen("/camera/jpeg_answers")
+    before = len(robot.answers)
+    jpeg = robot.publisher("/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", COMPRESSED_HASH)
+    wait_for(lambda: jpeg.matching_status.matching, "sea-serve's compressed subscription matching")
+    data = PHOTO.read_bytes()
+    robot.put(jpeg, compressed(data, header(7, 8, "front")))
+    answers = robot.wait_answers(before + 1, "the answer to a compressed frame")
+    msg = answers[before][0]
+    same_answer(msg, http_answer(ros_server, data, "image/jpeg"))
+    assert (msg.header.stamp.sec, msg.header.frame_id) == (7, "front")
+
+
+def test_a_30_fps_camera_for_10_s_gets_every_answer_in_order_with_its_stamp(ros_server, robot):
+    robot.listen("/camera/image_raw/affordances")
+    raw = robot.publisher("/camera/image_raw", "sensor_msgs/msg/Image", IMAGE_HASH)
+    wait_for(lambda: raw.matching_status.matching, "sea-serve's camera subscription matching")
+    pixels = np.asarray(PILImage.open(PHOTO).convert("RGB"))
+    with robot.lock:
+        robot.answers.clear()
+    frames = 'sea_stream_frames_total{transport="ros2"}'
+    before = metric(ros_server.http, frames)
+    start = time.monotonic()
+    for n in range(300):
+        robot.put(raw, rgb8(pixels, header(1000 + n, 0, "camera_optical")))
+        time.sleep(max(0.0, start + (n + 1) / 30 - time.monotonic()))  # the camera's own clock
+    # Every frame is accounted for: answered, superseded, or dropped unread.
+    wait_for(lambda: metric(ros_server.http, frames) >= before + 300, "all 300 frames counted")
+    stamps = [m.header.stamp.sec for m, _ in robot.answers if m.outcome in (OK, SUPERSEDED)]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps), "answers in frame order"
+    assert set(stamps) <= set(range(1000, 1300))
+    ok = sum(m.outcome == OK for m, _ in robot.answers)
+    assert ok >= 1 and stamps[-1] == 1299, "the last frame is answered"
+    dropped = metric(ros_server.http, 'sea_stream_frames_total{transport="ros2",status="DROPPED"}')
+    assert len(robot.answers) + dropped >= 300
+
+
+def test_a_burst_faster_than_the_model_keeps_the_newest_frames_and_counts_the_rest(ros_server, robot):
+    robot.listen("/camera/image_raw/affordances")
+    raw = robot.publisher("/camera/image_raw", "sensor_msgs/msg/Image", IMAGE_HASH)
+    wait_for(lambda: raw.matching_status.matching, "sea-serve's camera subscription matching")
+    big = np.asarray(PILImage.open(PHOTO).convert("RGB").resize((1920, 1080)))
+    with robot.lock:
+        robot.answers.clear()
+    frames = 'sea_stream_frames_total{transport="ros2"}'
+    before = {s: metric(ros_server.http, f'sea_stream_frames_total{{transport="ros2",status="{s}"}}')
+              for s in ("DROPPED", "OK")}
+    total = metric(ros_server.http, frames)
+    payloads = [rgb8(big, header(5000 + n, 0)) for n in range(30)]
+    for p in payloads:  # back to back: far faster than one model thread answers 1080p frames
+        robot.put(raw, p)
+    wait_for(lambda: metric(ros_server.http, frames) >= total + 30, "all 30 frames counted")
+    answers = [m for m, _ in robot.answers]
+    stamps = [m.header.stamp.sec for m in answers]
+    assert stamps == sorted(stamps) and stamps[-1] == 5029, "answers in order, the newest frame answered"
+    assert answers[-1].outcome == OK
+    dropped = metric(ros_server.http, 'sea_stream_frames_total{transport="ros2",status="DROPPED"}') - before["DROPPED"]
+    superseded = sum(m.outcome == SUPERSEDED for m in answers)
+    assert dropped + superseded >= 1, "a burst of 30 1080p frames outpaces one frame in flight"
+    assert len(answers) + dropped == 30, "every frame answered or counted as dropped"
+
+
+def test_the_query_service_answers_intent_queries(ros_server, robot):
+    service = key("/sea_serve/query", "sea_msgs/srv/Query", "RIHS01_" + "ab" * 32)
+    request = T["sea_msgs/msg/Query_Request"](
+        image=T["sensor_msgs/msg/Image"](header=header(0, 0, ""), height=0, width=0, encoding="", is_bigendian=0,
+                                         step=0, data=np.zeros(0, dtype=np.uint8)),
+        compressed_image=T["sensor_msgs/msg/CompressedImage"](
+            header=header(5, 6, "wrist"), format="jpeg", data=np.frombuffer(PHOTO.read_bytes(), dtype=np.uint8)),
+        action="pour", object="", text="", top_k=5, threshold=-1.0)
+    payload = bytes(TS.serialize_cdr(request, "sea_msgs/msg/Query_Request"))
+
+    def ask(body: bytes, seq: int):
+        replies = list(robot.session.get(service, payload=body, attachment=attachment(seq, robot.gid), timeout=TIMEOUT))
+        assert len(replies) == 1 and replies[0].ok, replies
+        r = replies[0].ok
+        return (TS.deserialize_cdr(bytes(r.payload.to_bytes()), "sea_msgs/msg/Query_Response").affordances,
+                bytes(r.attachment.to_bytes()))
+
+    wait_for(lambda: any("/SS/" in t for t in robot.tokens()), "the service in the graph")
+    answer, att = ask(payload, 41)
+    assert answer.outcome == OK, (answer.error_code, answer.error_message)
+    assert {i.action for i in answer.intentions} == {"pour"} and answer.intentions
+    assert answer.intentions[0].has_heatmap
+    assert (answer.header.stamp.sec, answer.header.frame_id) == (5, "wrist")
+    assert int.from_bytes(att[:8], "little") == 41 and att[17:] == robot.gid, "the client's sequence and GID echoed"
+    bad, _ = ask(payload[: len(payload) // 2], 42)
+    assert (bad.outcome, bad.error_code) == (ERROR, "bad_request") and "not a valid message" in bad.error_message
+
+
+@pytest.mark.parametrize("make, code, says", [
+    (lambda good: good[:40], "bad_request", "not a valid message"),
+    (lambda good: rgb8_with(width=3, height=2, step=7, data=bytes(18)), "undecodable_image", "row_stride"),
+    (lambda good: rgb8_with(width=3, height=2, step=9, data=bytes(18), encoding="bayer_rggb8"), "invalid_options", "Bayer"),
+    (lambda good: rgb8_with(width=3, height=2, step=6, data=bytes(12), encoding="mono16"), "invalid_options", "8-bit"),
+    (lambda good: rgb8_with(width=100_000, height=1, step=300_000, data=bytes(300_000)), "too_large", ""),
+])
+def test_bad_frames_are_refused_by_name_and_the_node_keeps_serving(ros_server, robot, make, code, says):
+    robot.listen("/camera/image_raw/affordances")
+    raw = robot.publisher("/camera/image_raw", "sensor_msgs/msg/Image", IMAGE_HASH)
+    wait_for(lambda: raw.matching_status.matching, "sea-serve's camera subscription matching")
+    pixels = np.asarray(PILImage.open(PHOTO).convert("RGB"))
+    good = rgb8(pixels, header(77, 0))
+    with robot.lock:
+        robot.answers.clear()
+    robot.put(raw, make(good))
+    [(bad, _)] = robot.wait_answers(1, "the error outcome")
+    assert bad.outcome == ERROR and bad.error_code == code and says in bad.error_message, (bad.error_code, bad.error_message)
+    robot.put(raw, good)
+    answers = robot.wait_answers(2, "the next good frame answered")
+    assert answers[1][0].outcome == OK and answers[1][0].header.stamp.sec == 77
+
+
+def rgb8_with(width, height, step, data, encoding="rgb8") -> bytes:
+    msg = T["sensor_msgs/msg/Image"](header=header(1, 2), height=height, width=width, encoding=encoding,
+                                     is_bigendian=0, step=step, data=np.frombuffer(data, dtype=np.uint8))
+    return bytes(TS.serialize_cdr(msg, "sensor_msgs/msg/Image"))
+
+
+def test_sigterm_drains_the_transport_and_leaves_the_graph(ros_server, robot):
+    ros_server.proc.send_signal(signal.SIGTERM)
+    assert ros_server.proc.wait(timeout=TIMEOUT) == 0, ros_server.log()
+    assert status(f"http://{ros_server.http}/readyz", timeout=2) is None
+    wait_for(lambda: not [t for t in robot.tokens() if "/sea_serve" in t], "sea-serve's tokens gone from the graph")
