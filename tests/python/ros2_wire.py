@@ -1,8 +1,8 @@
 """The ROS 2 wire facts sea-serve's Rust side is tested against, computed independently of
 it with rosbags (a pure-Python CDR serializer with ROS 2 Jazzy's standard message types):
-the RIHS01 type hashes of the messages sea-serve reads and writes, and the CDR bytes of
-sample messages, including ros/sea_msgs's own types registered from their .msg files (the
-.srv file is checked to parse).
+the RIHS01 type hashes of the messages sea-serve reads and writes and of its Query service
+(`service_hash`), and the CDR bytes of sample messages, including ros/sea_msgs's own types
+registered from their .msg and .srv files.
 
 `python tests/python/ros2_wire.py` rewrites tests/fixtures/ros2/wire.json; the test
 `test_ros2_wire.py` checks the committed file equals what this computes, and the Rust unit
@@ -36,13 +36,54 @@ def typestore():
     for path in sorted((MSGS / "msg").glob("*.msg")):
         types.update(get_types_from_msg(path.read_text(), f"sea_msgs/msg/{path.stem}"))
     request, response = (MSGS / "srv" / "Query.srv").read_text().split("\n---\n")
-    # (Checked to parse; a service's RIHS01 hash covers its request, response and event
-    # types together, which rosbags does not compute.)
-    # (Registered as the package's messages, so that names resolve as rosidl resolves them.)
+    # (Registered as the package's messages, so that names resolve as rosidl resolves them;
+    # `service_hash` hashes the service itself.)
     types.update(get_types_from_msg(request, "sea_msgs/msg/Query_Request"))
     types.update(get_types_from_msg(response, "sea_msgs/msg/Query_Response"))
     ts.register(types)
     return ts
+
+
+def service_hash(name: str, request: str, response: str, ts=None) -> str:
+    """A service's RIHS01 hash (REP-2011), which rosbags computes for messages only: the hash
+    of the type `pkg/srv/Name` with fields request_message, response_message and
+    event_message, the event being `service_msgs/ServiceEventInfo info` plus the request and
+    the response as bounded sequences of at most one. Two details rosidl has: the types keep
+    `srv` in their names, and ServiceEventInfo's `char[16] client_gid` is `uint8[16]` in its
+    description (rosidl's .msg adapter reads `char` as `uint8`). Checked against
+    `example_interfaces/srv/AddTwoInts`'s published hash (test_ros2_wire.py)."""
+    ts = ts or typestore()
+    event_info = "service_msgs/msg/ServiceEventInfo"
+    consts, _ = ts.fielddefs[event_info]
+    info = get_types_from_msg(
+        "uint8 event_type\nbuiltin_interfaces/Time stamp\nuint8[16] client_gid\nint64 sequence_number\n",
+        event_info,
+    )
+    ts.fielddefs[event_info] = (consts, info[event_info][1])
+    pkg, _, short = name.split("/")
+    staged = f"{pkg}/msg/{short}Staged"  # parsed as a message, then renamed to pkg/srv/...
+    types = {}
+    types.update(get_types_from_msg(request, f"{staged}_Request"))
+    types.update(get_types_from_msg(response, f"{staged}_Response"))
+    types.update(get_types_from_msg(
+        f"{event_info} info\n{staged}_Request[<=1] request\n{staged}_Response[<=1] response\n",
+        f"{staged}_Event",
+    ))
+    types.update(get_types_from_msg(
+        f"{staged}_Request request_message\n{staged}_Response response_message\n"
+        f"{staged}_Event event_message\n",
+        staged,
+    ))
+
+    def renamed(x):
+        if isinstance(x, str):
+            return x.replace(staged, name)
+        if isinstance(x, (tuple, list)):
+            return type(x)(renamed(i) for i in x)
+        return x
+
+    ts.register({renamed(k): renamed(v) for k, v in types.items()})
+    return ts.hash_rihs01(name)
 
 
 def samples(ts):
@@ -126,6 +167,8 @@ def samples(ts):
 def compute():
     ts = typestore()
     hashes = {name: ts.hash_rihs01(name) for name in STANDARD + OURS}
+    request, response = (MSGS / "srv" / "Query.srv").read_text().split("\n---\n")
+    hashes["sea_msgs/srv/Query"] = service_hash("sea_msgs/srv/Query", request, response)
     messages = {
         name: bytes(ts.serialize_cdr(msg, name.replace("/srv/", "/msg/"))).hex()
         for name, msg in samples(ts).items()

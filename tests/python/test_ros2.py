@@ -27,6 +27,7 @@ from support import Server
 IMAGE_HASH = "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47"
 COMPRESSED_HASH = "RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a"
 AFFORDANCES_HASH = "RIHS01_df29165bb210ea325f0edd26c06a48fe296471c4057b9cf06d349cbd7cd86f55"
+QUERY_HASH = "RIHS01_ece20bceb09481e3850ce89d87d1b346745516bf69ecd13d174c12c6a527681f"
 PHOTO = REPO / "models" / "sea-tiny" / "golden" / "case0.jpg"
 OK, STALE, SUPERSEDED, ERROR = 0, 1, 2, 3
 
@@ -172,7 +173,7 @@ def test_the_node_and_its_entities_are_in_the_graph_as_rmw_zenoh_spells_them(ros
         f"MS/%/%/sea_serve/%camera%image_raw%compressed/sensor_msgs::msg::dds_::CompressedImage_/{COMPRESSED_HASH}/2::,1:,:,:,,",
         f"MP/%/%/sea_serve/%camera%jpeg_answers/sea_msgs::msg::dds_::Affordances_/{AFFORDANCES_HASH}/::,10:,:,:,,",
         f"MP/%/%/sea_serve/%camera%jpeg_answers%heatmap/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}/::,10:,:,:,,",
-        "SS/%/%/sea_serve/%sea_serve%query/sea_msgs::srv::dds_::Query_/RIHS01_" + "0" * 64 + "/::,10:,:,:,,",
+        f"SS/%/%/sea_serve/%sea_serve%query/sea_msgs::srv::dds_::Query_/{QUERY_HASH}/::,10:,:,:,,",
     }
 
 
@@ -258,7 +259,7 @@ def test_a_burst_faster_than_the_model_keeps_the_newest_frames_and_counts_the_re
 
 
 def test_the_query_service_answers_intent_queries(ros_server, robot):
-    service = key("/sea_serve/query", "sea_msgs/srv/Query", "RIHS01_" + "ab" * 32)
+    service = key("/sea_serve/query", "sea_msgs/srv/Query", QUERY_HASH)
     request = T["sea_msgs/msg/Query_Request"](
         image=T["sensor_msgs/msg/Image"](header=header(0, 0, ""), height=0, width=0, encoding="", is_bigendian=0,
                                          step=0, data=np.zeros(0, dtype=np.uint8)),
@@ -281,6 +282,7 @@ def test_the_query_service_answers_intent_queries(ros_server, robot):
     assert answer.intentions[0].has_heatmap
     assert (answer.header.stamp.sec, answer.header.frame_id) == (5, "wrist")
     assert int.from_bytes(att[:8], "little") == 41 and att[17:] == robot.gid, "the client's sequence and GID echoed"
+    assert metric(ros_server.http, 'sea_requests_total{route="ros2:Query",status="OK"}') >= 1
     bad, _ = ask(payload[: len(payload) // 2], 42)
     assert (bad.outcome, bad.error_code) == (ERROR, "bad_request") and "not a valid message" in bad.error_message
 

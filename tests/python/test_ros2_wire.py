@@ -32,3 +32,10 @@ def test_the_query_service_parses_and_answers_with_affordances():
     assert request[:3] == ["image", "compressed_image", "action"]
     ((name, (_, type_name)),) = ts.fielddefs["sea_msgs/msg/Query_Response"][1]
     assert (name, type_name) == ("affordances", "sea_msgs/msg/Affordances")
+
+
+def test_service_hashes_are_computed_as_rosidl_does():
+    # rmw_zenoh's design document: `2/add_two_ints/example_interfaces::srv::dds_::AddTwoInts_/RIHS01_e118…`.
+    assert ros2_wire.service_hash("example_interfaces/srv/AddTwoInts", "int64 a\nint64 b\n", "int64 sum\n") == (
+        "RIHS01_e118de6bf5eeb66a2491b5bda11202e7b68f198d6f67922cf30364858239c81a"
+    )

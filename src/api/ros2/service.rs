@@ -9,23 +9,24 @@ use std::sync::Arc;
 use futures::StreamExt as _;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
+use tracing::Instrument as _;
 use zenoh::query::Query;
 
 use super::msgs::{self, Header, QueryRequest, QueryResponse};
 use super::node::{Node, now_ns};
 use super::settings::Ros2Settings;
 use super::translate;
-use super::wire::{Attachment, EntityKind, Qos};
+use super::wire::{Attachment, EntityKind, Qos, hash};
 use crate::api::state::AppState;
 use crate::engine::stream::{Arrival, Work};
 use crate::engine::{HeatmapFormat, HeatmapScope, Intent, PredictOptions};
 use crate::error::SeaError;
+use crate::telemetry::request::{self, Access, RequestScope};
 
-/// The service type, and its hash in the graph. rosbags computes no service hashes, so the
-/// queryable answers whatever hash a client's key names (`*`).
+/// The service type.
 const ROS_TYPE: &str = "sea_msgs/srv/Query";
-const HASH_UNKNOWN: &str =
-    "RIHS01_0000000000000000000000000000000000000000000000000000000000000000";
+/// The service's requests in `sea_requests_total{route}` and the access log.
+const ROUTE: &str = "ros2:Query";
 
 /// The service, declared: requests queue here until a worker takes them.
 pub struct Service {
@@ -47,11 +48,11 @@ impl Service {
             EntityKind::Service,
             &service,
             ROS_TYPE,
-            HASH_UNKNOWN,
+            hash::QUERY,
             Qos::DEFAULT,
         )
         .await?;
-        let key = super::wire::topic_key(settings.domain, &service, ROS_TYPE, "*")?;
+        let key = super::wire::topic_key(settings.domain, &service, ROS_TYPE, hash::QUERY)?;
         // Requests beyond those computing wait here; beyond that they are refused at once.
         let (tx, requests) = mpsc::channel::<Query>(settings.max_inflight * 4);
         let runtime = tokio::runtime::Handle::current();
@@ -94,7 +95,35 @@ impl Service {
             .for_each_concurrent(settings.max_inflight, |query| {
                 let (state, settings) = (state.clone(), settings.clone());
                 async move {
-                    let answer = answer(&state, &settings, &query).await;
+                    // A request like any other transport's: a scope, a span, and its end
+                    // counted by route and status (`ros2:Query`) and access-logged.
+                    let scope = RequestScope::new(None);
+                    let span = tracing::info_span!("ros2.query", request_id = %scope.id);
+                    let answer = scope
+                        .clone()
+                        .run(answer(&state, &settings, &query))
+                        .instrument(span.clone())
+                        .await;
+                    let status = match &answer.result {
+                        Ok(_) => "OK",
+                        Err(e) => e.code(),
+                    };
+                    let access = Access {
+                        transport: "ros2",
+                        route: ROUTE,
+                        status,
+                        latency: scope.arrived.elapsed(),
+                        client: None,
+                        bytes_in: query.payload().map(|p| p.len() as u64),
+                        bytes_out: None,
+                    };
+                    request::finish(
+                        &state.metrics,
+                        state.edge.access_log,
+                        &scope,
+                        &span,
+                        &access,
+                    );
                     reply(query, answer).await;
                 }
             })

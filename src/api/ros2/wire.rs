@@ -17,6 +17,9 @@ pub mod hash {
         "RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a";
     pub const AFFORDANCES: &str =
         "RIHS01_df29165bb210ea325f0edd26c06a48fe296471c4057b9cf06d349cbd7cd86f55";
+    /// `sea_msgs/srv/Query` (a service's hash covers its request, response and event types).
+    pub const QUERY: &str =
+        "RIHS01_ece20bceb09481e3850ce89d87d1b346745516bf69ecd13d174c12c6a527681f";
 }
 
 /// A ROS 2 type as keys name it: `sensor_msgs/msg/Image` → `sensor_msgs::msg::dds_::Image_`.
@@ -333,6 +336,7 @@ mod tests {
         assert_eq!(h["sensor_msgs/msg/Image"], hash::IMAGE);
         assert_eq!(h["sensor_msgs/msg/CompressedImage"], hash::COMPRESSED_IMAGE);
         assert_eq!(h["sea_msgs/msg/Affordances"], hash::AFFORDANCES);
+        assert_eq!(h["sea_msgs/srv/Query"], hash::QUERY);
     }
 
     #[test]
