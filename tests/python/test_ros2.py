@@ -109,7 +109,11 @@ class Robot:
         ]
 
     def publisher(self, topic: str, ros_type: str, hash_: str):
-        return self.session.declare_publisher(key(topic, ros_type, hash_))
+        """A camera publisher that never drops a frame itself (Zenoh's default, dropping
+        under congestion, would lose frames before sea-serve sees them, and the tests count
+        what sea-serve does with every frame)."""
+        return self.session.declare_publisher(key(topic, ros_type, hash_),
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
 
     def put(self, publisher, payload: bytes):
         self.seq += 1
@@ -217,20 +221,23 @@ def test_a_30_fps_camera_for_10_s_gets_every_answer_in_order_with_its_stamp(ros_
     with robot.lock:
         robot.answers.clear()
     frames = 'sea_stream_frames_total{transport="ros2"}'
-    before = metric(ros_server.http, frames)
+    dropped_series = 'sea_stream_frames_total{transport="ros2",status="DROPPED"}'
+    before, dropped_before = metric(ros_server.http, frames), metric(ros_server.http, dropped_series)
     start = time.monotonic()
     for n in range(300):
         robot.put(raw, rgb8(pixels, header(1000 + n, 0, "camera_optical")))
         time.sleep(max(0.0, start + (n + 1) / 30 - time.monotonic()))  # the camera's own clock
-    # Every frame is accounted for: answered, superseded, or dropped unread.
+    # Every frame is accounted for: answered (the answers reach the robot after they are
+    # counted), superseded, or dropped unread; the newest is always answered.
     wait_for(lambda: metric(ros_server.http, frames) >= before + 300, "all 300 frames counted")
+    dropped = metric(ros_server.http, dropped_series) - dropped_before
+    wait_for(lambda: len(robot.answers) + dropped >= 300, "every frame not dropped answered")
     stamps = [m.header.stamp.sec for m, _ in robot.answers if m.outcome in (OK, SUPERSEDED)]
     assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps), "answers in frame order"
     assert set(stamps) <= set(range(1000, 1300))
     ok = sum(m.outcome == OK for m, _ in robot.answers)
     assert ok >= 1 and stamps[-1] == 1299, "the last frame is answered"
-    dropped = metric(ros_server.http, 'sea_stream_frames_total{transport="ros2",status="DROPPED"}')
-    assert len(robot.answers) + dropped >= 300
+    assert len(robot.answers) + dropped == 300
 
 
 def test_a_burst_faster_than_the_model_keeps_the_newest_frames_and_counts_the_rest(ros_server, robot):
@@ -248,11 +255,13 @@ def test_a_burst_faster_than_the_model_keeps_the_newest_frames_and_counts_the_re
     for p in payloads:  # back to back: far faster than one model thread answers 1080p frames
         robot.put(raw, p)
     wait_for(lambda: metric(ros_server.http, frames) >= total + 30, "all 30 frames counted")
+    dropped = metric(ros_server.http, 'sea_stream_frames_total{transport="ros2",status="DROPPED"}') - before["DROPPED"]
+    # Answers reach the robot after they are counted: wait for all of them.
+    wait_for(lambda: len(robot.answers) + dropped >= 30, "every frame not dropped answered")
     answers = [m for m, _ in robot.answers]
     stamps = [m.header.stamp.sec for m in answers]
     assert stamps == sorted(stamps) and stamps[-1] == 5029, "answers in order, the newest frame answered"
     assert answers[-1].outcome == OK
-    dropped = metric(ros_server.http, 'sea_stream_frames_total{transport="ros2",status="DROPPED"}') - before["DROPPED"]
     superseded = sum(m.outcome == SUPERSEDED for m in answers)
     assert dropped + superseded >= 1, "a burst of 30 1080p frames outpaces one frame in flight"
     assert len(answers) + dropped == 30, "every frame answered or counted as dropped"
