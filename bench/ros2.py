@@ -69,7 +69,8 @@ def run(a, session, ts, t, topic, server) -> None:
     def on_answer(sample):
         m = ts.deserialize_cdr(bytes(sample.payload.to_bytes()), "sea_msgs/msg/Affordances")
         with lock:
-            received[m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec] = (time.time(), m.outcome)
+            received[m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec] = (
+                time.time(), m.outcome, m.queue_ms + m.preprocess_ms + m.inference_ms, m.postprocess_ms)
 
     sub = session.declare_subscriber(f"0/camera/image_raw/affordances/{AFFORDANCES}", on_answer)
     pub = session.declare_publisher(f"0/{topic}/{COMPRESSED if a.compressed else IMAGE}")
@@ -105,12 +106,15 @@ def run(a, session, ts, t, topic, server) -> None:
         got = dict(received)
     latencies = sorted((got[s][0] - s / 1e9) * 1000 for s in stamps[10:] if s in got and got[s][1] == 0)
     lost = sum(1 for s in stamps if s not in got or got[s][1] != 0)
+    ok = [got[s] for s in stamps[10:] if s in got and got[s][1] == 0]
+    engine_ms = statistics.mean(o[2] for o in ok)
+    post_ms = statistics.mean(o[3] for o in ok)
     p99 = latencies[min(len(latencies) - 1, round(0.99 * (len(latencies) - 1)))]
     if a.header:
-        print("label,image,transport,fps,frames,not_ok,p50_ms,p99_ms,server_cpu_ms_per_frame")
+        print("label,image,transport,fps,frames,not_ok,p50_ms,p99_ms,server_cpu_ms_per_frame,engine_ms,postprocess_ms")
     kind = "ros2-compressed" if a.compressed else "ros2-rgb8"
     print(f"{a.label},{a.image.stem},{kind},{a.fps:g},{a.frames},{lost},{statistics.median(latencies):.2f},"
-          f"{p99:.2f},{cpu * 1000 / a.frames:.2f}")
+          f"{p99:.2f},{cpu * 1000 / a.frames:.2f},{engine_ms:.2f},{post_ms:.2f}")
     del sub
 
 
