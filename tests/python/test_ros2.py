@@ -267,15 +267,23 @@ def test_a_burst_faster_than_the_model_keeps_the_newest_frames_and_counts_the_re
     assert len(answers) + dropped == 30, "every frame answered or counted as dropped"
 
 
-def test_the_query_service_answers_intent_queries(ros_server, robot):
-    service = key("/sea_serve/query", "sea_msgs/srv/Query", QUERY_HASH)
+SERVICE = key("/sea_serve/query", "sea_msgs/srv/Query", QUERY_HASH)
+
+
+def query_payload() -> bytes:
+    """A Query request: "where would I pour?" on the photograph's JPEG."""
     request = T["sea_msgs/msg/Query_Request"](
         image=T["sensor_msgs/msg/Image"](header=header(0, 0, ""), height=0, width=0, encoding="", is_bigendian=0,
                                          step=0, data=np.zeros(0, dtype=np.uint8)),
         compressed_image=T["sensor_msgs/msg/CompressedImage"](
             header=header(5, 6, "wrist"), format="jpeg", data=np.frombuffer(PHOTO.read_bytes(), dtype=np.uint8)),
         action="pour", object="", text="", top_k=5, threshold=-1.0)
-    payload = bytes(TS.serialize_cdr(request, "sea_msgs/msg/Query_Request"))
+    return bytes(TS.serialize_cdr(request, "sea_msgs/msg/Query_Request"))
+
+
+def test_the_query_service_answers_intent_queries(ros_server, robot):
+    service = SERVICE
+    payload = query_payload()
 
     def ask(body: bytes, seq: int):
         replies = list(robot.session.get(service, payload=body, attachment=attachment(seq, robot.gid), timeout=TIMEOUT))
@@ -326,7 +334,17 @@ def rgb8_with(width, height, step, data, encoding="rgb8") -> bytes:
 
 
 def test_sigterm_drains_the_transport_and_leaves_the_graph(ros_server, robot):
+    # Queries in flight, queued and beyond the queue when SIGTERM comes: each still gets its
+    # one reply (an answer, or why not: the queue was full, the server is shutting down).
+    payload = query_payload()
+    pending = [robot.session.get(SERVICE, payload=payload, attachment=attachment(100 + i, robot.gid), timeout=TIMEOUT)
+               for i in range(12)]
     ros_server.proc.send_signal(signal.SIGTERM)
+    for i, replies in enumerate(pending):
+        replies = [r for r in replies if r.ok]
+        assert len(replies) == 1, f"query {i}: {len(replies)} replies"
+        answer = TS.deserialize_cdr(bytes(replies[0].ok.payload.to_bytes()), "sea_msgs/msg/Query_Response").affordances
+        assert answer.outcome == OK or answer.error_code in ("not_ready", "overloaded"), answer.error_message
     assert ros_server.proc.wait(timeout=TIMEOUT) == 0, ros_server.log()
     assert status(f"http://{ros_server.http}/readyz", timeout=2) is None
     wait_for(lambda: not [t for t in robot.tokens() if "/sea_serve" in t], "sea-serve's tokens gone from the graph")

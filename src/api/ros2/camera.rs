@@ -3,8 +3,8 @@
 //! that header: `sea_msgs/Affordances`, and the top intention's heatmap as a
 //! `sensor_msgs/Image`. Translation only: the stream's rules are `engine::stream`'s.
 //!
-//! A frame waits in a one-slot inbox while the camera's frames in flight compute (keep last 1,
-//! as sensor-data QoS asks); a newer one replaces it, counted as dropped. Nothing else queues.
+//! A frame waits in a one-slot inbox while the camera's frames in flight compute (keep last 1:
+//! the subscription's QoS); a newer one replaces it, counted as dropped. Nothing else queues.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
@@ -14,6 +14,7 @@ use futures::StreamExt as _;
 use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
 use zenoh::bytes::ZBytes;
+use zenoh::qos::CongestionControl;
 
 use super::msgs::{self, CompressedImage, Header, Image};
 use super::node::{Node, Publisher};
@@ -50,6 +51,9 @@ impl Inbox {
 
     async fn pop(&self, stop: &CancellationToken) -> Option<ZBytes> {
         loop {
+            if stop.is_cancelled() {
+                return None;
+            }
             let ready = self.ready.notified();
             if let Some(p) = self.frames.lock().expect("inbox").pop_front() {
                 return Some(p);
@@ -122,13 +126,23 @@ impl Camera {
             .map_err(|e| anyhow::anyhow!("subscription to {}: {e}", declared.key))?;
         let outputs = Outputs {
             affordances: node
-                .publisher(&input.output, "sea_msgs/msg/Affordances", hash::AFFORDANCES)
+                .publisher(
+                    &input.output,
+                    "sea_msgs/msg/Affordances",
+                    hash::AFFORDANCES,
+                    CongestionControl::Block,
+                )
                 .await?,
             heatmap: match settings.heatmap {
                 HeatmapImage::Off => None,
                 _ => Some(
-                    node.publisher(&input.heatmap, "sensor_msgs/msg/Image", hash::IMAGE)
-                        .await?,
+                    node.publisher(
+                        &input.heatmap,
+                        "sensor_msgs/msg/Image",
+                        hash::IMAGE,
+                        CongestionControl::Drop,
+                    )
+                    .await?,
                 ),
             },
             encoding: settings.heatmap,

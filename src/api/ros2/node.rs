@@ -122,13 +122,15 @@ impl Node {
         })
     }
 
-    /// A publisher of `ros_type` messages on `topic` (reliable, keep last 10: ROS's default;
-    /// a slow subscriber drops messages rather than stalling the camera).
+    /// A publisher of `ros_type` messages on `topic` (announced reliable, keep last 10: ROS's
+    /// default). `congestion`: what a full send queue does — `Block` for what must arrive
+    /// (answers), `Drop` for what a newer message replaces (heatmap images).
     pub async fn publisher(
         &self,
         topic: &str,
         ros_type: &str,
         hash: &str,
+        congestion: CongestionControl,
     ) -> anyhow::Result<Publisher> {
         let declared = self
             .entity(EntityKind::Publisher, topic, ros_type, hash, Qos::DEFAULT)
@@ -136,7 +138,7 @@ impl Node {
         let inner = self
             .session
             .declare_publisher(declared.key.clone())
-            .congestion_control(CongestionControl::Drop)
+            .congestion_control(congestion)
             .await
             .map_err(|e| anyhow!("publisher on {}: {e}", declared.key))?;
         Ok(Publisher {

@@ -61,14 +61,21 @@ impl Service {
             .declare_queryable(key.clone())
             .complete(true)
             .callback(move |query| {
-                if let Err(mpsc::error::TrySendError::Full(query)) = tx.try_send(query) {
-                    let full = Answer {
-                        header: Header::default(),
-                        model: Default::default(),
-                        result: Err(SeaError::Overloaded { retry_after_s: 1 }),
-                    };
-                    runtime.spawn(reply(query, full));
-                }
+                let (query, refused) = match tx.try_send(query) {
+                    Ok(()) => return,
+                    Err(mpsc::error::TrySendError::Full(q)) => {
+                        (q, SeaError::Overloaded { retry_after_s: 1 })
+                    }
+                    Err(mpsc::error::TrySendError::Closed(q)) => {
+                        (q, SeaError::NotReady("server is shutting down".into()))
+                    }
+                };
+                let refused = Answer {
+                    header: Header::default(),
+                    model: Default::default(),
+                    result: Err(refused),
+                };
+                runtime.spawn(reply(query, refused));
             })
             .await
             .map_err(|e| anyhow::anyhow!("queryable on {key}: {e}"))?;
@@ -81,7 +88,8 @@ impl Service {
         })
     }
 
-    /// Answers requests until `stop`, then those already taken, and returns.
+    /// Answers requests until `stop`, then those already queued (refused: the server is
+    /// draining), and returns.
     pub async fn serve(self, stop: CancellationToken) -> anyhow::Result<()> {
         let Service {
             settings,
@@ -89,45 +97,61 @@ impl Service {
             requests,
             _queryable,
         } = self;
-        let requests = tokio_stream::wrappers::ReceiverStream::new(requests)
-            .take_until(stop.cancelled_owned());
-        requests
-            .for_each_concurrent(settings.max_inflight, |query| {
-                let (state, settings) = (state.clone(), settings.clone());
-                async move {
-                    // A request like any other transport's: a scope, a span, and its end
-                    // counted by route and status (`ros2:Query`) and access-logged.
-                    let scope = RequestScope::new(None);
-                    let span = tracing::info_span!("ros2.query", request_id = %scope.id);
-                    let answer = scope
-                        .clone()
-                        .run(answer(&state, &settings, &query))
-                        .instrument(span.clone())
-                        .await;
-                    let status = match &answer.result {
-                        Ok(_) => "OK",
-                        Err(e) => e.code(),
-                    };
-                    let access = Access {
-                        transport: "ros2",
-                        route: ROUTE,
-                        status,
-                        latency: scope.arrived.elapsed(),
-                        client: None,
-                        bytes_in: query.payload().map(|p| p.len() as u64),
-                        bytes_out: None,
-                    };
-                    request::finish(
-                        &state.metrics,
-                        state.edge.access_log,
-                        &scope,
-                        &span,
-                        &access,
-                    );
-                    reply(query, answer).await;
-                }
-            })
-            .await;
+        let mut requests = requests;
+        let handle = |query: Query| {
+            let (state, settings) = (state.clone(), settings.clone());
+            async move {
+                // A request like any other transport's: a scope, a span, and its end
+                // counted by route and status (`ros2:Query`) and access-logged.
+                let scope = RequestScope::new(None);
+                let span = tracing::info_span!("ros2.query", request_id = %scope.id);
+                let answer = scope
+                    .clone()
+                    .run(answer(&state, &settings, &query))
+                    .instrument(span.clone())
+                    .await;
+                let status = match &answer.result {
+                    Ok(_) => "OK",
+                    Err(e) => e.code(),
+                };
+                let access = Access {
+                    transport: "ros2",
+                    route: ROUTE,
+                    status,
+                    latency: scope.arrived.elapsed(),
+                    client: None,
+                    bytes_in: query.payload().map(|p| p.len() as u64),
+                    bytes_out: None,
+                };
+                request::finish(
+                    &state.metrics,
+                    state.edge.access_log,
+                    &scope,
+                    &span,
+                    &access,
+                );
+                reply(query, answer).await;
+            }
+        };
+        let mut running = futures::stream::FuturesUnordered::new();
+        loop {
+            tokio::select! {
+                _ = stop.cancelled() => break,
+                Some(()) = running.next(), if !running.is_empty() => {}
+                query = requests.recv(), if running.len() < settings.max_inflight => match query {
+                    Some(query) => running.push(handle(query)),
+                    None => break,
+                },
+            }
+        }
+        // Draining: the requests already queued are answered (the engine refuses new work
+        // by now, so at once); later ones are refused by the callback.
+        requests.close();
+        while let Some(query) = requests.recv().await {
+            running.push(handle(query));
+        }
+        while running.next().await.is_some() {}
+        drop(_queryable);
         Ok(())
     }
 }
