@@ -9,6 +9,7 @@ use super::types::{
 };
 use crate::model::{ModelSpec, Scores};
 use crate::postprocess::{MapPixels, PixelsAs};
+use rayon::prelude::*;
 
 /// Captions nearest to a text query.
 const NEAREST: usize = 5;
@@ -49,7 +50,8 @@ pub fn answer(
     let render = |text: &[f32]| {
         let pixels = match options.heatmap {
             HeatmapFormat::Png => PixelsAs::Png,
-            _ => PixelsAs::Raw,
+            HeatmapFormat::U8 => PixelsAs::U8,
+            HeatmapFormat::Raw | HeatmapFormat::None => PixelsAs::Raw,
         };
         let (pixels, s) = spec.render_heatmap(&out.patch_embeds, text, (w, h), threshold, pixels);
         Heatmap {
@@ -60,15 +62,18 @@ pub fn answer(
             data: match pixels {
                 MapPixels::Png(file) => HeatmapData::Png(file),
                 MapPixels::Raw(v) => HeatmapData::Raw(v),
+                MapPixels::U8(v) => HeatmapData::U8(v),
             },
             peak: s.peak,
             bbox: s.bbox,
             coverage: s.coverage,
         }
     };
+    // In parallel: with `heatmaps=all` each prediction renders a map (rayon's pool; a large
+    // map also renders in strips there, see `postprocess::render`).
     let predictions = r
         .candidates
-        .iter()
+        .par_iter()
         .zip(&r.unlisted)
         .enumerate()
         .map(|(rank, (c, unlisted))| PairPrediction {

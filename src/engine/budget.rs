@@ -107,6 +107,9 @@ impl MemoryBudget {
 pub const RAW_BYTES_PER_PIXEL: u64 = 24;
 /// The same for PNG: the 8-bit map and its PNG (at most 1 + 1), base64 (4/3), JSON (8/3).
 pub const PNG_BYTES_PER_PIXEL: u64 = 6;
+/// The same for 8-bit levels: the levels (1), base64 (4/3), JSON (8/3); a ROS 2 image
+/// message's copy (1) is within that.
+pub const U8_BYTES_PER_PIXEL: u64 = 5;
 
 /// What one request will hold: its decoded image (`image` pixels) and its heatmaps of
 /// `heatmap` pixels each, as answered.
@@ -121,6 +124,7 @@ pub fn request_bytes(
     let per_heatmap = match format {
         HeatmapFormat::Raw => heatmap * RAW_BYTES_PER_PIXEL,
         HeatmapFormat::Png => heatmap * PNG_BYTES_PER_PIXEL,
+        HeatmapFormat::U8 => heatmap * U8_BYTES_PER_PIXEL,
         HeatmapFormat::None => 0,
     };
     let heatmaps = match scope {

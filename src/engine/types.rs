@@ -20,6 +20,9 @@ pub enum HeatmapFormat {
     Png,
     /// The raw float values, row-major (the wire's `raw` / `RAW_F32`).
     Raw,
+    /// The 8-bit levels, row-major: the PNG's pixels, not deflated (the wire's `u8` / `U8`,
+    /// ROS 2's `mono8`).
+    U8,
     /// No heatmap.
     None,
 }
@@ -148,6 +151,8 @@ pub struct PredictRequest {
 pub enum HeatmapData {
     /// Raw values in [0, 1] after min-max and β, row-major.
     Raw(Vec<f32>),
+    /// The values quantised to 8 bits (value · 255, rounded half up), row-major.
+    U8(Vec<u8>),
     /// The values quantised to an 8-bit grayscale PNG.
     Png(Vec<u8>),
 }

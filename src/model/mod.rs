@@ -298,7 +298,9 @@ impl ModelSpec {
         let raw = pp::PixelsAs::Raw;
         match self.render_heatmap(patch_embeds, text, (width, height), threshold, raw) {
             (pp::MapPixels::Raw(v), _) => v,
-            (pp::MapPixels::Png(_), _) => unreachable!("values were asked for"),
+            (pp::MapPixels::Png(_) | pp::MapPixels::U8(_), _) => {
+                unreachable!("values were asked for")
+            }
         }
     }
 

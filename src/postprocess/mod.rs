@@ -157,7 +157,9 @@ pub fn stats(map: &[f32], w: usize) -> MapStats {
 pub enum PixelsAs {
     /// The values.
     Raw,
-    /// An 8-bit grayscale PNG of the values (value · 255, rounded half up).
+    /// The 8-bit levels, row-major (value · 255, rounded half up): the PNG's pixels.
+    U8,
+    /// An 8-bit grayscale PNG of the levels.
     Png,
 }
 
@@ -165,6 +167,7 @@ pub enum PixelsAs {
 #[derive(Debug, Clone, PartialEq)]
 pub enum MapPixels {
     Raw(Vec<f32>),
+    U8(Vec<u8>),
     Png(Vec<u8>),
 }
 
@@ -194,13 +197,21 @@ fn run_ends(src: &[(usize, usize, f32)]) -> Vec<usize> {
     ends
 }
 
+/// Maps of at least twice this many pixels are rendered in horizontal strips on several
+/// cores (one strip per core, each at least this big): a 1080p map's render and PNG take
+/// ~5 ms on one core (measured), a 640×480 one ~1 ms, for which a second thread is not
+/// worth its hand-off.
+const STRIP_PIXELS: usize = 1 << 18;
+
 /// The served heatmap of a `gw`×`gh` grid at `w`×`h` in one pass, without materialising
 /// intermediate maps: bilinear upsampling with half-pixel centres (as [`upsample`]),
 /// min-max normalisation over the *upsampled* values (their extremes are found exactly from
 /// the grid: a bilinear sample is linear in each weight, so within a cell the extremes sit
-/// at the cell's first and last samples on each axis), β, and the [`MapStats`]. As a PNG,
-/// each row goes to the encoder as it is computed. Equal to `upsample` +
-/// [`normalise_threshold`] + [`stats`] up to float rounding (tested).
+/// at the cell's first and last samples on each axis), β, and the [`MapStats`]. As levels
+/// or a PNG, each row is quantised (and filtered) as it is computed. Large maps are
+/// rendered in strips on rayon's pool ([`STRIP_PIXELS`]); the pixels and stats do not
+/// depend on the strips. Equal to `upsample` + [`normalise_threshold`] + [`stats`] up to
+/// float rounding (tested).
 pub fn render(
     grid: &[f32],
     gw: usize,
@@ -210,55 +221,183 @@ pub fn render(
     threshold: f32,
     pixels: PixelsAs,
 ) -> (MapPixels, MapStats) {
-    let (sx, sy) = (gw as f32 / w as f32, gh as f32 / h as f32);
-    let xs: Vec<(usize, usize, f32)> = (0..w).map(|x| source(x, sx, gw)).collect();
-    let ys: Vec<(usize, usize, f32)> = (0..h).map(|y| source(y, sy, gh)).collect();
-    // Each grid row upsampled horizontally once; an output row is then one lerp of two.
-    let rows: Vec<f32> = grid
-        .chunks_exact(gw)
-        .flat_map(|g| {
-            xs.iter()
-                .map(|&(x0, x1, lx)| (1.0 - lx) * g[x0] + lx * g[x1])
-        })
+    let strips = (w * h / STRIP_PIXELS).clamp(1, rayon::current_num_threads().max(1));
+    render_in_strips(grid, (gw, gh), (w, h), threshold, pixels, strips)
+}
+
+/// [`render`] in `strips` horizontal strips (at least one; at most one per row).
+fn render_in_strips(
+    grid: &[f32],
+    (gw, gh): (usize, usize),
+    (w, h): (usize, usize),
+    threshold: f32,
+    pixels: PixelsAs,
+    strips: usize,
+) -> (MapPixels, MapStats) {
+    use rayon::prelude::*;
+    let map = Upsampled::new(grid, gw, gh, w, h, threshold);
+    let rows_per = h.div_ceil(strips.clamp(1, h.max(1))).max(1);
+    let bounds: Vec<std::ops::Range<usize>> = (0..h)
+        .step_by(rows_per)
+        .map(|y| y..(y + rows_per).min(h))
         .collect();
-    let row = |y: usize, out: &mut [f32]| {
-        let (y0, y1, ly) = ys[y];
-        let (r0, r1) = (&rows[y0 * w..(y0 + 1) * w], &rows[y1 * w..(y1 + 1) * w]);
-        for ((o, a), b) in out.iter_mut().zip(r0).zip(r1) {
-            *o = (1.0 - ly) * a + ly * b;
-        }
+    let stats = |accs: Vec<StatsAcc>| {
+        accs.into_iter()
+            .reduce(StatsAcc::then)
+            .unwrap_or_default()
+            .finish(w, h)
     };
-    let mut buf = vec![0f32; w];
-    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
-    let x_ends = run_ends(&xs);
-    for y in run_ends(&ys) {
-        row(y, &mut buf);
-        for &x in &x_ends {
-            lo = lo.min(buf[x]);
-            hi = hi.max(buf[x]);
+    match pixels {
+        PixelsAs::Raw => {
+            let mut values = vec![0f32; w * h];
+            let accs = values
+                .par_chunks_mut((rows_per * w).max(1))
+                .zip(bounds)
+                .map(|(out, rows)| {
+                    let mut out = out.chunks_exact_mut(w);
+                    map.strip(rows, &mut |live| {
+                        let out = out.next().expect("one chunk per row");
+                        if let Some((x0, live)) = live {
+                            out[x0..x0 + live.len()].copy_from_slice(live);
+                        }
+                    })
+                })
+                .collect();
+            (MapPixels::Raw(values), stats(accs))
+        }
+        PixelsAs::U8 => {
+            let mut levels = vec![0u8; w * h];
+            let accs = levels
+                .par_chunks_mut((rows_per * w).max(1))
+                .zip(bounds)
+                .map(|(out, rows)| {
+                    let mut out = out.chunks_exact_mut(w);
+                    map.strip(rows, &mut |live| {
+                        quantise(live, out.next().expect("one chunk per row"))
+                    })
+                })
+                .collect();
+            (MapPixels::U8(levels), stats(accs))
+        }
+        PixelsAs::Png if bounds.len() <= 1 => {
+            let mut acc = StatsAcc::default();
+            let mut levels = vec![0u8; w];
+            let file = png::gray(w as u32, h as u32, |write| {
+                acc = map.strip(0..h, &mut |live| {
+                    quantise(live, &mut levels);
+                    write(&levels);
+                });
+            });
+            (MapPixels::Png(file), stats(vec![acc]))
+        }
+        PixelsAs::Png => {
+            let last = bounds.len() - 1;
+            let (accs, parts): (Vec<StatsAcc>, Vec<png::Strip>) = bounds
+                .into_par_iter()
+                .enumerate()
+                .map(|(i, rows)| {
+                    let mut part = png::StripWriter::new(w, rows.len());
+                    let mut levels = vec![0u8; w];
+                    let acc = map.strip(rows, &mut |live| {
+                        quantise(live, &mut levels);
+                        part.row(&levels);
+                    });
+                    (acc, part.deflate(i == last))
+                })
+                .unzip();
+            (
+                MapPixels::Png(png::gray_strips(w as u32, h as u32, &parts)),
+                stats(accs),
+            )
         }
     }
-    let span = hi - lo + 1e-10;
-    let inv = 1.0 / span;
-    // Below `cut` a sample normalises under β and is 0; a lerp of two samples below it stays
-    // below it, so each output row is computed only between the first and last column where
-    // either of its two grid rows reaches it (less a margin for float rounding). Heatmaps
-    // are mostly below β: this skips most pixels, and rows with no such column entirely.
-    let cut = lo + threshold * span - (1e-4 * span + 1e-6);
-    let reach: Vec<Option<(usize, usize)>> = (0..gh)
-        .map(|g| {
-            let r = &rows[g * w..(g + 1) * w];
-            Some((
-                r.iter().position(|&v| v >= cut)?,
-                r.iter().rposition(|&v| v >= cut)?,
-            ))
-        })
-        .collect();
-    let mut acc = StatsAcc::default();
-    // Each output row in turn, as the columns `x0..` that are not zero (`None`: all zero).
-    let mut each_row = |emit: &mut dyn FnMut(Live)| {
-        for (y, &(y0, y1, ly)) in ys.iter().enumerate() {
-            let cols = match (reach[y0], reach[y1]) {
+}
+
+/// A row of [`render`] as 8-bit levels into `out` (zero where the row is zero).
+fn quantise(live: Live, out: &mut [u8]) {
+    out.fill(0);
+    if let Some((x0, live)) = live {
+        for (l, &v) in out[x0..].iter_mut().zip(live) {
+            *l = level(v);
+        }
+    }
+}
+
+/// A grid upsampled horizontally, with what [`render`] needs to compute any output row.
+struct Upsampled {
+    w: usize,
+    ys: Vec<(usize, usize, f32)>,
+    /// Each grid row upsampled horizontally once; an output row is then one lerp of two.
+    rows: Vec<f32>,
+    lo: f32,
+    inv: f32,
+    threshold: f32,
+    /// Per grid row, the first and last column at which it reaches β's cut (`None`: never).
+    reach: Vec<Option<(usize, usize)>>,
+}
+
+impl Upsampled {
+    fn new(grid: &[f32], gw: usize, gh: usize, w: usize, h: usize, threshold: f32) -> Self {
+        let (sx, sy) = (gw as f32 / w as f32, gh as f32 / h as f32);
+        let xs: Vec<(usize, usize, f32)> = (0..w).map(|x| source(x, sx, gw)).collect();
+        let ys: Vec<(usize, usize, f32)> = (0..h).map(|y| source(y, sy, gh)).collect();
+        let rows: Vec<f32> = grid
+            .chunks_exact(gw)
+            .flat_map(|g| {
+                xs.iter()
+                    .map(|&(x0, x1, lx)| (1.0 - lx) * g[x0] + lx * g[x1])
+            })
+            .collect();
+        let mut buf = vec![0f32; w];
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        let x_ends = run_ends(&xs);
+        for y in run_ends(&ys) {
+            let (y0, y1, ly) = ys[y];
+            let (r0, r1) = (&rows[y0 * w..(y0 + 1) * w], &rows[y1 * w..(y1 + 1) * w]);
+            for ((o, a), b) in buf.iter_mut().zip(r0).zip(r1) {
+                *o = (1.0 - ly) * a + ly * b;
+            }
+            for &x in &x_ends {
+                lo = lo.min(buf[x]);
+                hi = hi.max(buf[x]);
+            }
+        }
+        let span = hi - lo + 1e-10;
+        // Below `cut` a sample normalises under β and is 0; a lerp of two samples below it
+        // stays below it, so each output row is computed only between the first and last
+        // column where either of its two grid rows reaches it (less a margin for float
+        // rounding). Heatmaps are mostly below β: this skips most pixels, and rows with no
+        // such column entirely.
+        let cut = lo + threshold * span - (1e-4 * span + 1e-6);
+        let reach = (0..gh)
+            .map(|g| {
+                let r = &rows[g * w..(g + 1) * w];
+                Some((
+                    r.iter().position(|&v| v >= cut)?,
+                    r.iter().rposition(|&v| v >= cut)?,
+                ))
+            })
+            .collect();
+        Upsampled {
+            w,
+            ys,
+            rows,
+            lo,
+            inv: 1.0 / span,
+            threshold,
+            reach,
+        }
+    }
+
+    /// Output rows `rows` in turn, handed to `emit` as the columns `x0..` that are not
+    /// zero (`None`: all zero), with their stats.
+    fn strip(&self, rows: std::ops::Range<usize>, emit: &mut dyn FnMut(Live)) -> StatsAcc {
+        let (w, lo, inv, threshold) = (self.w, self.lo, self.inv, self.threshold);
+        let mut acc = StatsAcc::default();
+        let mut buf = vec![0f32; w];
+        for y in rows {
+            let (y0, y1, ly) = self.ys[y];
+            let cols = match (self.reach[y0], self.reach[y1]) {
                 (None, None) => None,
                 (Some(a), None) | (None, Some(a)) => Some(a),
                 (Some(a), Some(b)) => Some((a.0.min(b.0), a.1.max(b.1))),
@@ -269,11 +408,11 @@ pub fn render(
                 continue;
             };
             let (r0, r1) = (
-                &rows[y0 * w + x0..=y0 * w + x1],
-                &rows[y1 * w + x0..=y1 * w + x1],
+                &self.rows[y0 * w + x0..=y0 * w + x1],
+                &self.rows[y1 * w + x0..=y1 * w + x1],
             );
             let live = &mut buf[x0..=x1];
-            // Upsampled (as `row`), normalised and cut at β in one pass that vectorises.
+            // Upsampled, normalised and cut at β in one pass that vectorises.
             for ((v, &a), &b) in live.iter_mut().zip(r0).zip(r1) {
                 let n = ((1.0 - ly) * a + ly * b - lo) * inv;
                 *v = if n < threshold { 0.0 } else { n };
@@ -281,35 +420,8 @@ pub fn render(
             acc.add_row(live, x0, y, w);
             emit(Some((x0, live)));
         }
-    };
-    let pixels = match pixels {
-        PixelsAs::Raw => {
-            let mut values = vec![0f32; w * h];
-            let mut out = values.chunks_exact_mut(w);
-            each_row(&mut |live| {
-                let out = out.next().expect("one chunk per row");
-                if let Some((x0, live)) = live {
-                    out[x0..x0 + live.len()].copy_from_slice(live);
-                }
-            });
-            MapPixels::Raw(values)
-        }
-        PixelsAs::Png => {
-            let mut levels = vec![0u8; w];
-            MapPixels::Png(png::gray(w as u32, h as u32, |write| {
-                each_row(&mut |live| {
-                    levels.fill(0);
-                    if let Some((x0, live)) = live {
-                        for (l, &v) in levels[x0..].iter_mut().zip(live) {
-                            *l = level(v);
-                        }
-                    }
-                    write(&levels);
-                })
-            }))
-        }
-    };
-    (pixels, acc.finish(w, h))
+        acc
+    }
 }
 
 /// One output row of [`render`]: its first column that may be non-zero and the values from
@@ -351,6 +463,24 @@ impl StatsAcc {
             None => [first, y, last, y],
             Some([bx0, by0, bx1, _]) => [bx0.min(first), by0, bx1.max(last), y],
         });
+    }
+
+    /// These stats followed by those of the rows below them (`below`).
+    fn then(self, below: StatsAcc) -> StatsAcc {
+        // The first maximum in row-major order: one below wins only if it is greater.
+        let peak = match (self.peak, below.peak) {
+            (Some(a), Some(b)) if b.2 > a.2 => Some(b),
+            (a, b) => a.or(b),
+        };
+        let bbox = match (self.bbox, below.bbox) {
+            (Some(a), Some(b)) => Some([a[0].min(b[0]), a[1], a[2].max(b[2]), b[3]]),
+            (a, b) => a.or(b),
+        };
+        StatsAcc {
+            peak,
+            bbox,
+            nonzero: self.nonzero + below.nonzero,
+        }
     }
 
     /// A row of zeros.
@@ -479,6 +609,28 @@ mod tests {
                     quantised,
                     "{gw}x{gh} -> {w}x{h}, β {threshold}"
                 );
+                let (MapPixels::U8(levels), s_u8) =
+                    render(&g, gw, gh, w, h, threshold, PixelsAs::U8)
+                else {
+                    panic!("levels asked for")
+                };
+                assert_eq!((levels, s_u8), (quantised.clone(), got_stats.clone()));
+                // In strips (as large maps are rendered): the same pixels and stats, and a
+                // PNG of concatenated deflate streams that a strict decoder reads whole.
+                for strips in [2, 3, 7] {
+                    let at =
+                        |pixels| render_in_strips(&g, (gw, gh), (w, h), threshold, pixels, strips);
+                    assert_eq!(at(PixelsAs::Raw), (MapPixels::Raw(got.clone()), s8.clone()));
+                    assert_eq!(
+                        at(PixelsAs::U8),
+                        (MapPixels::U8(quantised.clone()), s8.clone())
+                    );
+                    let (MapPixels::Png(file), s) = at(PixelsAs::Png) else {
+                        panic!("a PNG asked for")
+                    };
+                    assert_eq!(s, s8);
+                    assert_eq!(decode_gray(&file, w, h), quantised, "{strips} strips");
+                }
             }
         }
     }

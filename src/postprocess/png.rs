@@ -49,3 +49,99 @@ pub fn gray(width: u32, height: u32, rows: impl FnOnce(&mut dyn FnMut(&[u8]))) -
     writer.finish().expect("PNG end");
     file
 }
+
+/// Rows of one horizontal strip of a PNG, `Sub`-filtered as they come.
+pub struct StripWriter {
+    filtered: Vec<u8>,
+    width: usize,
+}
+
+/// A strip's filtered rows as raw deflate, ended by a sync flush (byte-aligned, so strips
+/// concatenate into one stream, as pigz does) or, for the last strip, by the final block.
+pub struct Strip {
+    deflated: Vec<u8>,
+    adler: u32,
+    len: usize,
+}
+
+impl StripWriter {
+    pub fn new(width: usize, rows: usize) -> Self {
+        StripWriter {
+            filtered: Vec::with_capacity((width + 1) * rows),
+            width,
+        }
+    }
+
+    /// The next row (`width` bytes).
+    pub fn row(&mut self, row: &[u8]) {
+        debug_assert_eq!(row.len(), self.width);
+        let at = self.filtered.len();
+        self.filtered.resize(at + 1 + row.len(), 0);
+        let out = &mut self.filtered[at..];
+        out[0] = 1; // PNG filter type Sub: each byte less the one to its left
+        if let Some(&first) = row.first() {
+            out[1] = first;
+            for ((o, &b), &a) in out[2..].iter_mut().zip(&row[1..]).zip(row) {
+                *o = b.wrapping_sub(a);
+            }
+        }
+    }
+
+    pub fn deflate(self, last: bool) -> Strip {
+        let input = &self.filtered;
+        let mut z = flate2::Compress::new(flate2::Compression::new(1), false);
+        // zlib's compressBound, plus room for the flush's empty block.
+        let bound = input.len() + (input.len() >> 12) + (input.len() >> 14) + 64;
+        let mut deflated = Vec::with_capacity(bound);
+        let flush = if last {
+            flate2::FlushCompress::Finish
+        } else {
+            flate2::FlushCompress::Sync
+        };
+        loop {
+            let done = z.total_in() as usize;
+            let status = z
+                .compress_vec(&input[done..], &mut deflated, flush)
+                .expect("deflate of bytes in memory");
+            let consumed = z.total_in() as usize == input.len();
+            let ended = if last {
+                status == flate2::Status::StreamEnd
+            } else {
+                consumed && deflated.len() < deflated.capacity()
+            };
+            if ended {
+                break;
+            }
+            deflated.reserve(bound / 4 + 64);
+        }
+        Strip {
+            deflated,
+            adler: zlib_rs::adler32::adler32(1, input),
+            len: input.len(),
+        }
+    }
+}
+
+/// A `width`×`height` grayscale PNG from its strips, top to bottom (the last one written
+/// with `last`): one zlib stream of their deflate streams, its checksum combined from
+/// theirs.
+pub fn gray_strips(width: u32, height: u32, strips: &[Strip]) -> Vec<u8> {
+    // CMF 0x78: deflate with a 32 KiB window; FLG 0x01: "fastest", no dictionary, check bits.
+    let mut zlib = vec![0x78, 0x01];
+    let mut adler = 1;
+    for s in strips {
+        zlib.extend_from_slice(&s.deflated);
+        adler = zlib_rs::adler32::adler32_combine(adler, s.adler, s.len as u64);
+    }
+    zlib.extend_from_slice(&adler.to_be_bytes());
+    let mut file = Vec::with_capacity(zlib.len() + 64);
+    let mut encoder = Encoder::new(&mut file, width, height);
+    encoder.set_color(ColorType::Grayscale);
+    encoder.set_depth(BitDepth::Eight);
+    let mut writer = encoder.write_header().expect("PNG header");
+    writer
+        .write_chunk(png::chunk::IDAT, &zlib)
+        .expect("PNG data in memory");
+    writer.finish().expect("PNG end");
+    file
+}

@@ -600,3 +600,47 @@ async fn heatmap_size_picks_the_resolution_and_states_the_scale() {
     }
     common::stop(server).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn u8_heatmaps_are_the_png_pixels_over_http_and_grpc() {
+    use sea_serve::api::native::grpc::pb::{self, affordance_client::AffordanceClient};
+    let (server, base) = common::start(&[]).await;
+    let c = common::http();
+    let img = common::golden_image();
+    let ask = |heatmap: &'static str| {
+        c.post(format!("{base}/v1/affordance?top_k=1&heatmap={heatmap}"))
+            .header("content-type", "image/jpeg")
+            .body(img.clone())
+            .send()
+    };
+    let heatmap = |v: &Value| {
+        let h = &v["predictions"][0]["heatmap"];
+        let size = (h["width"].as_u64().unwrap(), h["height"].as_u64().unwrap());
+        (h.clone(), size, B64.decode(h["data"].as_str().unwrap()).unwrap())
+    };
+    let png: Value = ask("png").await.unwrap().json().await.unwrap();
+    let u8s: Value = ask("u8").await.unwrap().json().await.unwrap();
+    let ((hp, size, file), (hu, size_u8, levels)) = (heatmap(&png), heatmap(&u8s));
+    assert_eq!(hu["encoding"], "u8");
+    assert_eq!(size_u8, size);
+    let pixels = image::load_from_memory(&file).unwrap().to_luma8().into_raw();
+    assert_eq!(levels.len() as u64, size.0 * size.1);
+    assert!(levels == pixels, "the u8 levels differ from the PNG's pixels");
+    assert_eq!((&hu["peak"], &hu["bbox"]), (&hp["peak"], &hp["bbox"]));
+
+    let mut grpc = AffordanceClient::new(common::channel(server.grpc_addr).await);
+    let g = grpc
+        .predict(pb::PredictRequest {
+            image: img.clone(),
+            top_k: 1,
+            heatmap: pb::HeatmapEncoding::U8 as i32,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let gh = g.predictions[0].heatmap.as_ref().unwrap();
+    assert_eq!(gh.encoding, pb::HeatmapEncoding::U8 as i32);
+    assert!(gh.data == pixels, "gRPC's u8 levels differ from the PNG's pixels");
+    common::stop(server).await;
+}

@@ -8,6 +8,7 @@ its frame's stamp, in order; frames beyond what computes are dropped or supersed
 counted), the query service, bad messages refused with an error outcome while the node keeps
 serving, and SIGTERM draining the transport."""
 
+import base64
 import io
 import json
 import signal
@@ -190,7 +191,8 @@ def test_frames_are_answered_as_http_answers_the_same_pixels_with_the_header_cop
     [(msg, att)] = robot.wait_answers(1, "the answer to an rgb8 frame")
     png = io.BytesIO()
     PILImage.fromarray(pixels).save(png, format="PNG")
-    same_answer(msg, http_answer(ros_server, png.getvalue(), "image/png"))
+    http = http_answer(ros_server, png.getvalue(), "image/png")
+    same_answer(msg, http)
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (1_765_000_000, 42, "camera_optical")
     assert msg.model_name == "sea-tiny"
     assert len(att) == 33 and att[16] == 16 and int.from_bytes(att[:8], "little") == 1
@@ -198,6 +200,9 @@ def test_frames_are_answered_as_http_answers_the_same_pixels_with_the_header_cop
     h = robot.heatmaps[0]
     assert (h.encoding, h.width, h.height, h.step) == ("mono8", pixels.shape[1], pixels.shape[0], pixels.shape[1])
     assert h.header.stamp.nanosec == 42 and int(np.asarray(h.data).max()) == 255
+    # mono8 carries the very pixels of the HTTP answer's PNG heatmap.
+    http_map = PILImage.open(io.BytesIO(base64.b64decode(http["predictions"][0]["heatmap"]["data"])))
+    assert np.array_equal(np.asarray(h.data, dtype=np.uint8).reshape(h.height, h.width), np.asarray(http_map))
 
 
 def test_compressed_frames_are_answered_as_http_answers_the_same_jpeg(ros_server, robot):

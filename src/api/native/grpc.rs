@@ -53,6 +53,7 @@ pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaErro
         Ok(pb::HeatmapEncoding::Png) => HeatmapFormat::Png,
         Ok(pb::HeatmapEncoding::RawF32) => HeatmapFormat::Raw,
         Ok(pb::HeatmapEncoding::None) => HeatmapFormat::None,
+        Ok(pb::HeatmapEncoding::U8) => HeatmapFormat::U8,
         Err(_) => {
             return Err(SeaError::BadOptions(format!(
                 "heatmap encoding {} is not defined",
@@ -187,6 +188,7 @@ fn heatmap_data(data: HeatmapData) -> (pb::HeatmapEncoding, Vec<u8>) {
     match data {
         HeatmapData::Png(png) => (pb::HeatmapEncoding::Png, png),
         HeatmapData::Raw(v) => (pb::HeatmapEncoding::RawF32, f32_le_bytes(&v)),
+        HeatmapData::U8(v) => (pb::HeatmapEncoding::U8, v),
     }
 }
 

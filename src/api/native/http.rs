@@ -105,7 +105,7 @@ pub async fn list_models(State(state): State<Arc<AppState>>) -> Json<ModelList> 
     params(
         ("top_k" = Option<u32>, Query, description = "Predictions returned (default 5, at most --max-top-k)"),
         ("threshold" = Option<f32>, Query, description = "β override in [0, 1]"),
-        ("heatmap" = Option<super::types::HeatmapEncoding>, Query, description = "png (default), raw (float32 LE, base64; raw_f32 is a synonym) or none"),
+        ("heatmap" = Option<super::types::HeatmapEncoding>, Query, description = "png (default), raw (float32 LE, base64; raw_f32 is a synonym), u8 (the PNG's 8-bit pixels, not deflated, base64) or none"),
         ("heatmaps" = Option<super::types::HeatmapsParam>, Query, description = "top1 (default) or all"),
         ("heatmap_size" = Option<String>, Query, description = "image (default), model, grid, WxH or max_side=N"),
         ("pixel_format" = Option<String>, Query, description = "Raw frame (application/octet-stream body): rgb8, bgr8, rgba8, bgra8 or mono8"),

@@ -27,6 +27,8 @@ pub enum HeatmapEncoding {
     /// float32 little-endian, row-major (`raw_f32` is accepted as a synonym).
     #[serde(alias = "raw_f32")]
     Raw,
+    /// uint8, row-major: the PNG's pixels, not deflated.
+    U8,
     /// No heatmap.
     None,
 }
@@ -268,6 +270,7 @@ impl AffordanceOptions {
             heatmap: match self.heatmap.unwrap_or_default() {
                 HeatmapEncoding::Png => HeatmapFormat::Png,
                 HeatmapEncoding::Raw => HeatmapFormat::Raw,
+                HeatmapEncoding::U8 => HeatmapFormat::U8,
                 HeatmapEncoding::None => HeatmapFormat::None,
             },
             heatmaps: match self.heatmaps.unwrap_or_default() {
@@ -412,6 +415,7 @@ impl From<Heatmap> for HeatmapJson {
         let (encoding, data) = match &h.data {
             HeatmapData::Png(png) => (HeatmapEncoding::Png, B64.encode(png)),
             HeatmapData::Raw(v) => (HeatmapEncoding::Raw, B64.encode(f32_le_bytes(v))),
+            HeatmapData::U8(v) => (HeatmapEncoding::U8, B64.encode(v)),
         };
         HeatmapJson {
             width: h.width,

@@ -70,7 +70,6 @@ impl Inbox {
 struct Outputs {
     affordances: Publisher,
     heatmap: Option<Publisher>,
-    encoding: HeatmapImage,
 }
 
 /// A camera, subscribed and with its publishers declared.
@@ -145,7 +144,6 @@ impl Camera {
                     .await?,
                 ),
             },
-            encoding: settings.heatmap,
         };
         tracing::info!(topic = %input.topic, output = %input.output, model = %input.model, "ROS 2 camera subscribed");
         Ok(Camera {
@@ -223,10 +221,9 @@ impl Outputs {
         };
         let message = translate::affordances(header.clone(), (&model.0, &model.1), result);
         self.affordances.put(&message).await?;
-        if let (Some(publisher), Some((width, height, HeatmapData::Raw(values)))) =
-            (&self.heatmap, heat)
+        if let (Some(publisher), Some((width, height, data))) = (&self.heatmap, heat)
+            && let Some(image) = translate::heatmap_image(header, width, height, data)
         {
-            let image = translate::heatmap_image(header, width, height, &values, self.encoding);
             publisher.put(&image).await?;
         }
         Ok(())
@@ -239,8 +236,9 @@ fn options(settings: &Ros2Settings) -> PredictOptions {
         top_k: settings.top_k,
         threshold: settings.threshold,
         heatmap: match settings.heatmap {
+            HeatmapImage::Mono8 => HeatmapFormat::U8,
+            HeatmapImage::Float32 => HeatmapFormat::Raw,
             HeatmapImage::Off => HeatmapFormat::None,
-            _ => HeatmapFormat::Raw,
         },
         heatmaps: HeatmapScope::Top1,
         heatmap_size: settings.heatmap_size,

@@ -225,7 +225,7 @@ async fn predict(
             .then_some(request.threshold)
             .or(settings.threshold),
         // The top intention's peak, box and coverage come from its heatmap.
-        heatmap: HeatmapFormat::Raw,
+        heatmap: HeatmapFormat::U8,
         heatmaps: HeatmapScope::Top1,
         heatmap_size: settings.heatmap_size,
         intent: Intent {

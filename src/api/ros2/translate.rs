@@ -5,9 +5,8 @@
 
 use super::msgs::outcome;
 use super::msgs::{Affordances, CompressedImage, Header, Image, Intention, RegionOfInterest};
-use super::settings::HeatmapImage;
 use crate::api::edge::f32_le_bytes;
-use crate::engine::Prediction;
+use crate::engine::{HeatmapData, Prediction};
 use crate::error::SeaError;
 use crate::imaging::{ImageInput, PixelFormat, RawImage};
 
@@ -128,34 +127,24 @@ pub fn affordances(
     }
 }
 
-/// A heatmap (values in [0, 1], row-major) as a `sensor_msgs/Image` under the frame's
-/// header: `mono8` (0–255) or `32FC1` (the values, little endian).
-pub fn heatmap_image(
-    header: Header,
-    width: u32,
-    height: u32,
-    values: &[f32],
-    encoding: HeatmapImage,
-) -> Image {
-    let (step, data) = match encoding {
-        HeatmapImage::Float32 => (width * 4, f32_le_bytes(values)),
-        _ => (
-            width,
-            values
-                .iter()
-                .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
-                .collect(),
-        ),
+/// A heatmap as a `sensor_msgs/Image` under the frame's header: 8-bit levels as `mono8`,
+/// values in [0, 1] as `32FC1` (little endian); `None` for a PNG, which no ROS 2 output asks
+/// for.
+pub fn heatmap_image(header: Header, width: u32, height: u32, data: HeatmapData) -> Option<Image> {
+    let (encoding, step, data) = match data {
+        HeatmapData::U8(levels) => ("mono8", width, levels),
+        HeatmapData::Raw(values) => ("32FC1", width * 4, f32_le_bytes(&values)),
+        HeatmapData::Png(_) => return None,
     };
-    Image {
+    Some(Image {
         header,
         height,
         width,
-        encoding: encoding.encoding().into(),
+        encoding: encoding.into(),
         is_bigendian: 0,
         step,
         data,
-    }
+    })
 }
 
 #[cfg(test)]
