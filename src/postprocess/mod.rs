@@ -296,13 +296,13 @@ fn render_in_strips(
                 .into_par_iter()
                 .enumerate()
                 .map(|(i, rows)| {
-                    let mut part = png::StripWriter::new(w, rows.len());
+                    let mut part = png::StripWriter::new();
                     let mut levels = vec![0u8; w];
                     let acc = map.strip(rows, &mut |live| {
                         quantise(live, &mut levels);
                         part.row(&levels);
                     });
-                    (acc, part.deflate(i == last))
+                    (acc, part.finish(i == last))
                 })
                 .unzip();
             (

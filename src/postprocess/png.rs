@@ -1,5 +1,7 @@
 //! 8-bit grayscale PNG of a heatmap, written row by row as [`super::render`] produces it (no
-//! intermediate image).
+//! intermediate image): in one stream ([`gray`]), or for large maps in strips deflated on
+//! separate cores and joined ([`gray_strips`]; the pixels are the same, the deflate streams
+//! lose only matches across a strip's first row).
 //!
 //! An image-size heatmap is a bilinear upsampling of a small grid, so along a row its 8-bit
 //! values climb in long, even steps. The `Sub` row filter turns those steps into residuals
@@ -50,11 +52,19 @@ pub fn gray(width: u32, height: u32, rows: impl FnOnce(&mut dyn FnMut(&[u8]))) -
     file
 }
 
-/// Rows of one horizontal strip of a PNG, `Sub`-filtered as they come.
+/// Rows of one horizontal strip of a PNG, `Sub`-filtered and deflated as they come, through
+/// a buffer of about [`PENDING`] bytes (no strip-sized buffer: large allocations fault fresh
+/// pages on every request, measured).
 pub struct StripWriter {
-    filtered: Vec<u8>,
-    width: usize,
+    z: flate2::Compress,
+    pending: Vec<u8>,
+    deflated: Vec<u8>,
+    adler: u32,
+    len: usize,
 }
+
+/// Filtered bytes gathered before they go to deflate.
+const PENDING: usize = 1 << 15;
 
 /// A strip's filtered rows as raw deflate, ended by a sync flush (byte-aligned, so strips
 /// concatenate into one stream, as pigz does) or, for the last strip, by the final block.
@@ -65,19 +75,21 @@ pub struct Strip {
 }
 
 impl StripWriter {
-    pub fn new(width: usize, rows: usize) -> Self {
+    pub fn new() -> Self {
         StripWriter {
-            filtered: Vec::with_capacity((width + 1) * rows),
-            width,
+            z: flate2::Compress::new(flate2::Compression::new(1), false),
+            pending: Vec::with_capacity(PENDING * 2),
+            deflated: Vec::with_capacity(PENDING),
+            adler: 1,
+            len: 0,
         }
     }
 
-    /// The next row (`width` bytes).
+    /// The next row (every row of a strip has the same width).
     pub fn row(&mut self, row: &[u8]) {
-        debug_assert_eq!(row.len(), self.width);
-        let at = self.filtered.len();
-        self.filtered.resize(at + 1 + row.len(), 0);
-        let out = &mut self.filtered[at..];
+        let at = self.pending.len();
+        self.pending.resize(at + 1 + row.len(), 0);
+        let out = &mut self.pending[at..];
         out[0] = 1; // PNG filter type Sub: each byte less the one to its left
         if let Some(&first) = row.first() {
             out[1] = first;
@@ -85,39 +97,47 @@ impl StripWriter {
                 *o = b.wrapping_sub(a);
             }
         }
+        if self.pending.len() >= PENDING {
+            self.compress(flate2::FlushCompress::None);
+        }
     }
 
-    pub fn deflate(self, last: bool) -> Strip {
-        let input = &self.filtered;
-        let mut z = flate2::Compress::new(flate2::Compression::new(1), false);
-        // zlib's compressBound, plus room for the flush's empty block.
-        let bound = input.len() + (input.len() >> 12) + (input.len() >> 14) + 64;
-        let mut deflated = Vec::with_capacity(bound);
-        let flush = if last {
+    /// What is pending, deflated with `flush`.
+    fn compress(&mut self, flush: flate2::FlushCompress) {
+        self.adler = zlib_rs::adler32::adler32(self.adler, &self.pending);
+        self.len += self.pending.len();
+        let start = self.z.total_in();
+        loop {
+            let done = (self.z.total_in() - start) as usize;
+            self.deflated.reserve(PENDING);
+            let status = self
+                .z
+                .compress_vec(&self.pending[done..], &mut self.deflated, flush)
+                .expect("deflate of bytes in memory");
+            let consumed = (self.z.total_in() - start) as usize == self.pending.len();
+            let flushed = match flush {
+                flate2::FlushCompress::Finish => status == flate2::Status::StreamEnd,
+                // Output room left over: deflate had nothing more to write.
+                _ => self.deflated.len() < self.deflated.capacity(),
+            };
+            if consumed && flushed {
+                break;
+            }
+        }
+        self.pending.clear();
+    }
+
+    /// The strip, ended for what follows it (`last`: nothing).
+    pub fn finish(mut self, last: bool) -> Strip {
+        self.compress(if last {
             flate2::FlushCompress::Finish
         } else {
             flate2::FlushCompress::Sync
-        };
-        loop {
-            let done = z.total_in() as usize;
-            let status = z
-                .compress_vec(&input[done..], &mut deflated, flush)
-                .expect("deflate of bytes in memory");
-            let consumed = z.total_in() as usize == input.len();
-            let ended = if last {
-                status == flate2::Status::StreamEnd
-            } else {
-                consumed && deflated.len() < deflated.capacity()
-            };
-            if ended {
-                break;
-            }
-            deflated.reserve(bound / 4 + 64);
-        }
+        });
         Strip {
-            deflated,
-            adler: zlib_rs::adler32::adler32(1, input),
-            len: input.len(),
+            deflated: self.deflated,
+            adler: self.adler,
+            len: self.len,
         }
     }
 }

@@ -616,16 +616,26 @@ async fn u8_heatmaps_are_the_png_pixels_over_http_and_grpc() {
     let heatmap = |v: &Value| {
         let h = &v["predictions"][0]["heatmap"];
         let size = (h["width"].as_u64().unwrap(), h["height"].as_u64().unwrap());
-        (h.clone(), size, B64.decode(h["data"].as_str().unwrap()).unwrap())
+        (
+            h.clone(),
+            size,
+            B64.decode(h["data"].as_str().unwrap()).unwrap(),
+        )
     };
     let png: Value = ask("png").await.unwrap().json().await.unwrap();
     let u8s: Value = ask("u8").await.unwrap().json().await.unwrap();
     let ((hp, size, file), (hu, size_u8, levels)) = (heatmap(&png), heatmap(&u8s));
     assert_eq!(hu["encoding"], "u8");
     assert_eq!(size_u8, size);
-    let pixels = image::load_from_memory(&file).unwrap().to_luma8().into_raw();
+    let pixels = image::load_from_memory(&file)
+        .unwrap()
+        .to_luma8()
+        .into_raw();
     assert_eq!(levels.len() as u64, size.0 * size.1);
-    assert!(levels == pixels, "the u8 levels differ from the PNG's pixels");
+    assert!(
+        levels == pixels,
+        "the u8 levels differ from the PNG's pixels"
+    );
     assert_eq!((&hu["peak"], &hu["bbox"]), (&hp["peak"], &hp["bbox"]));
 
     let mut grpc = AffordanceClient::new(common::channel(server.grpc_addr).await);
@@ -641,6 +651,9 @@ async fn u8_heatmaps_are_the_png_pixels_over_http_and_grpc() {
         .into_inner();
     let gh = g.predictions[0].heatmap.as_ref().unwrap();
     assert_eq!(gh.encoding, pb::HeatmapEncoding::U8 as i32);
-    assert!(gh.data == pixels, "gRPC's u8 levels differ from the PNG's pixels");
+    assert!(
+        gh.data == pixels,
+        "gRPC's u8 levels differ from the PNG's pixels"
+    );
     common::stop(server).await;
 }
