@@ -133,7 +133,11 @@ fn bench(c: &mut Criterion) {
             ("_blob", &blob, 0.5),
             ("_wide", &wide, 0.3),
         ] {
-            for (how, pixels) in [("raw", pp::PixelsAs::Raw), ("png", pp::PixelsAs::Png)] {
+            for (how, pixels) in [
+                ("raw", pp::PixelsAs::Raw),
+                ("u8", pp::PixelsAs::U8),
+                ("png", pp::PixelsAs::Png),
+            ] {
                 c.bench_function(
                     &format!("postprocess/heatmap{w}x{h}_{how}_rendered{kind}"),
                     |b| b.iter(|| black_box(pp::render(black_box(g), gw, gh, w, h, beta, pixels))),
