@@ -105,7 +105,9 @@ impl MemoryBudget {
 /// Bytes per heatmap pixel as answered: float32 values (4), their little-endian copy (4),
 /// base64 (16/3) and the JSON body holding it, up to twice that while it grows (32/3).
 pub const RAW_BYTES_PER_PIXEL: u64 = 24;
-/// The same for PNG: the 8-bit map and its PNG (at most 1 + 1), base64 (4/3), JSON (8/3).
+/// The same for PNG: the deflated data and its copies into the zlib stream and the file
+/// (at most 1 + 1, as the 8-bit map and its PNG once were; a map barely compresses to less
+/// than a byte a pixel only when it is noise), base64 (4/3), JSON (8/3).
 pub const PNG_BYTES_PER_PIXEL: u64 = 6;
 /// The same for 8-bit levels: the levels (1), base64 (4/3), JSON (8/3); a ROS 2 image
 /// message's copy (1) is within that.

@@ -635,13 +635,32 @@ mod tests {
         }
     }
 
-    /// The pixels of a gray PNG, checked by the `png` crate's strict decoder (complete
-    /// stream, end chunk present).
+    /// The pixels of a gray PNG, decoded by the `png` crate with its checksums checked, after
+    /// its image data was inflated whole by zlib: one complete zlib stream (final block,
+    /// Adler-32 verified) with nothing after it, whose rows are `h` of `1 + w` bytes.
     fn decode_gray(file: &[u8], w: usize, h: usize) -> Vec<u8> {
         assert!(file.ends_with(&[0, 0, 0, 0, b'I', b'E', b'N', b'D', 0xAE, 0x42, 0x60, 0x82]));
-        let mut reader = ::png::Decoder::new(std::io::Cursor::new(file))
-            .read_info()
+        let (mut idat, mut at) = (Vec::new(), 8);
+        while at < file.len() {
+            let len = u32::from_be_bytes(file[at..at + 4].try_into().unwrap()) as usize;
+            if &file[at + 4..at + 8] == b"IDAT" {
+                idat.extend_from_slice(&file[at + 8..at + 8 + len]);
+            }
+            at += 12 + len;
+        }
+        let mut z = flate2::Decompress::new(true);
+        let mut rows = Vec::with_capacity((w + 1) * h + 1);
+        let status = z
+            .decompress_vec(&idat, &mut rows, flate2::FlushDecompress::Finish)
             .unwrap();
+        assert_eq!(status, flate2::Status::StreamEnd, "the zlib stream ends");
+        assert_eq!(
+            (z.total_in() as usize, rows.len()),
+            (idat.len(), (w + 1) * h)
+        );
+        let mut decoder = ::png::Decoder::new(std::io::Cursor::new(file));
+        decoder.ignore_checksums(false);
+        let mut reader = decoder.read_info().unwrap();
         let mut px = vec![0u8; reader.output_buffer_size().unwrap()];
         let info = reader.next_frame(&mut px).unwrap();
         assert_eq!((info.width as usize, info.height as usize), (w, h));

@@ -1,7 +1,7 @@
 //! 8-bit grayscale PNG of a heatmap, written row by row as [`super::render`] produces it (no
 //! intermediate image): in one stream ([`gray`]), or for large maps in strips deflated on
 //! separate cores and joined ([`gray_strips`]; the pixels are the same, the deflate streams
-//! lose only matches across a strip's first row).
+//! lose only the matches that would reach back across a strip's first row).
 //!
 //! An image-size heatmap is a bilinear upsampling of a small grid, so along a row its 8-bit
 //! values climb in long, even steps. The `Sub` row filter turns those steps into residuals
@@ -53,8 +53,8 @@ pub fn gray(width: u32, height: u32, rows: impl FnOnce(&mut dyn FnMut(&[u8]))) -
 }
 
 /// Rows of one horizontal strip of a PNG, `Sub`-filtered and deflated as they come, through
-/// a buffer of about [`PENDING`] bytes (no strip-sized buffer: large allocations fault fresh
-/// pages on every request, measured).
+/// a buffer of about [`PENDING`] bytes (no strip-sized buffer of filtered rows: large
+/// allocations fault fresh pages on every request, measured; only the deflated bytes grow).
 pub struct StripWriter {
     z: flate2::Compress,
     pending: Vec<u8>,

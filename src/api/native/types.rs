@@ -57,7 +57,7 @@ pub struct AffordanceOptions {
     /// β override in [0, 1].
     #[serde(default, deserialize_with = "loose")]
     pub threshold: Option<f32>,
-    /// png (default), raw (float32 LE, base64) or none.
+    /// png (default), raw (float32 LE, base64), u8 (the PNG's pixels, base64) or none.
     #[serde(default)]
     pub heatmap: Option<HeatmapEncoding>,
     /// top1 (default) or all.

@@ -80,17 +80,6 @@ pub enum HeatmapImage {
     Off,
 }
 
-impl HeatmapImage {
-    /// The `sensor_msgs/Image` encoding.
-    pub fn encoding(self) -> &'static str {
-        match self {
-            HeatmapImage::Mono8 => "mono8",
-            HeatmapImage::Float32 => "32FC1",
-            HeatmapImage::Off => "",
-        }
-    }
-}
-
 /// What a camera frame's message type is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CameraKind {
