@@ -250,33 +250,16 @@ fn render_in_strips(
     match pixels {
         PixelsAs::Raw => {
             let mut values = vec![0f32; w * h];
-            let accs = values
-                .par_chunks_mut((rows_per * w).max(1))
-                .zip(bounds)
-                .map(|(out, rows)| {
-                    let mut out = out.chunks_exact_mut(w);
-                    map.strip(rows, &mut |live| {
-                        let out = out.next().expect("one chunk per row");
-                        if let Some((x0, live)) = live {
-                            out[x0..x0 + live.len()].copy_from_slice(live);
-                        }
-                    })
-                })
-                .collect();
+            let accs = map.fill(&mut values, &bounds, |live, out| {
+                if let Some((x0, live)) = live {
+                    out[x0..x0 + live.len()].copy_from_slice(live);
+                }
+            });
             (MapPixels::Raw(values), stats(accs))
         }
         PixelsAs::U8 => {
             let mut levels = vec![0u8; w * h];
-            let accs = levels
-                .par_chunks_mut((rows_per * w).max(1))
-                .zip(bounds)
-                .map(|(out, rows)| {
-                    let mut out = out.chunks_exact_mut(w);
-                    map.strip(rows, &mut |live| {
-                        quantise(live, out.next().expect("one chunk per row"))
-                    })
-                })
-                .collect();
+            let accs = map.fill(&mut levels, &bounds, quantise);
             (MapPixels::U8(levels), stats(accs))
         }
         PixelsAs::Png if bounds.len() <= 1 => {
@@ -387,6 +370,27 @@ impl Upsampled {
             threshold,
             reach,
         }
+    }
+
+    /// Every output row written into `out` (row-major, zeroed) by `put`, the strips `bounds`
+    /// in parallel; their stats in order.
+    fn fill<T: Send>(
+        &self,
+        out: &mut [T],
+        bounds: &[std::ops::Range<usize>],
+        put: impl Fn(Live, &mut [T]) + Sync,
+    ) -> Vec<StatsAcc> {
+        use rayon::prelude::*;
+        let rows_per = bounds.first().map_or(1, |r| r.len().max(1));
+        out.par_chunks_mut((rows_per * self.w).max(1))
+            .zip(bounds.to_vec())
+            .map(|(out, rows)| {
+                let mut out = out.chunks_exact_mut(self.w);
+                self.strip(rows, &mut |live| {
+                    put(live, out.next().expect("one chunk per row"))
+                })
+            })
+            .collect()
     }
 
     /// Output rows `rows` in turn, handed to `emit` as the columns `x0..` that are not
