@@ -2,8 +2,9 @@
 //! ([`pipeline`]: option and intent checks → memory reservation (`budget`) → admission →
 //! preprocess (blocking pool) → enqueue (`batcher`), beside it a text query's embedding
 //! (`texts`) → await → ranking under the intent (`intent`) → postprocess (`answer`, blocking
-//! pool, its maps on rayon's pool)) and the rules every transport shares: option limits, intents, deadlines, streams
-//! of frames and their freshness ([`stream`]) and the model's metadata ([`ModelInfo`]).
+//! pool, its maps on rayon's pool)) and the rules every transport shares: option limits,
+//! intents, deadlines, streams of frames and their freshness ([`stream`]) and the model's
+//! metadata ([`ModelInfo`]).
 //! Every edge and `sea-serve predict` call [`Engine::predict`] (a stream's frames go through
 //! [`stream::Stream`]); `sea-serve eval` calls [`Engine::infer`]. Answers are values
 //! ([`types`]): wire encodings (base64, little-endian floats, schemas) belong to the edges.
