@@ -11,8 +11,8 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples" / "python"))
-from client import load_stubs  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stubs import load_stubs  # noqa: E402
 
 
 def main() -> None:

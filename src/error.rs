@@ -114,6 +114,18 @@ impl SeaError {
         }
     }
 
+    /// Seconds a client should wait before retrying (HTTP `Retry-After`, gRPC `retry-after`
+    /// metadata), when retrying is worth it.
+    pub fn retry_after_s(&self) -> Option<u32> {
+        match self {
+            SeaError::Overloaded { retry_after_s } | SeaError::OverBudget { retry_after_s } => {
+                Some(*retry_after_s)
+            }
+            SeaError::NotReady(_) => Some(1),
+            _ => None,
+        }
+    }
+
     /// Wraps an ONNX Runtime (or other library) failure as an internal error.
     pub fn internal(e: impl std::fmt::Display) -> Self {
         SeaError::Internal(e.to_string())

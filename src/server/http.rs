@@ -45,6 +45,7 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
             .route("/v1/affordance", post(native::http::affordance))
             .route("/v1/model", get(native::http::model_info))
             .route("/v1/models", get(native::http::list_models))
+            .route("/v1/server", get(native::http::server_info))
             .route("/v1/models/{name}", get(native::http::named_model_info))
             .route(
                 "/v1/models/{name}/versions/{version}",

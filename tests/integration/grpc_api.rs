@@ -226,6 +226,24 @@ async fn health_goes_not_serving_serving_not_serving() {
         .await
         .unwrap()
         .into_inner();
+    // The next status that differs from `now` (the server may repeat one, e.g. while a
+    // model loads); a hang fails after CLIENT_TIMEOUT.
+    async fn next_change(
+        watch: &mut tonic::Streaming<tonic_health::pb::HealthCheckResponse>,
+        now: i32,
+    ) -> i32 {
+        let change = async {
+            loop {
+                let status = watch.next().await.unwrap().unwrap().status;
+                if status != now {
+                    return status;
+                }
+            }
+        };
+        tokio::time::timeout(common::CLIENT_TIMEOUT, change)
+            .await
+            .expect("a health change")
+    }
     let first = watch.next().await.unwrap().unwrap().status;
     assert_eq!(
         first,
@@ -238,7 +256,7 @@ async fn health_goes_not_serving_serving_not_serving() {
         .await
         .unwrap();
     assert_eq!(load.status(), 200);
-    let second = watch.next().await.unwrap().unwrap().status;
+    let second = next_change(&mut watch, first).await;
     assert_eq!(second, ServingStatus::Serving as i32);
     for service in ["sea.v1.Affordance", "inference.GRPCInferenceService"] {
         let named = health
@@ -251,7 +269,7 @@ async fn health_goes_not_serving_serving_not_serving() {
         assert_eq!(named.status, ServingStatus::Serving as i32, "{service}");
     }
     let stopping = tokio::spawn(server.shutdown(Duration::from_secs(10)));
-    let third = watch.next().await.unwrap().unwrap().status;
+    let third = next_change(&mut watch, second).await;
     assert_eq!(
         third,
         ServingStatus::NotServing as i32,

@@ -7,6 +7,7 @@ mod common;
 mod auth;
 mod bundle_errors;
 mod cli;
+mod client;
 mod deadlines;
 mod edges;
 mod eval_cli;

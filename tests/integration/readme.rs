@@ -128,3 +128,30 @@ fn upper_snake(camel: &str) -> String {
     }
     out
 }
+
+#[test]
+fn the_client_knows_every_error_and_reads_its_metadata() {
+    for e in every_error() {
+        let status = grpc_status_of(e.clone());
+        // What the Rust client makes of the status the server sends.
+        let got = sea_client::Error::from(status.clone());
+        assert_eq!(got.code().as_str(), e.code(), "{e}");
+        assert!(
+            !matches!(got.code(), sea_client::Code::Other(_)),
+            "sea_client::Code lacks {}",
+            e.code()
+        );
+        let wait = e
+            .retry_after_s()
+            .map(|s| std::time::Duration::from_secs(s.into()));
+        let sea_client::Error::Status {
+            status: code,
+            retry_after,
+            ..
+        } = got
+        else {
+            panic!("{e}: not a status")
+        };
+        assert_eq!((code, retry_after), (status.code(), wait), "{e}");
+    }
+}

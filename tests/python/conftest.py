@@ -2,6 +2,10 @@
 scripts/setup-test-venv.sh): the sea-serve binary, a real server (`support.Server`), and
 helpers that bound every wait and every gRPC call."""
 
+import importlib
+import shutil
+import subprocess
+import sys
 import time
 import urllib.request
 
@@ -18,6 +22,34 @@ def sea_server(sea_serve_binary) -> Server:
     """A real `sea-serve serve` with models/sea-tiny, ready; killed at the end."""
     with Server(sea_serve_binary) as server:
         yield server
+
+
+@pytest.fixture(scope="session")
+def sea_client_pkg(tmp_path_factory):
+    """The `sea_client` package as a user gets it: a wheel built (stubs generated) from a
+    clean copy of clients/python and proto/, installed into a folder of its own and
+    imported from there."""
+    root = tmp_path_factory.mktemp("sea-client")
+    src, wheels, site = root / "src", root / "wheels", root / "site"
+    junk = shutil.ignore_patterns("_pb", "build", "dist", "proto", "*.egg-info", "__pycache__")
+    shutil.copytree(REPO / "clients" / "python", src / "clients" / "python", ignore=junk)
+    shutil.copytree(REPO / "proto", src / "proto")
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+
+    def run(*args: str) -> None:
+        done = subprocess.run(pip + list(args), capture_output=True, text=True, timeout=TIMEOUT)
+        assert done.returncode == 0, f"pip {' '.join(args)} failed:\n{done.stdout}\n{done.stderr}"
+
+    run("wheel", "--no-deps", "--no-build-isolation", "-w", str(wheels), str(src / "clients" / "python"))
+    run("install", "--no-deps", "--no-index", "--target", str(site), *map(str, wheels.glob("*.whl")))
+    assert not (src / "clients" / "python" / "sea_client" / "_pb").exists(), "stubs generated into the source tree"
+    assert [p.name for p in wheels.glob("*.whl")] == ["sea_client-0.1.0-py3-none-any.whl"]
+    sys.path.insert(0, str(site))
+    pkg = importlib.import_module("sea_client")
+    assert pkg.__file__.startswith(str(site)), pkg.__file__
+    assert (site / "sea_client" / "_pb" / "affordance_pb2.py").is_file()
+    assert (site / "sea_client" / "_pb" / "affordance_pb2_grpc.py").is_file()
+    return pkg
 
 
 def wait_for(condition, what: str, timeout: float = TIMEOUT) -> None:

@@ -1,40 +1,54 @@
-"""Smoke test of examples/python/client.py (grpcio) against the real sea-serve binary, which
-also checks graceful shutdown: SIGTERM while a stream is provably open (its request side is
-held half-sent until the server has stopped being ready), every frame answered in order,
-exit status 0."""
+"""Smoke test of examples/python/client.py and the sea_client library it runs on (the wheel
+built by the `sea_client_pkg` fixture) against the real sea-serve binary, which also checks
+graceful shutdown: SIGTERM while a stream is provably open (its request side is held
+half-sent until the server has stopped being ready), every frame answered in order, exit
+status 0."""
 
 import concurrent.futures
+import importlib
 import signal
 import sys
 import threading
 
-import grpc
 import pytest
-from conftest import REPO, TIMEOUT, metric, status, wait_for, with_deadline
-
-sys.path.insert(0, str(REPO / "examples" / "python"))
-import client as sea_client  # noqa: E402
+from conftest import REPO, TIMEOUT, metric, status, wait_for
 
 
-def test_unary_stream_and_graceful_shutdown(sea_server):
+def test_example_cli(sea_server, sea_client_pkg, capsys):
+    sys.path.insert(0, str(REPO / "examples" / "python"))
+    try:
+        example = importlib.import_module("client")
+    finally:
+        sys.path.remove(str(REPO / "examples" / "python"))
+    golden = REPO / "models" / "sea-tiny" / "golden"
+    example.main(["--addr", sea_server.grpc, "--top-k", "2", str(golden / "case0.jpg"), str(golden / "case1.jpg")])
+    example.main(["--addr", sea_server.grpc, "--stream", str(golden / "case0.jpg"), str(golden / "case1.jpg")])
+    example.main(["--addr", sea_server.grpc, "--action", "pour", "--text", "I will hold the bottle",
+                  str(golden / "case0.jpg")])
+    out = capsys.readouterr().out
+    assert out.count("case0.jpg (320x240)") == 3 and out.count("case1.jpg (240x320)") == 2, out
+    assert "  1. I will " in out and "nearest captions:\n    I will hold the bottle  " in out, out
+
+
+def test_unary_stream_and_graceful_shutdown(sea_server, sea_client_pkg):
+    sea = sea_client_pkg
     http = sea_server.http
-    c = sea_client.Client(sea_server.grpc)
-    c.stub = c.rpc.AffordanceStub(with_deadline(c.channel))  # the example's stream sets no deadline
+    c = sea.Client(sea_server.grpc, timeout=TIMEOUT)
     img = (REPO / "models" / "sea-tiny" / "golden" / "case0.jpg").read_bytes()
     r = c.predict(img, top_k=3)
-    assert len(r.predictions) == 3 and r.predictions[0].caption.startswith("I will ")
+    assert len(r.intentions) == 3 and r.intentions[0].caption.startswith("I will ")
     assert c.model().name == "sea-tiny"
-    with pytest.raises(grpc.RpcError) as e:
+    with pytest.raises(sea.SeaError) as e:
         c.predict(b"not an image")
-    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert e.value.status == "INVALID_ARGUMENT"
     # An intent query: where would I pour, and where is "the bottle I would hold"?
     r = c.predict(img, top_k=5, action="pour", text="I will hold the bottle")
-    assert {p.action for p in r.predictions} == {"pour"}
+    assert {p.action for p in r.intentions} == {"pour"}
     assert r.query.nearest[0].caption == "I will hold the bottle"
     assert r.query.nearest[0].similarity >= 0.999
-    with pytest.raises(grpc.RpcError) as e:
+    with pytest.raises(sea.SeaError) as e:
         c.predict(img, action="fly")
-    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "unknown action" in e.value.details()
+    assert e.value.status == "INVALID_ARGUMENT" and "unknown action" in e.value.message
 
     draining = threading.Event()
 
@@ -48,7 +62,7 @@ def test_unary_stream_and_graceful_shutdown(sea_server):
     answered = 'sea_stream_frames_total{status="OK"}'
     before = metric(http, answered)
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        stream = pool.submit(c.stream, frames(), top_k=1)
+        stream = pool.submit(lambda: list(c.stream(frames(), top_k=1, timeout=TIMEOUT)))
         # The first half is computed; the stream stays open, its request side held.
         wait_for(lambda: metric(http, answered) >= before + 20 or stream.done(), "the first 20 frames answered")
         sea_server.proc.send_signal(signal.SIGTERM)
@@ -59,6 +73,6 @@ def test_unary_stream_and_graceful_shutdown(sea_server):
     assert [r.frame_id for r in out] == list(range(40)), "every frame answered, in order"
     # Frames sent before SIGTERM were answered; frames sent into the open stream after the
     # drain began are refused, on the same stream.
-    codes = ["ok" if not r.HasField("error") else r.error.code for r in out]
+    codes = ["ok" if r.ok else r.error.code for r in out]
     assert set(codes[:20]) == {"ok"}, codes
     assert set(codes[20:]) == {"not_ready"}, codes

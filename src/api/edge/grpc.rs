@@ -4,15 +4,26 @@
 
 use std::time::Duration;
 
-use tonic::Status;
-use tonic::metadata::MetadataMap;
+use tonic::metadata::{MetadataMap, MetadataValue};
+use tonic::{Code, Status};
 
 use crate::api::auth::ApiKey;
 use crate::error::SeaError;
 
-/// The gRPC status of each error.
+/// The gRPC status of each error, with its machine code in `sea-error-code` metadata and,
+/// when it is worth retrying, the wait in `retry-after` (seconds, as HTTP's header).
 pub fn status_of(e: SeaError) -> Status {
-    let msg = e.to_string();
+    let mut metadata = MetadataMap::new();
+    metadata.insert("sea-error-code", MetadataValue::from_static(e.code()));
+    if let Some(s) = e.retry_after_s() {
+        metadata.insert("retry-after", MetadataValue::from(s));
+    }
+    let status = code_of(&e);
+    Status::with_metadata(status, e.to_string(), metadata)
+}
+
+/// The gRPC code of each error.
+fn code_of(e: &SeaError) -> Code {
     match e {
         SeaError::BadImage(_)
         | SeaError::BadRequest(_)
@@ -21,22 +32,22 @@ pub fn status_of(e: SeaError) -> Status {
         | SeaError::UnknownPair(_)
         | SeaError::BadText(_)
         | SeaError::UnknownWords(_)
-        | SeaError::UnsupportedMediaType(_) => Status::invalid_argument(msg),
-        SeaError::NoTextEncoder(_) => Status::failed_precondition(msg),
-        SeaError::TooLarge(_) => Status::resource_exhausted(msg),
+        | SeaError::UnsupportedMediaType(_) => Code::InvalidArgument,
+        SeaError::NoTextEncoder(_) => Code::FailedPrecondition,
+        SeaError::TooLarge(_) => Code::ResourceExhausted,
         SeaError::Overloaded { .. } | SeaError::OverBudget { .. } | SeaError::NotReady(_) => {
-            Status::unavailable(msg)
+            Code::Unavailable
         }
         SeaError::DeadlineExceeded { .. } | SeaError::Stale { .. } | SeaError::ReadTimeout(_) => {
-            Status::deadline_exceeded(msg)
+            Code::DeadlineExceeded
         }
-        SeaError::Superseded => Status::aborted(msg),
-        SeaError::NotFound(_) => Status::not_found(msg),
-        SeaError::ModelControl(_) => Status::failed_precondition(msg),
-        SeaError::Unauthorized(_) => Status::unauthenticated(msg),
-        SeaError::Bundle(_) => Status::failed_precondition(msg),
+        SeaError::Superseded => Code::Aborted,
+        SeaError::NotFound(_) => Code::NotFound,
+        SeaError::ModelControl(_) => Code::FailedPrecondition,
+        SeaError::Unauthorized(_) => Code::Unauthenticated,
+        SeaError::Bundle(_) => Code::FailedPrecondition,
         SeaError::Runtime(_) | SeaError::InferenceFailed(_) | SeaError::Internal(_) => {
-            Status::internal(msg)
+            Code::Internal
         }
     }
 }
@@ -45,7 +56,7 @@ pub fn status_of(e: SeaError) -> Status {
 pub fn code_label<T>(result: &Result<T, SeaError>) -> String {
     match result {
         Ok(_) => "OK".to_string(),
-        Err(e) => format!("{:?}", status_of(e.clone()).code()),
+        Err(e) => format!("{:?}", code_of(e)),
     }
 }
 

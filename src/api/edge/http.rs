@@ -62,21 +62,10 @@ pub fn status_of(e: &SeaError) -> StatusCode {
     }
 }
 
-/// Seconds a client should wait before retrying, when the error says so.
-pub fn retry_after(e: &SeaError) -> Option<u32> {
-    match e {
-        SeaError::Overloaded { retry_after_s } | SeaError::OverBudget { retry_after_s } => {
-            Some(*retry_after_s)
-        }
-        SeaError::NotReady(_) => Some(1),
-        _ => None,
-    }
-}
-
 impl IntoResponse for SeaError {
     fn into_response(self) -> Response {
         let status = status_of(&self);
-        let retry = retry_after(&self);
+        let retry = self.retry_after_s();
         let body = Json(ErrorBody {
             error: ErrorDetail {
                 code: self.code().into(),

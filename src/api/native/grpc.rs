@@ -1,4 +1,5 @@
-//! The native gRPC service (tonic): `sea.v1.Affordance` (Predict, PredictStream, GetModel).
+//! The native gRPC service (tonic): `sea.v1.Affordance` (Predict, PredictStream, GetModel,
+//! ListModels, GetServer).
 //! It turns wire messages into the same [`PredictRequest`] the HTTP API builds; errors map
 //! through `api::edge::grpc::status_of`.
 
@@ -387,6 +388,37 @@ impl Affordance for AffordanceService {
             provenance_json: m.provenance.to_string(),
             text_queries: m.text_queries,
             device: m.device.clone(),
+        }))
+    }
+
+    async fn list_models(
+        &self,
+        _request: Request<pb::ListModelsRequest>,
+    ) -> Result<Response<pb::ModelList>, Status> {
+        let models = self.state.models.index(false);
+        Ok(Response::new(pb::ModelList {
+            default_model: self.state.models.default_name().unwrap_or_default(),
+            models: models
+                .into_iter()
+                .map(|m| pb::ModelVersion {
+                    name: m.name,
+                    version: m.version,
+                    state: m.state,
+                    reason: m.reason,
+                })
+                .collect(),
+        }))
+    }
+
+    async fn get_server(
+        &self,
+        _request: Request<pb::GetServerRequest>,
+    ) -> Result<Response<pb::ServerInfo>, Status> {
+        use crate::api::native::{API_VERSIONS, SERVER_NAME, SERVER_VERSION};
+        Ok(Response::new(pb::ServerInfo {
+            name: SERVER_NAME.into(),
+            version: SERVER_VERSION.into(),
+            api_versions: API_VERSIONS.iter().map(|v| v.to_string()).collect(),
         }))
     }
 }

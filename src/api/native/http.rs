@@ -1,6 +1,7 @@
 //! The native HTTP API: `POST /v1/affordance` (raw image, multipart or JSON + base64) of
 //! the default model and `POST /v1/models/{name}[/versions/{version}]/affordance` of a named
-//! one; `GET /v1/model`, `GET /v1/models/{name}[/versions/{version}]` and `GET /v1/models`.
+//! one; `GET /v1/model`, `GET /v1/models/{name}[/versions/{version}]`, `GET /v1/models` and
+//! `GET /v1/server`.
 //! Errors are [`SeaError`]'s one HTTP mapping (`api::edge::http`).
 
 use std::sync::Arc;
@@ -79,6 +80,29 @@ pub async fn version_model_info(
     model: Path<ModelPath>,
 ) -> Result<Json<ModelJson>, SeaError> {
     named_model_info(state, model).await
+}
+
+/// `GET /v1/server`: what a client checks on connect.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ServerJson {
+    /// `sea-serve`.
+    pub name: &'static str,
+    /// The server's release, e.g. `0.1.0`.
+    pub version: &'static str,
+    /// The native API versions it speaks (`sea.v1`).
+    pub api_versions: Vec<&'static str>,
+}
+
+/// The server's name, release and API versions.
+#[utoipa::path(get, path = "/v1/server", tag = "model", responses(
+    (status = 200, description = "The server", body = ServerJson),
+    (status = 401, description = "Missing or wrong API key", body = ErrorBody)))]
+pub async fn server_info() -> Json<ServerJson> {
+    Json(ServerJson {
+        name: super::SERVER_NAME,
+        version: super::SERVER_VERSION,
+        api_versions: super::API_VERSIONS.to_vec(),
+    })
 }
 
 /// `GET /v1/models`: every model version in the repository and its state.

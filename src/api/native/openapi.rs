@@ -33,6 +33,7 @@ use super::{http, samples};
         http::version_model_info,
         http::version_affordance,
         http::list_models,
+        http::server_info,
         samples::list,
         samples::version_list,
         samples::image,
@@ -46,7 +47,7 @@ use super::{http, samples};
         AffordanceResponse, ModelRef, Size, PredictionJson, HeatmapJson, Point, TimingMs, QueryJson,
         NearestJson,
         HeatmapEncoding, HeatmapsParam, ErrorBody, ErrorDetail, ProbeStatus, AffordanceJson,
-        AffordanceForm, AffordanceOptions, ReloadRequest, http::ModelList,
+        AffordanceForm, AffordanceOptions, ReloadRequest, http::ModelList, http::ServerJson,
         crate::repository::IndexEntry, ModelJson, LabelJson, PairJson, PreprocessJson, GridJson,
         HeatmapDefaultsJson, ServingJson, samples::SampleList, samples::SampleJson
     )),

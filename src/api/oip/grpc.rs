@@ -168,8 +168,8 @@ impl pb::grpc_inference_service_server::GrpcInferenceService for InferenceServic
         _: Request<pb::ServerMetadataRequest>,
     ) -> Result<Response<pb::ServerMetadataResponse>, Status> {
         Ok(Response::new(pb::ServerMetadataResponse {
-            name: "sea-serve".into(),
-            version: env!("CARGO_PKG_VERSION").into(),
+            name: crate::api::native::SERVER_NAME.into(),
+            version: crate::api::native::SERVER_VERSION.into(),
             extensions: super::EXTENSIONS.iter().map(|e| e.to_string()).collect(),
         }))
     }

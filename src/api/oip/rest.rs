@@ -20,7 +20,8 @@ use serde_json::{Map, Value, json};
 
 use super::{Data, Output, Param};
 use crate::api::edge::held::with_reservation;
-use crate::api::edge::http::{client_budget, read_body, retry_after, status_of};
+use crate::api::edge::http::{client_budget, read_body, status_of};
+use crate::api::native::{SERVER_NAME, SERVER_VERSION};
 use crate::api::state::AppState;
 use crate::error::SeaError;
 use crate::imaging::ImageInput;
@@ -47,7 +48,7 @@ impl IntoResponse for OipError {
             }),
         )
             .into_response();
-        if let Some(s) = retry_after(&self.0) {
+        if let Some(s) = self.0.retry_after_s() {
             resp.headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from(s));
         }
@@ -210,9 +211,7 @@ async fn repository_unload(
 }
 
 async fn server_metadata() -> Json<Value> {
-    Json(
-        json!({"name": "sea-serve", "version": env!("CARGO_PKG_VERSION"), "extensions": super::EXTENSIONS}),
-    )
+    Json(json!({"name": SERVER_NAME, "version": SERVER_VERSION, "extensions": super::EXTENSIONS}))
 }
 
 async fn server_ready(State(state): State<Arc<AppState>>) -> Response {

@@ -1,0 +1,44 @@
+//! A client for sea-serve: one camera image in, the robot's ranked intentions out ("I will
+//! cut with the knife"), each with a heatmap of where on the object the action happens.
+//!
+//! ```no_run
+//! use sea_client::{Client, Image, Options};
+//!
+//! # async fn run() -> Result<(), sea_client::Error> {
+//! let client = Client::builder("http://127.0.0.1:50051").api_key("secret").connect().await?;
+//! let frame = image::RgbImage::new(640, 480); // a camera's pixels: sent raw, not encoded
+//! let answer = client.predict(frame, Options::new().top_k(3).action("pour")).await?;
+//! let best = &answer.intentions[0];
+//! println!("{} ({:.0} %)", best.caption, best.score * 100.0);
+//! if let Some(map) = &best.heatmap {
+//!     let (x, y) = map.peak.unwrap_or_default();
+//!     println!("at {:?} in the image", map.to_image(x, y));
+//! }
+//! # Ok(())
+//! # }
+//! ```
+//!
+//! Every call fails with one [`Error`], which carries the server's machine [`Code`]. Unary
+//! calls retry on UNAVAILABLE (busy, over budget, not ready) within their deadline, waiting
+//! what the server's `retry-after` says; streams answer every frame in order, a frame the
+//! server skipped ([`Code::Stale`], [`Code::Superseded`]) as that frame's error.
+
+mod answer;
+mod client;
+mod error;
+mod image;
+mod options;
+
+/// The generated `sea.v1` messages and stub, for what the typed API does not cover.
+pub mod pb {
+    tonic::include_proto!("sea.v1");
+}
+
+pub use answer::{
+    Answer, Heatmap, Intention, ModelVersion, NearestCaption, Query, ServerInfo, Timing,
+};
+pub use client::{API_VERSION, Client, ClientBuilder, Frame, StreamAnswer};
+pub use error::{Code, Error};
+pub use image::{Image, PixelFormat, RawImage};
+pub use options::{HeatmapEncoding, HeatmapScope, Options, Ranking, StreamOptions};
+pub use pb::ModelInfo;
