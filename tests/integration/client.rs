@@ -1,7 +1,7 @@
 //! The Rust client (`clients/rust`, crate `sea-client`) against a real server: encoded and
 //! raw frames of every pixel format, intent queries, streams (in order, stale and superseded
 //! frames typed), heatmaps as arrays, retries that honour `retry-after`, deadlines, API keys,
-//! TLS and the version check on connect.
+//! TLS, client certificates and the version check on connect.
 
 use std::time::{Duration, SystemTime};
 
@@ -437,6 +437,75 @@ async fn api_keys_tls_and_the_version_check() {
     assert_eq!(e.code(), Code::Incompatible, "{e}");
     assert!(e.to_string().contains("GetServer"), "{e}");
     serving.abort();
+}
+
+/// A CA and two certificates it signed: the server's (for `localhost`) and a client's, each
+/// as (cert PEM, key PEM); and the CA's PEM.
+fn ca_and_leaves() -> (String, (String, String), (String, String)) {
+    let mut params = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+    params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    let ca =
+        rcgen::CertifiedIssuer::self_signed(params, rcgen::KeyPair::generate().unwrap()).unwrap();
+    let leaf = |name: &str| {
+        let key = rcgen::KeyPair::generate().unwrap();
+        let cert = rcgen::CertificateParams::new(vec![name.to_string()])
+            .unwrap()
+            .signed_by(&key, &ca)
+            .unwrap();
+        (cert.pem(), key.serialize_pem())
+    };
+    (ca.pem(), leaf("localhost"), leaf("robot-7"))
+}
+
+/// The client certificate reaches a server that requires one (mutual TLS). sea-serve's own
+/// listener asks for none yet, so the real `sea.v1` service of a started server is put behind
+/// a tonic listener that demands a certificate from the test's CA.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn client_certificates_reach_a_server_that_requires_them() {
+    use sea_serve::api::native::grpc::{
+        AffordanceService, pb::affordance_server::AffordanceServer,
+    };
+    use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+    let (server, _) = common::start(&[]).await;
+    let (ca, (server_cert, server_key), (client_cert, client_key)) = ca_and_leaves();
+    let tls = ServerTlsConfig::new()
+        .identity(Identity::from_pem(&server_cert, &server_key))
+        .client_ca_root(Certificate::from_pem(&ca));
+    let service = AffordanceServer::new(AffordanceService::new(server.state.clone(), 4));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let serving = tokio::spawn(
+        tonic::transport::Server::builder()
+            .tls_config(tls)
+            .unwrap()
+            .add_service(service)
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+    );
+    let https = format!("https://localhost:{port}");
+    let builder = || {
+        Client::builder(&https)
+            .ca_pem(ca.clone())
+            .timeout(common::CLIENT_TIMEOUT)
+    };
+    let c = builder()
+        .identity(client_cert, client_key)
+        .connect()
+        .await
+        .expect("connects with the client certificate");
+    let a = c
+        .predict(golden_rgb(), Options::new().top_k(1))
+        .await
+        .unwrap();
+    assert_eq!(a.intentions.len(), 1);
+    // Without a certificate the handshake is refused: nothing is answered.
+    let e = builder().connect().await.unwrap_err();
+    assert!(
+        matches!(e, Error::Connect(_) | Error::Status { .. }),
+        "{e:?}"
+    );
+    assert_ne!(e.code(), Code::Incompatible, "{e}");
+    serving.abort();
+    common::stop(server).await;
 }
 
 #[allow(dead_code)] // its `main`

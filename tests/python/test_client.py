@@ -8,6 +8,7 @@ import concurrent.futures
 import importlib
 import io
 import json
+import subprocess
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -243,13 +244,16 @@ def test_http_client(sea, server, client):
 class Fake:
     """A grpcio server of sea.v1.Affordance whose handlers the test supplies."""
 
-    def __init__(self, sea, **handlers):
+    def __init__(self, sea, credentials=None, **handlers):
         pb2_grpc = importlib.import_module("sea_client._pb.affordance_pb2_grpc")
         servicer = type("FakeAffordance", (pb2_grpc.AffordanceServicer,), {
             name: (lambda f: lambda _self, request, context: f(request, context))(f) for name, f in handlers.items()})()
         self.server = grpc.server(concurrent.futures.ThreadPoolExecutor(4))
         pb2_grpc.add_AffordanceServicer_to_server(servicer, self.server)
-        self.target = f"127.0.0.1:{self.server.add_insecure_port('127.0.0.1:0')}"
+        if credentials is None:
+            self.target = f"127.0.0.1:{self.server.add_insecure_port('127.0.0.1:0')}"
+        else:
+            self.target = f"localhost:{self.server.add_secure_port('127.0.0.1:0', credentials)}"
         self.server.start()
 
     def __enter__(self):
@@ -377,3 +381,60 @@ def test_readme_three_lines(sea, sea_server):
     exec(compile(code, "README.md", "exec"), scope)
     heatmap = scope["heatmap"]
     assert isinstance(heatmap, np.ndarray) and heatmap.dtype == np.float32 and heatmap.shape == (240, 320)
+
+
+def ca_and_leaves(folder):
+    """A CA (openssl) and the certificates it signed for the server (localhost) and a
+    client: {"ca": pem, "server": (cert, key), "client": (cert, key)}, PEM bytes."""
+    def openssl(*args):
+        done = subprocess.run(["openssl", *args], cwd=folder, capture_output=True, text=True, timeout=TIMEOUT)
+        assert done.returncode == 0, f"openssl {' '.join(args)}:\n{done.stderr}"
+
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    openssl("req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-subj", "/CN=test-ca", "-days", "1",
+            "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign")
+    for name, host in (("server", "localhost"), ("client", "robot-7")):
+        (folder / f"{name}.ext").write_text(f"subjectAltName=DNS:{host}\n")
+        openssl("req", *ec, "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={host}")
+        openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+                "-out", f"{name}.pem", "-days", "1", "-extfile", f"{name}.ext")
+    read = lambda f: (folder / f).read_bytes()  # noqa: E731
+    return {"ca": read("ca.pem"), "server": (read("server.pem"), read("server.key")),
+            "client": (read("client.pem"), read("client.key"))}
+
+
+def test_client_certificates(sea, tmp_path):
+    """mTLS: the client certificate reaches a server that requires one from its CA (PEM bytes
+    or file paths); without it the call fails as a SeaError. sea-serve's own listener asks for
+    no client certificate yet, so the server is an in-process grpcio one."""
+    pb = importlib.import_module("sea_client._pb.affordance_pb2")
+    pki = ca_and_leaves(tmp_path)
+    peers = []
+
+    def get_server(request, context):
+        peers.append(context.auth_context().get("x509_subject_alternative_name"))
+        return pb.ServerInfo(name="fake", version="9.9.9", api_versions=["sea.v1"])
+
+    creds = grpc.ssl_server_credentials([pki["server"][::-1]], root_certificates=pki["ca"], require_client_auth=True)
+    with Fake(sea, credentials=creds, GetServer=get_server) as fake:
+        cert, key = pki["client"]
+        with sea.Client(fake.target, root_certificates=pki["ca"], certificate_chain=cert, private_key=key,
+                        timeout=TIMEOUT) as c:
+            assert c.server_info.name == "fake"
+        with sea.Client(fake.target, root_certificates=tmp_path / "ca.pem", certificate_chain=tmp_path / "client.pem",
+                        private_key=tmp_path / "client.key", timeout=TIMEOUT):
+            pass
+        assert peers == [[b"robot-7"], [b"robot-7"]], peers
+
+        async def connect():
+            async with sea.AsyncClient(fake.target, root_certificates=pki["ca"], certificate_chain=cert,
+                                       private_key=key, timeout=TIMEOUT) as ac:
+                return ac.server_info.name
+
+        assert asyncio.run(asyncio.wait_for(connect(), TIMEOUT)) == "fake"
+        with pytest.raises(sea.SeaError) as e:
+            sea.Client(fake.target, root_certificates=pki["ca"], timeout=TIMEOUT, retries=0)
+        assert e.value.status == "UNAVAILABLE", e.value
+        assert len(peers) == 3, "no call without a certificate reached the server"
+    with pytest.raises(ValueError):
+        sea.Client("localhost:1", certificate_chain=cert)

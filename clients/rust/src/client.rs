@@ -168,20 +168,25 @@ impl Client {
 
     /// The ranked intentions about one image, with their heatmaps.
     ///
-    /// ```no_run
-    /// # async fn run() -> Result<(), sea_client::Error> {
+    /// ```
     /// use sea_client::{Client, Image, Options};
-    /// let client = Client::connect("http://127.0.0.1:50051").await?;
-    /// let answer = client
-    ///     .predict(Image::open("kitchen.jpg").unwrap(), Options::new().top_k(3))
-    ///     .await?;
+    /// # include!(concat!(env!("CARGO_MANIFEST_DIR"), "/doctest/server.rs"));
+    /// # #[tokio::main(flavor = "current_thread")]
+    /// # async fn main() -> Result<(), sea_client::Error> {
+    /// # let server = doc_server(&[]);
+    /// # let jpeg = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/sea-tiny/golden/case0.jpg");
+    /// let client = Client::connect(server.url.as_str()).await?; // "http://host:50051"
+    /// let photo = Image::open(jpeg).unwrap(); // a JPEG file, sent as it is
+    /// let answer = client.predict(photo, Options::new().top_k(3)).await?;
     /// for i in &answer.intentions {
     ///     println!("{} ({:.2})", i.caption, i.score);
     /// }
     /// if let Some(map) = answer.intentions.first().and_then(|i| i.heatmap.as_ref()) {
     ///     let values = map.values()?; // ndarray::Array2<f32>, height × width
     ///     println!("peak {:?}, {} rows", map.peak, values.nrows());
+    /// #   assert_eq!(values.dim(), (240, 320));
     /// }
+    /// # assert_eq!(answer.intentions.len(), 3);
     /// # Ok(())
     /// # }
     /// ```
@@ -204,20 +209,27 @@ impl Client {
     /// failure, e.g. [`Code::Stale`] or [`Code::Superseded`], is that item's error); the
     /// stream itself fails only when the connection does. A stream has no deadline.
     ///
-    /// ```no_run
-    /// # async fn run(frames: Vec<image::RgbImage>) -> Result<(), sea_client::Error> {
+    /// ```
     /// use futures::StreamExt;
     /// use sea_client::{Client, Frame, StreamOptions};
-    /// let client = Client::connect("http://127.0.0.1:50051").await?;
+    /// # include!(concat!(env!("CARGO_MANIFEST_DIR"), "/doctest/server.rs"));
+    /// # #[tokio::main(flavor = "current_thread")]
+    /// # async fn main() -> Result<(), sea_client::Error> {
+    /// # let server = doc_server(&[]);
+    /// # let frames = vec![image::RgbImage::new(320, 240); 4];
+    /// let client = Client::connect(server.url.as_str()).await?; // "http://host:50051"
     /// let camera = futures::stream::iter(frames.into_iter().map(Frame::now));
     /// let options = StreamOptions { latest_only: true, ..Default::default() };
     /// let mut answers = client.stream(camera, options).await?;
+    /// # let mut answered = 0;
     /// while let Some(frame) = answers.next().await {
     ///     match frame?.result {
     ///         Ok(answer) => println!("{}", answer.intentions[0].caption),
     ///         Err(e) => println!("skipped: {}", e.code()),
     ///     }
+    /// #   answered += 1;
     /// }
+    /// # assert_eq!(answered, 4, "one answer per frame");
     /// # Ok(())
     /// # }
     /// ```

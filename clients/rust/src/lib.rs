@@ -1,11 +1,15 @@
 //! A client for sea-serve: one camera image in, the robot's ranked intentions out ("I will
 //! cut with the knife"), each with a heatmap of where on the object the action happens.
 //!
-//! ```no_run
-//! use sea_client::{Client, Image, Options};
+//! ```
+//! use sea_client::{Client, Options};
 //!
-//! # async fn run() -> Result<(), sea_client::Error> {
-//! let client = Client::builder("http://127.0.0.1:50051").api_key("secret").connect().await?;
+//! # include!(concat!(env!("CARGO_MANIFEST_DIR"), "/doctest/server.rs"));
+//! # #[tokio::main(flavor = "current_thread")]
+//! # async fn main() -> Result<(), sea_client::Error> {
+//! # let server = doc_server(&["--api-key", "secret"]);
+//! # let url = server.url.as_str();
+//! let client = Client::builder(url).api_key("secret").connect().await?; // http://host:50051
 //! let frame = image::RgbImage::new(640, 480); // a camera's pixels: sent raw, not encoded
 //! let answer = client.predict(frame, Options::new().top_k(3).action("pour")).await?;
 //! let best = &answer.intentions[0];
@@ -14,6 +18,7 @@
 //!     let (x, y) = map.peak.unwrap_or_default();
 //!     println!("at {:?} in the image", map.to_image(x, y));
 //! }
+//! # assert!(answer.intentions.iter().all(|i| i.action == "pour" && i.caption.starts_with("I will ")));
 //! # Ok(())
 //! # }
 //! ```
