@@ -4,7 +4,9 @@ the benchmark and grpcio."""
 
 from __future__ import annotations
 
+import atexit
 import importlib
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -17,6 +19,7 @@ def load_stubs(proto_root: Path = PROTO_ROOT):
     from grpc_tools import protoc
 
     out = Path(tempfile.mkdtemp(prefix="sea-stubs-"))
+    atexit.register(shutil.rmtree, out, ignore_errors=True)
     proto = "sea/v1/affordance.proto"
     rc = protoc.main(["protoc", f"-I{proto_root}", f"--python_out={out}", f"--grpc_python_out={out}", proto])
     if rc != 0:

@@ -14,6 +14,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let fds = protox::compile(["sea/v1/affordance.proto"], [root])?;
     tonic_prost_build::configure()
         .build_server(false)
+        // The image bytes as `Bytes`: a retried call re-sends the frame without copying it.
+        .bytes(".sea.v1.PredictRequest.image")
+        .bytes(".sea.v1.RawImage.data")
         .compile_fds(fds)?;
     Ok(())
 }

@@ -224,6 +224,21 @@ async fn intent_queries_and_model_metadata() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::UnknownLabel, "{e}");
+    // A grid-size map: its pixels' centres in image pixels (half-pixel centres).
+    let grid = c
+        .predict(img(), Options::new().heatmap_size("grid"))
+        .await
+        .unwrap();
+    let map = grid.intentions[0].heatmap.as_ref().unwrap();
+    assert!(map.width < grid.width && map.scale.0 > 1.0, "{map:?}");
+    assert_eq!(
+        map.values().unwrap().dim(),
+        (map.height as usize, map.width as usize)
+    );
+    assert_eq!(
+        map.to_image(0, 0),
+        (map.scale.0 / 2.0 - 0.5, map.scale.1 / 2.0 - 0.5)
+    );
 
     let info = c.model(None).await.unwrap();
     assert_eq!(info.name, "sea-tiny");
@@ -410,7 +425,11 @@ async fn api_keys_tls_and_the_version_check() {
     let (cert, key, pem) = crate::edges::certificate(&dir);
     let (server, _) = common::start(&["--tls-cert", &cert, "--tls-key", &key]).await;
     let https = format!("https://localhost:{}", server.grpc_addr.port());
-    let c = Client::builder(&https).ca_pem(pem).connect().await.unwrap();
+    let c = Client::builder(&https)
+        .ca_pem(pem.clone())
+        .connect()
+        .await
+        .unwrap();
     let a = c
         .predict(golden_rgb(), Options::new().top_k(1))
         .await
@@ -418,8 +437,15 @@ async fn api_keys_tls_and_the_version_check() {
     assert_eq!(a.intentions.len(), 1);
     // Without the CA, the public roots do not trust a self-signed certificate.
     let e = Client::connect(&https).await.unwrap_err();
+    assert_eq!(e.code(), Code::Transport, "{e:?}");
+    // TLS material with an http:// URL is refused, never sent in plaintext.
+    let e = Client::builder(url(&server))
+        .ca_pem(pem)
+        .connect()
+        .await
+        .unwrap_err();
     assert!(
-        matches!(e, Error::Connect(_) | Error::Status { .. }),
+        matches!(e, Error::Connect(ref m) if m.contains("https://")),
         "{e:?}"
     );
     common::stop(server).await;
@@ -499,11 +525,7 @@ async fn client_certificates_reach_a_server_that_requires_them() {
     assert_eq!(a.intentions.len(), 1);
     // Without a certificate the handshake is refused: nothing is answered.
     let e = builder().connect().await.unwrap_err();
-    assert!(
-        matches!(e, Error::Connect(_) | Error::Status { .. }),
-        "{e:?}"
-    );
-    assert_ne!(e.code(), Code::Incompatible, "{e}");
+    assert_eq!(e.code(), Code::Transport, "{e:?}");
     serving.abort();
     common::stop(server).await;
 }

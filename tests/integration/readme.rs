@@ -136,6 +136,12 @@ fn the_client_knows_every_error_and_reads_its_metadata() {
         // What the Rust client makes of the status the server sends.
         let got = sea_client::Error::from(status.clone());
         assert_eq!(got.code().as_str(), e.code(), "{e}");
+        // A stream frame's error carries only the code: the client's status for it.
+        assert_eq!(
+            got.code().status(),
+            status.code(),
+            "{e}: sea_client::Code::status"
+        );
         assert!(
             !matches!(got.code(), sea_client::Code::Other(_)),
             "sea_client::Code lacks {}",

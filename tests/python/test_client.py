@@ -158,12 +158,25 @@ def test_stream_in_order(sea, client):
     assert old.stale and not old.ok and old.error.code == "stale"
 
 
-def test_stream_latest_only(sea, client):
-    img = JPEG.read_bytes()
-    out = list(client.stream([img] * 16, latest_only=True, top_k=1, heatmap="none", timeout=TIMEOUT))
-    assert [a.frame_id for a in out] == list(range(16))
-    assert all(isinstance(a, sea.StreamAnswer) and (a.ok or a.superseded) for a in out)
-    assert out[-1].ok, "the last frame is never superseded"
+@pytest.fixture(scope="module")
+def slow_batcher(sea_serve_binary):
+    """A server whose batcher holds a frame 1.5 s for company: frames sent together queue."""
+    with Server(sea_serve_binary, "--max-batch-size", "8", "--max-queue-delay-us", "1500000",
+                "--stream-max-inflight", "4") as s:
+        yield s
+
+
+def test_stream_latest_only(sea, slow_batcher):
+    with sea.Client(slow_batcher.grpc, timeout=TIMEOUT) as c:
+        img = JPEG.read_bytes()
+        out = list(c.stream([img] * 3, latest_only=True, top_k=1, timeout=TIMEOUT))
+        assert [a.frame_id for a in out] == [0, 1, 2]
+        # The third frame replaced the two still queued; the last frame is never superseded.
+        assert [a.superseded for a in out] == [True, True, False], [a.error for a in out]
+        assert out[0].error.code == "superseded" and out[0].error.status == "ABORTED"
+        assert out[2].ok and len(out[2].answer.intentions) == 1
+        # Without latest_only every frame is computed.
+        assert all(a.ok for a in c.stream([img] * 3, top_k=1, timeout=TIMEOUT))
 
 
 def test_stream_frame_source_error_is_raised(client):
@@ -272,7 +285,7 @@ def test_incompatible_server(sea):
     with Fake(sea, GetServer=server_info(pb, ["sea.v9"])) as fake:
         with pytest.raises(sea.IncompatibleServer) as e:
             sea.Client(fake.target, timeout=TIMEOUT)
-        assert isinstance(e.value, sea.SeaError)
+        assert isinstance(e.value, sea.SeaError) and e.value.code == "incompatible"
         assert "fake 9.9.9" in e.value.message and "sea.v9" in e.value.message and "sea.v1" in e.value.message
 
         async def connect():
@@ -356,9 +369,9 @@ def test_retries_never_pass_the_deadline(sea):
         overloaded(context, "5")
 
     with Fake(sea, GetServer=server_info(pb), Predict=predict) as fake, \
-            sea.Client(fake.target, timeout=0.5) as c:
+            sea.Client(fake.target, timeout=TIMEOUT) as c:
         with pytest.raises(sea.SeaError) as e:
-            c.predict(b"img")
+            c.predict(b"img", timeout=0.5)
         # Waiting 5 s would pass the 0.5 s deadline: the overload is reported, not retried.
         assert len(calls) == 1
         assert (e.value.code, e.value.status, e.value.retry_after) == ("overloaded", "UNAVAILABLE", 5.0)
@@ -381,6 +394,21 @@ def test_readme_three_lines(sea, sea_server):
     exec(compile(code, "README.md", "exec"), scope)
     heatmap = scope["heatmap"]
     assert isinstance(heatmap, np.ndarray) and heatmap.dtype == np.float32 and heatmap.shape == (240, 320)
+
+
+def test_statuses_without_a_server_code():
+    """What the transport, a proxy or the client's deadline answers: the Rust client's codes;
+    a retry-after that is not a finite, non-negative number is ignored."""
+    from sea_client._errors import from_grpc
+
+    S = grpc.StatusCode
+    got = {s: from_grpc(s, "x", ()).code for s in (S.UNAVAILABLE, S.CANCELLED, S.DEADLINE_EXCEEDED,
+                                                   S.UNAUTHENTICATED, S.UNIMPLEMENTED, S.INTERNAL)}
+    assert got == {S.UNAVAILABLE: "transport", S.CANCELLED: "transport", S.DEADLINE_EXCEEDED: "deadline_exceeded",
+                   S.UNAUTHENTICATED: "unauthorized", S.UNIMPLEMENTED: "unimplemented", S.INTERNAL: "transport"}
+    for wait in ("inf", "nan", "-1", "soon"):
+        assert from_grpc(S.UNAVAILABLE, "x", [("retry-after", wait)]).retry_after is None, wait
+    assert from_grpc(S.UNAVAILABLE, "x", [("sea-error-code", "overloaded"), ("retry-after", "2")]).retry_after == 2.0
 
 
 def ca_and_leaves(folder):

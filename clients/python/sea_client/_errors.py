@@ -2,22 +2,25 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any, Iterable
 
 import grpc
 
-# gRPC statuses without a `sea-error-code` (the transport's own): their client-side codes.
+# gRPC statuses without a `sea-error-code` (from the transport, a proxy or the client's own
+# deadline): their client-side codes, the Rust client's too; any other is "transport".
 _TRANSPORT_CODES = {
-    grpc.StatusCode.UNAVAILABLE: "unavailable",
     grpc.StatusCode.DEADLINE_EXCEEDED: "deadline_exceeded",
-    grpc.StatusCode.CANCELLED: "cancelled",
+    grpc.StatusCode.UNAUTHENTICATED: "unauthorized",
+    grpc.StatusCode.UNIMPLEMENTED: "unimplemented",
 }
 
 
 class SeaError(Exception):
     """A failed call. `code` is the server's machine code (`undecodable_image`,
     `unknown_label`, `overloaded`, `unauthorized`, `stale`, ...) or, when the server gave
-    none, "unavailable" / "deadline_exceeded" / "transport"; `status` is the gRPC status
+    none, "transport" (connection, proxy or protocol failure), "deadline_exceeded",
+    "unauthorized" or "unimplemented" by the gRPC status; `status` is the gRPC status
     name ("INVALID_ARGUMENT") or the HTTP status (400); `retry_after` the seconds the server
     asked to wait before retrying."""
 
@@ -47,7 +50,7 @@ def _seconds(value: str | bytes | None) -> float | None:
         s = float(value.decode() if isinstance(value, bytes) else value)
     except ValueError:
         return None
-    return s if s >= 0 else None
+    return s if math.isfinite(s) and s >= 0 else None
 
 
 def _metadata(pairs: Iterable[tuple[str, Any]] | None) -> dict[str, Any]:

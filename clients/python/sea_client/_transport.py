@@ -16,10 +16,15 @@ from ._types import ServerInfo
 
 Pem = bytes | str | os.PathLike | None
 
-# Heatmaps at the image size (`heatmap=raw`, `heatmaps=all`) exceed grpcio's 4 MiB default.
+# Heatmaps at the image size (`heatmap=raw`, `heatmaps=all`) exceed grpcio's 4 MiB default
+# (64 MiB, as the Rust client; the server's own limit, --grpc-max-message-bytes, is 16 MiB
+# by default). Pings every 30 s find a server
+# that vanished under an open stream, which has no deadline.
 CHANNEL_OPTIONS: list[tuple[str, Any]] = [
-    ("grpc.max_receive_message_length", 256 * 1024 * 1024),
-    ("grpc.max_send_message_length", 256 * 1024 * 1024),
+    ("grpc.max_receive_message_length", 64 * 1024 * 1024),
+    ("grpc.max_send_message_length", 64 * 1024 * 1024),
+    ("grpc.keepalive_time_ms", 30_000),
+    ("grpc.keepalive_timeout_ms", 10_000),
 ]
 
 
@@ -66,10 +71,10 @@ class Settings:
 def retry_delay(err: SeaError, attempt: int, retries: int, deadline: float | None) -> float | None:
     """Seconds to wait before retrying after `err` on attempt `attempt` (0-based), or None to
     give up: only UNAVAILABLE (HTTP 503) is retried, after the server's retry-after (else
-    0.1 s · 2^attempt), and never when the wait would pass the deadline."""
+    0.1 s · 2^attempt up to 2 s), and never when the wait would pass the deadline."""
     if err.status not in ("UNAVAILABLE", 503) or attempt >= retries:
         return None
-    delay = err.retry_after if err.retry_after is not None else 0.1 * 2 ** attempt
+    delay = err.retry_after if err.retry_after is not None else min(0.1 * 2 ** attempt, 2.0)
     if deadline is not None and time.monotonic() + delay >= deadline:
         return None
     return delay
@@ -84,13 +89,13 @@ def check_server(info: ServerInfo) -> ServerInfo:
     if API_VERSION not in info.api_versions:
         speaks = ", ".join(info.api_versions) or "no API version"
         raise IncompatibleServer(
-            "incompatible_server",
+            "incompatible",
             f"{info.name or 'the server'} {info.version} speaks {speaks}; this client speaks {API_VERSION}")
     return info
 
 
 def unimplemented(err: SeaError) -> IncompatibleServer:
     return IncompatibleServer(
-        "incompatible_server",
+        "incompatible",
         f"the server does not implement GetServer ({err.message}); this client speaks {API_VERSION}",
         err.status)

@@ -34,14 +34,14 @@ class AsyncClient:
         self.server_info: ServerInfo | None = None
         self._checked: asyncio.Lock | None = None
 
-    async def connect(self) -> ServerInfo:
-        """Checks the server once (later calls return what it said)."""
+    async def connect(self, timeout: float | None = None) -> ServerInfo:
+        """Checks the server once (later calls return what it said); `timeout` as a call's."""
         if self.server_info is None:
             if self._checked is None:
                 self._checked = asyncio.Lock()
             async with self._checked:
                 if self.server_info is None:
-                    self.server_info = await self._server(None)
+                    self.server_info = await self._server(timeout)
         return self.server_info
 
     # -- calls -------------------------------------------------------------------------
@@ -56,7 +56,7 @@ class AsyncClient:
             top_k=top_k, threshold=threshold, heatmap=heatmap, heatmaps=heatmaps, heatmap_size=heatmap_size,
             action=action, object=object, text=text, ranking=ranking, model=model, version=version))
         request = conv.predict_request(image, opts, pixel_format=pixel_format)
-        await self.connect()
+        await self.connect(timeout)
         return conv.answer_from_pb(await self._unary(self._stub.Predict, request, timeout))
 
     async def stream(self, frames: AsyncIterable[Image | Frame] | Iterable[Image | Frame], *,
@@ -65,7 +65,7 @@ class AsyncClient:
                      **options: Any) -> AsyncIterator[StreamAnswer]:
         """As Client.stream, for `async for`; `frames` may be a sync or an async iterable."""
         opts = conv.Options.of(options)
-        await self.connect()
+        await self.connect(timeout)
         failed: list[BaseException] = []
 
         async def requests() -> AsyncIterator[Any]:
@@ -99,12 +99,12 @@ class AsyncClient:
 
     async def model(self, name: str | None = None, version: str | None = None, *,
                     timeout: float | None = None) -> ModelInfo:
-        await self.connect()
+        await self.connect(timeout)
         request = conv.pb.GetModelRequest(model_name=name or "", model_version=version or "")
         return conv.model_from_pb(await self._unary(self._stub.GetModel, request, timeout))
 
     async def models(self, *, timeout: float | None = None) -> list[ModelVersion]:
-        await self.connect()
+        await self.connect(timeout)
         return conv.models_from_pb(await self._unary(self._stub.ListModels, conv.pb.ListModelsRequest(), timeout))
 
     async def server(self, *, timeout: float | None = None) -> ServerInfo:

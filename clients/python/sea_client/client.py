@@ -66,8 +66,10 @@ class Client:
         opts = conv.Options.of(options)
         requests = _Requests(conv.stream_request(i, f, opts, pixel_format=pixel_format, latest_only=latest_only,
                                                  max_age_ms=max_age_ms) for i, f in enumerate(frames))
+        # A generator: the call starts when the answers are first asked for, and leaving the
+        # loop (or dropping the iterator) cancels it.
         call = self._stub.PredictStream(requests, timeout=timeout, metadata=self._s.metadata)
-        return self._answers(call, requests)
+        yield from self._answers(call, requests)
 
     @staticmethod
     def _answers(call: Any, requests: _Requests) -> Iterator[StreamAnswer]:

@@ -77,7 +77,7 @@ class HttpClient:
             except httpx.TimeoutException as e:
                 err = SeaError("deadline_exceeded", str(e) or "timed out")
             except httpx.TransportError as e:
-                err = SeaError("unavailable", str(e) or type(e).__name__, 503)
+                err = SeaError("transport", str(e) or type(e).__name__, 503)
             else:
                 if r.is_success:
                     return r.json()

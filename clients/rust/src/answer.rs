@@ -137,9 +137,11 @@ impl Heatmap {
         }
     }
 
-    /// A heatmap pixel's position in the image the request sent.
+    /// The centre of heatmap pixel (x, y) in the image the request sent, in image pixels
+    /// (half-pixel centres, as the server resizes maps; the identity at image size).
     pub fn to_image(&self, x: u32, y: u32) -> (f32, f32) {
-        (x as f32 * self.scale.0, y as f32 * self.scale.1)
+        let centre = |v: u32, scale: f32| (v as f32 + 0.5) * scale - 0.5;
+        (centre(x, self.scale.0), centre(y, self.scale.1))
     }
 
     /// The 8-bit levels of a PNG or U8 map.

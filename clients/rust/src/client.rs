@@ -93,8 +93,19 @@ impl ClientBuilder {
     pub async fn connect(self) -> Result<Client, Error> {
         let mut endpoint = Endpoint::from_shared(self.url.clone())
             .map_err(|e| Error::Connect(format!("{}: {e}", self.url)))?
-            .connect_timeout(self.connect_timeout);
-        if self.url.starts_with("https://") || self.ca_pem.is_some() || self.identity.is_some() {
+            .connect_timeout(self.connect_timeout)
+            // A stream has no deadline: pings find a server that vanished without a word.
+            .http2_keep_alive_interval(Duration::from_secs(30))
+            .keep_alive_timeout(Duration::from_secs(10));
+        let https = self.url.starts_with("https://");
+        if !https && (self.ca_pem.is_some() || self.identity.is_some()) {
+            // tonic would connect in plaintext: an `http://` URL never uses TLS.
+            return Err(Error::Connect(format!(
+                "{}: a CA or client certificate needs an https:// URL",
+                self.url
+            )));
+        }
+        if https {
             let mut tls = ClientTlsConfig::new();
             tls = match &self.ca_pem {
                 Some(pem) => tls.ca_certificate(Certificate::from_pem(pem)),
@@ -454,18 +465,9 @@ impl StreamAnswer {
 /// A stream frame's error, with the gRPC status its code has on a unary call.
 fn frame_error(e: pb::Error) -> Error {
     let code = Code::parse(&e.code);
-    let status = match code {
-        Code::Stale | Code::DeadlineExceeded | Code::RequestTimeout => {
-            tonic::Code::DeadlineExceeded
-        }
-        Code::Superseded => tonic::Code::Aborted,
-        Code::Overloaded | Code::OverBudget | Code::NotReady => tonic::Code::Unavailable,
-        Code::Internal | Code::InferenceFailed | Code::RuntimeUnavailable => tonic::Code::Internal,
-        _ => tonic::Code::InvalidArgument,
-    };
     Error::Status {
+        status: code.status(),
         code,
-        status,
         message: e.message,
         retry_after: None,
     }

@@ -80,8 +80,7 @@ impl From<tonic::Status> for Error {
         };
         let retry_after = meta("retry-after")
             .and_then(|v| v.trim().parse::<f64>().ok())
-            .filter(|s| s.is_finite() && *s >= 0.0)
-            .map(Duration::from_secs_f64);
+            .and_then(|s| Duration::try_from_secs_f64(s).ok()); // none if negative or huge
         Error::Status {
             code,
             status: s.code(),
@@ -92,7 +91,7 @@ impl From<tonic::Status> for Error {
 }
 
 macro_rules! codes {
-    ($($(#[$doc:meta])* $variant:ident = $name:literal,)*) => {
+    ($($(#[$doc:meta])* $variant:ident = $name:literal => $status:ident,)*) => {
         /// The machine code of a failure: the server's error table (`docs/http-api.md`), and a
         /// few of the client's own. Codes this client does not know yet arrive as
         /// [`Code::Other`].
@@ -120,49 +119,58 @@ macro_rules! codes {
                     _ => Code::Other(s.to_string()),
                 }
             }
+
+            /// The gRPC status the server answers this code with on a unary call (a stream
+            /// frame's error carries only the code); `Unknown` for a code newer than this client.
+            pub fn status(&self) -> tonic::Code {
+                match self {
+                    $(Code::$variant => tonic::Code::$status,)*
+                    Code::Other(_) => tonic::Code::Unknown,
+                }
+            }
         }
     };
 }
 
 codes! {
-    UndecodableImage = "undecodable_image",
-    BadRequest = "bad_request",
-    TooLarge = "too_large",
-    UnsupportedMediaType = "unsupported_media_type",
-    InvalidOptions = "invalid_options",
-    UnknownLabel = "unknown_label",
-    UnknownPair = "unknown_pair",
-    InvalidText = "invalid_text",
-    UnknownWords = "unknown_words",
-    NoTextEncoder = "no_text_encoder",
+    UndecodableImage = "undecodable_image" => InvalidArgument,
+    BadRequest = "bad_request" => InvalidArgument,
+    TooLarge = "too_large" => ResourceExhausted,
+    UnsupportedMediaType = "unsupported_media_type" => InvalidArgument,
+    InvalidOptions = "invalid_options" => InvalidArgument,
+    UnknownLabel = "unknown_label" => InvalidArgument,
+    UnknownPair = "unknown_pair" => InvalidArgument,
+    InvalidText = "invalid_text" => InvalidArgument,
+    UnknownWords = "unknown_words" => InvalidArgument,
+    NoTextEncoder = "no_text_encoder" => FailedPrecondition,
     /// The queue is full: retry after `retry_after`.
-    Overloaded = "overloaded",
+    Overloaded = "overloaded" => Unavailable,
     /// The memory budget is spent: retry after `retry_after`.
-    OverBudget = "over_budget",
-    NotReady = "not_ready",
-    DeadlineExceeded = "deadline_exceeded",
+    OverBudget = "over_budget" => Unavailable,
+    NotReady = "not_ready" => Unavailable,
+    DeadlineExceeded = "deadline_exceeded" => DeadlineExceeded,
     /// A frame older than its `max_age` when a model thread took it.
-    Stale = "stale",
+    Stale = "stale" => DeadlineExceeded,
     /// A `latest_only` frame replaced this one in the queue.
-    Superseded = "superseded",
-    RequestTimeout = "request_timeout",
-    NotFound = "not_found",
-    ModelControlDisabled = "model_control_disabled",
-    Unauthorized = "unauthorized",
-    BadBundle = "bad_bundle",
-    RuntimeUnavailable = "runtime_unavailable",
-    InferenceFailed = "inference_failed",
-    Internal = "internal",
+    Superseded = "superseded" => Aborted,
+    RequestTimeout = "request_timeout" => DeadlineExceeded,
+    NotFound = "not_found" => NotFound,
+    ModelControlDisabled = "model_control_disabled" => FailedPrecondition,
+    Unauthorized = "unauthorized" => Unauthenticated,
+    BadBundle = "bad_bundle" => FailedPrecondition,
+    RuntimeUnavailable = "runtime_unavailable" => Internal,
+    InferenceFailed = "inference_failed" => Internal,
+    Internal = "internal" => Internal,
     /// Client side: no server code (connection, proxy or protocol failure).
-    Transport = "transport",
+    Transport = "transport" => Unavailable,
     /// Client side: the server does not offer the method (an older server).
-    Unimplemented = "unimplemented",
+    Unimplemented = "unimplemented" => Unimplemented,
     /// Client side: the server does not speak `sea.v1`.
-    Incompatible = "incompatible",
+    Incompatible = "incompatible" => FailedPrecondition,
     /// Client side: see [`Error::InvalidRequest`].
-    InvalidRequest = "invalid_request",
+    InvalidRequest = "invalid_request" => InvalidArgument,
     /// Client side: see [`Error::Heatmap`].
-    BadHeatmap = "bad_heatmap",
+    BadHeatmap = "bad_heatmap" => DataLoss,
 }
 
 impl std::fmt::Display for Code {

@@ -26,7 +26,7 @@ impl Image {
 
     pub(crate) fn into_request(self, request: &mut pb::PredictRequest) {
         match self {
-            Image::Encoded(bytes) => request.image = bytes,
+            Image::Encoded(bytes) => request.image = bytes.into(),
             Image::Raw(raw) => request.raw = Some(raw.into_proto()),
         }
     }
@@ -193,7 +193,7 @@ impl RawImage {
             height: self.height,
             pixel_format: self.format.proto() as i32,
             row_stride: self.row_stride,
-            data: self.data,
+            data: self.data.into(),
         }
     }
 }
