@@ -344,9 +344,12 @@ def test_sigterm_drains_the_transport_and_leaves_the_graph(ros_server, robot):
     payload = query_payload()
     pending = [robot.session.get(SERVICE, payload=payload, attachment=attachment(100 + i, robot.gid), timeout=TIMEOUT)
                for i in range(12)]
+    # The last query's first reply (refused at once beyond the queue, or answered): one session
+    # delivers in order, so every query has reached the server; then SIGTERM.
+    last = pending[-1].recv()
     ros_server.proc.send_signal(signal.SIGTERM)
     for i, replies in enumerate(pending):
-        replies = [r for r in replies if r.ok]
+        replies = [r for r in ([last] if i == len(pending) - 1 else []) + list(replies) if r.ok]
         assert len(replies) == 1, f"query {i}: {len(replies)} replies"
         answer = TS.deserialize_cdr(bytes(replies[0].ok.payload.to_bytes()), "sea_msgs/msg/Query_Response").affordances
         assert answer.outcome == OK or answer.error_code in ("not_ready", "overloaded"), answer.error_message

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use futures::StreamExt as _;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
 use tracing::Instrument as _;
 use zenoh::query::Query;
 
@@ -33,6 +34,8 @@ pub struct Service {
     settings: Arc<Ros2Settings>,
     state: Arc<AppState>,
     requests: mpsc::Receiver<Query>,
+    /// The replies of requests refused on arrival (full queue, draining), awaited on stop.
+    refusals: TaskTracker,
     _queryable: zenoh::query::Queryable<()>,
 }
 
@@ -56,6 +59,8 @@ impl Service {
         // Requests beyond those computing wait here; beyond that they are refused at once.
         let (tx, requests) = mpsc::channel::<Query>(settings.max_inflight * 4);
         let runtime = tokio::runtime::Handle::current();
+        let refusals = TaskTracker::new();
+        let refused_on_arrival = refusals.clone();
         let queryable = node
             .session
             .declare_queryable(key.clone())
@@ -75,7 +80,7 @@ impl Service {
                     model: Default::default(),
                     result: Err(refused),
                 };
-                runtime.spawn(reply(query, refused));
+                refused_on_arrival.spawn_on(reply(query, refused), &runtime);
             })
             .await
             .map_err(|e| anyhow::anyhow!("queryable on {key}: {e}"))?;
@@ -84,6 +89,7 @@ impl Service {
             settings,
             state,
             requests,
+            refusals,
             _queryable: queryable,
         })
     }
@@ -95,6 +101,7 @@ impl Service {
             settings,
             state,
             requests,
+            refusals,
             _queryable,
         } = self;
         let mut requests = requests;
@@ -152,6 +159,9 @@ impl Service {
         }
         while running.next().await.is_some() {}
         drop(_queryable);
+        // Every request that reached the queryable has its reply sent before the session closes.
+        refusals.close();
+        refusals.wait().await;
         Ok(())
     }
 }
