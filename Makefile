@@ -69,16 +69,17 @@ test-rust: setup-build setup-ort
 # smoke run of its output as the image runs it.
 # (Outside the checkout, so nothing finds the repository's .ort/ by accident.)
 test-dist: setup-build setup-ort
-	PROFILE=dev DIST=/tmp/sea-serve-dist ./scripts/build-dist.sh
+	PROFILE=dev DIST_TARGETS="--workspace --bins --tests" DIST=/tmp/sea-serve-dist ./scripts/build-dist.sh
 	DIST=/tmp/sea-serve-dist ./scripts/smoke-dist.sh
 
 # Python tests of the server: gRPC client example, tritonclient (OIP), schemathesis, deploy/.
 test-server-python: setup-ort setup-test-venv setup-browser
 	cd tests/python && ../../$(TEST_PY) -m pytest -q --durations=8
 
-# Python tests of the model toolchain (train, export, eval parity with the server).
+# Python tests of the model toolchain (train, export, eval parity with the server), one
+# worker per core: their trainings are single-threaded, so two run side by side.
 test-python: setup-venv
-	cd models && ../$(PY) -m pytest -q --durations=8
+	cd models && ../$(PY) -m pytest -q --durations=8 -n auto
 
 # Rebuild models/sea-tiny from scratch (synthetic data → train → eval → export, both
 # splits); about 40 minutes on 2 cores.

@@ -10,7 +10,10 @@ PROFILE=${PROFILE:-release}
 DIST=${DIST:-dist}
 ./scripts/setup-build.sh
 ./scripts/setup-ort.sh
-cargo build --locked --profile "$PROFILE" --bin sea-serve
+# The image builds the binary alone. `make test` passes the test build's targets
+# (DIST_TARGETS="--workspace --bins --tests"): the same feature set, so nothing is rebuilt.
+read -ra targets <<< "${DIST_TARGETS:---bin sea-serve}"
+cargo build --locked --profile "$PROFILE" "${targets[@]}"
 out=target/$([[ $PROFILE == dev ]] && echo debug || echo "$PROFILE")
 rm -rf "$DIST"
 mkdir -p "$DIST/lib" "$DIST/models"

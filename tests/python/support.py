@@ -19,11 +19,22 @@ BUNDLE = REPO / "models" / "sea-tiny"
 _servers: list["Server"] = []  # every server running, or stopped during the current test
 
 
+# What `cargo test --workspace` builds, plus the sea-bench binary: the same feature set, so
+# after the Rust tests nothing is compiled again (a narrower `cargo build` unifies features
+# differently and rebuilds most dependencies). `make test-dist` builds with the same targets.
+CARGO_BUILD = ["cargo", "build", "--workspace", "--bins", "--tests"]
+
+
+def build_binaries() -> Path:
+    """Builds (or confirms current) the debug binaries; returns their folder."""
+    subprocess.run(CARGO_BUILD, cwd=REPO, check=True)
+    return REPO / "target" / "debug"
+
+
 @pytest.fixture(scope="session")
 def sea_serve_binary() -> Path:
-    """The debug sea-serve binary, built (or confirmed current) by cargo first."""
-    subprocess.run(["cargo", "build", "--bin", "sea-serve"], cwd=REPO, check=True)
-    return REPO / "target" / "debug" / "sea-serve"
+    """The debug sea-serve binary."""
+    return build_binaries() / "sea-serve"
 
 
 class Server:

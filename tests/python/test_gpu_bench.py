@@ -7,12 +7,13 @@ import os
 import subprocess
 from pathlib import Path
 
+from support import build_binaries
+
 REPO = Path(__file__).resolve().parents[2]
 
 
 def test_gpu_benchmark_dry_run_on_the_cpu_writes_every_table(tmp_path):
-    for package in ("sea-serve", "sea-bench"):  # `make test` builds no sea-bench otherwise
-        subprocess.run(["cargo", "build", "-p", package, "--bin", package], cwd=REPO, check=True)
+    build_binaries()  # sea-serve and sea-bench
     photo = tmp_path / "photo.jpg"
     photo.write_bytes((REPO / "fuzz/seeds/image/photo_coffee_baseline.jpg").read_bytes())
     env = dict(os.environ, SEA_BENCH_BIN="target/debug", SEA_BENCH_DEVICE="cpu",
