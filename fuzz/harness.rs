@@ -155,6 +155,8 @@ pub fn raw_frame(data: &[u8]) {
         PixelFormat::Rgba8,
         PixelFormat::Bgra8,
         PixelFormat::Mono8,
+        PixelFormat::Uyvy,
+        PixelFormat::Yuyv,
     ];
     let (w, h) = (
         u16::from_le_bytes([*w0, *w1]),
@@ -169,13 +171,15 @@ pub fn raw_frame(data: &[u8]) {
         row_stride: stride.into(),
         data: bytes::Bytes::copy_from_slice(pixels),
     };
-    let packed = usize::from(w) * format.channels() as usize;
+    let packed = usize::from(w) * format.bytes_per_pixel() as usize;
+    let yuv = matches!(format, PixelFormat::Uyvy | PixelFormat::Yuyv);
     let row = if stride == 0 { packed } else { stride.into() };
     let consistent = w > 0
         && h > 0
         && u64::from(w) * u64::from(h) <= LIMITS.max_pixels
         && row >= packed
-        && pixels.len() == row * usize::from(h);
+        && pixels.len() == row * usize::from(h)
+        && !(yuv && w % 2 == 1);
     let got = imaging::preprocess_input(&ImageInput::Raw(raw), LIMITS, preprocess_spec());
     assert_eq!(
         got.is_ok(),

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-use crate::api::auth::ApiKey;
+use crate::api::auth::KeyRing;
 use crate::api::ros2::settings::Ros2Args;
 use crate::api::state::EdgeConfig;
 use crate::engine::batcher::BatcherConfig;
@@ -182,10 +182,16 @@ pub struct ServeArgs {
     #[arg(long, env = "SEA_STREAM_MAX_INFLIGHT", default_value_t = 4)]
     pub stream_max_inflight: usize,
     /// Bearer token required on predict, model and admin routes (HTTP `Authorization:
-    /// Bearer <key>`, gRPC `authorization` metadata). Unset: no authentication.
+    /// Bearer <key>`, gRPC `authorization` metadata): one key with every scope, named
+    /// `api-key`. Unset (and no --api-keys-file): no authentication.
     #[arg(long, env = "SEA_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
-    /// Also require the API key on /metrics (probes /healthz and /readyz always stay open).
+    /// Named keys with scopes (`predict`, `models`, `metrics`), JSON, keys in clear or as
+    /// SHA-256 (docs/fleet.md); re-read on SIGHUP and /admin/reload.
+    #[arg(long, env = "SEA_API_KEYS_FILE")]
+    pub api_keys_file: Option<PathBuf>,
+    /// Also require a key (scope `metrics`) on /metrics (probes /healthz and /readyz always
+    /// stay open).
     #[arg(long, env = "SEA_PROTECT_METRICS", default_value_t = false)]
     pub protect_metrics: bool,
     /// Serve the web page at `/` and the API docs (Swagger UI) at `/docs`.
@@ -444,12 +450,13 @@ impl ServeArgs {
         }
     }
 
-    /// What every HTTP and gRPC edge applies before the engine.
-    pub fn edge(&self) -> EdgeConfig {
-        EdgeConfig {
+    /// What every HTTP and gRPC edge applies before the engine; fails on a bad keys file.
+    pub fn edge(&self) -> anyhow::Result<EdgeConfig> {
+        let keys = KeyRing::load(self.api_key.as_deref(), self.api_keys_file.as_deref())?;
+        Ok(EdgeConfig {
             max_body_bytes: self.max_body_bytes,
             body_read_timeout: Duration::from_secs(self.body_read_timeout_s),
-            api_key: ApiKey::new(self.api_key.as_deref()),
+            keys: Arc::new(keys),
             protect_metrics: self.protect_metrics,
             cors_origins: self.cors_origins.clone(),
             ui: self.ui,
@@ -458,6 +465,6 @@ impl ServeArgs {
                 probes: self.access_log_probes,
             },
             admin_separate: self.admin_addr.is_some(),
-        }
+        })
     }
 }

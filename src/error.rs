@@ -62,6 +62,9 @@ pub enum SeaError {
     /// Missing or wrong API key.
     #[error("{0}")]
     Unauthorized(String),
+    /// A valid key without the scope the request needs.
+    #[error("{0}")]
+    Forbidden(String),
     /// A named model or version that is not served here.
     #[error("{0}")]
     NotFound(String),
@@ -107,6 +110,7 @@ impl SeaError {
             SeaError::NotFound(_) => "not_found",
             SeaError::ModelControl(_) => "model_control_disabled",
             SeaError::Unauthorized(_) => "unauthorized",
+            SeaError::Forbidden(_) => "forbidden",
             SeaError::Bundle(_) => "bad_bundle",
             SeaError::Runtime(_) => "runtime_unavailable",
             SeaError::InferenceFailed(_) => "inference_failed",

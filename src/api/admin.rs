@@ -83,7 +83,7 @@ pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
 #[utoipa::path(post, path = "/admin/reload", tag = "admin",
     request_body(content = ReloadRequest, description = "Optional; empty body reloads the current bundle", content_type = "application/json"),
     responses(
-        (status = 200, description = "Swapped in: `models` reloaded; `model` and `previous`, the default model after and before", body = Object),
+        (status = 200, description = "Swapped in: `models` reloaded; `model` and `previous`, the default model after and before; `keys`, the keys file re-read (`{\"keys\": n}` or `{\"error\": ...}`; null without one)", body = Object),
         (status = 400, description = "Malformed body", body = ErrorBody),
         (status = 401, description = "Missing or wrong API key", body = ErrorBody),
         (status = 422, description = "Broken bundle, or an unknown key or wrong type in the body; the old model keeps serving", body = ErrorBody),
@@ -93,6 +93,13 @@ pub async fn reload(
     body: Body,
 ) -> Result<Json<serde_json::Value>, SeaError> {
     let body = read_body(&state.edge, body).await?;
+    // The keys file first: a broken one keeps the keys in force and is reported, and the
+    // models reload all the same.
+    let keys = match state.reload_keys() {
+        None => json!(null),
+        Some(Ok(n)) => json!({"keys": n}),
+        Some(Err(e)) => json!({"error": e}),
+    };
     let request: ReloadRequest = if body.is_empty() {
         ReloadRequest::default()
     } else {
@@ -112,6 +119,6 @@ pub async fn reload(
     // `model` and `previous`: the default model after and before (when there is one).
     let model = state.model_info("", "").ok().map(|m| id(&m));
     Ok(Json(
-        json!({"model": model, "previous": previous, "models": models}),
+        json!({"model": model, "previous": previous, "models": models, "keys": keys}),
     ))
 }

@@ -1,37 +1,262 @@
-//! Optional bearer-token access control, shared by both transports.
+//! Access control, shared by every transport that carries a key (HTTP, gRPC): named API
+//! keys with scopes, from `--api-key` (one key, every scope) and `--api-keys-file`
+//! (re-read on SIGHUP and `/admin/reload`). Keys are compared as SHA-256 digests in constant
+//! time; a caller is known by its key's name, never by the key.
 
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, RwLock};
+
+use anyhow::Context as _;
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 
 use crate::error::{Result, SeaError};
 
-/// The configured API key (or none: everything open).
-#[derive(Clone, Default)]
-pub struct ApiKey(Option<Vec<u8>>);
+/// What a key may do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Scope {
+    /// Predictions and reading model metadata (native API, OIP inference and metadata).
+    Predict,
+    /// Loading, unloading and reloading models (`/admin/reload`, OIP repository control).
+    Models,
+    /// `/metrics` under `--protect-metrics`.
+    Metrics,
+}
 
-impl ApiKey {
-    /// From the `--api-key` setting; an empty key counts as none.
-    pub fn new(key: Option<&str>) -> Self {
-        ApiKey(key.filter(|k| !k.is_empty()).map(|k| k.as_bytes().to_vec()))
+impl Scope {
+    const ALL: [Scope; 3] = [Scope::Predict, Scope::Models, Scope::Metrics];
+
+    fn name(self) -> &'static str {
+        match self {
+            Scope::Predict => "predict",
+            Scope::Models => "models",
+            Scope::Metrics => "metrics",
+        }
+    }
+}
+
+/// The name `--api-key`'s key goes by.
+pub const SHORTHAND_NAME: &str = "api-key";
+
+/// One named key: its digest and its scopes.
+#[derive(Debug)]
+struct Entry {
+    name: Arc<str>,
+    digest: [u8; 32],
+    scopes: Vec<Scope>,
+}
+
+/// The keys in force (none: everything open).
+#[derive(Debug, Default)]
+pub struct Keys(Vec<Entry>);
+
+/// `--api-keys-file`: `{"keys": [{"name", "key" | "sha256", "scopes"}]}`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct KeysFile {
+    keys: Vec<KeyEntry>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct KeyEntry {
+    name: String,
+    /// The key itself.
+    key: Option<String>,
+    /// Or its SHA-256, 64 hex digits, so the file holds no secret.
+    sha256: Option<String>,
+    scopes: Vec<Scope>,
+}
+
+fn digest(key: &[u8]) -> [u8; 32] {
+    Sha256::digest(key).into()
+}
+
+impl Keys {
+    /// From `--api-key` (every scope) and the keys file's text (`origin` names it in errors).
+    fn parse(shorthand: Option<&str>, file: Option<(&str, &Path)>) -> anyhow::Result<Keys> {
+        let mut keys = Vec::new();
+        if let Some(k) = shorthand.filter(|k| !k.is_empty()) {
+            keys.push(Entry {
+                name: SHORTHAND_NAME.into(),
+                digest: digest(k.as_bytes()),
+                scopes: Scope::ALL.to_vec(),
+            });
+        }
+        if let Some((text, origin)) = file {
+            let parsed: KeysFile = serde_json::from_str(text)
+                .with_context(|| format!("{}: not a keys file", origin.display()))?;
+            anyhow::ensure!(
+                !parsed.keys.is_empty(),
+                "{}: no keys (remove --api-keys-file to serve without authentication)",
+                origin.display()
+            );
+            for e in parsed.keys {
+                keys.push(entry(e).with_context(|| format!("{}", origin.display()))?);
+            }
+        }
+        for (i, a) in keys.iter().enumerate() {
+            for b in &keys[..i] {
+                anyhow::ensure!(a.name != b.name, "key name {:?} is used twice", a.name);
+                anyhow::ensure!(
+                    a.digest != b.digest,
+                    "keys {:?} and {:?} are the same key",
+                    b.name,
+                    a.name
+                );
+            }
+        }
+        Ok(Keys(keys))
     }
 
     /// Whether a key is required.
     pub fn is_set(&self) -> bool {
-        self.0.is_some()
+        !self.0.is_empty()
     }
 
-    /// Checks an `Authorization` header / metadata value (`Bearer <key>`) in constant time.
-    pub fn check(&self, authorization: Option<&str>) -> Result<()> {
-        let Some(want) = &self.0 else { return Ok(()) };
-        let given = authorization
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .map(str::trim);
-        match given {
-            Some(g) if bool::from(g.as_bytes().ct_eq(want)) => Ok(()),
-            Some(_) => Err(SeaError::Unauthorized("invalid API key".into())),
-            None => Err(SeaError::Unauthorized(
-                "missing API key: send `Authorization: Bearer <key>`".into(),
-            )),
+    /// Number of keys.
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// Checks an `Authorization` value (`Bearer <key>`) for `scope`: the caller's key name,
+    /// or none when no key is configured. Every key's digest is compared, in constant time.
+    pub fn check(&self, authorization: Option<&str>, scope: Scope) -> Result<Option<Arc<str>>> {
+        if self.0.is_empty() {
+            return Ok(None);
         }
+        let Some(given) = authorization
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .map(str::trim)
+        else {
+            return Err(SeaError::Unauthorized(
+                "missing API key: send `Authorization: Bearer <key>`".into(),
+            ));
+        };
+        let given = digest(given.as_bytes());
+        let mut found = None;
+        for e in &self.0 {
+            if bool::from(e.digest.ct_eq(&given)) {
+                found = Some(e);
+            }
+        }
+        let Some(e) = found else {
+            return Err(SeaError::Unauthorized("invalid API key".into()));
+        };
+        if !e.scopes.contains(&scope) {
+            return Err(SeaError::Forbidden(format!(
+                "key {:?} lacks the {:?} scope",
+                e.name,
+                scope.name()
+            )));
+        }
+        Ok(Some(e.name.clone()))
+    }
+}
+
+fn entry(e: KeyEntry) -> anyhow::Result<Entry> {
+    let name = e.name;
+    anyhow::ensure!(
+        (1..=64).contains(&name.len())
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b"-_.@".contains(&b)),
+        "key name {name:?}: 1 to 64 of A-Z a-z 0-9 - _ . @"
+    );
+    anyhow::ensure!(!e.scopes.is_empty(), "key {name:?}: no scopes");
+    let digest = match (e.key, e.sha256) {
+        (Some(k), None) if !k.trim().is_empty() => digest(k.trim().as_bytes()),
+        (None, Some(h)) => parse_hex(&h).with_context(|| format!("key {name:?}: sha256"))?,
+        _ => anyhow::bail!("key {name:?}: give exactly one of \"key\" and \"sha256\""),
+    };
+    Ok(Entry {
+        name: name.into(),
+        digest,
+        scopes: e.scopes,
+    })
+}
+
+fn parse_hex(h: &str) -> anyhow::Result<[u8; 32]> {
+    let h = h.trim();
+    anyhow::ensure!(
+        h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit()),
+        "64 hex digits expected"
+    );
+    let mut out = [0u8; 32];
+    for (i, byte) in out.iter_mut().enumerate() {
+        *byte = u8::from_str_radix(&h[2 * i..2 * i + 2], 16)?;
+    }
+    Ok(out)
+}
+
+/// The keys in force and where they come from, swapped whole on reload.
+#[derive(Debug, Default)]
+pub struct KeyRing {
+    shorthand: Option<String>,
+    file: Option<PathBuf>,
+    current: RwLock<Arc<Keys>>,
+}
+
+impl KeyRing {
+    /// Reads the keys; an unreadable or invalid file stops start-up.
+    pub fn load(shorthand: Option<&str>, file: Option<&Path>) -> anyhow::Result<KeyRing> {
+        let ring = KeyRing {
+            shorthand: shorthand.map(str::to_string),
+            file: file.map(Path::to_path_buf),
+            current: RwLock::default(),
+        };
+        ring.reload()?;
+        Ok(ring)
+    }
+
+    /// Re-reads the keys file; on any error the keys in force stay. Returns how many keys
+    /// are in force.
+    pub fn reload(&self) -> anyhow::Result<usize> {
+        let text = match &self.file {
+            Some(f) => Some(
+                std::fs::read_to_string(f)
+                    .with_context(|| format!("cannot read the keys file {}", f.display()))?,
+            ),
+            None => None,
+        };
+        let origin = self.file.as_deref().unwrap_or(Path::new(""));
+        let keys = Keys::parse(
+            self.shorthand.as_deref(),
+            text.as_deref().map(|t| (t, origin)),
+        )?;
+        let n = keys.len();
+        *self.current.write().unwrap_or_else(|p| p.into_inner()) = Arc::new(keys);
+        Ok(n)
+    }
+
+    /// Whether keys come from a file (so a reload re-reads something).
+    pub fn has_file(&self) -> bool {
+        self.file.is_some()
+    }
+
+    /// The keys in force now.
+    pub fn current(&self) -> Arc<Keys> {
+        self.current
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// [`Keys::check`] against the keys in force; the caller's name is recorded on the
+    /// current request (access log, span).
+    pub fn check(&self, authorization: Option<&str>, scope: Scope) -> Result<()> {
+        let name = self.current().check(authorization, scope)?;
+        if let Some(name) = name {
+            crate::telemetry::request::record_caller(name);
+        }
+        Ok(())
     }
 }
 
@@ -39,15 +264,108 @@ impl ApiKey {
 mod tests {
     use super::*;
 
+    fn keys(file: &str) -> anyhow::Result<Keys> {
+        Keys::parse(None, Some((file, Path::new("keys.json"))))
+    }
+
     #[test]
     fn bearer_token_checks() {
-        let open = ApiKey::new(None);
-        assert!(open.check(None).is_ok());
-        let k = ApiKey::new(Some("s3cret"));
-        assert!(k.check(Some("Bearer s3cret")).is_ok());
-        assert!(k.check(Some("Bearer s3cre")).is_err());
-        assert!(k.check(Some("Bearer s3cret2")).is_err());
-        assert!(k.check(Some("s3cret")).is_err());
-        assert!(k.check(None).is_err());
+        let open = Keys::default();
+        assert!(open.check(None, Scope::Models).unwrap().is_none());
+        let k = Keys::parse(Some("s3cret"), None).unwrap();
+        for scope in Scope::ALL {
+            let name = k.check(Some("Bearer s3cret"), scope).unwrap();
+            assert_eq!(name.as_deref(), Some(SHORTHAND_NAME));
+        }
+        for bad in [
+            Some("Bearer s3cre"),
+            Some("Bearer s3cret2"),
+            Some("s3cret"),
+            None,
+        ] {
+            let e = k.check(bad, Scope::Predict).unwrap_err();
+            assert_eq!(e.code(), "unauthorized", "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn scopes_are_per_key_and_hashed_keys_match_their_key() {
+        let robot_hash: String = digest(b"robot-secret")
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        let k = keys(&format!(
+            r#"{{"keys": [
+                {{"name": "robot-1", "sha256": "{robot_hash}", "scopes": ["predict"]}},
+                {{"name": "ops", "key": "ops-secret", "scopes": ["models", "metrics"]}}]}}"#
+        ))
+        .unwrap();
+        let name = k
+            .check(Some("Bearer robot-secret"), Scope::Predict)
+            .unwrap();
+        assert_eq!(name.as_deref(), Some("robot-1"));
+        let e = k
+            .check(Some("Bearer robot-secret"), Scope::Models)
+            .unwrap_err();
+        assert_eq!(e.code(), "forbidden");
+        assert!(e.to_string().contains("robot-1") && e.to_string().contains("models"));
+        assert!(!e.to_string().contains("robot-secret"), "{e}");
+        assert!(k.check(Some("Bearer ops-secret"), Scope::Metrics).is_ok());
+        let e = k
+            .check(Some("Bearer ops-secret"), Scope::Predict)
+            .unwrap_err();
+        assert_eq!(e.code(), "forbidden");
+        let e = k.check(Some("Bearer nobody"), Scope::Predict).unwrap_err();
+        assert_eq!(e.code(), "unauthorized");
+    }
+
+    #[test]
+    fn bad_files_are_refused_by_what_is_wrong() {
+        for (file, says) in [
+            ("{", "not a keys file"),
+            (r#"{"keys": []}"#, "no keys"),
+            (
+                r#"{"keys": [{"name": "a", "key": "k", "scopes": ["root"]}]}"#,
+                "not a keys file",
+            ),
+            (
+                r#"{"keys": [{"name": "a", "key": "k", "scopes": []}]}"#,
+                "no scopes",
+            ),
+            (
+                r#"{"keys": [{"name": "a b", "key": "k", "scopes": ["predict"]}]}"#,
+                "key name",
+            ),
+            (
+                r#"{"keys": [{"name": "a", "scopes": ["predict"]}]}"#,
+                "exactly one",
+            ),
+            (
+                r#"{"keys": [{"name": "a", "key": "k", "sha256": "00", "scopes": ["predict"]}]}"#,
+                "exactly one",
+            ),
+            (
+                r#"{"keys": [{"name": "a", "sha256": "xyz", "scopes": ["predict"]}]}"#,
+                "64 hex",
+            ),
+            (
+                r#"{"keys": [{"name": "a", "key": "k", "scopes": ["predict"]},
+                             {"name": "a", "key": "j", "scopes": ["predict"]}]}"#,
+                "used twice",
+            ),
+            (
+                r#"{"keys": [{"name": "a", "key": "k", "scopes": ["predict"]},
+                             {"name": "b", "key": "k", "scopes": ["models"]}]}"#,
+                "same key",
+            ),
+            (
+                r#"{"keys": [{"name": "a", "key": "k", "scopes": ["predict"], "limit": 3}]}"#,
+                "not a keys file",
+            ),
+        ] {
+            let e = format!("{:#}", keys(file).unwrap_err());
+            assert!(e.contains(says), "{file}: {e}");
+            assert!(e.contains("keys.json") || e.contains("used twice") || e.contains("same key"));
+        }
     }
 }

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use super::auth::ApiKey;
+use super::auth::KeyRing;
 use crate::engine::{Engine, ModelInfo};
 use crate::error::{Result, SeaError};
 use crate::repository::{Repository, RepositorySettings};
@@ -20,9 +20,9 @@ pub struct EdgeConfig {
     pub max_body_bytes: usize,
     /// Time an HTTP body has to arrive.
     pub body_read_timeout: Duration,
-    /// Bearer token for predict, model and admin routes.
-    pub api_key: ApiKey,
-    /// Whether /metrics needs the key too.
+    /// The API keys and their scopes (none: everything open).
+    pub keys: Arc<KeyRing>,
+    /// Whether /metrics needs a key too.
     pub protect_metrics: bool,
     /// CORS origins (empty: CORS off).
     pub cors_origins: Vec<String>,
@@ -89,6 +89,21 @@ impl AppState {
         let r = self.models.reload(name, dir).await;
         self.changed();
         r
+    }
+
+    /// Re-reads the keys file (SIGHUP, `/admin/reload`), logged either way: on an error the
+    /// keys in force stay. `None` when no keys file is configured.
+    pub fn reload_keys(&self) -> Option<Result<usize, String>> {
+        let keys = &self.edge.keys;
+        if !keys.has_file() {
+            return None;
+        }
+        let r = keys.reload().map_err(|e| format!("{e:#}"));
+        match &r {
+            Ok(n) => tracing::info!(keys = n, "keys file re-read"),
+            Err(e) => tracing::error!(error = %e, "keys file refused; the keys in force stay"),
+        }
+        Some(r)
     }
 
     /// Recomputes readiness (`sea_ready`, gRPC health) after the models changed.

@@ -17,7 +17,7 @@ use image::metadata::Orientation;
 use crate::error::{Result, SeaError};
 use serde::{Deserialize, Serialize};
 
-pub use raw::{PixelFormat, RawImage, raw_to_rgb};
+pub use raw::{PIXEL_FORMATS, PixelFormat, RawImage, raw_to_rgb};
 
 /// How an image becomes the model's input tensor (the manifest's `preprocess`).
 #[derive(Debug, Clone, Serialize, Deserialize)]

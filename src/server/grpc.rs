@@ -1,5 +1,5 @@
-//! The gRPC server: tonic's builder with the model services behind the API key, health for
-//! every service, reflection (`v1` and `v1alpha`, for older tools), and the observing layer
+//! The gRPC server: tonic's builder with the model services behind the keys (each method's
+//! scope), health for every service, reflection (`v1` and `v1alpha`, for older tools), and the observing layer
 //! (request id, trace span, metrics keyed by method, access log).
 
 use std::future::Future;
@@ -10,14 +10,14 @@ use std::time::{Duration, Instant};
 
 use http_body::{Body, Frame};
 use tokio_util::sync::CancellationToken;
-use tonic::service::interceptor::InterceptedService;
 use tonic::transport::server::TcpConnectInfo;
 use tonic_health::server::HealthReporter;
 use tower::{Layer, Service};
 use tracing::Instrument as _;
 
 use super::listener::Conn;
-use crate::api::edge::grpc::require_key;
+use crate::api::auth::KeyRing;
+use crate::api::edge::grpc::{scope_of, status_of};
 use crate::api::edge::held::{self, HeldBody};
 use crate::api::native::grpc::{AffordanceService, pb};
 use crate::api::oip::grpc::{InferenceService, pb as oip_pb};
@@ -80,8 +80,6 @@ pub async fn serve(
 )> {
     let (health, health_service) = tonic_health::server::health_reporter();
     set_health(&health, false).await;
-    // Health and reflection stay open for probes and tooling; the model services need the key.
-    let key = require_key(state.edge.api_key.clone());
     let max = cfg.max_message_bytes;
     let native = pb::affordance_server::AffordanceServer::new(AffordanceService::new(
         state.clone(),
@@ -103,15 +101,81 @@ pub async fn serve(
             metrics: state.metrics.clone(),
             access_log: state.edge.access_log,
         })
+        // Inside the observing layer, so a refusal is counted and logged with the request.
+        .layer(KeysLayer {
+            keys: state.edge.keys.clone(),
+        })
         .add_service(health_service)
         .add_service(reflection().build_v1()?)
         .add_service(reflection().build_v1alpha()?)
-        .add_service(InterceptedService::new(native, key.clone()))
-        .add_service(InterceptedService::new(oip, key));
+        .add_service(native)
+        .add_service(oip);
     Ok((
         health,
         router.serve_with_incoming_shutdown(incoming, stop.cancelled_owned()),
     ))
+}
+
+/// Every call's key, checked for the scope its method needs ([`scope_of`]: health and
+/// reflection stay open); a refusal is answered here, in gRPC's shape.
+#[derive(Clone)]
+struct KeysLayer {
+    keys: Arc<KeyRing>,
+}
+
+impl<S> Layer<S> for KeysLayer {
+    type Service = KeysService<S>;
+
+    fn layer(&self, inner: S) -> Self::Service {
+        KeysService {
+            inner,
+            keys: self.keys.clone(),
+        }
+    }
+}
+
+#[derive(Clone)]
+struct KeysService<S> {
+    inner: S,
+    keys: Arc<KeyRing>,
+}
+
+impl<S, B, R> Service<axum::http::Request<B>> for KeysService<S>
+where
+    S: Service<axum::http::Request<B>, Response = axum::http::Response<R>> + Clone + Send + 'static,
+    S::Future: Send + 'static,
+    B: Send + 'static,
+    R: Default,
+{
+    type Response = axum::http::Response<R>;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, S::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: axum::http::Request<B>) -> Self::Future {
+        let scope = scope_of(req.uri().path());
+        let authorization = req
+            .headers()
+            .get(axum::http::header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_owned);
+        let keys = self.keys.clone();
+        // The service driven ready is the one to call (tower's clone-and-swap).
+        let fresh = self.inner.clone();
+        let mut inner = std::mem::replace(&mut self.inner, fresh);
+        // Checked in the future, which runs inside the request's scope and span.
+        Box::pin(async move {
+            if let Some(scope) = scope
+                && let Err(e) = keys.check(authorization.as_deref(), scope)
+            {
+                return Ok(status_of(e).into_http());
+            }
+            inner.call(req).await
+        })
+    }
 }
 
 /// The metric label of a gRPC path (`/sea.v1.Affordance/Predict` → `grpc:Predict`).
@@ -190,6 +254,7 @@ where
             rpc.system = "grpc",
             rpc.method = %route,
             request_id = %scope.id,
+            caller = tracing::field::Empty,
             rpc.grpc.status = tracing::field::Empty,
             model = tracing::field::Empty,
             image.width = tracing::field::Empty,

@@ -16,6 +16,7 @@ use axum::{Json, Router};
 use tower_http::cors::{AllowOrigin, Any, CorsLayer};
 use tracing::Instrument as _;
 
+use crate::api::auth::Scope;
 use crate::api::edge::held;
 use crate::api::edge::http::DEADLINE_HEADER;
 use crate::api::native::openapi;
@@ -36,12 +37,14 @@ pub enum Surface {
     Admin,
 }
 
-/// The router over shared state: predict, model and admin routes behind the optional API
-/// key; /healthz, /readyz (and /metrics unless protected) open for probes; optional CORS.
+/// The router over shared state: predict and model routes behind a key with the `predict`
+/// scope, admin and repository control behind `models`, /metrics behind `metrics` when
+/// protected; /healthz, /readyz (and /metrics unless protected) open for probes; optional
+/// CORS. Without keys everything is open.
 pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
-    let mut protected = Router::new();
+    let mut predict = Router::new();
     if surface != Surface::Admin {
-        protected = protected
+        predict = predict
             .route("/v1/affordance", post(native::http::affordance))
             .route("/v1/model", get(native::http::model_info))
             .route("/v1/models", get(native::http::list_models))
@@ -74,8 +77,9 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
             )
             .merge(oip::rest::protected_routes());
     }
+    let mut models = Router::new();
     if surface != Surface::Public {
-        protected = protected
+        models = models
             .route("/admin/reload", post(admin::reload))
             .merge(oip::rest::repository_routes());
     }
@@ -89,14 +93,23 @@ pub fn router(state: Arc<AppState>, surface: Surface) -> Router {
     if state.edge.ui && surface != Surface::Admin {
         open = open.merge(ui::routes());
     }
+    let mut metrics = Router::new();
     if state.edge.protect_metrics {
-        protected = protected.route("/metrics", get(admin::metrics));
+        metrics = metrics.route("/metrics", get(admin::metrics));
     } else {
         open = open.route("/metrics", get(admin::metrics));
     }
-    let protected =
-        protected.route_layer(middleware::from_fn_with_state(state.clone(), require_key));
-    let app = protected
+    // (axum refuses a route layer on a router without routes: this surface may have none.)
+    let needs = |routes: Router<Arc<AppState>>, scope: Scope| match routes.has_routes() {
+        true => routes.route_layer(middleware::from_fn_with_state(
+            (state.clone(), scope),
+            require_key,
+        )),
+        false => routes,
+    };
+    let app = needs(predict, Scope::Predict)
+        .merge(needs(models, Scope::Models))
+        .merge(needs(metrics, Scope::Metrics))
         .merge(open)
         // A route layer: only matched routes are counted (no label per unknown path).
         .route_layer(middleware::from_fn_with_state(state.clone(), observe))
@@ -134,6 +147,7 @@ async fn observe(State(state): State<Arc<AppState>>, req: Request, next: Next) -
         http.request.method = %req.method(),
         http.route = %route,
         request_id = %scope.id,
+        caller = tracing::field::Empty,
         http.response.status_code = tracing::field::Empty,
         model = tracing::field::Empty,
         image.width = tracing::field::Empty,
@@ -187,12 +201,16 @@ async fn close_when_draining(State(state): State<Arc<AppState>>, mut resp: Respo
     resp
 }
 
-async fn require_key(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+async fn require_key(
+    State((state, scope)): State<(Arc<AppState>, Scope)>,
+    req: Request,
+    next: Next,
+) -> Response {
     let auth = req
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok());
-    match state.edge.api_key.check(auth) {
+    match state.edge.keys.check(auth, scope) {
         Ok(()) => next.run(req).await,
         // Each surface answers in its own error shape.
         Err(e) if req.uri().path().starts_with("/v2/") => oip::rest::OipError(e).into_response(),

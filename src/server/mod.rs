@@ -49,7 +49,7 @@ impl Server {
         let metrics = Arc::new(Metrics::new());
         let state = Arc::new(AppState::new(
             metrics.clone(),
-            args.edge(),
+            args.edge()?,
             args.repository(),
         ));
         let tls = match (&args.tls_cert, &args.tls_key) {
@@ -210,9 +210,9 @@ async fn ros2_transport(
     state: &Arc<AppState>,
     stop: &CancellationToken,
 ) -> anyhow::Result<Transport> {
-    if state.edge.api_key.is_set() {
+    if state.edge.keys.current().is_set() {
         tracing::warn!(
-            "--api-key does not cover the ROS 2 transport: secure Zenoh itself (docs/ros2.md)"
+            "API keys do not cover the ROS 2 transport: secure Zenoh itself (docs/ros2.md)"
         );
     }
     let serve = crate::api::ros2::start(settings, state.clone(), stop.clone()).await?;

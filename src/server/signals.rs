@@ -65,9 +65,11 @@ impl Signals {
     }
 }
 
-/// SIGHUP: reloads every model from disk, or refuses while the start-up models are still
-/// loading (that load reads them from disk anyway); either way it is logged.
+/// SIGHUP: re-reads the keys file, then reloads every model from disk, or refuses while the
+/// start-up models are still loading (that load reads them from disk anyway); either way it
+/// is logged.
 pub async fn reload(state: &AppState) {
+    state.reload_keys();
     if !state.is_started() {
         tracing::warn!(
             "SIGHUP before the start-up models are loaded: refused (the load in progress reads them from disk)"

@@ -38,6 +38,8 @@ pub struct RequestScope {
     /// here (not from when its handler got to it).
     pub arrived: Instant,
     served: Mutex<Served>,
+    /// The caller's key name, once its key was checked.
+    caller: std::sync::OnceLock<Arc<str>>,
 }
 
 impl RequestScope {
@@ -52,6 +54,7 @@ impl RequestScope {
             id,
             arrived: Instant::now(),
             served: Mutex::new(Served::default()),
+            caller: std::sync::OnceLock::new(),
         })
     }
 
@@ -82,6 +85,13 @@ pub fn arrived() -> Instant {
     CURRENT
         .try_with(|s| s.arrived)
         .unwrap_or_else(|_| Instant::now())
+}
+
+/// Records the caller's key name on the current request and its span (`caller`); the key
+/// itself is never recorded.
+pub fn record_caller(name: Arc<str>) {
+    tracing::Span::current().record("caller", &*name);
+    let _ = CURRENT.try_with(|s| s.caller.set(name));
 }
 
 /// Records one image answered by the engine for the current request (no-op outside one).
@@ -151,6 +161,7 @@ fn log_access(scope: &RequestScope, a: &Access<'_>) {
         bytes_in = a.bytes_in,
         bytes_out = a.bytes_out,
         client = a.client.map(|c| c.to_string()),
+        caller = scope.caller.get().map(|c| &**c),
         model = served.model,
         "request"
     );

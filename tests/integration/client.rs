@@ -47,6 +47,8 @@ fn raw(rgb: &RgbImage, format: PixelFormat) -> RawImage {
                 PixelFormat::Rgba8 => data.extend([r, g, b, 255]),
                 PixelFormat::Bgra8 => data.extend([b, g, r, 255]),
                 PixelFormat::Mono8 => data.push(r),
+                // Lossy (chroma shared by two pixels): not among the formats compared here.
+                PixelFormat::Yuv422 | PixelFormat::Yuv422Yuy2 => unreachable!("{format:?}"),
             }
         }
         data.extend([0xAB; 5]);

@@ -19,6 +19,7 @@ mod http_api;
 mod instances;
 mod intents;
 mod jpeg_decode;
+mod keys;
 mod memory_budget;
 mod observability;
 mod oip;

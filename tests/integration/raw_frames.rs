@@ -1,6 +1,6 @@
 //! Raw camera frames in: the same pixels as a PNG and as a raw buffer (rgb8, bgr8, rgba8
 //! with row padding, mono8) give identical predictions over HTTP, gRPC and OIP; sizes are
-//! checked exactly.
+//! checked exactly; YUV 4:2:2 is taken over gRPC.
 
 use crate::common;
 
@@ -100,7 +100,7 @@ async fn raw_frames_answer_exactly_as_the_same_pixels_in_a_png() {
             format!("pixel_format=rgb8&width={w}&height={h}&row_stride=3"),
             rgb.clone(),
             400,
-            "below width × channels",
+            "below width × bytes per pixel",
         ),
         (
             format!("pixel_format=yuv&width={w}&height={h}"),
@@ -186,6 +186,35 @@ async fn raw_frames_answer_exactly_as_the_same_pixels_in_a_png() {
         "{}",
         e.message()
     );
+    // Packed YUV 4:2:2 reaches the one conversion every transport shares (its pixels are
+    // checked in `imaging::raw`, and against ROS 2 and HTTP in test_ros2.py).
+    for (format, width, ok) in [
+        (pb::PixelFormat::Yuv422, 4, true),
+        (pb::PixelFormat::Yuv422Yuy2, 4, true),
+        (pb::PixelFormat::Yuv422, 3, false),
+    ] {
+        let frame = pb::RawImage {
+            width,
+            height: 4,
+            pixel_format: format as i32,
+            row_stride: 0,
+            data: vec![128; 2 * width as usize * 4],
+        };
+        let r = g
+            .predict(pb::PredictRequest {
+                raw: Some(frame),
+                ..Default::default()
+            })
+            .await;
+        match (ok, r) {
+            (true, Ok(r)) => assert!(!r.into_inner().predictions.is_empty()),
+            (false, Err(e)) => {
+                assert_eq!(e.code(), tonic::Code::InvalidArgument);
+                assert!(e.message().contains("even"), "{}", e.message());
+            }
+            (_, r) => panic!("{format:?} width {width}: {r:?}"),
+        }
+    }
 
     // OIP: UINT8 [B, H, W, C], binary and JSON data.
     let oip = format!("{base}/v2/models/sea-tiny/infer");

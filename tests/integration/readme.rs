@@ -37,6 +37,7 @@ fn every_error() -> Vec<SeaError> {
         SeaError::Superseded,
         SeaError::ReadTimeout(s()),
         SeaError::Unauthorized(s()),
+        SeaError::Forbidden(s()),
         SeaError::NotFound(s()),
         SeaError::ModelControl(s()),
         SeaError::Bundle(s()),
@@ -64,6 +65,7 @@ fn every_error() -> Vec<SeaError> {
             | SeaError::Superseded
             | SeaError::ReadTimeout(_)
             | SeaError::Unauthorized(_)
+            | SeaError::Forbidden(_)
             | SeaError::NotFound(_)
             | SeaError::ModelControl(_)
             | SeaError::Bundle(_)

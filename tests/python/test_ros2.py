@@ -59,6 +59,27 @@ def rgb8(pixels: np.ndarray, h) -> bytes:
     return bytes(TS.serialize_cdr(msg, "sensor_msgs/msg/Image"))
 
 
+def yuv422(pixels: np.ndarray, order: str) -> bytes:
+    """Packed 4:2:2 of an RGB picture (even width) in BT.601 limited range, from the standard's
+    formula (chroma averaged over each pixel pair); `order` "UYVY" (ROS yuv422) or "YUYV"."""
+    rgb = pixels.astype(np.float64) / 255.0
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    y = 16 + 65.481 * r + 128.553 * g + 24.966 * b
+    u = 128 - 37.797 * r - 74.203 * g + 112.0 * b
+    v = 128 + 112.0 * r - 93.786 * g - 18.214 * b
+    pair = lambda c: (c[:, 0::2] + c[:, 1::2]) / 2  # noqa: E731
+    planes = {"Y0": y[:, 0::2], "Y1": y[:, 1::2], "U": pair(u), "V": pair(v)}
+    names = ["U", "Y0", "V", "Y1"] if order == "UYVY" else ["Y0", "U", "Y1", "V"]
+    out = np.stack([planes[n] for n in names], axis=-1)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8).tobytes()
+
+
+def image_msg(encoding: str, width: int, height: int, step: int, data: bytes, h) -> bytes:
+    msg = T["sensor_msgs/msg/Image"](header=h, height=height, width=width, encoding=encoding,
+                                     is_bigendian=0, step=step, data=np.frombuffer(data, dtype=np.uint8))
+    return bytes(TS.serialize_cdr(msg, "sensor_msgs/msg/Image"))
+
+
 def compressed(data: bytes, h) -> bytes:
     msg = T["sensor_msgs/msg/CompressedImage"](header=h, format="jpeg",
                                                data=np.frombuffer(data, dtype=np.uint8))
@@ -205,6 +226,35 @@ def test_frames_are_answered_as_http_answers_the_same_pixels_with_the_header_cop
     assert np.array_equal(np.asarray(h.data, dtype=np.uint8).reshape(h.height, h.width), np.asarray(http_map))
 
 
+def test_yuv422_frames_in_both_byte_orders_are_answered_as_http_answers_the_same_frame(ros_server, robot):
+    robot.listen("/camera/image_raw/affordances")
+    before = len(robot.answers)
+    raw = robot.publisher("/camera/image_raw", "sensor_msgs/msg/Image", IMAGE_HASH)
+    wait_for(lambda: raw.matching_status.matching, "sea-serve's camera subscription matching")
+    pixels = np.asarray(PILImage.open(PHOTO).convert("RGB"))
+    height, width, _ = pixels.shape
+    assert width % 2 == 0
+    frames = {"yuv422": yuv422(pixels, "UYVY"), "yuv422_yuy2": yuv422(pixels, "YUYV")}
+    for n, (encoding, data) in enumerate(frames.items()):
+        robot.put(raw, image_msg(encoding, width, height, 2 * width, data, header(300 + n, 0)))
+        answers = robot.wait_answers(before + n + 1, f"the answer to a {encoding} frame")
+        msg = answers[before + n][0]
+        assert msg.header.stamp.sec == 300 + n
+        req = urllib.request.Request(
+            f"http://{ros_server.http}/v1/affordance?top_k=3&pixel_format={encoding}&width={width}&height={height}",
+            data=data, headers={"Content-Type": "application/octet-stream"})
+        same_answer(msg, json.load(urllib.request.urlopen(req, timeout=TIMEOUT)))
+    # Both byte orders carry the same samples, so they are read as the same picture, and it is
+    # the photograph's: the same top intention as its RGB pixels, scores within rounding.
+    [uyvy, yuyv] = [m for m, _ in robot.answers[before:before + 2]]
+    assert [(i.caption, i.score) for i in uyvy.intentions] == [(i.caption, i.score) for i in yuyv.intentions]
+    png = io.BytesIO()
+    PILImage.fromarray(pixels).save(png, format="PNG")
+    rgb = http_answer(ros_server, png.getvalue(), "image/png")["predictions"][0]
+    assert uyvy.intentions[0].caption == rgb["caption"]
+    assert abs(uyvy.intentions[0].score - rgb["score"]) < 0.02, (uyvy.intentions[0].score, rgb["score"])
+
+
 def test_compressed_frames_are_answered_as_http_answers_the_same_jpeg(ros_server, robot):
     robot.listen("/camera/jpeg_answers")
     before = len(robot.answers)
@@ -314,6 +364,8 @@ def test_the_query_service_answers_intent_queries(ros_server, robot):
     (lambda good: rgb8_with(width=3, height=2, step=7, data=bytes(18)), "undecodable_image", "row_stride"),
     (lambda good: rgb8_with(width=3, height=2, step=9, data=bytes(18), encoding="bayer_rggb8"), "invalid_options", "Bayer"),
     (lambda good: rgb8_with(width=3, height=2, step=6, data=bytes(12), encoding="mono16"), "invalid_options", "8-bit"),
+    (lambda good: rgb8_with(width=3, height=2, step=6, data=bytes(12), encoding="yuv422"), "undecodable_image", "even"),
+    (lambda good: rgb8_with(width=4, height=2, step=4, data=bytes(12), encoding="nv12"), "invalid_options", "4:2:2"),
     (lambda good: rgb8_with(width=100_000, height=1, step=300_000, data=bytes(300_000)), "too_large", ""),
 ])
 def test_bad_frames_are_refused_by_name_and_the_node_keeps_serving(ros_server, robot, make, code, says):

@@ -47,6 +47,7 @@ _PIL_FORMAT = {"RGB": "rgb8", "L": "mono8", "RGBA": "rgba8"}
 _PIXEL_PB = {
     "rgb8": pb.PIXEL_FORMAT_RGB8, "bgr8": pb.PIXEL_FORMAT_BGR8, "rgba8": pb.PIXEL_FORMAT_RGBA8,
     "bgra8": pb.PIXEL_FORMAT_BGRA8, "mono8": pb.PIXEL_FORMAT_MONO8,
+    "yuv422": pb.PIXEL_FORMAT_YUV422, "yuv422_yuy2": pb.PIXEL_FORMAT_YUV422_YUY2,
 }
 _HEATMAP_PB = {"png": pb.HEATMAP_ENCODING_PNG, "raw": pb.HEATMAP_ENCODING_RAW_F32,
                "u8": pb.HEATMAP_ENCODING_U8, "none": pb.HEATMAP_ENCODING_NONE}
@@ -64,7 +65,7 @@ _CODE_STATUS = {
     "overloaded": "UNAVAILABLE", "over_budget": "UNAVAILABLE", "not_ready": "UNAVAILABLE",
     "deadline_exceeded": "DEADLINE_EXCEEDED", "stale": "DEADLINE_EXCEEDED",
     "request_timeout": "DEADLINE_EXCEEDED", "superseded": "ABORTED", "not_found": "NOT_FOUND",
-    "unauthorized": "UNAUTHENTICATED", "internal": "INTERNAL", "inference_failed": "INTERNAL",
+    "unauthorized": "UNAUTHENTICATED", "forbidden": "PERMISSION_DENIED", "internal": "INTERNAL", "inference_failed": "INTERNAL",
     "runtime_unavailable": "INTERNAL",
 }
 

@@ -16,7 +16,7 @@ if TYPE_CHECKING:
 
     from ._errors import SeaError
 
-PixelFormat = Literal["rgb8", "bgr8", "rgba8", "bgra8", "mono8"]
+PixelFormat = Literal["rgb8", "bgr8", "rgba8", "bgra8", "mono8", "yuv422", "yuv422_yuy2"]
 HeatmapEncoding = Literal["png", "raw", "u8", "none"]
 
 

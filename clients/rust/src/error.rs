@@ -157,6 +157,7 @@ codes! {
     NotFound = "not_found" => NotFound,
     ModelControlDisabled = "model_control_disabled" => FailedPrecondition,
     Unauthorized = "unauthorized" => Unauthenticated,
+    Forbidden = "forbidden" => PermissionDenied,
     BadBundle = "bad_bundle" => FailedPrecondition,
     RuntimeUnavailable = "runtime_unavailable" => Internal,
     InferenceFailed = "inference_failed" => Internal,

@@ -83,6 +83,10 @@ pub enum PixelFormat {
     Rgba8,
     Bgra8,
     Mono8,
+    /// Packed YUV 4:2:2, U Y V Y (ROS `yuv422`); BT.601 limited range, even width.
+    Yuv422,
+    /// Packed YUV 4:2:2, Y U Y V (ROS `yuv422_yuy2`).
+    Yuv422Yuy2,
 }
 
 impl PixelFormat {
@@ -92,6 +96,7 @@ impl PixelFormat {
             PixelFormat::Rgb8 | PixelFormat::Bgr8 => 3,
             PixelFormat::Rgba8 | PixelFormat::Bgra8 => 4,
             PixelFormat::Mono8 => 1,
+            PixelFormat::Yuv422 | PixelFormat::Yuv422Yuy2 => 2,
         }
     }
 
@@ -102,6 +107,8 @@ impl PixelFormat {
             PixelFormat::Rgba8 => pb::PixelFormat::Rgba8,
             PixelFormat::Bgra8 => pb::PixelFormat::Bgra8,
             PixelFormat::Mono8 => pb::PixelFormat::Mono8,
+            PixelFormat::Yuv422 => pb::PixelFormat::Yuv422,
+            PixelFormat::Yuv422Yuy2 => pb::PixelFormat::Yuv422Yuy2,
         }
     }
 }

@@ -1,13 +1,13 @@
 //! The gRPC edge shared by every gRPC service (native `sea.v1`, OIP): the one gRPC mapping
 //! of [`SeaError`] ([`status_of`]), the client's time budget from `grpc-timeout`
-//! ([`client_budget`]), and the API key check.
+//! ([`client_budget`]), and the scope each method needs ([`scope_of`]).
 
 use std::time::Duration;
 
 use tonic::metadata::{MetadataMap, MetadataValue};
 use tonic::{Code, Status};
 
-use crate::api::auth::ApiKey;
+use crate::api::auth::Scope;
 use crate::error::SeaError;
 
 /// The gRPC status of each error, with its machine code in `sea-error-code` metadata and,
@@ -45,6 +45,7 @@ fn code_of(e: &SeaError) -> Code {
         SeaError::NotFound(_) => Code::NotFound,
         SeaError::ModelControl(_) => Code::FailedPrecondition,
         SeaError::Unauthorized(_) => Code::Unauthenticated,
+        SeaError::Forbidden(_) => Code::PermissionDenied,
         SeaError::Bundle(_) => Code::FailedPrecondition,
         SeaError::Runtime(_) | SeaError::InferenceFailed(_) | SeaError::Internal(_) => {
             Code::Internal
@@ -83,16 +84,24 @@ pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
     })
 }
 
-/// The interceptor of the model services: the `authorization` metadata must carry the key.
-pub fn require_key(
-    key: ApiKey,
-) -> impl Fn(tonic::Request<()>) -> Result<tonic::Request<()>, Status> + Clone {
-    move |req| {
-        let auth = req
-            .metadata()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok());
-        key.check(auth).map(|()| req).map_err(status_of)
+/// The scope a gRPC method (`/package.Service/Method`) needs; none for health and
+/// reflection, which stay open for probes and tools.
+pub fn scope_of(path: &str) -> Option<Scope> {
+    let mut parts = path.trim_start_matches('/').splitn(2, '/');
+    match (
+        parts.next().unwrap_or_default(),
+        parts.next().unwrap_or_default(),
+    ) {
+        (
+            "grpc.health.v1.Health"
+            | "grpc.reflection.v1.ServerReflection"
+            | "grpc.reflection.v1alpha.ServerReflection",
+            _,
+        ) => None,
+        ("inference.GRPCInferenceService", method) if method.starts_with("Repository") => {
+            Some(Scope::Models)
+        }
+        _ => Some(Scope::Predict),
     }
 }
 
@@ -107,5 +116,26 @@ mod tests {
         assert_eq!(parse_grpc_timeout("5u"), Some(Duration::from_micros(5)));
         assert_eq!(parse_grpc_timeout("x"), None);
         assert_eq!(parse_grpc_timeout(""), None);
+    }
+
+    #[test]
+    fn methods_need_their_scope() {
+        let oip = "/inference.GRPCInferenceService";
+        assert_eq!(scope_of("/sea.v1.Affordance/Predict"), Some(Scope::Predict));
+        assert_eq!(scope_of(&format!("{oip}/ModelInfer")), Some(Scope::Predict));
+        assert_eq!(
+            scope_of(&format!("{oip}/RepositoryModelLoad")),
+            Some(Scope::Models)
+        );
+        assert_eq!(
+            scope_of(&format!("{oip}/RepositoryIndex")),
+            Some(Scope::Models)
+        );
+        assert_eq!(scope_of("/grpc.health.v1.Health/Watch"), None);
+        assert_eq!(
+            scope_of("/grpc.reflection.v1.ServerReflection/ServerReflectionInfo"),
+            None
+        );
+        assert_eq!(scope_of("/unknown.Service/X"), Some(Scope::Predict));
     }
 }

@@ -55,6 +55,7 @@ pub fn status_of(e: &SeaError) -> StatusCode {
         SeaError::NotFound(_) => StatusCode::NOT_FOUND,
         SeaError::ModelControl(_) => StatusCode::CONFLICT,
         SeaError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
+        SeaError::Forbidden(_) => StatusCode::FORBIDDEN,
         SeaError::Bundle(_) => StatusCode::UNPROCESSABLE_ENTITY,
         SeaError::Runtime(_) | SeaError::InferenceFailed(_) | SeaError::Internal(_) => {
             StatusCode::INTERNAL_SERVER_ERROR

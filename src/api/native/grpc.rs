@@ -124,9 +124,11 @@ fn image_input(image: Vec<u8>, raw: Option<pb::RawImage>) -> Result<ImageInput, 
         Ok(pb::PixelFormat::Rgba8) => PixelFormat::Rgba8,
         Ok(pb::PixelFormat::Bgra8) => PixelFormat::Bgra8,
         Ok(pb::PixelFormat::Mono8) => PixelFormat::Mono8,
+        Ok(pb::PixelFormat::Yuv422) => PixelFormat::Uyvy,
+        Ok(pb::PixelFormat::Yuv422Yuy2) => PixelFormat::Yuyv,
         _ => {
             return Err(SeaError::BadOptions(format!(
-                "raw.pixel_format {} is not a pixel format (RGB8, BGR8, RGBA8, BGRA8, MONO8)",
+                "raw.pixel_format {} is not a pixel format (RGB8, BGR8, RGBA8, BGRA8, MONO8, YUV422, YUV422_YUY2)",
                 raw.pixel_format
             )));
         }

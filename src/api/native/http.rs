@@ -132,7 +132,7 @@ pub async fn list_models(State(state): State<Arc<AppState>>) -> Json<ModelList> 
         ("heatmap" = Option<super::types::HeatmapEncoding>, Query, description = "png (default), raw (float32 LE, base64; raw_f32 is a synonym), u8 (the PNG's 8-bit pixels, not deflated, base64) or none"),
         ("heatmaps" = Option<super::types::HeatmapsParam>, Query, description = "top1 (default) or all"),
         ("heatmap_size" = Option<String>, Query, description = "image (default), model, grid, WxH or max_side=N"),
-        ("pixel_format" = Option<String>, Query, description = "Raw frame (application/octet-stream body): rgb8, bgr8, rgba8, bgra8 or mono8"),
+        ("pixel_format" = Option<String>, Query, description = "Raw frame (application/octet-stream body): rgb8, bgr8, rgba8, bgra8, mono8, yuv422 (UYVY) or yuv422_yuy2 (YUV: BT.601 limited range, even width)"),
         ("width" = Option<u32>, Query, description = "Raw frame width"),
         ("height" = Option<u32>, Query, description = "Raw frame height"),
         ("row_stride" = Option<u32>, Query, description = "Raw frame bytes per row (default: packed)"),

@@ -79,7 +79,7 @@ pub struct AffordanceOptions {
     /// Raw frame height in pixels.
     #[serde(default, deserialize_with = "loose")]
     pub height: Option<u32>,
-    /// Raw frame bytes per row (default: packed, width × channels).
+    /// Raw frame bytes per row (default: packed, width × bytes per pixel).
     #[serde(default, deserialize_with = "loose")]
     pub row_stride: Option<u32>,
     /// Only pairs with this action (label `cut_with` or phrase `cut with`).

@@ -8,10 +8,11 @@ use super::msgs::{Affordances, CompressedImage, Header, Image, Intention, Region
 use crate::api::edge::f32_le_bytes;
 use crate::engine::{HeatmapData, Prediction};
 use crate::error::SeaError;
-use crate::imaging::{ImageInput, PixelFormat, RawImage};
+use crate::imaging::{ImageInput, PIXEL_FORMATS, PixelFormat, RawImage};
 
 /// An `Image` as a raw frame (its sizes are checked exactly where every raw frame's are).
-/// 8-bit RGB, BGR, RGBA, BGRA and mono; other encodings are refused by name.
+/// 8-bit RGB, BGR, RGBA, BGRA, mono and packed YUV 4:2:2; other encodings are refused by
+/// name.
 pub fn image_input(m: Image) -> Result<ImageInput, SeaError> {
     let format = m.encoding.parse::<PixelFormat>().map_err(|_| {
         let e = m.encoding.as_str();
@@ -20,12 +21,12 @@ pub fn image_input(m: Image) -> Result<ImageInput, SeaError> {
         } else if e.contains("16") || e.contains("32") || e.contains("64") {
             "only 8-bit encodings are accepted"
         } else if e.starts_with("yuv") || e.starts_with("nv") || e.starts_with("uyvy") {
-            "YUV encodings are not accepted yet: publish rgb8 or a CompressedImage"
+            "of the YUV encodings only packed 4:2:2 is accepted"
         } else {
             "not an encoding sea-serve knows"
         };
         SeaError::BadOptions(format!(
-            "image encoding {e:?}: {why} (accepted: rgb8, bgr8, rgba8, bgra8, mono8)"
+            "image encoding {e:?}: {why} (accepted: {PIXEL_FORMATS})"
         ))
     })?;
     Ok(ImageInput::Raw(RawImage {
@@ -190,7 +191,7 @@ mod tests {
             ("mono16", "only 8-bit"),
             ("32FC1", "only 8-bit"),
             ("bayer_rggb8", "Bayer"),
-            ("yuv422_yuy2", "YUV"),
+            ("nv12", "YUV"),
             ("hsv8", "not an encoding"),
         ] {
             let e = image_input(image(encoding, 2, 2, 6, 12)).unwrap_err();
