@@ -222,6 +222,14 @@ pub struct ServeArgs {
     /// TLS private key (PEM) matching --tls-cert.
     #[arg(long, env = "SEA_TLS_KEY", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// CA certificates (PEM) that client certificates must chain to (mutual TLS on every
+    /// listener); the certificate's subject CN names the client. Needs --tls-cert.
+    #[arg(long, env = "SEA_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// With --tls-client-ca: `required` refuses a handshake without a client certificate,
+    /// `optional` lets it in (keys then decide).
+    #[arg(long, env = "SEA_TLS_CLIENT_AUTH", value_enum, default_value_t = ClientAuthMode::Required)]
+    pub tls_client_auth: ClientAuthMode,
     /// Largest request body in bytes (HTTP).
     #[arg(long, env = "SEA_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,
@@ -278,6 +286,13 @@ pub struct PredictArgs {
     /// Print JSON (the HTTP response body) instead of text.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Whether a client certificate is required (`--tls-client-auth`).
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum ClientAuthMode {
+    Required,
+    Optional,
 }
 
 /// What `sea-serve eval --intent` conditions on.
@@ -448,6 +463,16 @@ impl ServeArgs {
             service_name: self.otlp_service_name.clone(),
             sample_ratio: self.trace_sample_ratio,
         }
+    }
+
+    /// The client-certificate settings, with --tls-client-ca.
+    pub fn client_auth(&self) -> Option<crate::server::tls::ClientAuth> {
+        self.tls_client_ca
+            .as_ref()
+            .map(|ca| crate::server::tls::ClientAuth {
+                ca: ca.clone(),
+                required: self.tls_client_auth == ClientAuthMode::Required,
+            })
     }
 
     /// What every HTTP and gRPC edge applies before the engine; fails on a bad keys file.

@@ -1,7 +1,8 @@
 //! Access control, shared by every transport that carries a key (HTTP, gRPC): named API
-//! keys with scopes, from `--api-key` (one key, every scope) and `--api-keys-file`
-//! (re-read on SIGHUP and `/admin/reload`). Keys are compared as SHA-256 digests in constant
-//! time; a caller is known by its key's name, never by the key.
+//! keys and client certificates with scopes, from `--api-key` (one key, every scope) and
+//! `--api-keys-file` (re-read on SIGHUP and `/admin/reload`). Keys are compared as SHA-256
+//! digests in constant time; a caller is known by its entry's name (or, without keys, its
+//! certificate's), never by the key.
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, RwLock};
@@ -37,14 +38,27 @@ impl Scope {
     }
 }
 
+/// A client certificate verified in the TLS handshake (mutual TLS): its subject's common name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ClientCertificate(pub Arc<str>);
+
 /// The name `--api-key`'s key goes by.
 pub const SHORTHAND_NAME: &str = "api-key";
 
-/// One named key: its digest and its scopes.
+/// How an entry's caller proves who it is.
+#[derive(Debug, PartialEq, Eq)]
+enum Credential {
+    /// A bearer key, by its SHA-256.
+    Key([u8; 32]),
+    /// A verified client certificate, by its subject's common name.
+    Certificate(String),
+}
+
+/// One named caller: its credential and its scopes.
 #[derive(Debug)]
 struct Entry {
     name: Arc<str>,
-    digest: [u8; 32],
+    credential: Credential,
     scopes: Vec<Scope>,
 }
 
@@ -52,7 +66,7 @@ struct Entry {
 #[derive(Debug, Default)]
 pub struct Keys(Vec<Entry>);
 
-/// `--api-keys-file`: `{"keys": [{"name", "key" | "sha256", "scopes"}]}`.
+/// `--api-keys-file`: `{"keys": [{"name", "key" | "sha256" | "certificate", "scopes"}]}`.
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct KeysFile {
@@ -67,6 +81,8 @@ struct KeyEntry {
     key: Option<String>,
     /// Or its SHA-256, 64 hex digits, so the file holds no secret.
     sha256: Option<String>,
+    /// Or the common name of a client certificate (`--tls-client-ca` verifies it).
+    certificate: Option<String>,
     scopes: Vec<Scope>,
 }
 
@@ -81,7 +97,7 @@ impl Keys {
         if let Some(k) = shorthand.filter(|k| !k.is_empty()) {
             keys.push(Entry {
                 name: SHORTHAND_NAME.into(),
-                digest: digest(k.as_bytes()),
+                credential: Credential::Key(digest(k.as_bytes())),
                 scopes: Scope::ALL.to_vec(),
             });
         }
@@ -101,8 +117,8 @@ impl Keys {
             for b in &keys[..i] {
                 anyhow::ensure!(a.name != b.name, "key name {:?} is used twice", a.name);
                 anyhow::ensure!(
-                    a.digest != b.digest,
-                    "keys {:?} and {:?} are the same key",
+                    a.credential != b.credential,
+                    "{:?} and {:?} have the same key or certificate",
                     b.name,
                     a.name
                 );
@@ -126,29 +142,50 @@ impl Keys {
         self.0.is_empty()
     }
 
-    /// Checks an `Authorization` value (`Bearer <key>`) for `scope`: the caller's key name,
-    /// or none when no key is configured. Every key's digest is compared, in constant time.
-    pub fn check(&self, authorization: Option<&str>, scope: Scope) -> Result<Option<Arc<str>>> {
+    /// Checks a caller for `scope`: its `Authorization` value (`Bearer <key>`) when it sends
+    /// one, else its verified client certificate. Gives the caller's name: the entry's, or,
+    /// with no keys configured (everything open), the certificate's. Every key's digest is
+    /// compared, in constant time.
+    pub fn check(
+        &self,
+        authorization: Option<&str>,
+        certificate: Option<&ClientCertificate>,
+        scope: Scope,
+    ) -> Result<Option<Arc<str>>> {
         if self.0.is_empty() {
-            return Ok(None);
+            return Ok(certificate.map(|c| c.0.clone()));
         }
-        let Some(given) = authorization
+        let bearer = authorization
             .and_then(|v| v.strip_prefix("Bearer "))
-            .map(str::trim)
-        else {
-            return Err(SeaError::Unauthorized(
-                "missing API key: send `Authorization: Bearer <key>`".into(),
-            ));
-        };
-        let given = digest(given.as_bytes());
-        let mut found = None;
-        for e in &self.0 {
-            if bool::from(e.digest.ct_eq(&given)) {
-                found = Some(e);
+            .map(str::trim);
+        let e = match (bearer, certificate) {
+            (Some(given), _) => {
+                let given = digest(given.as_bytes());
+                let mut found = None;
+                for e in &self.0 {
+                    if let Credential::Key(d) = &e.credential
+                        && bool::from(d.ct_eq(&given))
+                    {
+                        found = Some(e);
+                    }
+                }
+                found.ok_or_else(|| SeaError::Unauthorized("invalid API key".into()))?
             }
-        }
-        let Some(e) = found else {
-            return Err(SeaError::Unauthorized("invalid API key".into()));
+            (None, Some(cert)) => self
+                .0
+                .iter()
+                .find(|e| matches!(&e.credential, Credential::Certificate(cn) if **cn == *cert.0))
+                .ok_or_else(|| {
+                    SeaError::Forbidden(format!(
+                        "client certificate {:?} has no entry in the keys file",
+                        cert.0
+                    ))
+                })?,
+            (None, None) => {
+                return Err(SeaError::Unauthorized(
+                    "missing API key: send `Authorization: Bearer <key>`".into(),
+                ));
+            }
         };
         if !e.scopes.contains(&scope) {
             return Err(SeaError::Forbidden(format!(
@@ -171,14 +208,21 @@ fn entry(e: KeyEntry) -> anyhow::Result<Entry> {
         "key name {name:?}: 1 to 64 of A-Z a-z 0-9 - _ . @"
     );
     anyhow::ensure!(!e.scopes.is_empty(), "key {name:?}: no scopes");
-    let digest = match (e.key, e.sha256) {
-        (Some(k), None) if !k.trim().is_empty() => digest(k.trim().as_bytes()),
-        (None, Some(h)) => parse_hex(&h).with_context(|| format!("key {name:?}: sha256"))?,
-        _ => anyhow::bail!("key {name:?}: give exactly one of \"key\" and \"sha256\""),
+    let credential = match (e.key, e.sha256, e.certificate) {
+        (Some(k), None, None) if !k.trim().is_empty() => {
+            Credential::Key(digest(k.trim().as_bytes()))
+        }
+        (None, Some(h), None) => {
+            Credential::Key(parse_hex(&h).with_context(|| format!("key {name:?}: sha256"))?)
+        }
+        (None, None, Some(cn)) if !cn.is_empty() => Credential::Certificate(cn),
+        _ => anyhow::bail!(
+            "key {name:?}: give exactly one of \"key\", \"sha256\" and \"certificate\""
+        ),
     };
     Ok(Entry {
         name: name.into(),
-        digest,
+        credential,
         scopes: e.scopes,
     })
 }
@@ -251,8 +295,13 @@ impl KeyRing {
 
     /// [`Keys::check`] against the keys in force; the caller's name is recorded on the
     /// current request (access log, span).
-    pub fn check(&self, authorization: Option<&str>, scope: Scope) -> Result<()> {
-        let name = self.current().check(authorization, scope)?;
+    pub fn check(
+        &self,
+        authorization: Option<&str>,
+        certificate: Option<&ClientCertificate>,
+        scope: Scope,
+    ) -> Result<()> {
+        let name = self.current().check(authorization, certificate, scope)?;
         if let Some(name) = name {
             crate::telemetry::request::record_caller(name);
         }
@@ -271,10 +320,10 @@ mod tests {
     #[test]
     fn bearer_token_checks() {
         let open = Keys::default();
-        assert!(open.check(None, Scope::Models).unwrap().is_none());
+        assert!(open.check(None, None, Scope::Models).unwrap().is_none());
         let k = Keys::parse(Some("s3cret"), None).unwrap();
         for scope in Scope::ALL {
-            let name = k.check(Some("Bearer s3cret"), scope).unwrap();
+            let name = k.check(Some("Bearer s3cret"), None, scope).unwrap();
             assert_eq!(name.as_deref(), Some(SHORTHAND_NAME));
         }
         for bad in [
@@ -283,7 +332,7 @@ mod tests {
             Some("s3cret"),
             None,
         ] {
-            let e = k.check(bad, Scope::Predict).unwrap_err();
+            let e = k.check(bad, None, Scope::Predict).unwrap_err();
             assert_eq!(e.code(), "unauthorized", "{bad:?}");
         }
     }
@@ -301,22 +350,56 @@ mod tests {
         ))
         .unwrap();
         let name = k
-            .check(Some("Bearer robot-secret"), Scope::Predict)
+            .check(Some("Bearer robot-secret"), None, Scope::Predict)
             .unwrap();
         assert_eq!(name.as_deref(), Some("robot-1"));
         let e = k
-            .check(Some("Bearer robot-secret"), Scope::Models)
+            .check(Some("Bearer robot-secret"), None, Scope::Models)
             .unwrap_err();
         assert_eq!(e.code(), "forbidden");
         assert!(e.to_string().contains("robot-1") && e.to_string().contains("models"));
         assert!(!e.to_string().contains("robot-secret"), "{e}");
-        assert!(k.check(Some("Bearer ops-secret"), Scope::Metrics).is_ok());
+        assert!(
+            k.check(Some("Bearer ops-secret"), None, Scope::Metrics)
+                .is_ok()
+        );
         let e = k
-            .check(Some("Bearer ops-secret"), Scope::Predict)
+            .check(Some("Bearer ops-secret"), None, Scope::Predict)
             .unwrap_err();
         assert_eq!(e.code(), "forbidden");
-        let e = k.check(Some("Bearer nobody"), Scope::Predict).unwrap_err();
+        let e = k
+            .check(Some("Bearer nobody"), None, Scope::Predict)
+            .unwrap_err();
         assert_eq!(e.code(), "unauthorized");
+    }
+
+    #[test]
+    fn certificates_are_callers_by_their_common_name() {
+        let k = keys(
+            r#"{"keys": [{"name": "arm", "certificate": "robot-arm-1", "scopes": ["predict"]},
+                         {"name": "ops", "key": "ops-secret", "scopes": ["models"]}]}"#,
+        )
+        .unwrap();
+        let arm = ClientCertificate("robot-arm-1".into());
+        let name = k.check(None, Some(&arm), Scope::Predict).unwrap();
+        assert_eq!(name.as_deref(), Some("arm"));
+        let e = k.check(None, Some(&arm), Scope::Models).unwrap_err();
+        assert_eq!(e.code(), "forbidden");
+        // A key sent beside a certificate is what counts.
+        assert!(
+            k.check(Some("Bearer ops-secret"), Some(&arm), Scope::Models)
+                .is_ok()
+        );
+        let other = ClientCertificate("robot-arm-2".into());
+        let e = k.check(None, Some(&other), Scope::Predict).unwrap_err();
+        assert!(
+            e.code() == "forbidden" && e.to_string().contains("robot-arm-2"),
+            "{e}"
+        );
+        // Without keys everything is open, and the certificate names the caller.
+        let open = Keys::default();
+        let name = open.check(None, Some(&other), Scope::Models).unwrap();
+        assert_eq!(name.as_deref(), Some("robot-arm-2"));
     }
 
     #[test]
@@ -356,7 +439,7 @@ mod tests {
             (
                 r#"{"keys": [{"name": "a", "key": "k", "scopes": ["predict"]},
                              {"name": "b", "key": "k", "scopes": ["models"]}]}"#,
-                "same key",
+                "same key or certificate",
             ),
             (
                 r#"{"keys": [{"name": "a", "key": "k", "scopes": ["predict"], "limit": 3}]}"#,

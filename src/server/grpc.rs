@@ -10,12 +10,11 @@ use std::time::{Duration, Instant};
 
 use http_body::{Body, Frame};
 use tokio_util::sync::CancellationToken;
-use tonic::transport::server::TcpConnectInfo;
 use tonic_health::server::HealthReporter;
 use tower::{Layer, Service};
 use tracing::Instrument as _;
 
-use super::listener::Conn;
+use super::listener::{Conn, ConnInfo};
 use crate::api::auth::KeyRing;
 use crate::api::edge::grpc::{scope_of, status_of};
 use crate::api::edge::held::{self, HeldBody};
@@ -162,6 +161,10 @@ where
             .get(axum::http::header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
             .map(str::to_owned);
+        let certificate = req
+            .extensions()
+            .get::<ConnInfo>()
+            .and_then(|c| c.certificate.clone());
         let keys = self.keys.clone();
         // The service driven ready is the one to call (tower's clone-and-swap).
         let fresh = self.inner.clone();
@@ -169,7 +172,7 @@ where
         // Checked in the future, which runs inside the request's scope and span.
         Box::pin(async move {
             if let Some(scope) = scope
-                && let Err(e) = keys.check(authorization.as_deref(), scope)
+                && let Err(e) = keys.check(authorization.as_deref(), certificate.as_ref(), scope)
             {
                 return Ok(status_of(e).into_http());
             }
@@ -264,8 +267,8 @@ where
         traces::continue_trace(&span, headers);
         let client = req
             .extensions()
-            .get::<TcpConnectInfo>()
-            .and_then(|c| c.remote_addr());
+            .get::<ConnInfo>()
+            .and_then(|c| c.remote_addr);
         let answer = scope
             .clone()
             .run(self.inner.call(req).instrument(span.clone()));

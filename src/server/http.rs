@@ -16,7 +16,7 @@ use axum::{Json, Router};
 use tower_http::cors::{AllowOrigin, Any, CorsLayer};
 use tracing::Instrument as _;
 
-use crate::api::auth::Scope;
+use crate::api::auth::{ClientCertificate, Scope};
 use crate::api::edge::held;
 use crate::api::edge::http::DEADLINE_HEADER;
 use crate::api::native::openapi;
@@ -210,7 +210,8 @@ async fn require_key(
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok());
-    match state.edge.keys.check(auth, scope) {
+    let certificate = req.extensions().get::<ClientCertificate>();
+    match state.edge.keys.check(auth, certificate, scope) {
         Ok(()) => next.run(req).await,
         // Each surface answers in its own error shape.
         Err(e) if req.uri().path().starts_with("/v2/") => oip::rest::OipError(e).into_response(),

@@ -23,6 +23,7 @@ use tokio_rustls::server::TlsStream;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 
+use crate::api::auth::ClientCertificate;
 use crate::telemetry::Metrics;
 
 /// The protocol a listener speaks (how it turns away a connection over the limit).
@@ -56,7 +57,8 @@ pub struct Conn {
     io: Io,
     first_read: Option<Pin<Box<Sleep>>>,
     peer: Option<SocketAddr>,
-    local: Option<SocketAddr>,
+    /// The client certificate the TLS handshake verified (mutual TLS).
+    certificate: Option<ClientCertificate>,
     _slot: OwnedSemaphorePermit,
     _open: OpenGauge,
 }
@@ -123,13 +125,20 @@ impl AsyncWrite for Conn {
     }
 }
 
+/// What tonic puts on every gRPC request of a connection.
+#[derive(Debug, Clone)]
+pub struct ConnInfo {
+    pub remote_addr: Option<SocketAddr>,
+    pub certificate: Option<ClientCertificate>,
+}
+
 impl tonic::transport::server::Connected for Conn {
-    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
+    type ConnectInfo = ConnInfo;
 
     fn connect_info(&self) -> Self::ConnectInfo {
-        tonic::transport::server::TcpConnectInfo {
-            local_addr: self.local,
+        ConnInfo {
             remote_addr: self.peer,
+            certificate: self.certificate.clone(),
         }
     }
 }
@@ -184,12 +193,22 @@ pub fn incoming(
                 gauge.inc();
                 let open = OpenGauge(gauge);
                 match establish(tcp, peer, &cfg).await {
-                    Ok((io, local)) => {
+                    Ok(io) => {
+                        let certificate = match &io {
+                            Io::Tls(s) => s
+                                .get_ref()
+                                .1
+                                .peer_certificates()
+                                .and_then(|chain| chain.first())
+                                .and_then(|leaf| super::tls::subject_name(leaf))
+                                .map(ClientCertificate),
+                            Io::Plain(_) => None,
+                        };
                         let conn = Conn {
                             io,
                             first_read: Some(Box::pin(tokio::time::sleep(cfg.first_bytes_timeout))),
                             peer: Some(peer),
-                            local,
+                            certificate,
                             _slot: slot,
                             _open: open,
                         };
@@ -205,17 +224,12 @@ pub fn incoming(
     ReceiverStream::new(rx)
 }
 
-async fn establish(
-    tcp: TcpStream,
-    peer: SocketAddr,
-    cfg: &ListenerConfig,
-) -> io::Result<(Io, Option<SocketAddr>)> {
-    let local = tcp.local_addr().ok();
+async fn establish(tcp: TcpStream, peer: SocketAddr, cfg: &ListenerConfig) -> io::Result<Io> {
     let Some(tls) = &cfg.tls else {
-        return Ok((Io::Plain(tcp), local));
+        return Ok(Io::Plain(tcp));
     };
     match tokio::time::timeout(cfg.first_bytes_timeout, tls.accept(tcp)).await {
-        Ok(Ok(s)) => Ok((Io::Tls(Box::new(s)), local)),
+        Ok(Ok(s)) => Ok(Io::Tls(Box::new(s))),
         Ok(Err(e)) => Err(e),
         Err(_) => Err(io::Error::new(
             io::ErrorKind::TimedOut,
@@ -264,12 +278,15 @@ pub async fn serve_http(
                 None => break,
             },
         };
-        // The client's address, for the access log.
-        let peer = conn.peer;
+        // The client's address, for the access log, and its verified certificate.
+        let (peer, certificate) = (conn.peer, conn.certificate.clone());
         let app =
             tower::ServiceExt::map_request(app.clone(), move |mut r: axum::extract::Request<_>| {
                 if let Some(peer) = peer {
                     r.extensions_mut().insert(axum::extract::ConnectInfo(peer));
+                }
+                if let Some(c) = &certificate {
+                    r.extensions_mut().insert(c.clone());
                 }
                 r
             });

@@ -53,7 +53,7 @@ impl Server {
             args.repository(),
         ));
         let tls = match (&args.tls_cert, &args.tls_key) {
-            (Some(cert), Some(key)) => Some(tls::load(cert, key)?),
+            (Some(cert), Some(key)) => Some(tls::load(cert, key, args.client_auth().as_ref())?),
             _ => None,
         };
         let stop = CancellationToken::new();
@@ -101,7 +101,11 @@ impl Server {
         {
             transports.push(ros2_transport(ros2, &state, &stop).await?);
         }
-        tokio::spawn(follow_readiness(state.watch_ready(), health.clone()));
+        let mirror = Arc::new(HealthMirror {
+            reporter: health.clone(),
+            lock: tokio::sync::Mutex::new(()),
+        });
+        tokio::spawn(follow_readiness(state.clone(), mirror.clone()));
         tokio::spawn(follow_instances(state.clone()));
         let st = state.clone();
         let dir = args.models_path().to_path_buf();
@@ -111,6 +115,9 @@ impl Server {
                 .load()
                 .await
                 .with_context(|| format!("cannot load the models of {}", dir.display()))?;
+            // Here too, not only in `follow_readiness`: once the load is reported (the log
+            // line, `wait_loaded`), gRPC health already says so.
+            mirror.sync(&st).await;
             let names: Vec<String> = loaded
                 .iter()
                 .map(|m| format!("{} {}", m.name, m.version))
@@ -287,14 +294,26 @@ async fn follow_instances(state: Arc<AppState>) {
     }
 }
 
+/// gRPC health, written from readiness as it is at the moment of writing, one writer at a
+/// time (so a slower writer never leaves an older value behind).
+struct HealthMirror {
+    reporter: tonic_health::server::HealthReporter,
+    lock: tokio::sync::Mutex<()>,
+}
+
+impl HealthMirror {
+    async fn sync(&self, state: &AppState) {
+        let _one = self.lock.lock().await;
+        grpc::set_health(&self.reporter, state.is_ready()).await;
+    }
+}
+
 /// Keeps gRPC health in step with readiness.
-async fn follow_readiness(
-    mut ready: tokio::sync::watch::Receiver<bool>,
-    health: tonic_health::server::HealthReporter,
-) {
+async fn follow_readiness(state: Arc<AppState>, mirror: Arc<HealthMirror>) {
+    let mut ready = state.watch_ready();
     loop {
-        let now = *ready.borrow_and_update();
-        grpc::set_health(&health, now).await;
+        ready.borrow_and_update();
+        mirror.sync(&state).await;
         if ready.changed().await.is_err() {
             return;
         }

@@ -202,3 +202,191 @@ fn a_broken_keys_file_stops_start_up_with_its_name() {
         "{err}"
     );
 }
+
+/// A CA and PEM files in a folder: the server's certificate for `localhost` and key, and
+/// client identities (certificate + key PEM) by name — `arm` (CN `robot-arm-1`, from the
+/// CA), `stranger` (the same CN from another CA), `expired` (from the CA, expired).
+struct Pki {
+    ca: String,
+    ca_path: String,
+    server_cert: String,
+    server_key: String,
+    clients: std::collections::HashMap<&'static str, String>,
+}
+
+impl Pki {
+    /// A ready server with TLS, client certificates from this CA and an access log.
+    fn serve(&self, extra: &[&str]) -> Spawned {
+        let mut args = vec![
+            "--tls-cert",
+            &self.server_cert,
+            "--tls-key",
+            &self.server_key,
+            "--tls-client-ca",
+            &self.ca_path,
+            "--access-log",
+            "true",
+        ];
+        args.extend(extra);
+        let server = Spawned::serve(&args);
+        server.wait_ready();
+        server
+    }
+}
+
+fn pki(dir: &std::path::Path) -> Pki {
+    let issuer = || {
+        let mut params = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+        params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+        rcgen::CertifiedIssuer::self_signed(params, rcgen::KeyPair::generate().unwrap()).unwrap()
+    };
+    let (ca, other_ca) = (issuer(), issuer());
+    let leaf = |cn: &str, by: &rcgen::CertifiedIssuer<'_, rcgen::KeyPair>, expired: bool| {
+        let key = rcgen::KeyPair::generate().unwrap();
+        let mut params = rcgen::CertificateParams::new(vec![cn.to_string()]).unwrap();
+        params.distinguished_name = rcgen::DistinguishedName::new();
+        params
+            .distinguished_name
+            .push(rcgen::DnType::CommonName, cn);
+        if expired {
+            params.not_before = rcgen::date_time_ymd(2020, 1, 1);
+            params.not_after = rcgen::date_time_ymd(2021, 1, 1);
+        }
+        let cert = params.signed_by(&key, by).unwrap();
+        (cert.pem(), key.serialize_pem())
+    };
+    std::fs::create_dir_all(dir).unwrap();
+    let (cert, key) = leaf("localhost", &ca, false);
+    let (server_cert, server_key) = (dir.join("server.pem"), dir.join("server.key"));
+    std::fs::write(&server_cert, cert).unwrap();
+    std::fs::write(&server_key, key).unwrap();
+    let ca_path = dir.join("ca.pem");
+    std::fs::write(&ca_path, ca.pem()).unwrap();
+    let identity = |(c, k): (String, String)| format!("{c}{k}");
+    let clients = [
+        ("arm", identity(leaf("robot-arm-1", &ca, false))),
+        ("stranger", identity(leaf("robot-arm-1", &other_ca, false))),
+        ("expired", identity(leaf("robot-arm-1", &ca, true))),
+    ]
+    .into();
+    Pki {
+        ca: ca.pem(),
+        ca_path: ca_path.display().to_string(),
+        server_cert: server_cert.display().to_string(),
+        server_key: server_key.display().to_string(),
+        clients,
+    }
+}
+
+fn https_client(pki: &Pki, identity: Option<&str>) -> reqwest::Client {
+    let mut b = reqwest::Client::builder()
+        .add_root_certificate(reqwest::Certificate::from_pem(pki.ca.as_bytes()).unwrap())
+        .timeout(common::CLIENT_TIMEOUT);
+    if let Some(name) = identity {
+        let pem = pki.clients[name].as_bytes();
+        b = b.identity(reqwest::Identity::from_pem(pem).unwrap());
+    }
+    b.build().unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn client_certificates_are_verified_name_the_caller_and_carry_scopes() {
+    let dir = folder("mtls");
+    let pki = pki(&dir);
+    let keys = dir.join("keys.json");
+    std::fs::write(
+        &keys,
+        r#"{"keys": [{"name": "arm", "certificate": "robot-arm-1", "scopes": ["predict"]},
+                     {"name": "ops", "key": "ops-secret", "scopes": ["models"]}]}"#,
+    )
+    .unwrap();
+    let server = pki.serve(&["--api-keys-file", keys.to_str().unwrap()]);
+    let https = format!("https://localhost:{}", server.http);
+    let predict = |c: &reqwest::Client| {
+        c.post(format!("{https}/v1/affordance?heatmap=none"))
+            .header("content-type", "image/jpeg")
+            .body(common::golden_image())
+            .send()
+    };
+    let arm = https_client(&pki, Some("arm"));
+    assert_eq!(predict(&arm).await.unwrap().status(), 200);
+    let index = format!("{https}/v2/repository/index");
+    let r = arm.post(&index).send().await.unwrap();
+    assert_eq!(r.status(), 403, "the certificate's entry lacks `models`");
+    let r = arm
+        .post(&index)
+        .header("authorization", OPS)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        r.status(),
+        200,
+        "a key beside the certificate is what counts"
+    );
+    // Refused in the handshake: no certificate, another CA's, an expired one.
+    for who in [None, Some("stranger"), Some("expired")] {
+        let r = predict(&https_client(&pki, who)).await;
+        assert!(r.is_err(), "{who:?}: {r:?}");
+    }
+    server.wait_log(0, "the certificate's caller in the access log", |v| {
+        v["fields"]["caller"] == "arm" && v["fields"]["route"] == "/v1/affordance"
+    });
+
+    // gRPC on the same terms.
+    let tls = |who: Option<&str>| {
+        let mut t = tonic::transport::ClientTlsConfig::new()
+            .ca_certificate(tonic::transport::Certificate::from_pem(&pki.ca))
+            .domain_name("localhost");
+        if let Some(name) = who {
+            t = t.identity(tonic::transport::Identity::from_pem(
+                &pki.clients[name],
+                &pki.clients[name],
+            ));
+        }
+        common::endpoint(format!("https://localhost:{}", server.grpc))
+            .tls_config(t)
+            .unwrap()
+    };
+    let channel = tls(Some("arm")).connect().await.unwrap();
+    let request = pb::PredictRequest {
+        image: common::golden_image(),
+        ..Default::default()
+    };
+    let mut g = AffordanceClient::new(channel.clone());
+    assert!(g.predict(request.clone()).await.is_ok());
+    let mut o = oip::grpc_inference_service_client::GrpcInferenceServiceClient::new(channel);
+    let e = o
+        .repository_index(oip::RepositoryIndexRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::PermissionDenied, "{e:?}");
+    let refused = match tls(Some("stranger")).connect().await {
+        Err(_) => true,
+        Ok(c) => AffordanceClient::new(c).predict(request).await.is_err(),
+    };
+    assert!(refused, "another CA's certificate");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn optional_client_certificates_let_others_in_and_name_those_who_have_one() {
+    let dir = folder("mtls-optional");
+    let pki = pki(&dir);
+    let server = pki.serve(&["--tls-client-auth", "optional"]);
+    let url = format!("https://localhost:{}/v1/model", server.http);
+    for who in [None, Some("arm")] {
+        let r = https_client(&pki, who).get(&url).send().await.unwrap();
+        assert_eq!(r.status(), 200, "{who:?}");
+    }
+    // A certificate it cannot verify is still refused.
+    assert!(
+        https_client(&pki, Some("stranger"))
+            .get(&url)
+            .send()
+            .await
+            .is_err()
+    );
+    server.wait_log(0, "the certificate's name in the access log", |v| {
+        v["fields"]["caller"] == "robot-arm-1"
+    });
+}
