@@ -13,6 +13,7 @@ use std::time::Duration;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::api::auth::KeyRing;
+use crate::api::fair::Limits;
 use crate::api::ros2::settings::Ros2Args;
 use crate::api::state::EdgeConfig;
 use crate::engine::batcher::BatcherConfig;
@@ -190,6 +191,18 @@ pub struct ServeArgs {
     /// SHA-256 (docs/fleet.md); re-read on SIGHUP and /admin/reload.
     #[arg(long, env = "SEA_API_KEYS_FILE")]
     pub api_keys_file: Option<PathBuf>,
+    /// Fair share: requests (and stream frames) per second each client may send, on the
+    /// prediction routes of HTTP, gRPC and OIP; a client is its key's or certificate's name,
+    /// else its address. A keys-file entry may set its own (`rate`). Unset: no limit.
+    #[arg(long, env = "SEA_CLIENT_RATE")]
+    pub client_rate: Option<f64>,
+    /// Requests a client may send at once above --client-rate (default: one second's worth).
+    #[arg(long, env = "SEA_CLIENT_BURST", requires = "client_rate")]
+    pub client_burst: Option<u32>,
+    /// Prediction requests each client may have in flight (a stream counts while it opens;
+    /// its frames count against the rate). Unset: no limit.
+    #[arg(long, env = "SEA_CLIENT_MAX_IN_FLIGHT")]
+    pub client_max_in_flight: Option<usize>,
     /// Also require a key (scope `metrics`) on /metrics (probes /healthz and /readyz always
     /// stay open).
     #[arg(long, env = "SEA_PROTECT_METRICS", default_value_t = false)]
@@ -478,7 +491,16 @@ impl ServeArgs {
     /// What every HTTP and gRPC edge applies before the engine; fails on a bad keys file.
     pub fn edge(&self) -> anyhow::Result<EdgeConfig> {
         let keys = KeyRing::load(self.api_key.as_deref(), self.api_keys_file.as_deref())?;
+        let client_limits = Limits {
+            rate: self.client_rate,
+            burst: self.client_burst,
+            max_in_flight: self.client_max_in_flight,
+        };
+        client_limits.validate().map_err(|why| {
+            anyhow::anyhow!("--client-rate / --client-burst / --client-max-in-flight: {why}")
+        })?;
         Ok(EdgeConfig {
+            client_limits,
             max_body_bytes: self.max_body_bytes,
             body_read_timeout: Duration::from_secs(self.body_read_timeout_s),
             keys: Arc::new(keys),

@@ -42,6 +42,9 @@ pub enum SeaError {
         "server over its memory budget: the request's image and heatmaps do not fit now; retry after {retry_after_s}s"
     )]
     OverBudget { retry_after_s: u32 },
+    /// The client is over its request rate or its requests in flight (fair share).
+    #[error("{message}")]
+    RateLimited { message: String, retry_after_s: u32 },
     /// The model is not loaded and warm yet, or the server is draining.
     #[error("{0}")]
     NotReady(String),
@@ -102,6 +105,7 @@ impl SeaError {
             SeaError::NoTextEncoder(_) => "no_text_encoder",
             SeaError::Overloaded { .. } => "overloaded",
             SeaError::OverBudget { .. } => "over_budget",
+            SeaError::RateLimited { .. } => "rate_limited",
             SeaError::NotReady(_) => "not_ready",
             SeaError::DeadlineExceeded { .. } => "deadline_exceeded",
             SeaError::Stale { .. } => "stale",
@@ -122,9 +126,9 @@ impl SeaError {
     /// metadata), when retrying is worth it.
     pub fn retry_after_s(&self) -> Option<u32> {
         match self {
-            SeaError::Overloaded { retry_after_s } | SeaError::OverBudget { retry_after_s } => {
-                Some(*retry_after_s)
-            }
+            SeaError::Overloaded { retry_after_s }
+            | SeaError::OverBudget { retry_after_s }
+            | SeaError::RateLimited { retry_after_s, .. } => Some(*retry_after_s),
             SeaError::NotReady(_) => Some(1),
             _ => None,
         }

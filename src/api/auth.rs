@@ -12,6 +12,7 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 
+use super::fair::Limits;
 use crate::error::{Result, SeaError};
 
 /// What a key may do.
@@ -54,12 +55,20 @@ enum Credential {
     Certificate(String),
 }
 
-/// One named caller: its credential and its scopes.
+/// One named caller: its credential, its scopes and its own fair-share limits.
 #[derive(Debug)]
 struct Entry {
     name: Arc<str>,
     credential: Credential,
     scopes: Vec<Scope>,
+    limits: Limits,
+}
+
+/// Who a request comes from, once checked: its entry's name and limits.
+#[derive(Debug, Clone)]
+pub struct Caller {
+    pub name: Arc<str>,
+    pub limits: Limits,
 }
 
 /// The keys in force (none: everything open).
@@ -84,6 +93,10 @@ struct KeyEntry {
     /// Or the common name of a client certificate (`--tls-client-ca` verifies it).
     certificate: Option<String>,
     scopes: Vec<Scope>,
+    /// Fair-share overrides (`--client-rate`, `--client-burst`, `--client-max-in-flight`).
+    rate: Option<f64>,
+    burst: Option<u32>,
+    max_in_flight: Option<usize>,
 }
 
 fn digest(key: &[u8]) -> [u8; 32] {
@@ -99,6 +112,7 @@ impl Keys {
                 name: SHORTHAND_NAME.into(),
                 credential: Credential::Key(digest(k.as_bytes())),
                 scopes: Scope::ALL.to_vec(),
+                limits: Limits::default(),
             });
         }
         if let Some((text, origin)) = file {
@@ -143,17 +157,20 @@ impl Keys {
     }
 
     /// Checks a caller for `scope`: its `Authorization` value (`Bearer <key>`) when it sends
-    /// one, else its verified client certificate. Gives the caller's name: the entry's, or,
-    /// with no keys configured (everything open), the certificate's. Every key's digest is
-    /// compared, in constant time.
+    /// one, else its verified client certificate. Gives the caller: the entry's name and
+    /// limits, or, with no keys configured (everything open), the certificate's name. Every
+    /// key's digest is compared, in constant time.
     pub fn check(
         &self,
         authorization: Option<&str>,
         certificate: Option<&ClientCertificate>,
         scope: Scope,
-    ) -> Result<Option<Arc<str>>> {
+    ) -> Result<Option<Caller>> {
         if self.0.is_empty() {
-            return Ok(certificate.map(|c| c.0.clone()));
+            return Ok(certificate.map(|c| Caller {
+                name: c.0.clone(),
+                limits: Limits::default(),
+            }));
         }
         let bearer = authorization
             .and_then(|v| v.strip_prefix("Bearer "))
@@ -194,7 +211,10 @@ impl Keys {
                 scope.name()
             )));
         }
-        Ok(Some(e.name.clone()))
+        Ok(Some(Caller {
+            name: e.name.clone(),
+            limits: e.limits,
+        }))
     }
 }
 
@@ -220,10 +240,19 @@ fn entry(e: KeyEntry) -> anyhow::Result<Entry> {
             "key {name:?}: give exactly one of \"key\", \"sha256\" and \"certificate\""
         ),
     };
+    let limits = Limits {
+        rate: e.rate,
+        burst: e.burst,
+        max_in_flight: e.max_in_flight,
+    };
+    limits
+        .validate()
+        .map_err(|why| anyhow::anyhow!("key {name:?}: {why}"))?;
     Ok(Entry {
         name: name.into(),
         credential,
         scopes: e.scopes,
+        limits,
     })
 }
 
@@ -300,12 +329,12 @@ impl KeyRing {
         authorization: Option<&str>,
         certificate: Option<&ClientCertificate>,
         scope: Scope,
-    ) -> Result<()> {
-        let name = self.current().check(authorization, certificate, scope)?;
-        if let Some(name) = name {
-            crate::telemetry::request::record_caller(name);
+    ) -> Result<Option<Caller>> {
+        let caller = self.current().check(authorization, certificate, scope)?;
+        if let Some(c) = &caller {
+            crate::telemetry::request::record_caller(c.name.clone());
         }
-        Ok(())
+        Ok(caller)
     }
 }
 
@@ -323,8 +352,12 @@ mod tests {
         assert!(open.check(None, None, Scope::Models).unwrap().is_none());
         let k = Keys::parse(Some("s3cret"), None).unwrap();
         for scope in Scope::ALL {
-            let name = k.check(Some("Bearer s3cret"), None, scope).unwrap();
-            assert_eq!(name.as_deref(), Some(SHORTHAND_NAME));
+            let name = k
+                .check(Some("Bearer s3cret"), None, scope)
+                .unwrap()
+                .unwrap()
+                .name;
+            assert_eq!(&*name, SHORTHAND_NAME);
         }
         for bad in [
             Some("Bearer s3cre"),
@@ -352,7 +385,7 @@ mod tests {
         let name = k
             .check(Some("Bearer robot-secret"), None, Scope::Predict)
             .unwrap();
-        assert_eq!(name.as_deref(), Some("robot-1"));
+        assert_eq!(name.map(|c| c.name).as_deref(), Some("robot-1"));
         let e = k
             .check(Some("Bearer robot-secret"), None, Scope::Models)
             .unwrap_err();
@@ -382,7 +415,7 @@ mod tests {
         .unwrap();
         let arm = ClientCertificate("robot-arm-1".into());
         let name = k.check(None, Some(&arm), Scope::Predict).unwrap();
-        assert_eq!(name.as_deref(), Some("arm"));
+        assert_eq!(name.map(|c| c.name).as_deref(), Some("arm"));
         let e = k.check(None, Some(&arm), Scope::Models).unwrap_err();
         assert_eq!(e.code(), "forbidden");
         // A key sent beside a certificate is what counts.
@@ -399,7 +432,7 @@ mod tests {
         // Without keys everything is open, and the certificate names the caller.
         let open = Keys::default();
         let name = open.check(None, Some(&other), Scope::Models).unwrap();
-        assert_eq!(name.as_deref(), Some("robot-arm-2"));
+        assert_eq!(name.map(|c| c.name).as_deref(), Some("robot-arm-2"));
     }
 
     #[test]
@@ -444,6 +477,10 @@ mod tests {
             (
                 r#"{"keys": [{"name": "a", "key": "k", "scopes": ["predict"], "limit": 3}]}"#,
                 "not a keys file",
+            ),
+            (
+                r#"{"keys": [{"name": "a", "key": "k", "scopes": ["predict"], "rate": 0}]}"#,
+                "rate 0",
             ),
         ] {
             let e = format!("{:#}", keys(file).unwrap_err());

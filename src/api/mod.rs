@@ -9,6 +9,7 @@
 pub mod admin;
 pub mod auth;
 pub mod edge;
+pub mod fair;
 pub mod native;
 pub mod oip;
 pub mod ros2;

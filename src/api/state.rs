@@ -6,7 +6,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use super::auth::KeyRing;
+use super::auth::{Caller, KeyRing};
+use super::fair::{Client, FairShare, InFlight, Limits};
 use crate::engine::{Engine, ModelInfo};
 use crate::error::{Result, SeaError};
 use crate::repository::{Repository, RepositorySettings};
@@ -22,6 +23,9 @@ pub struct EdgeConfig {
     pub body_read_timeout: Duration,
     /// The API keys and their scopes (none: everything open).
     pub keys: Arc<KeyRing>,
+    /// Fair share's default limits per client (`--client-rate`, `--client-burst`,
+    /// `--client-max-in-flight`; none: unlimited).
+    pub client_limits: Limits,
     /// Whether /metrics needs a key too.
     pub protect_metrics: bool,
     /// CORS origins (empty: CORS off).
@@ -44,6 +48,8 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     /// Settings the edges apply.
     pub edge: EdgeConfig,
+    /// Each client's rate and requests in flight.
+    pub fair: FairShare,
     /// Readiness, for those who follow it (gRPC health).
     ready: tokio::sync::watch::Sender<bool>,
 }
@@ -55,10 +61,31 @@ impl AppState {
             models: Repository::new(models, metrics.clone()),
             started: AtomicBool::new(false),
             draining: AtomicBool::new(false),
+            fair: FairShare::new(edge.client_limits, metrics.clone()),
             metrics,
             edge,
             ready: tokio::sync::watch::Sender::new(false),
         }
+    }
+
+    /// Who a prediction counts against: its caller's name, else its address (none: not
+    /// limited).
+    pub fn client(
+        caller: Option<&Caller>,
+        peer: Option<std::net::IpAddr>,
+    ) -> Option<(Client, Limits)> {
+        match (caller, peer) {
+            (Some(c), _) => Some((Client::Named(c.name.clone()), c.limits)),
+            (None, Some(ip)) => Some((Client::Address(ip), Limits::default())),
+            (None, None) => None,
+        }
+    }
+
+    /// Admits one prediction request of `client` (fair share); held until the guard drops.
+    pub fn admit(&self, client: Option<&(Client, Limits)>) -> Result<Option<InFlight>> {
+        client
+            .map(|(c, limits)| self.fair.admit(c, *limits))
+            .transpose()
     }
 
     /// Follows readiness (changes after loads, unloads, polls and draining).

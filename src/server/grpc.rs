@@ -15,9 +15,10 @@ use tower::{Layer, Service};
 use tracing::Instrument as _;
 
 use super::listener::{Conn, ConnInfo};
-use crate::api::auth::KeyRing;
+use crate::api::auth::Scope;
 use crate::api::edge::grpc::{scope_of, status_of};
 use crate::api::edge::held::{self, HeldBody};
+use crate::api::fair::StreamClient;
 use crate::api::native::grpc::{AffordanceService, pb};
 use crate::api::oip::grpc::{InferenceService, pb as oip_pb};
 use crate::api::state::AppState;
@@ -102,7 +103,7 @@ pub async fn serve(
         })
         // Inside the observing layer, so a refusal is counted and logged with the request.
         .layer(KeysLayer {
-            keys: state.edge.keys.clone(),
+            state: state.clone(),
         })
         .add_service(health_service)
         .add_service(reflection().build_v1()?)
@@ -115,11 +116,16 @@ pub async fn serve(
     ))
 }
 
+/// The method whose frames count one by one against the caller's rate.
+const STREAM_PATH: &str = "/sea.v1.Affordance/PredictStream";
+
 /// Every call's key, checked for the scope its method needs ([`scope_of`]: health and
-/// reflection stay open); a refusal is answered here, in gRPC's shape.
+/// reflection stay open), then, for `predict` calls, the caller's fair share (a unary call
+/// holds its slot until answered; a stream's frames are admitted one by one); a refusal is
+/// answered here, in gRPC's shape.
 #[derive(Clone)]
 struct KeysLayer {
-    keys: Arc<KeyRing>,
+    state: Arc<AppState>,
 }
 
 impl<S> Layer<S> for KeysLayer {
@@ -128,7 +134,7 @@ impl<S> Layer<S> for KeysLayer {
     fn layer(&self, inner: S) -> Self::Service {
         KeysService {
             inner,
-            keys: self.keys.clone(),
+            state: self.state.clone(),
         }
     }
 }
@@ -136,7 +142,7 @@ impl<S> Layer<S> for KeysLayer {
 #[derive(Clone)]
 struct KeysService<S> {
     inner: S,
-    keys: Arc<KeyRing>,
+    state: Arc<AppState>,
 }
 
 impl<S, B, R> Service<axum::http::Request<B>> for KeysService<S>
@@ -165,17 +171,42 @@ where
             .extensions()
             .get::<ConnInfo>()
             .and_then(|c| c.certificate.clone());
-        let keys = self.keys.clone();
+        let keys = self.state.edge.keys.clone();
         // The service driven ready is the one to call (tower's clone-and-swap).
         let fresh = self.inner.clone();
         let mut inner = std::mem::replace(&mut self.inner, fresh);
+        let peer = req
+            .extensions()
+            .get::<ConnInfo>()
+            .and_then(|c| c.remote_addr)
+            .map(|a| a.ip());
+        let stream = req.uri().path() == STREAM_PATH;
+        let state = self.state.clone();
+        let mut req = req;
         // Checked in the future, which runs inside the request's scope and span.
         Box::pin(async move {
-            if let Some(scope) = scope
-                && let Err(e) = keys.check(authorization.as_deref(), certificate.as_ref(), scope)
-            {
-                return Ok(status_of(e).into_http());
+            let Some(scope) = scope else {
+                return inner.call(req).await;
+            };
+            let caller = match keys.check(authorization.as_deref(), certificate.as_ref(), scope) {
+                Ok(c) => c,
+                Err(e) => return Ok(status_of(e).into_http()),
+            };
+            let client = AppState::client(caller.as_ref(), peer);
+            if scope != Scope::Predict {
+                return inner.call(req).await;
             }
+            if stream {
+                // A stream's frames count one by one against the rate (`predict_stream`).
+                if let Some(c) = client {
+                    req.extensions_mut().insert(StreamClient(c));
+                }
+                return inner.call(req).await;
+            }
+            let _slot = match state.admit(client.as_ref()) {
+                Ok(slot) => slot,
+                Err(e) => return Ok(status_of(e).into_http()),
+            };
             inner.call(req).await
         })
     }

@@ -201,6 +201,8 @@ async fn close_when_draining(State(state): State<Arc<AppState>>, mut resp: Respo
     resp
 }
 
+/// The key (or certificate) for the route group's scope, then, on the `predict` routes, the
+/// caller's fair share: its slot is held until the handler has answered.
 async fn require_key(
     State((state, scope)): State<(Arc<AppState>, Scope)>,
     req: Request,
@@ -211,8 +213,20 @@ async fn require_key(
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok());
     let certificate = req.extensions().get::<ClientCertificate>();
-    match state.edge.keys.check(auth, certificate, scope) {
-        Ok(()) => next.run(req).await,
+    let peer = req
+        .extensions()
+        .get::<ConnectInfo<SocketAddr>>()
+        .map(|c| c.0.ip());
+    let admitted = state
+        .edge
+        .keys
+        .check(auth, certificate, scope)
+        .and_then(|caller| match scope {
+            Scope::Predict => state.admit(AppState::client(caller.as_ref(), peer).as_ref()),
+            _ => Ok(None),
+        });
+    match admitted {
+        Ok(_slot) => next.run(req).await,
         // Each surface answers in its own error shape.
         Err(e) if req.uri().path().starts_with("/v2/") => oip::rest::OipError(e).into_response(),
         Err(e) => e.into_response(),

@@ -67,6 +67,12 @@ pub struct Metrics {
     pub connections: IntGaugeVec,
     /// `sea_connections_rejected_total{listener}`: connections turned away at the limit.
     pub connections_rejected: IntCounterVec,
+    /// `sea_client_rejections_total{client,reason}`: requests and frames refused by fair
+    /// share (`rate`, `in_flight`), by client name (`unnamed` for clients known by address).
+    pub client_rejections: IntCounterVec,
+    /// `sea_client_in_flight{client}`: a named client's prediction requests being answered,
+    /// under `--client-max-in-flight` (named clients only).
+    pub client_in_flight: IntGaugeVec,
 }
 
 const LATENCY_BUCKETS: [f64; 16] = [
@@ -179,7 +185,19 @@ impl Metrics {
             "Connections turned away at the connection limit, by listener",
             &["listener"],
         );
+        let client_rejections = counter(
+            "sea_client_rejections_total",
+            "Requests and stream frames refused by fair share, by client and reason",
+            &["client", "reason"],
+        );
+        let client_in_flight = gauge(
+            "sea_client_in_flight",
+            "A named client's requests being answered (fair share)",
+            &["client"],
+        );
         let m = Metrics {
+            client_rejections,
+            client_in_flight,
             requests,
             stream_frames,
             connections,
@@ -258,6 +276,8 @@ impl Metrics {
             Box::new(m.memory_reserved.clone()),
             Box::new(m.connections.clone()),
             Box::new(m.connections_rejected.clone()),
+            Box::new(m.client_rejections.clone()),
+            Box::new(m.client_in_flight.clone()),
             Box::new(traces::SPANS_DROPPED.clone()),
         ];
         for c in collectors {

@@ -390,3 +390,124 @@ async fn optional_client_certificates_let_others_in_and_name_those_who_have_one(
         v["fields"]["caller"] == "robot-arm-1"
     });
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fair_share_holds_each_client_to_its_rate_and_requests_in_flight() {
+    let file = folder("fair").join("keys.json");
+    std::fs::write(
+        &file,
+        r#"{"keys": [{"name": "robot-1", "key": "robot-secret", "scopes": ["predict"]},
+                     {"name": "bulk", "key": "bulk-secret", "scopes": ["predict", "metrics"],
+                      "rate": 0.01, "burst": 2}]}"#,
+    )
+    .unwrap();
+    // A default rate the robot never reaches here; the bulk job's own is far lower.
+    let (server, base) = common::start(&[
+        "--api-keys-file",
+        file.to_str().unwrap(),
+        "--client-rate",
+        "1000",
+        "--client-max-in-flight",
+        "1",
+    ])
+    .await;
+    let c = common::http();
+    let img = common::golden_image();
+    let predict = |key: &str| {
+        c.post(format!("{base}/v1/affordance?heatmap=none"))
+            .header("content-type", "image/jpeg")
+            .header("authorization", key)
+            .body(img.clone())
+    };
+    // The bulk key's burst of 2, then 429 with Retry-After; the robot is not held back.
+    const BULK: &str = "Bearer bulk-secret";
+    for _ in 0..2 {
+        assert_eq!(status(predict(BULK), BULK).await.0, 200);
+    }
+    let r = predict(BULK).send().await.unwrap();
+    assert_eq!(r.status(), 429);
+    let wait: u64 = r.headers()["retry-after"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(wait >= 1, "{wait}");
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["error"]["code"], "rate_limited");
+    assert!(
+        v["error"]["message"].as_str().unwrap().contains("\"bulk\""),
+        "{v}"
+    );
+    for _ in 0..5 {
+        assert_eq!(status(predict(ROBOT), ROBOT).await.0, 200);
+    }
+
+    // One request in flight: a second one from the robot is refused while the first's body
+    // has not arrived (it is admitted on its head); once the first is answered, it is.
+    // The first is sent by hand: its head and half its body, the rest held back.
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    let mut first = tokio::net::TcpStream::connect(server.http_addr)
+        .await
+        .unwrap();
+    let head = format!(
+        "POST /v1/affordance?heatmap=none HTTP/1.1\r\nhost: localhost\r\nauthorization: {ROBOT}\r\n\
+         content-type: image/jpeg\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+        img.len()
+    );
+    first.write_all(head.as_bytes()).await.unwrap();
+    first.write_all(&img[..img.len() / 2]).await.unwrap();
+    let holding = r#"sea_client_in_flight{client="robot-1"}"#;
+    common::wait_metric(&c, &base, holding, |n| n == 1.0).await;
+    let (s2, refused) = status(predict(ROBOT), ROBOT).await;
+    assert_eq!(s2, 429);
+    assert_eq!(refused, "rate_limited");
+    first.write_all(&img[img.len() / 2..]).await.unwrap();
+    let mut answer = String::new();
+    tokio::time::timeout(common::CLIENT_TIMEOUT, first.read_to_string(&mut answer))
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer:.200}");
+    common::wait_metric(&c, &base, holding, |n| n == 0.0).await;
+    assert_eq!(status(predict(ROBOT), ROBOT).await.0, 200);
+
+    // gRPC: a stream's frames count one by one against the bulk key's (spent) rate.
+    let mut g = AffordanceClient::new(common::channel(server.grpc_addr).await);
+    let frames = tokio_stream::iter([pb::PredictRequest {
+        image: img.clone(),
+        frame_id: 7,
+        ..Default::default()
+    }]);
+    let mut answers = g
+        .predict_stream(with_key(frames, BULK))
+        .await
+        .unwrap()
+        .into_inner();
+    let a = answers.message().await.unwrap().unwrap();
+    let e = a.error.expect("the frame is refused");
+    assert_eq!((a.frame_id, e.code.as_str()), (7, "rate_limited"));
+    let e = g
+        .predict(with_key(
+            pb::PredictRequest {
+                image: img.clone(),
+                ..Default::default()
+            },
+            BULK,
+        ))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted);
+    assert!(e.metadata().get("retry-after").is_some());
+
+    let text = common::metrics_text(&c, &base).await;
+    let series = |client: &str, reason: &str| {
+        format!(r#"sea_client_rejections_total{{client="{client}",reason="{reason}"}}"#)
+    };
+    assert_eq!(
+        common::metric(&text, &series("bulk", "rate")),
+        3.0,
+        "{text}"
+    );
+    assert!(common::metric(&text, &series("robot-1", "in_flight")) >= 1.0);
+    common::stop(server).await;
+}

@@ -28,6 +28,10 @@ fn every_error() -> Vec<SeaError> {
         SeaError::NoTextEncoder(s()),
         SeaError::Overloaded { retry_after_s: 1 },
         SeaError::OverBudget { retry_after_s: 1 },
+        SeaError::RateLimited {
+            message: s(),
+            retry_after_s: 1,
+        },
         SeaError::NotReady(s()),
         SeaError::DeadlineExceeded { waited_ms: 1 },
         SeaError::Stale {
@@ -59,6 +63,7 @@ fn every_error() -> Vec<SeaError> {
             | SeaError::NoTextEncoder(_)
             | SeaError::Overloaded { .. }
             | SeaError::OverBudget { .. }
+            | SeaError::RateLimited { .. }
             | SeaError::NotReady(_)
             | SeaError::DeadlineExceeded { .. }
             | SeaError::Stale { .. }

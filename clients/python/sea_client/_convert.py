@@ -65,7 +65,8 @@ _CODE_STATUS = {
     "overloaded": "UNAVAILABLE", "over_budget": "UNAVAILABLE", "not_ready": "UNAVAILABLE",
     "deadline_exceeded": "DEADLINE_EXCEEDED", "stale": "DEADLINE_EXCEEDED",
     "request_timeout": "DEADLINE_EXCEEDED", "superseded": "ABORTED", "not_found": "NOT_FOUND",
-    "unauthorized": "UNAUTHENTICATED", "forbidden": "PERMISSION_DENIED", "internal": "INTERNAL", "inference_failed": "INTERNAL",
+    "unauthorized": "UNAUTHENTICATED", "forbidden": "PERMISSION_DENIED",
+    "rate_limited": "RESOURCE_EXHAUSTED", "internal": "INTERNAL", "inference_failed": "INTERNAL",
     "runtime_unavailable": "INTERNAL",
 }
 

@@ -147,6 +147,8 @@ codes! {
     Overloaded = "overloaded" => Unavailable,
     /// The memory budget is spent: retry after `retry_after`.
     OverBudget = "over_budget" => Unavailable,
+    /// Over this client's rate or requests in flight: retry after `retry_after`.
+    RateLimited = "rate_limited" => ResourceExhausted,
     NotReady = "not_ready" => Unavailable,
     DeadlineExceeded = "deadline_exceeded" => DeadlineExceeded,
     /// A frame older than its `max_age` when a model thread took it.

@@ -34,7 +34,7 @@ fn code_of(e: &SeaError) -> Code {
         | SeaError::UnknownWords(_)
         | SeaError::UnsupportedMediaType(_) => Code::InvalidArgument,
         SeaError::NoTextEncoder(_) => Code::FailedPrecondition,
-        SeaError::TooLarge(_) => Code::ResourceExhausted,
+        SeaError::TooLarge(_) | SeaError::RateLimited { .. } => Code::ResourceExhausted,
         SeaError::Overloaded { .. } | SeaError::OverBudget { .. } | SeaError::NotReady(_) => {
             Code::Unavailable
         }

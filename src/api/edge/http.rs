@@ -39,6 +39,7 @@ pub fn status_of(e: &SeaError) -> StatusCode {
     match e {
         SeaError::BadImage(_) | SeaError::BadRequest(_) => StatusCode::BAD_REQUEST,
         SeaError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+        SeaError::RateLimited { .. } => StatusCode::TOO_MANY_REQUESTS,
         SeaError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         SeaError::BadOptions(_)
         | SeaError::UnknownLabel(_)

@@ -12,6 +12,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::api::edge::f32_le_bytes;
 use crate::api::edge::grpc::{client_budget, code_label, status_of};
+use crate::api::fair::StreamClient;
 use crate::api::state::AppState;
 use crate::engine::stream::{Arrival, Frame, Stream, Work};
 use crate::engine::{
@@ -330,9 +331,18 @@ impl Affordance for AffordanceService {
             max_inflight: self.max_inflight,
         };
         let state = self.state.clone();
-        let frames = request
-            .into_inner()
-            .map(move |message| message.map(|r| frame(&state, r)));
+        let client = request.extensions().get::<StreamClient>().cloned();
+        let frames = request.into_inner().map(move |message| {
+            message.map(|r| {
+                let mut f = frame(&state, r);
+                if let (Some(StreamClient((c, limits))), Ok(_)) = (&client, &f.work)
+                    && let Err(e) = state.fair.admit_frame(c, *limits)
+                {
+                    f.work = Err(e);
+                }
+                f
+            })
+        });
         let metrics = self.state.metrics.clone();
         let answers = stream.answers(frames).map(move |answered| {
             let a = answered?;
