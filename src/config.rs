@@ -196,11 +196,12 @@ pub struct ServeArgs {
     /// else its address. A keys-file entry may set its own (`rate`). Unset: no limit.
     #[arg(long, env = "SEA_CLIENT_RATE")]
     pub client_rate: Option<f64>,
-    /// Requests a client may send at once above --client-rate (default: one second's worth).
+    /// Requests a client may send at once above --client-rate (default: one second's worth;
+    /// at least 0.001/s).
     #[arg(long, env = "SEA_CLIENT_BURST", requires = "client_rate")]
     pub client_burst: Option<u32>,
-    /// Prediction requests each client may have in flight (a stream counts while it opens;
-    /// its frames count against the rate). Unset: no limit.
+    /// Prediction requests each client may have in flight (a stream holds one for its whole
+    /// life; its frames count against the rate). Unset: no limit.
     #[arg(long, env = "SEA_CLIENT_MAX_IN_FLIGHT")]
     pub client_max_in_flight: Option<usize>,
     /// Also require a key (scope `metrics`) on /metrics (probes /healthz and /readyz always
@@ -241,7 +242,7 @@ pub struct ServeArgs {
     pub tls_client_ca: Option<PathBuf>,
     /// With --tls-client-ca: `required` refuses a handshake without a client certificate,
     /// `optional` lets it in (keys then decide).
-    #[arg(long, env = "SEA_TLS_CLIENT_AUTH", value_enum, default_value_t = ClientAuthMode::Required)]
+    #[arg(long, env = "SEA_TLS_CLIENT_AUTH", value_enum, default_value_t = ClientAuthMode::Required, requires = "tls_client_ca")]
     pub tls_client_auth: ClientAuthMode,
     /// Largest request body in bytes (HTTP).
     #[arg(long, env = "SEA_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]

@@ -63,7 +63,8 @@ pub async fn readyz(State(state): State<Arc<AppState>>) -> Response {
 /// Prometheus text exposition of every `sea_*` metric.
 #[utoipa::path(get, path = "/metrics", tag = "probes", responses(
     (status = 200, description = "Prometheus text format 0.0.4", body = String, content_type = "text/plain"),
-    (status = 401, description = "Missing or wrong API key (with --protect-metrics)", body = ErrorBody)))]
+    (status = 401, description = "Missing or wrong API key (with --protect-metrics)", body = ErrorBody),
+    (status = 403, description = "A key without the `metrics` scope (with --protect-metrics)", body = ErrorBody)))]
 pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
     let budget = state.models.memory_budget();
     let gauge = |bytes: u64| i64::try_from(bytes).unwrap_or(i64::MAX);
@@ -86,6 +87,7 @@ pub async fn metrics(State(state): State<Arc<AppState>>) -> Response {
         (status = 200, description = "Swapped in: `models` reloaded; `model` and `previous`, the default model after and before; `keys`, the keys file re-read (`{\"keys\": n}` or `{\"error\": ...}`; null without one)", body = Object),
         (status = 400, description = "Malformed body", body = ErrorBody),
         (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `models` scope", body = ErrorBody),
         (status = 422, description = "Broken bundle, or an unknown key or wrong type in the body; the old model keeps serving", body = ErrorBody),
         (status = 503, description = "No model loaded yet", body = ErrorBody)))]
 pub async fn reload(
@@ -93,17 +95,17 @@ pub async fn reload(
     body: Body,
 ) -> Result<Json<serde_json::Value>, SeaError> {
     let body = read_body(&state.edge, body).await?;
-    // The keys file first: a broken one keeps the keys in force and is reported, and the
-    // models reload all the same.
-    let keys = match state.reload_keys() {
-        None => json!(null),
-        Some(Ok(n)) => json!({"keys": n}),
-        Some(Err(e)) => json!({"error": e}),
-    };
     let request: ReloadRequest = if body.is_empty() {
         ReloadRequest::default()
     } else {
         parse_json(&body, "body")?
+    };
+    // Then the keys file (a small local file, read in place): a broken one keeps the keys
+    // in force and is reported, and the models reload all the same.
+    let keys = match state.reload_keys() {
+        None => json!(null),
+        Some(Ok(n)) => json!({"keys": n}),
+        Some(Err(e)) => json!({"error": e}),
     };
     let id = |m: &crate::engine::ModelInfo| json!({"name": m.name, "version": m.version});
     let previous = state.model_info("", "").ok().map(|m| id(&m));

@@ -116,8 +116,9 @@ impl Keys {
             });
         }
         if let Some((text, origin)) = file {
-            let parsed: KeysFile = serde_json::from_str(text)
-                .with_context(|| format!("{}: not a keys file", origin.display()))?;
+            let parsed: KeysFile = serde_json::from_str(text).map_err(|e| {
+                anyhow::anyhow!("{}: not a keys file: {}", origin.display(), redacted(&e))
+            })?;
             anyhow::ensure!(
                 !parsed.keys.is_empty(),
                 "{}: no keys (remove --api-keys-file to serve without authentication)",
@@ -146,6 +147,13 @@ impl Keys {
         !self.0.is_empty()
     }
 
+    /// Whether some entry names a client certificate.
+    pub fn has_certificates(&self) -> bool {
+        self.0
+            .iter()
+            .any(|e| matches!(e.credential, Credential::Certificate(_)))
+    }
+
     /// Number of keys.
     pub fn len(&self) -> usize {
         self.0.len()
@@ -158,7 +166,8 @@ impl Keys {
 
     /// Checks a caller for `scope`: its `Authorization` value (`Bearer <key>`) when it sends
     /// one, else its verified client certificate. Gives the caller: the entry's name and
-    /// limits, or, with no keys configured (everything open), the certificate's name. Every
+    /// limits, or, with no keys configured (everything open), the certificate's name; the
+    /// name is recorded on the current request (access log, span), refused or not. Every
     /// key's digest is compared, in constant time.
     pub fn check(
         &self,
@@ -167,9 +176,12 @@ impl Keys {
         scope: Scope,
     ) -> Result<Option<Caller>> {
         if self.0.is_empty() {
-            return Ok(certificate.map(|c| Caller {
-                name: c.0.clone(),
-                limits: Limits::default(),
+            return Ok(certificate.map(|c| {
+                crate::telemetry::request::record_caller(c.0.clone());
+                Caller {
+                    name: c.0.clone(),
+                    limits: Limits::default(),
+                }
             }));
         }
         let bearer = authorization
@@ -204,6 +216,8 @@ impl Keys {
                 ));
             }
         };
+        // Named on the request before its scope is judged, so a refusal is logged with it.
+        crate::telemetry::request::record_caller(e.name.clone());
         if !e.scopes.contains(&scope) {
             return Err(SeaError::Forbidden(format!(
                 "key {:?} lacks the {:?} scope",
@@ -269,12 +283,37 @@ fn parse_hex(h: &str) -> anyhow::Result<[u8; 32]> {
     Ok(out)
 }
 
+/// serde_json's message without the value it quotes for a wrong type or value (which may be
+/// a key written as a number).
+fn redacted(e: &serde_json::Error) -> String {
+    let message = e.to_string();
+    if message.starts_with("invalid type") || message.starts_with("invalid value") {
+        format!(
+            "a value of the wrong type at line {} column {}",
+            e.line(),
+            e.column()
+        )
+    } else {
+        message
+    }
+}
+
 /// The keys in force and where they come from, swapped whole on reload.
-#[derive(Debug, Default)]
+#[derive(Default)]
 pub struct KeyRing {
     shorthand: Option<String>,
     file: Option<PathBuf>,
     current: RwLock<Arc<Keys>>,
+}
+
+/// Without the `--api-key` value.
+impl std::fmt::Debug for KeyRing {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("KeyRing")
+            .field("file", &self.file)
+            .field("keys", &self.current().len())
+            .finish()
+    }
 }
 
 impl KeyRing {
@@ -322,19 +361,14 @@ impl KeyRing {
             .clone()
     }
 
-    /// [`Keys::check`] against the keys in force; the caller's name is recorded on the
-    /// current request (access log, span).
+    /// [`Keys::check`] against the keys in force.
     pub fn check(
         &self,
         authorization: Option<&str>,
         certificate: Option<&ClientCertificate>,
         scope: Scope,
     ) -> Result<Option<Caller>> {
-        let caller = self.current().check(authorization, certificate, scope)?;
-        if let Some(c) = &caller {
-            crate::telemetry::request::record_caller(c.name.clone());
-        }
-        Ok(caller)
+        self.current().check(authorization, certificate, scope)
     }
 }
 
@@ -441,6 +475,10 @@ mod tests {
             ("{", "not a keys file"),
             (r#"{"keys": []}"#, "no keys"),
             (
+                r#"{"keys": [{"name": "a", "key": 918273, "scopes": ["predict"]}]}"#,
+                "wrong type",
+            ),
+            (
                 r#"{"keys": [{"name": "a", "key": "k", "scopes": ["root"]}]}"#,
                 "not a keys file",
             ),
@@ -485,6 +523,10 @@ mod tests {
         ] {
             let e = format!("{:#}", keys(file).unwrap_err());
             assert!(e.contains(says), "{file}: {e}");
+            assert!(
+                !e.contains("918273"),
+                "the key's value is not repeated: {e}"
+            );
             assert!(e.contains("keys.json") || e.contains("used twice") || e.contains("same key"));
         }
     }

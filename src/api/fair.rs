@@ -1,8 +1,9 @@
 //! Fair share per client, on every transport that knows its caller (HTTP, gRPC, OIP): a
 //! request rate with a burst (`--client-rate`, `--client-burst`, governor's GCRA) and a
 //! number of requests in flight (`--client-max-in-flight`), per client; a keys-file entry
-//! may override each. A client is its key's or certificate's name, or else its address.
-//! Only prediction routes are limited; a stream counts each frame against the rate.
+//! may override each. A client is its key's or certificate's name, or else its address
+//! (IPv6: its /64). The routes of the `predict` scope are limited; a stream holds one slot
+//! for its whole life and counts each frame against the rate.
 
 use std::collections::HashMap;
 use std::net::IpAddr;
@@ -42,20 +43,27 @@ impl Limits {
     fn quota(&self) -> Option<Quota> {
         let rate = self.rate.filter(|r| *r > 0.0)?;
         let burst = self.burst.unwrap_or(rate.ceil().max(1.0) as u32).max(1);
-        let period = Duration::from_secs_f64(1.0 / rate).max(Duration::from_nanos(1));
+        let period = Duration::try_from_secs_f64(1.0 / rate)
+            .ok()?
+            .max(Duration::from_nanos(1));
         Some(Quota::with_period(period)?.allow_burst(NonZeroU32::new(burst)?))
     }
 
     /// Checks that a file's limits make sense.
     pub fn validate(&self) -> std::result::Result<(), String> {
         match (self.rate, self.burst, self.max_in_flight) {
-            (Some(r), _, _) if !(r.is_finite() && r > 0.0) => Err(format!("rate {r}: > 0")),
+            (Some(r), _, _) if !(r.is_finite() && r >= MIN_RATE) => {
+                Err(format!("rate {r}: at least {MIN_RATE} requests/s"))
+            }
             (_, Some(0), _) => Err("burst 0: at least 1".into()),
             (_, _, Some(0)) => Err("max_in_flight 0: at least 1".into()),
             _ => Ok(()),
         }
     }
 }
+
+/// The lowest rate accepted (one request in about 17 minutes).
+const MIN_RATE: f64 = 0.001;
 
 /// Who a request counts against.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
@@ -67,6 +75,17 @@ pub enum Client {
 }
 
 impl Client {
+    /// An unnamed client at `ip`: an IPv6 one by its /64, the block one host usually holds.
+    pub fn address(ip: IpAddr) -> Client {
+        Client::Address(match ip {
+            IpAddr::V6(v6) => {
+                let s = v6.segments();
+                IpAddr::V6(std::net::Ipv6Addr::new(s[0], s[1], s[2], s[3], 0, 0, 0, 0))
+            }
+            v4 => v4,
+        })
+    }
+
     /// The metric label: the name, or `unnamed` (a scan of addresses makes no labels).
     fn label(&self) -> &str {
         match self {
@@ -84,9 +103,13 @@ impl Client {
 }
 
 /// The client of a gRPC stream, put on its request by the edge: each frame is admitted
-/// against its rate.
-#[derive(Debug, Clone)]
-pub struct StreamClient(pub (Client, Limits));
+/// against its rate, and the stream's slot (requests in flight) goes with the stream.
+#[derive(Clone)]
+pub struct StreamClient {
+    pub client: Client,
+    pub limits: Limits,
+    pub slot: Arc<InFlight>,
+}
 
 /// A named client's rate limiter, rebuilt when its limits change (a keys-file reload).
 struct Named {
@@ -151,8 +174,15 @@ impl FairShare {
     /// Admits one request of `client` (`limits`: its entry's) against its rate and its
     /// requests in flight; the slot is held until the returned guard drops.
     pub fn admit(&self, client: &Client, limits: Limits) -> Result<InFlight> {
+        // The slot first: a refusal for requests in flight costs no rate.
+        let slot = self.hold(client, limits)?;
+        self.take_rate(client, limits.or(self.defaults))?;
+        Ok(slot)
+    }
+
+    /// A slot of `client`'s requests in flight (no rate: a stream's frames pay that).
+    pub fn hold(&self, client: &Client, limits: Limits) -> Result<InFlight> {
         let limits = limits.or(self.defaults);
-        self.take_rate(client, limits)?;
         let Some(max) = limits.max_in_flight else {
             return Ok(InFlight {
                 slot: None,
@@ -327,6 +357,32 @@ mod tests {
         // Nothing in flight, nothing kept.
         drop(_two);
         assert!(f.in_flight.lock().unwrap().is_empty());
+    }
+
+    #[test]
+    fn a_refusal_for_requests_in_flight_costs_no_rate() {
+        let f = fair(Limits {
+            rate: Some(0.01),
+            burst: Some(2),
+            max_in_flight: Some(1),
+        });
+        let a = Client::Named("a".into());
+        let first = f.admit(&a, Limits::default()).unwrap();
+        let e = f.admit(&a, Limits::default()).err().unwrap();
+        assert!(e.to_string().contains("in flight"), "{e}");
+        drop(first);
+        // The burst's second token is still there.
+        assert!(f.admit(&a, Limits::default()).is_ok());
+        let e = f.admit(&a, Limits::default()).err().unwrap();
+        assert!(e.to_string().contains("over its rate"), "{e}");
+    }
+
+    #[test]
+    fn ipv6_clients_are_their_64_and_ipv4_ones_their_address() {
+        let v6 = |s: &str| Client::address(s.parse().unwrap());
+        assert_eq!(v6("2001:db8:1:2::1"), v6("2001:db8:1:2:ffff::9"));
+        assert_ne!(v6("2001:db8:1:2::1"), v6("2001:db8:1:3::1"));
+        assert_ne!(v6("10.0.0.1"), v6("10.0.0.2"));
     }
 
     #[test]

@@ -68,15 +68,15 @@ impl AppState {
         }
     }
 
-    /// Who a prediction counts against: its caller's name, else its address (none: not
-    /// limited).
+    /// Who a prediction counts against: its caller's name, else its address — an IPv6
+    /// client by its /64, the block one host usually holds (none: not limited).
     pub fn client(
         caller: Option<&Caller>,
         peer: Option<std::net::IpAddr>,
     ) -> Option<(Client, Limits)> {
         match (caller, peer) {
             (Some(c), _) => Some((Client::Named(c.name.clone()), c.limits)),
-            (None, Some(ip)) => Some((Client::Address(ip), Limits::default())),
+            (None, Some(ip)) => Some((Client::address(ip), Limits::default())),
             (None, None) => None,
         }
     }

@@ -197,9 +197,18 @@ where
                 return inner.call(req).await;
             }
             if stream {
-                // A stream's frames count one by one against the rate (`predict_stream`).
-                if let Some(c) = client {
-                    req.extensions_mut().insert(StreamClient(c));
+                // A stream holds one slot for its life; its frames count one by one against
+                // the rate (`predict_stream`).
+                if let Some((client, limits)) = client {
+                    let slot = match state.fair.hold(&client, limits) {
+                        Ok(slot) => Arc::new(slot),
+                        Err(e) => return Ok(status_of(e).into_http()),
+                    };
+                    req.extensions_mut().insert(StreamClient {
+                        client,
+                        limits,
+                        slot,
+                    });
                 }
                 return inner.call(req).await;
             }

@@ -36,7 +36,7 @@ pub struct Server {
     pub state: Arc<AppState>,
     stop: CancellationToken,
     transports: Vec<Transport>,
-    health: tonic_health::server::HealthReporter,
+    health: Arc<HealthMirror>,
     loader: JoinHandle<anyhow::Result<()>>,
 }
 
@@ -56,6 +56,11 @@ impl Server {
             (Some(cert), Some(key)) => Some(tls::load(cert, key, args.client_auth().as_ref())?),
             _ => None,
         };
+        if args.tls_client_ca.is_none() && state.edge.keys.current().has_certificates() {
+            tracing::warn!(
+                "the keys file names client certificates, but without --tls-client-ca no client presents one"
+            );
+        }
         let stop = CancellationToken::new();
         let mut transports = Vec::new();
         let (admin_addr, public) = match args.admin_addr {
@@ -102,9 +107,10 @@ impl Server {
             transports.push(ros2_transport(ros2, &state, &stop).await?);
         }
         let mirror = Arc::new(HealthMirror {
-            reporter: health.clone(),
+            reporter: health,
             lock: tokio::sync::Mutex::new(()),
         });
+        let loaded_health = mirror.clone();
         tokio::spawn(follow_readiness(state.clone(), mirror.clone()));
         tokio::spawn(follow_instances(state.clone()));
         let st = state.clone();
@@ -117,7 +123,7 @@ impl Server {
                 .with_context(|| format!("cannot load the models of {}", dir.display()))?;
             // Here too, not only in `follow_readiness`: once the load is reported (the log
             // line, `wait_loaded`), gRPC health already says so.
-            mirror.sync(&st).await;
+            loaded_health.sync(&st).await;
             let names: Vec<String> = loaded
                 .iter()
                 .map(|m| format!("{} {}", m.name, m.version))
@@ -136,7 +142,7 @@ impl Server {
             state,
             stop,
             transports,
-            health,
+            health: mirror,
             loader,
         })
     }
@@ -150,7 +156,8 @@ impl Server {
     /// close, queued work completes; bounded by `drain`.
     pub async fn shutdown(self, drain: Duration) -> anyhow::Result<()> {
         self.state.start_draining();
-        grpc::set_health(&self.health, false).await;
+        // Through the mirror: a write already under way cannot leave SERVING behind.
+        self.health.sync(&self.state).await;
         self.stop.cancel();
         self.loader.abort();
         let transports = async {

@@ -471,8 +471,29 @@ async fn fair_share_holds_each_client_to_its_rate_and_requests_in_flight() {
     common::wait_metric(&c, &base, holding, |n| n == 0.0).await;
     assert_eq!(status(predict(ROBOT), ROBOT).await.0, 200);
 
-    // gRPC: a stream's frames count one by one against the bulk key's (spent) rate.
+    // A stream holds one slot for its whole life: a unary call of the robot's is refused
+    // while its stream is open, and admitted once the stream has ended.
     let mut g = AffordanceClient::new(common::channel(server.grpc_addr).await);
+    let unary = || pb::PredictRequest {
+        image: img.clone(),
+        ..Default::default()
+    };
+    let (more, frames) = tokio::sync::mpsc::channel::<pb::PredictRequest>(1);
+    let frames = tokio_stream::wrappers::ReceiverStream::new(frames);
+    let mut open = g
+        .predict_stream(with_key(frames, ROBOT))
+        .await
+        .unwrap()
+        .into_inner();
+    common::wait_metric(&c, &base, holding, |n| n == 1.0).await;
+    let e = g.predict(with_key(unary(), ROBOT)).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    drop(more);
+    assert!(open.message().await.unwrap().is_none());
+    common::wait_metric(&c, &base, holding, |n| n == 0.0).await;
+    assert!(g.predict(with_key(unary(), ROBOT)).await.is_ok());
+
+    // gRPC: a stream's frames count one by one against the bulk key's (spent) rate.
     let frames = tokio_stream::iter([pb::PredictRequest {
         image: img.clone(),
         frame_id: 7,
@@ -486,16 +507,10 @@ async fn fair_share_holds_each_client_to_its_rate_and_requests_in_flight() {
     let a = answers.message().await.unwrap().unwrap();
     let e = a.error.expect("the frame is refused");
     assert_eq!((a.frame_id, e.code.as_str()), (7, "rate_limited"));
-    let e = g
-        .predict(with_key(
-            pb::PredictRequest {
-                image: img.clone(),
-                ..Default::default()
-            },
-            BULK,
-        ))
-        .await
-        .unwrap_err();
+    assert!(answers.message().await.unwrap().is_none());
+    let bulk_holding = r#"sea_client_in_flight{client="bulk"}"#;
+    common::wait_metric(&c, &base, bulk_holding, |n| n == 0.0).await;
+    let e = g.predict(with_key(unary(), BULK)).await.unwrap_err();
     assert_eq!(e.code(), Code::ResourceExhausted);
     assert!(e.metadata().get("retry-after").is_some());
 
@@ -508,6 +523,6 @@ async fn fair_share_holds_each_client_to_its_rate_and_requests_in_flight() {
         3.0,
         "{text}"
     );
-    assert!(common::metric(&text, &series("robot-1", "in_flight")) >= 1.0);
+    assert!(common::metric(&text, &series("robot-1", "in_flight")) >= 2.0);
     common::stop(server).await;
 }

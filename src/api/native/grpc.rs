@@ -331,12 +331,13 @@ impl Affordance for AffordanceService {
             max_inflight: self.max_inflight,
         };
         let state = self.state.clone();
+        // Its slot (fair share) lives as long as this closure: the stream's life.
         let client = request.extensions().get::<StreamClient>().cloned();
         let frames = request.into_inner().map(move |message| {
             message.map(|r| {
                 let mut f = frame(&state, r);
-                if let (Some(StreamClient((c, limits))), Ok(_)) = (&client, &f.work)
-                    && let Err(e) = state.fair.admit_frame(c, *limits)
+                if let (Some(c), Ok(_)) = (&client, &f.work)
+                    && let Err(e) = state.fair.admit_frame(&c.client, c.limits)
                 {
                     f.work = Err(e);
                 }

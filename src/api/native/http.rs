@@ -34,6 +34,8 @@ use crate::repository::IndexEntry;
 #[utoipa::path(get, path = "/v1/model", tag = "model", responses(
     (status = 200, description = "The model", body = ModelJson),
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
     (status = 503, description = "Still loading", body = ErrorBody)))]
 pub async fn model_info(State(state): State<Arc<AppState>>) -> Result<Json<ModelJson>, SeaError> {
     Ok(Json(ModelJson::from(state.model_info("", "")?.as_ref())))
@@ -54,6 +56,8 @@ pub struct ModelPath {
     responses(
     (status = 200, description = "The model", body = ModelJson),
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
     (status = 404, description = "No such model (the message names those there are)", body = ErrorBody),
     (status = 503, description = "Loading or unloading", body = ErrorBody)))]
 pub async fn named_model_info(
@@ -73,6 +77,8 @@ pub async fn named_model_info(
     responses(
     (status = 200, description = "The model version", body = ModelJson),
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
     (status = 404, description = "No such model or version (the message names those there are)", body = ErrorBody),
     (status = 503, description = "Loading or unloading", body = ErrorBody)))]
 pub async fn version_model_info(
@@ -96,7 +102,9 @@ pub struct ServerJson {
 /// The server's name, release and API versions.
 #[utoipa::path(get, path = "/v1/server", tag = "model", responses(
     (status = 200, description = "The server", body = ServerJson),
-    (status = 401, description = "Missing or wrong API key", body = ErrorBody)))]
+    (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody)))]
 pub async fn server_info() -> Json<ServerJson> {
     Json(ServerJson {
         name: super::SERVER_NAME,
@@ -117,7 +125,9 @@ pub struct ModelList {
 /// `UNLOADING`, `UNAVAILABLE` and why).
 #[utoipa::path(get, path = "/v1/models", tag = "model", responses(
     (status = 200, description = "The repository's models", body = ModelList),
-    (status = 401, description = "Missing or wrong API key", body = ErrorBody)))]
+    (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody)))]
 pub async fn list_models(State(state): State<Arc<AppState>>) -> Json<ModelList> {
     Json(ModelList {
         default: state.models.default_name().ok(),
@@ -146,6 +156,8 @@ pub async fn list_models(State(state): State<Arc<AppState>>) -> Json<ModelList> 
         (status = 200, description = "Ranked intentions with heatmaps", body = AffordanceResponse),
         (status = 400, description = "Not a decodable image or a malformed body", body = ErrorBody),
         (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
         (status = 408, description = "The body did not arrive within the read timeout", body = ErrorBody),
         (status = 413, description = "Body or image too large", body = ErrorBody),
         (status = 415, description = "Unsupported content type", body = ErrorBody),
@@ -169,6 +181,8 @@ pub async fn affordance(
         (status = 200, description = "Ranked intentions with heatmaps", body = AffordanceResponse),
         (status = 400, description = "Not a decodable image or a malformed body", body = ErrorBody),
         (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
         (status = 404, description = "No such model or version", body = ErrorBody),
         (status = 413, description = "Body or image too large", body = ErrorBody),
         (status = 415, description = "Unsupported content type", body = ErrorBody),
@@ -194,6 +208,8 @@ pub async fn model_affordance(
         (status = 200, description = "Ranked intentions with heatmaps", body = AffordanceResponse),
         (status = 400, description = "Not a decodable image or a malformed body", body = ErrorBody),
         (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
         (status = 404, description = "No such model or version", body = ErrorBody),
         (status = 413, description = "Body or image too large", body = ErrorBody),
         (status = 415, description = "Unsupported content type", body = ErrorBody),

@@ -67,6 +67,8 @@ pub struct SamplePath {
     responses(
     (status = 200, description = "The model's example images (an empty list when it ships none)", body = SampleList),
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
     (status = 404, description = "No such model (the message names those there are)", body = ErrorBody),
     (status = 503, description = "Loading or unloading", body = ErrorBody)))]
 pub async fn list(
@@ -85,6 +87,8 @@ pub async fn list(
     responses(
     (status = 200, description = "The model version's example images", body = SampleList),
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
     (status = 404, description = "No such model or version", body = ErrorBody),
     (status = 503, description = "Loading or unloading", body = ErrorBody)))]
 pub async fn version_list(
@@ -104,6 +108,8 @@ pub async fn version_list(
         (Vec<u8> = "image/jpeg"), (Vec<u8> = "image/png"), (Vec<u8> = "image/webp"))),
     (status = 304, description = "Unchanged since the `ETag` the request sent in `If-None-Match`"),
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
     (status = 404, description = "No such model, or no sample of that index", body = ErrorBody),
     (status = 503, description = "Loading or unloading", body = ErrorBody)))]
 pub async fn image(
@@ -174,6 +180,8 @@ pub async fn image(
         (Vec<u8> = "image/jpeg"), (Vec<u8> = "image/png"), (Vec<u8> = "image/webp"))),
     (status = 304, description = "Unchanged since the `ETag` the request sent in `If-None-Match`"),
     (status = 401, description = "Missing or wrong API key", body = ErrorBody),
+    (status = 403, description = "A key without the `predict` scope", body = ErrorBody),
+    (status = 429, description = "Over the client's rate or requests in flight (fair share; Retry-After)", body = ErrorBody),
     (status = 404, description = "No such model or version, or no sample of that index", body = ErrorBody),
     (status = 503, description = "Loading or unloading", body = ErrorBody)))]
 pub async fn version_image(
