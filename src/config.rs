@@ -18,7 +18,8 @@ use crate::api::ros2::settings::Ros2Args;
 use crate::api::state::EdgeConfig;
 use crate::engine::batcher::BatcherConfig;
 use crate::engine::budget::{MemoryBudget, request_bytes};
-use crate::engine::{EngineConfig, HeatmapFormat, HeatmapScope, ModelSettings, Shared};
+use crate::engine::priority::QueuePolicy;
+use crate::engine::{EngineConfig, HeatmapFormat, HeatmapScope, Levels, ModelSettings, Shared};
 use crate::imaging::ImageLimits;
 use crate::model::LoadOptions;
 use crate::model::runtime::{ConvSearch, DeviceChoice, GpuOptions, RuntimeOptions};
@@ -127,6 +128,22 @@ pub struct ModelArgs {
     /// `over_budget`). 0: four images at --max-pixels (docs/reliability.md).
     #[arg(long, env = "SEA_MEMORY_BUDGET_MB", default_value_t = 0)]
     pub memory_budget_mb: u64,
+    /// Priority levels, 1 (highest) to N (at most 8); a request asks one with `priority`
+    /// (docs/fleet.md).
+    #[arg(long, env = "SEA_PRIORITY_LEVELS", default_value_t = 2)]
+    pub priority_levels: u8,
+    /// The level of requests that ask none.
+    #[arg(long, env = "SEA_DEFAULT_PRIORITY", default_value_t = 1)]
+    pub default_priority: u8,
+    /// Percent of each model's queue and of the memory budget that only level 1 may take,
+    /// so a flood at lower levels never takes the last place from it (with one level: none).
+    #[arg(long, env = "SEA_PRIORITY_RESERVED_PERCENT", default_value_t = 25)]
+    pub priority_reserved_percent: u8,
+    /// A level's queue policy, `LEVEL:key=value,...` with keys `max_queue_size`,
+    /// `default_deadline_ms` and `when_full=reject|wait`; repeat for more levels (a model's
+    /// config.json `priority_queue_policy` overrides it).
+    #[arg(long = "queue-policy", env = "SEA_QUEUE_POLICY", value_delimiter = ';', value_parser = QueuePolicy::parse_flag)]
+    pub queue_policies: Vec<(u8, QueuePolicy)>,
 }
 
 /// Log output format.
@@ -375,9 +392,21 @@ impl ModelArgs {
         }
     }
 
+    /// The priority levels and their queue policies (`--priority-levels`, ...).
+    pub fn levels(&self) -> anyhow::Result<Levels> {
+        Levels::new(
+            self.priority_levels,
+            self.default_priority,
+            self.priority_reserved_percent,
+            &self.queue_policies,
+        )
+        .map_err(anyhow::Error::msg)
+    }
+
     /// Runtime, load and engine settings (no default deadline: `serve` adds one).
-    pub fn settings(&self) -> ModelSettings {
-        ModelSettings {
+    pub fn settings(&self) -> anyhow::Result<ModelSettings> {
+        let levels = self.levels()?;
+        Ok(ModelSettings {
             runtime: RuntimeOptions {
                 library: self.ort_lib.clone(),
                 device: self.device,
@@ -403,6 +432,7 @@ impl ModelArgs {
                     max_batch_size: self.max_batch_size.max(1),
                     max_queue_delay: Duration::from_micros(self.max_queue_delay_us),
                     max_queue_size: self.max_queue_size.max(1),
+                    levels,
                 },
                 default_top_k: self.default_top_k,
                 max_top_k: self.max_top_k,
@@ -412,10 +442,13 @@ impl ModelArgs {
                 max_heatmap_pixels: self.max_heatmap_pixels.max(1),
             },
             shared: Shared {
-                budget: Arc::new(MemoryBudget::new(self.memory_budget_bytes())),
+                budget: Arc::new(MemoryBudget::with_levels(
+                    self.memory_budget_bytes(),
+                    &levels,
+                )),
                 instances_changed: Default::default(),
             },
-        }
+        })
     }
 
     /// `--memory-budget-mb`, or by default room for four images of `--max-pixels` decoding
@@ -438,16 +471,16 @@ impl ModelArgs {
 
 impl ServeArgs {
     /// The model settings with the server's default deadline.
-    pub fn model_settings(&self) -> ModelSettings {
-        let mut s = self.model.settings();
+    pub fn model_settings(&self) -> anyhow::Result<ModelSettings> {
+        let mut s = self.model.settings()?;
         s.engine.default_deadline =
             (self.default_deadline_ms > 0).then(|| Duration::from_millis(self.default_deadline_ms));
-        s
+        Ok(s)
     }
 
     /// The served models: the repository folder, or the lone bundle of `--model`.
-    pub fn repository(&self) -> RepositorySettings {
-        RepositorySettings {
+    pub fn repository(&self) -> anyhow::Result<RepositorySettings> {
+        Ok(RepositorySettings {
             source: match &self.model_repository {
                 Some(dir) => Source::Folder(dir.clone()),
                 None => Source::Bundle(self.model.model.clone()),
@@ -458,8 +491,8 @@ impl ServeArgs {
             required: self.require_models.clone(),
             poll_interval: Duration::from_secs(self.repository_poll_secs.max(1)),
             unload_timeout: Duration::from_secs(self.drain_timeout_s),
-            model: self.model_settings(),
-        }
+            model: self.model_settings()?,
+        })
     }
 
     /// What is served, for log lines and errors.

@@ -13,7 +13,7 @@ use crate::telemetry::Metrics;
 /// Runs the command.
 pub async fn run(args: PredictArgs) -> anyhow::Result<()> {
     crate::telemetry::logging::init(false, None);
-    let settings = args.model.settings();
+    let settings = args.model.settings()?;
     let engine =
         Engine::start(&settings, &args.model.model, None, Arc::new(Metrics::new())).await?;
     if let Some(dir) = &args.overlay {

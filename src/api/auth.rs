@@ -62,20 +62,29 @@ struct Entry {
     credential: Credential,
     scopes: Vec<Scope>,
     limits: Limits,
+    priority: Option<u8>,
 }
 
-/// Who a request comes from, once checked: its entry's name and limits.
+/// Who a request comes from, once checked: its entry's name, limits and priority ceiling.
 #[derive(Debug, Clone)]
 pub struct Caller {
     pub name: Arc<str>,
     pub limits: Limits,
+    /// The highest priority level its requests may have (none: any).
+    pub priority: Option<u8>,
 }
+
+/// The highest priority level a request's caller may use, put on the request by the edge's
+/// key check (HTTP and gRPC request extensions) for the handlers' `Ask`.
+#[derive(Debug, Clone, Copy)]
+pub struct PriorityCeiling(pub u8);
 
 /// The keys in force (none: everything open).
 #[derive(Debug, Default)]
 pub struct Keys(Vec<Entry>);
 
-/// `--api-keys-file`: `{"keys": [{"name", "key" | "sha256" | "certificate", "scopes"}]}`.
+/// `--api-keys-file`: `{"keys": [{"name", "key" | "sha256" | "certificate", "scopes",
+/// optional "rate", "burst", "max_in_flight", "priority"}]}`.
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct KeysFile {
@@ -97,6 +106,9 @@ struct KeyEntry {
     rate: Option<f64>,
     burst: Option<u32>,
     max_in_flight: Option<usize>,
+    /// The highest priority level the key may use (1 is the highest); requests asking a
+    /// higher one, or none, get this one.
+    priority: Option<u8>,
 }
 
 fn digest(key: &[u8]) -> [u8; 32] {
@@ -113,6 +125,7 @@ impl Keys {
                 credential: Credential::Key(digest(k.as_bytes())),
                 scopes: Scope::ALL.to_vec(),
                 limits: Limits::default(),
+                priority: None,
             });
         }
         if let Some((text, origin)) = file {
@@ -181,6 +194,7 @@ impl Keys {
                 Caller {
                     name: c.0.clone(),
                     limits: Limits::default(),
+                    priority: None,
                 }
             }));
         }
@@ -228,6 +242,7 @@ impl Keys {
         Ok(Some(Caller {
             name: e.name.clone(),
             limits: e.limits,
+            priority: e.priority,
         }))
     }
 }
@@ -262,11 +277,18 @@ fn entry(e: KeyEntry) -> anyhow::Result<Entry> {
     limits
         .validate()
         .map_err(|why| anyhow::anyhow!("key {name:?}: {why}"))?;
+    if let Some(p) = e.priority {
+        anyhow::ensure!(
+            (1..=crate::engine::priority::MAX_LEVELS).contains(&p),
+            "key {name:?}: priority {p} is not a level (1 is the highest)"
+        );
+    }
     Ok(Entry {
         name: name.into(),
         credential,
         scopes: e.scopes,
         limits,
+        priority: e.priority,
     })
 }
 

@@ -1,26 +1,32 @@
 //! The dynamic batcher: a bounded queue in front of the model instances, with Triton's
 //! semantics. A batch closes when it holds `max_batch_size` images or `max_queue_delay`
-//! after its first image was enqueued, whichever comes first.
+//! after its first image was enqueued, whichever comes first. The queue has one lane per
+//! priority level ([`super::priority`]); a batch is filled from the highest non-empty lane
+//! first, so lower levels progress whenever higher ones leave room.
 //!
-//! Each model instance runs on its own OS thread (never on the async workers). The threads
-//! share the queue's receiver behind a mutex: while one instance computes, another forms
-//! the next batch. Before compute, requests whose caller has gone (reply channel closed)
-//! are dropped, requests past their deadline are answered with `DeadlineExceeded`, and
-//! stream frames past their [`Freshness`] with `Stale` or `Superseded`.
+//! Each model instance runs on its own OS thread (never on the async workers). One thread
+//! at a time forms a batch: while one instance computes, another forms the next. Before
+//! compute, requests whose caller has gone (reply channel closed) are dropped, requests past
+//! their deadline are answered with `DeadlineExceeded`, and stream frames past their
+//! [`Freshness`] with `Stale` or `Superseded`.
 //!
 //! Admission happens before any work: a request takes a queue [`Slot`] before its image is
 //! decoded and gives it back when its job leaves the queue for a batch. So the queue bound
 //! covers images being preprocessed too, and a request shed under overload costs almost
-//! nothing (decoding it first would take the CPU the model needs).
+//! nothing (decoding it first would take the CPU the model needs). Levels below 1 take
+//! their slots within a smaller pool as well, so a share of the queue is always left for
+//! level 1; a level may have its own bound, and may wait for a place instead of being
+//! refused.
 
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use tokio::sync::oneshot;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 
+use super::priority::{Levels, Priority, WhenFull};
 use crate::error::{Result, SeaError};
 use crate::model::Runner;
 use crate::telemetry::{ModelMetrics, traces};
@@ -37,8 +43,11 @@ pub struct Inference<O> {
 
 /// A place in the queue, reserved before preprocessing; the place is freed when it drops.
 pub struct Slot {
-    _permit: tokio::sync::OwnedSemaphorePermit,
+    _permits: Vec<OwnedSemaphorePermit>,
 }
+
+/// How long a level that waits when full waits for a request that brings no deadline.
+pub const FULL_WAIT: Duration = Duration::from_secs(5);
 
 /// When a queued frame is no longer worth computing (robot streams).
 #[derive(Debug, Clone, Default)]
@@ -80,6 +89,8 @@ pub struct Job<O> {
     /// Released when the job leaves the queue.
     pub slot: Option<Slot>,
     pub input: Vec<f32>,
+    /// Its lane in the queue.
+    pub priority: Priority,
     pub enqueued: Instant,
     pub deadline: Option<Instant>,
     pub freshness: Freshness,
@@ -95,6 +106,8 @@ pub struct BatcherConfig {
     pub max_batch_size: usize,
     pub max_queue_delay: Duration,
     pub max_queue_size: usize,
+    /// The priority levels and each one's queue policy.
+    pub levels: Levels,
 }
 
 /// Which instances take batches: one that fails a batch is down while it is rebuilt; one
@@ -116,11 +129,82 @@ const REBUILD_WAITS: [Duration; 3] = [
     Duration::from_secs(2),
 ];
 
+/// The queue's lanes, one per level (highest first).
+struct Lanes<O> {
+    lanes: Vec<VecDeque<Job<O>>>,
+    closed: bool,
+}
+
+impl<O> Lanes<O> {
+    fn len(&self) -> usize {
+        self.lanes.iter().map(VecDeque::len).sum()
+    }
+
+    /// The oldest job of the highest non-empty lane.
+    fn pop(&mut self) -> Option<Job<O>> {
+        self.lanes.iter_mut().find_map(VecDeque::pop_front)
+    }
+}
+
+/// The queue the instance threads share.
+struct Queue<O> {
+    lanes: Mutex<Lanes<O>>,
+    /// Signalled when a job is queued or the queue closes.
+    queued: Condvar,
+    /// Held by the thread forming a batch.
+    forming: Mutex<()>,
+}
+
+impl<O> Queue<O> {
+    fn lock(&self) -> MutexGuard<'_, Lanes<O>> {
+        self.lanes.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// The queue's places: every request takes one of `all`; a request below level 1 also one
+/// of `lower`, smaller by level 1's reserved share; a level with its own bound one of its
+/// own.
+struct Places {
+    all: Arc<Semaphore>,
+    lower: Arc<Semaphore>,
+    per_level: Vec<Option<Arc<Semaphore>>>,
+}
+
+impl Places {
+    fn new(cfg: &BatcherConfig) -> Places {
+        let size = cfg.max_queue_size.max(1);
+        let reserved = cfg.levels.reserved_of(size as u64) as usize;
+        Places {
+            all: Arc::new(Semaphore::new(size)),
+            lower: Arc::new(Semaphore::new(size - reserved)),
+            per_level: cfg
+                .levels
+                .all()
+                .map(|p| {
+                    let bound = cfg.levels.policy(p).max_queue_size?;
+                    Some(Arc::new(Semaphore::new(bound.min(size))))
+                })
+                .collect(),
+        }
+    }
+
+    /// The pools a request of level `p` takes a place in, narrowest first.
+    fn of(&self, p: Priority) -> Vec<Arc<Semaphore>> {
+        let mut pools: Vec<_> = self.per_level[p.index()].iter().cloned().collect();
+        if p != Priority::TOP {
+            pools.push(self.lower.clone());
+        }
+        pools.push(self.all.clone());
+        pools
+    }
+}
+
 /// Handle to the queue; dropping it lets the instance threads finish the queue and exit.
 pub struct Batcher<R: Runner> {
-    tx: SyncSender<Job<R::Output>>,
-    slots: Arc<tokio::sync::Semaphore>,
-    depth: Arc<AtomicUsize>,
+    queue: Arc<Queue<R::Output>>,
+    places: Places,
+    levels: Levels,
+    max_queue_size: usize,
     instances: Arc<Instances>,
     workers: Vec<JoinHandle<()>>,
     metrics: ModelMetrics,
@@ -131,9 +215,15 @@ impl<R: Runner> Batcher<R> {
     /// Starts one thread per runner (model instance), and returns once each one runs (with
     /// its name set, so a ready server's model threads can be seen and counted).
     pub fn start(runners: Vec<R>, cfg: BatcherConfig, metrics: ModelMetrics) -> Result<Self> {
-        let (tx, rx) = std::sync::mpsc::sync_channel(cfg.max_queue_size.max(1));
-        let rx = Arc::new(Mutex::new(rx));
-        let depth = Arc::new(AtomicUsize::new(0));
+        let queue = Arc::new(Queue {
+            lanes: Mutex::new(Lanes {
+                lanes: cfg.levels.all().map(|_| VecDeque::new()).collect(),
+                closed: false,
+            }),
+            queued: Condvar::new(),
+            forming: Mutex::new(()),
+        });
+        metrics.create_levels(usize::from(cfg.levels.count()));
         let instances = Arc::new(Instances {
             total: runners.len(),
             up: AtomicUsize::new(runners.len()),
@@ -145,8 +235,7 @@ impl<R: Runner> Batcher<R> {
         for (i, runner) in runners.into_iter().enumerate() {
             let worker = Worker {
                 index: i,
-                rx: rx.clone(),
-                depth: depth.clone(),
+                queue: queue.clone(),
                 instances: instances.clone(),
                 metrics: metrics.clone(),
                 cfg,
@@ -169,9 +258,10 @@ impl<R: Runner> Batcher<R> {
                 .map_err(|_| SeaError::Internal("a model thread ended as it started".into()))?;
         }
         Ok(Batcher {
-            tx,
-            slots: Arc::new(tokio::sync::Semaphore::new(cfg.max_queue_size.max(1))),
-            depth,
+            queue,
+            places: Places::new(&cfg),
+            levels: cfg.levels,
+            max_queue_size: cfg.max_queue_size.max(1),
             instances,
             workers,
             metrics,
@@ -194,10 +284,12 @@ impl<R: Runner> Batcher<R> {
         self.instances.up.load(Ordering::SeqCst)
     }
 
-    /// Reserves a place in the queue, or rejects the request at once when there is none,
-    /// or when every instance is out of service for good (a rebuilding one comes back, so
-    /// its requests wait in the queue).
-    pub fn reserve(&self) -> Result<Slot> {
+    /// Reserves a place in the queue for a request of level `p`. When there is none, its
+    /// level's policy says: refuse at once (`overloaded`), or wait for one until `deadline`
+    /// (`deadline_exceeded`; without a deadline at most [`FULL_WAIT`], then `overloaded`).
+    /// Refuses at once when every instance is out of service for good (a rebuilding one
+    /// comes back, so its requests wait in the queue).
+    pub async fn reserve(&self, p: Priority, deadline: Option<Instant>) -> Result<Slot> {
         let i = &self.instances;
         if i.out_of_service.load(Ordering::SeqCst) >= i.total {
             let why = i.down_because.lock().unwrap_or_else(|p| p.into_inner());
@@ -206,10 +298,29 @@ impl<R: Runner> Batcher<R> {
                 why.as_deref().unwrap_or("unknown")
             )));
         }
-        match self.slots.clone().try_acquire_owned() {
-            Ok(permit) => Ok(Slot { _permit: permit }),
-            Err(_) => Err(self.overloaded()),
+        let mut permits = Vec::with_capacity(3);
+        let wait = self.levels.policy(p).when_full.unwrap_or_default() == WhenFull::Wait;
+        let started = Instant::now();
+        let until = deadline.unwrap_or(started + FULL_WAIT);
+        for pool in self.places.of(p) {
+            let permit = match pool.clone().try_acquire_owned() {
+                Ok(permit) => permit,
+                Err(_) if !wait => return Err(self.overloaded()),
+                Err(_) => match tokio::time::timeout_at(until.into(), pool.acquire_owned()).await {
+                    Ok(Ok(permit)) => permit,
+                    Ok(Err(closed)) => return Err(SeaError::internal(closed)),
+                    Err(_) if deadline.is_some() => {
+                        self.metrics.rejected("deadline").inc();
+                        return Err(SeaError::DeadlineExceeded {
+                            waited_ms: started.elapsed().as_millis() as u64,
+                        });
+                    }
+                    Err(_) => return Err(self.overloaded()),
+                },
+            };
+            permits.push(permit);
         }
+        Ok(Slot { _permits: permits })
     }
 
     fn overloaded(&self) -> SeaError {
@@ -218,31 +329,31 @@ impl<R: Runner> Batcher<R> {
         SeaError::Overloaded { retry_after_s }
     }
 
-    /// Enqueues a job (holding its [`Slot`], so the queue has room).
+    /// Enqueues a job in its level's lane (holding its [`Slot`], so the queue has room).
     pub fn submit(&self, job: Job<R::Output>) -> Result<()> {
-        self.depth.fetch_add(1, Ordering::SeqCst);
-        match self.tx.try_send(job) {
-            Ok(()) => {
-                self.metrics
-                    .queue_depth
-                    .set(self.depth.load(Ordering::SeqCst) as i64);
-                Ok(())
-            }
-            Err(TrySendError::Full(_)) => {
-                // Only reachable with a job submitted without a slot.
-                self.depth.fetch_sub(1, Ordering::SeqCst);
-                Err(self.overloaded())
-            }
-            Err(TrySendError::Disconnected(_)) => {
-                self.depth.fetch_sub(1, Ordering::SeqCst);
-                Err(SeaError::NotReady("the model is shutting down".into()))
-            }
+        let p = job.priority;
+        let mut lanes = self.queue.lock();
+        if lanes.closed {
+            return Err(SeaError::NotReady("the model is shutting down".into()));
         }
+        if lanes.len() >= self.max_queue_size || p.index() >= lanes.lanes.len() {
+            // Only reachable with a job submitted without a slot.
+            return Err(self.overloaded());
+        }
+        lanes.lanes[p.index()].push_back(job);
+        self.metrics.queue_depth.set(lanes.len() as i64);
+        self.metrics
+            .level_depth(p.label())
+            .set(lanes.lanes[p.index()].len() as i64);
+        drop(lanes);
+        self.queue.queued.notify_one();
+        Ok(())
     }
 
     /// Closes the queue and waits until every queued job is answered.
     pub fn shutdown(self) {
-        drop(self.tx);
+        self.queue.lock().closed = true;
+        self.queue.queued.notify_all();
         for w in self.workers {
             let _ = w.join();
         }
@@ -252,8 +363,7 @@ impl<R: Runner> Batcher<R> {
 struct Worker<R: Runner> {
     /// The model instance this thread drives.
     index: usize,
-    rx: Arc<Mutex<Receiver<Job<R::Output>>>>,
-    depth: Arc<AtomicUsize>,
+    queue: Arc<Queue<R::Output>>,
     instances: Arc<Instances>,
     metrics: ModelMetrics,
     cfg: BatcherConfig,
@@ -320,31 +430,50 @@ impl<R: Runner> Worker<R> {
         }
     }
 
-    /// Blocks for a first job, then gathers until the batch is full or its delay is over.
-    /// `None` when the queue is closed and empty.
+    /// Blocks for a first job, then gathers until the batch is full or its delay is over,
+    /// each job from the highest non-empty lane. `None` when the queue is closed and empty.
     fn next_batch(&self) -> Option<Vec<Job<R::Output>>> {
-        let rx = self.rx.lock().unwrap_or_else(|p| p.into_inner());
+        let _forming = self.queue.forming.lock().unwrap_or_else(|p| p.into_inner());
+        let mut lanes = self.queue.lock();
         let mut batch = Vec::with_capacity(self.cfg.max_batch_size);
         let mut close_at: Option<Instant> = None;
         while batch.len() < self.cfg.max_batch_size {
-            let job = match close_at {
-                None => rx.recv().ok()?,
-                Some(t) => match rx.recv_timeout(t.saturating_duration_since(Instant::now())) {
-                    Ok(job) => job,
-                    Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
-                },
-            };
-            self.depth.fetch_sub(1, Ordering::SeqCst);
-            let mut job = job;
-            job.slot = None; // out of the queue: its place is free
-            if let Some(job) = self.admit(job) {
-                close_at.get_or_insert(job.enqueued + self.cfg.max_queue_delay);
-                batch.push(job);
+            if let Some(mut job) = lanes.pop() {
+                job.slot = None; // out of the queue: its place is free
+                self.metrics
+                    .level_depth(job.priority.label())
+                    .set(lanes.lanes[job.priority.index()].len() as i64);
+                if let Some(job) = self.admit(job) {
+                    close_at.get_or_insert(job.enqueued + self.cfg.max_queue_delay);
+                    batch.push(job);
+                }
+                continue;
+            }
+            match close_at {
+                None if lanes.closed => return None,
+                None => {
+                    lanes = self
+                        .queue
+                        .queued
+                        .wait(lanes)
+                        .unwrap_or_else(|p| p.into_inner())
+                }
+                Some(_) if lanes.closed => break,
+                Some(t) => {
+                    let left = t.saturating_duration_since(Instant::now());
+                    if left.is_zero() {
+                        break;
+                    }
+                    lanes = self
+                        .queue
+                        .queued
+                        .wait_timeout(lanes, left)
+                        .unwrap_or_else(|p| p.into_inner())
+                        .0;
+                }
             }
         }
-        self.metrics
-            .queue_depth
-            .set(self.depth.load(Ordering::SeqCst) as i64);
+        self.metrics.queue_depth.set(lanes.len() as i64);
         Some(batch)
     }
 
@@ -441,6 +570,9 @@ impl<R: Runner> Worker<R> {
                 for (job, output) in batch.into_iter().zip(outputs) {
                     let queue = started.duration_since(job.enqueued);
                     self.metrics.queue_seconds.observe(queue.as_secs_f64());
+                    self.metrics
+                        .level_queue_seconds(job.priority.label())
+                        .observe(queue.as_secs_f64());
                     job.span.in_scope(|| {
                         tracing::debug!(batch = n, queue_ms = queue.as_secs_f64() * 1e3, "computed")
                     });
@@ -467,6 +599,7 @@ impl<R: Runner> Worker<R> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::priority::QueuePolicy;
 
     /// Echoes each image's first value; fails or panics on a batch holding a marker.
     struct Faulty;
@@ -492,14 +625,23 @@ mod tests {
         }
     }
 
-    fn submit<R: Runner<Output = f32>>(
+    async fn submit<R: Runner<Output = f32>>(
         b: &Batcher<R>,
         value: f32,
     ) -> oneshot::Receiver<Result<Inference<f32>>> {
+        submit_at(b, value, Priority::TOP).await
+    }
+
+    async fn submit_at<R: Runner<Output = f32>>(
+        b: &Batcher<R>,
+        value: f32,
+        priority: Priority,
+    ) -> oneshot::Receiver<Result<Inference<f32>>> {
         let (reply, rx) = oneshot::channel();
         b.submit(Job {
-            slot: Some(b.reserve().unwrap()),
+            slot: Some(b.reserve(priority, None).await.unwrap()),
             input: vec![value],
+            priority,
             enqueued: Instant::now(),
             deadline: None,
             freshness: Freshness::default(),
@@ -518,11 +660,16 @@ mod tests {
             max_batch_size: 4,
             max_queue_delay: Duration::from_millis(200),
             max_queue_size: 16,
+            levels: Levels::default(),
         };
         let b = Batcher::start(vec![Faulty], cfg, metrics.clone()).unwrap();
         for marker in [PANIC, FAIL] {
             // Three jobs in one batch (the batch waits 200 ms for more), one of them bad.
-            let rxs = [submit(&b, 1.0), submit(&b, marker), submit(&b, 3.0)];
+            let rxs = [
+                submit(&b, 1.0).await,
+                submit(&b, marker).await,
+                submit(&b, 3.0).await,
+            ];
             for rx in rxs {
                 match rx.await.unwrap() {
                     Err(SeaError::InferenceFailed(cause)) => {
@@ -532,7 +679,7 @@ mod tests {
                 }
             }
             // The same (only) instance answers the next batch.
-            let ok = submit(&b, 7.0).await.unwrap().unwrap();
+            let ok = submit(&b, 7.0).await.await.unwrap().unwrap();
             assert_eq!(ok.output, 7.0);
         }
         for kind in ["panic", "error"] {
@@ -573,9 +720,10 @@ mod tests {
             max_batch_size: 1,
             max_queue_delay: Duration::ZERO,
             max_queue_size: 4,
+            levels: Levels::default(),
         };
         let b = Batcher::start(vec![Broken], cfg, metrics.clone()).unwrap();
-        let rx = submit(&b, 1.0);
+        let rx = submit(&b, 1.0).await;
         assert!(matches!(
             rx.await.unwrap(),
             Err(SeaError::InferenceFailed(_))
@@ -583,7 +731,7 @@ mod tests {
         // After three tries over 2.5 s, out of service for good, with why.
         let until = Instant::now() + Duration::from_secs(10);
         loop {
-            match b.reserve() {
+            match b.reserve(Priority::TOP, None).await {
                 Err(SeaError::NotReady(why)) if why.contains("missing from the bundle") => break,
                 // (Still rebuilding: its requests would wait.)
                 Ok(_) => {}
@@ -595,5 +743,156 @@ mod tests {
         assert_eq!(metrics.instance_rebuilds("failed").get(), 3);
         assert_eq!(metrics.instances_up.get(), 0);
         b.shutdown();
+    }
+
+    /// Records each batch's values; the first batch blocks until the gate opens.
+    struct Gated {
+        started: std::sync::mpsc::Sender<()>,
+        gate: Arc<(Mutex<bool>, Condvar)>,
+        seen: Arc<Mutex<Vec<f32>>>,
+    }
+
+    impl Runner for Gated {
+        type Output = f32;
+
+        fn input_len(&self) -> usize {
+            1
+        }
+
+        fn run(&mut self, input: &[f32], _: usize) -> Result<Vec<f32>> {
+            let _ = self.started.send(());
+            let (open, changed) = &*self.gate;
+            let mut open = open.lock().unwrap();
+            while !*open {
+                open = changed.wait(open).unwrap();
+            }
+            self.seen.lock().unwrap().extend_from_slice(input);
+            Ok(input.to_vec())
+        }
+    }
+
+    struct Held {
+        batcher: Batcher<Gated>,
+        _first: oneshot::Receiver<Result<Inference<f32>>>,
+        gate: Arc<(Mutex<bool>, Condvar)>,
+        seen: Arc<Mutex<Vec<f32>>>,
+    }
+
+    impl Held {
+        /// A one-at-a-time batcher whose only instance is busy with a first job (0.0).
+        async fn start(levels: Levels, max_queue_size: usize) -> Held {
+            let (started, busy) = std::sync::mpsc::channel();
+            let gate = Arc::new((Mutex::new(false), Condvar::new()));
+            let seen = Arc::new(Mutex::new(Vec::new()));
+            let runner = Gated {
+                started,
+                gate: gate.clone(),
+                seen: seen.clone(),
+            };
+            let cfg = BatcherConfig {
+                max_batch_size: 1,
+                max_queue_delay: Duration::ZERO,
+                max_queue_size,
+                levels,
+            };
+            let batcher = Batcher::start(vec![runner], cfg, ModelMetrics::detached()).unwrap();
+            let first = submit(&batcher, 0.0).await;
+            busy.recv().unwrap();
+            Held {
+                batcher,
+                _first: first,
+                gate,
+                seen,
+            }
+        }
+
+        fn open(&self) {
+            *self.gate.0.lock().unwrap() = true;
+            self.gate.1.notify_all();
+        }
+    }
+
+    #[tokio::test]
+    async fn batches_take_the_highest_level_first_and_lower_levels_still_progress() {
+        let levels = Levels::new(3, 1, 25, &[]).unwrap();
+        let h = Held::start(levels, 16).await;
+        let (one, two, three) = (
+            Priority::TOP,
+            Priority::TOP.lower_by(1),
+            Priority::TOP.lower_by(2),
+        );
+        let mut answers = Vec::new();
+        for (value, p) in [
+            (30.0, three),
+            (20.0, two),
+            (10.0, one),
+            (21.0, two),
+            (11.0, one),
+        ] {
+            answers.push(submit_at(&h.batcher, value, p).await);
+        }
+        h.open();
+        for rx in answers {
+            rx.await.unwrap().unwrap();
+        }
+        // Level 1 first, each level in arrival order, and the lowest level was answered.
+        assert_eq!(*h.seen.lock().unwrap(), [0.0, 10.0, 11.0, 20.0, 21.0, 30.0]);
+        h.batcher.shutdown();
+    }
+
+    #[tokio::test]
+    async fn a_flood_below_level_one_leaves_its_reserved_places() {
+        let levels = Levels::new(2, 1, 25, &[]).unwrap();
+        let h = Held::start(levels, 4).await;
+        let two = Priority::TOP.lower_by(1);
+        // 4 places, 1 of them level 1's: level 2 gets 3.
+        let mut flood = Vec::new();
+        for _ in 0..3 {
+            flood.push(h.batcher.reserve(two, None).await.unwrap());
+        }
+        assert!(matches!(
+            h.batcher.reserve(two, None).await,
+            Err(SeaError::Overloaded { .. })
+        ));
+        let robot = h.batcher.reserve(Priority::TOP, None).await.unwrap();
+        assert!(matches!(
+            h.batcher.reserve(Priority::TOP, None).await,
+            Err(SeaError::Overloaded { .. })
+        ));
+        drop((robot, flood));
+        h.open();
+        h.batcher.shutdown();
+    }
+
+    #[tokio::test]
+    async fn a_level_that_waits_when_full_waits_for_a_place_until_its_deadline() {
+        let wait = QueuePolicy::parse_flag("2:max_queue_size=1,when_full=wait")
+            .unwrap()
+            .1;
+        let levels = Levels::new(2, 1, 25, &[(2, wait)]).unwrap();
+        let h = Held::start(levels, 8).await;
+        let two = Priority::TOP.lower_by(1);
+        let first = h.batcher.reserve(two, None).await.unwrap();
+        let soon = Instant::now() + Duration::from_millis(50);
+        assert!(matches!(
+            h.batcher.reserve(two, Some(soon)).await,
+            Err(SeaError::DeadlineExceeded { .. })
+        ));
+        // Level 1 is not held by level 2's bound.
+        let _robot = h.batcher.reserve(Priority::TOP, None).await.unwrap();
+        // A waiting request gets the place once it is given back.
+        let (tx, got) = tokio::sync::oneshot::channel();
+        let waiting = async {
+            let slot = h.batcher.reserve(two, None).await;
+            let _ = tx.send(slot.is_ok());
+        };
+        let release = async {
+            tokio::task::yield_now().await;
+            drop(first);
+        };
+        tokio::join!(waiting, release);
+        assert!(got.await.unwrap());
+        h.open();
+        h.batcher.shutdown();
     }
 }

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
+use super::priority::{Levels, Priority};
 use super::types::{HeatmapFormat, HeatmapScope};
 use crate::error::{Result, SeaError};
 
@@ -32,6 +33,9 @@ const UNIT: u64 = 1024;
 pub struct MemoryBudget {
     total: u64,
     free: Arc<Semaphore>,
+    /// What levels below 1 may hold together: the budget less level 1's reserved share.
+    lower: Arc<Semaphore>,
+    lower_total: u64,
 }
 
 /// Bytes held by one request or more until their answer is dropped (clones share them).
@@ -55,12 +59,21 @@ impl Default for MemoryBudget {
 }
 
 impl MemoryBudget {
-    /// A budget of `bytes`.
+    /// A budget of `bytes`, with no share held for level 1.
     pub fn new(bytes: u64) -> MemoryBudget {
+        MemoryBudget::with_levels(bytes, &Levels::default())
+    }
+
+    /// A budget of `bytes`, a share of which only level 1 may take (`levels`' reserved
+    /// percent).
+    pub fn with_levels(bytes: u64, levels: &Levels) -> MemoryBudget {
         let units = (bytes / UNIT).clamp(1, Semaphore::MAX_PERMITS as u64);
+        let reserved = levels.reserved_of(units);
         MemoryBudget {
             total: units * UNIT,
             free: Arc::new(Semaphore::new(units as usize)),
+            lower: Arc::new(Semaphore::new((units - reserved) as usize)),
+            lower_total: (units - reserved) * UNIT,
         }
     }
 
@@ -69,10 +82,16 @@ impl MemoryBudget {
         self.total
     }
 
-    /// Reserves `bytes`, waiting (in arrival order) until they fit, at most [`MEMORY_WAIT`]
-    /// and not past `deadline`; refuses with `TooLarge` when they exceed the whole budget and
-    /// `OverBudget` when the wait ends first.
-    pub async fn reserve(&self, bytes: u64, deadline: Option<Instant>) -> Result<Reservation> {
+    /// Reserves `bytes` for a request of level `priority`, waiting (in arrival order) until
+    /// they fit, at most [`MEMORY_WAIT`] and not past `deadline`; refuses with `TooLarge`
+    /// when they exceed the whole budget and `OverBudget` when the wait ends first. Below
+    /// level 1 they must also fit in the budget less level 1's share.
+    pub async fn reserve(
+        &self,
+        bytes: u64,
+        deadline: Option<Instant>,
+        priority: Priority,
+    ) -> Result<Reservation> {
         if bytes > self.total {
             return Err(SeaError::TooLarge(format!(
                 "this request needs about {} MiB of memory (its decoded image and heatmaps), \
@@ -82,18 +101,33 @@ impl MemoryBudget {
                 self.total >> 20
             )));
         }
+        if priority != Priority::TOP && bytes > self.lower_total {
+            return Err(SeaError::TooLarge(format!(
+                "this request needs about {} MiB of memory, more than the {} MiB that priority \
+                 levels below 1 may use (--priority-reserved-percent holds the rest for level \
+                 1): send a smaller image, or ask a higher priority",
+                bytes >> 20,
+                self.lower_total >> 20
+            )));
+        }
         let units = bytes.div_ceil(UNIT).max(1) as u32;
         let until = deadline.map_or(Instant::now() + MEMORY_WAIT, |d| {
             d.min(Instant::now() + MEMORY_WAIT)
         });
-        let acquire = self.free.clone().acquire_many_owned(units);
-        match tokio::time::timeout_at(until.into(), acquire).await {
-            Ok(Ok(permit)) => Ok(Reservation {
-                held: vec![Arc::new(permit)],
-            }),
-            Ok(Err(closed)) => Err(SeaError::internal(closed)),
-            Err(_) => Err(SeaError::OverBudget { retry_after_s: 1 }),
+        let mut pools = vec![&self.free];
+        if priority != Priority::TOP {
+            pools.insert(0, &self.lower);
         }
+        let mut held = Vec::with_capacity(2);
+        for pool in pools {
+            let acquire = pool.clone().acquire_many_owned(units);
+            match tokio::time::timeout_at(until.into(), acquire).await {
+                Ok(Ok(permit)) => held.push(Arc::new(permit)),
+                Ok(Err(closed)) => return Err(SeaError::internal(closed)),
+                Err(_) => return Err(SeaError::OverBudget { retry_after_s: 1 }),
+            }
+        }
+        Ok(Reservation { held })
     }
 
     /// Bytes held by requests now.
@@ -144,19 +178,25 @@ mod tests {
     async fn reservations_wait_in_order_are_held_until_dropped_and_refused_beyond() {
         let b = Arc::new(MemoryBudget::new(10 << 20));
         let soon = Some(Instant::now() + Duration::from_millis(50));
-        let a = b.reserve(6 << 20, None).await.unwrap();
+        let a = b.reserve(6 << 20, None, Priority::TOP).await.unwrap();
         let shared = a.clone();
         assert!(matches!(
-            b.reserve(6 << 20, soon).await,
+            b.reserve(6 << 20, soon, Priority::TOP).await,
             Err(SeaError::OverBudget { .. })
         ));
         // A waiting large request is served before a later small one that would fit now.
         let (b1, b2) = (b.clone(), b.clone());
-        let large =
-            tokio::spawn(async move { b1.reserve(8 << 20, None).await.map(|_| Instant::now()) });
+        let large = tokio::spawn(async move {
+            b1.reserve(8 << 20, None, Priority::TOP)
+                .await
+                .map(|_| Instant::now())
+        });
         tokio::time::sleep(Duration::from_millis(20)).await;
-        let small =
-            tokio::spawn(async move { b2.reserve(1 << 20, None).await.map(|_| Instant::now()) });
+        let small = tokio::spawn(async move {
+            b2.reserve(1 << 20, None, Priority::TOP)
+                .await
+                .map(|_| Instant::now())
+        });
         tokio::time::sleep(Duration::from_millis(20)).await;
         drop(a);
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -169,7 +209,7 @@ mod tests {
         assert!(large <= small);
         assert_eq!(b.in_use(), 0);
         assert!(matches!(
-            b.reserve(11 << 20, None).await,
+            b.reserve(11 << 20, None, Priority::TOP).await,
             Err(SeaError::TooLarge(_))
         ));
     }
@@ -177,8 +217,8 @@ mod tests {
     #[tokio::test]
     async fn a_joined_reservation_holds_both_until_dropped() {
         let b = MemoryBudget::new(10 << 20);
-        let mut one = b.reserve(1 << 20, None).await.unwrap();
-        one.join(b.reserve(2 << 20, None).await.unwrap());
+        let mut one = b.reserve(1 << 20, None, Priority::TOP).await.unwrap();
+        one.join(b.reserve(2 << 20, None, Priority::TOP).await.unwrap());
         assert_eq!(b.in_use(), 3 << 20);
         drop(one);
         assert_eq!(b.in_use(), 0);
@@ -191,5 +231,23 @@ mod tests {
         assert_eq!(png, fhd * 9 + fhd * 6);
         let all = request_bytes(fhd, fhd, HeatmapFormat::Raw, HeatmapScope::All, 10, true);
         assert_eq!(all, fhd * 9 + 11 * fhd * 24);
+    }
+
+    #[tokio::test]
+    async fn a_share_of_the_budget_is_left_for_level_one() {
+        let levels = Levels::new(2, 1, 25, &[]).unwrap();
+        let b = MemoryBudget::with_levels(8 << 20, &levels);
+        let two = Priority::TOP.lower_by(1);
+        let _bulk = b.reserve(6 << 20, None, two).await.unwrap();
+        let soon = Some(Instant::now() + Duration::from_millis(50));
+        assert!(matches!(
+            b.reserve(1 << 20, soon, two).await,
+            Err(SeaError::OverBudget { .. })
+        ));
+        let _robot = b.reserve(2 << 20, None, Priority::TOP).await.unwrap();
+        assert!(matches!(
+            b.reserve(7 << 20, None, two).await,
+            Err(SeaError::TooLarge(_))
+        ));
     }
 }

@@ -14,6 +14,7 @@ use super::batcher::{Batcher, Freshness, Job};
 use super::budget::{self, MemoryBudget, Reservation};
 use super::info::{ModelInfo, Serving};
 use super::intent;
+use super::priority::{Ask, Priority};
 use super::texts::{self, TextQueries};
 use super::types::{
     HeatmapSize, ModelId, PredictOptions, PredictRequest, Prediction, RawOutput, Timing,
@@ -174,13 +175,23 @@ impl Engine {
         self.cfg.limits
     }
 
-    /// The one deadline rule: the client's time budget (or the server's default when it
-    /// brings none) from `from` — when the request (or a stream's frame) arrived — less a
-    /// small margin so the engine answers `DeadlineExceeded` before the client gives up.
-    pub fn deadline(&self, client: Option<Duration>, from: Instant) -> Option<Instant> {
-        client
-            .or(self.cfg.default_deadline)
-            .map(|budget| deadline_for(budget, from))
+    /// The one deadline rule: the client's time budget (or, when it brings none, its
+    /// priority level's default, else the server's) from `from` — when the request (or a
+    /// stream's frame) arrived — less a small margin so the engine answers
+    /// `DeadlineExceeded` before the client gives up.
+    pub fn deadline(&self, client: Option<Duration>, from: Instant, ask: Ask) -> Option<Instant> {
+        let levels = &self.cfg.batcher.levels;
+        let default = levels
+            .resolve(ask)
+            .ok()
+            .and_then(|p| levels.default_deadline(p))
+            .unwrap_or(self.cfg.default_deadline);
+        client.or(default).map(|budget| deadline_for(budget, from))
+    }
+
+    /// The lowest priority level (bulk work: `sea-serve eval`).
+    pub fn lowest_priority(&self) -> Priority {
+        self.cfg.batcher.levels.lowest()
     }
 
     /// Images a bulk client (`sea-serve eval`) should keep in flight: two full batches per
@@ -195,8 +206,8 @@ impl Engine {
         self.batcher.instances_up() > 0
     }
 
-    /// Checks options against the limits and the model; returns (top_k, β, intent).
-    fn resolve(&self, o: &PredictOptions) -> Result<(usize, f32, intent::Resolved)> {
+    /// Checks options against the limits and the model; returns (top_k, β, intent, level).
+    fn resolve(&self, o: &PredictOptions) -> Result<(usize, f32, intent::Resolved, Priority)> {
         let k = o.top_k.unwrap_or(self.cfg.default_top_k);
         if k == 0 || k > self.cfg.max_top_k {
             return Err(SeaError::BadOptions(format!(
@@ -226,19 +237,24 @@ impl Engine {
             }
         }
         let intent = intent::resolve(&self.spec, &o.intent, self.cfg.max_text_bytes)?;
-        Ok((k, threshold, intent))
+        let priority = self.cfg.batcher.levels.resolve(o.priority)?;
+        Ok((k, threshold, intent, priority))
     }
 
     /// Answers one image, with the memory its answer holds: the edges keep the reservation
     /// until the answer is sent (`api::edge::held`), a stream until its answer message is
     /// built.
     pub async fn predict(&self, req: PredictRequest) -> Result<(Prediction, Reservation)> {
-        let (k, threshold, intent) = self.resolve(&req.options)?;
+        let (k, threshold, intent, priority) = self.resolve(&req.options)?;
         let span = tracing::Span::current();
         span.record("top_k", k);
         span.record("model", self.info.name.as_str());
+        span.record("priority", priority.level());
         let deadline = req.deadline;
-        let reservation = self.reserve_memory(&req, k, intent.text.is_some()).await?;
+        let reservation = self
+            .reserve_memory(&req, k, intent.text.is_some(), priority)
+            .await
+            .inspect_err(|e| self.count_rejected(priority, e))?;
         // The image and the text query's embedding are computed side by side.
         let query = async {
             match &intent.text {
@@ -252,7 +268,10 @@ impl Engine {
                 None => Ok(None),
             }
         };
-        let (raw, query) = tokio::try_join!(self.infer(req.image, deadline, req.freshness), query)?;
+        let (raw, query) = tokio::try_join!(
+            self.infer(req.image, deadline, req.freshness, priority),
+            query
+        )?;
         span.record("image.width", raw.width);
         span.record("image.height", raw.height);
         let out = &raw.inference.output;
@@ -316,6 +335,7 @@ impl Engine {
         req: &PredictRequest,
         k: usize,
         text: bool,
+        priority: Priority,
     ) -> Result<Reservation> {
         let Some(size) = imaging::declared_size(&req.image) else {
             return Ok(Reservation::default()); // decoding will say what is wrong
@@ -333,7 +353,7 @@ impl Engine {
             text,
         ) + req.image.carried_bytes() as u64;
         self.budget
-            .reserve(bytes, req.deadline)
+            .reserve(bytes, req.deadline, priority)
             .await
             .inspect_err(|e| {
                 if matches!(e, SeaError::OverBudget { .. }) {
@@ -368,14 +388,41 @@ impl Engine {
         Ok(unlisted)
     }
 
-    /// Runs one image through admission, preprocessing, the queue and the model: the
-    /// network's raw outputs, before any postprocessing (`predict` and `sea-serve eval`
-    /// build on it).
+    /// Counts a request of level `priority` refused for a reason `sea_rejected_total`
+    /// counts (`sea_priority_rejected_total`).
+    fn count_rejected(&self, priority: Priority, e: &SeaError) {
+        let reason = match e {
+            SeaError::Overloaded { .. } => "overloaded",
+            SeaError::OverBudget { .. } => "over_budget",
+            SeaError::DeadlineExceeded { .. } => "deadline",
+            SeaError::Stale { .. } => "stale",
+            SeaError::Superseded => "superseded",
+            _ => return,
+        };
+        self.metrics.level_rejected(priority.label(), reason).inc();
+    }
+
+    /// Runs one image of level `priority` through admission, preprocessing, the queue and
+    /// the model: the network's raw outputs, before any postprocessing (`predict` and
+    /// `sea-serve eval` build on it).
     pub async fn infer(
         &self,
         image: ImageInput,
         deadline: Option<Instant>,
         freshness: Freshness,
+        priority: Priority,
+    ) -> Result<RawOutput> {
+        self.infer_at(image, deadline, freshness, priority)
+            .await
+            .inspect_err(|e| self.count_rejected(priority, e))
+    }
+
+    async fn infer_at(
+        &self,
+        image: ImageInput,
+        deadline: Option<Instant>,
+        freshness: Freshness,
+        priority: Priority,
     ) -> Result<RawOutput> {
         if let Some(e) = freshness.check(Instant::now()) {
             // Stale or superseded on arrival: not worth a queue slot.
@@ -384,7 +431,11 @@ impl Engine {
             return Err(e);
         }
         // Admission first: under overload a request is shed before it costs a decode.
-        let slot = tracing::info_span!("admission").in_scope(|| self.batcher.reserve())?;
+        let slot = self
+            .batcher
+            .reserve(priority, deadline)
+            .instrument(tracing::info_span!("admission"))
+            .await?;
         let spec = self.spec.clone();
         let limits = self.cfg.limits;
         let t0 = Instant::now();
@@ -404,6 +455,7 @@ impl Engine {
         let job = Job {
             slot: Some(slot),
             input: pre.tensor,
+            priority,
             enqueued: Instant::now(),
             deadline,
             freshness,

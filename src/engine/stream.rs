@@ -187,7 +187,10 @@ impl Stream {
         arrival: Arrival,
         freshness: Freshness,
     ) -> Result<(Prediction, Reservation)> {
-        let deadline = match (work.engine.deadline(None, arrival.at), self.deadline) {
+        let own = work
+            .engine
+            .deadline(None, arrival.at, work.options.priority);
+        let deadline = match (own, self.deadline) {
             (Some(a), Some(b)) => Some(a.min(b)),
             (a, b) => a.or(b),
         };

@@ -1,12 +1,13 @@
 //! The engine's values, shared by its parts and by every transport: request options and
 //! requests, answers (predictions, heatmaps, query answers, timings) and model identity.
-//! Below everything but `batcher` and `intent` (whose `Freshness`, `Inference` and `Intent`
-//! it holds): nothing it imports imports it.
+//! Below everything but `batcher`, `intent` and `priority` (whose `Freshness`, `Inference`,
+//! `Intent` and `Ask` it holds): nothing it imports imports it.
 
 use std::time::{Duration, Instant};
 
 use super::batcher::{Freshness, Inference};
 use super::intent::Intent;
+use super::priority::Ask;
 use crate::error::{Result, SeaError};
 use crate::imaging::ImageInput;
 use crate::model::ModelSpec;
@@ -126,6 +127,8 @@ pub struct PredictOptions {
     pub heatmap_size: HeatmapSize,
     /// What the client asks about (action, object, text, ranking).
     pub intent: Intent,
+    /// The priority level it asks, and its caller's ceiling.
+    pub priority: Ask,
 }
 
 impl PredictOptions {

@@ -39,7 +39,7 @@ pub async fn run(args: EvalArgs) -> anyhow::Result<()> {
     if samples.is_empty() {
         anyhow::bail!("{}: no test images with a GT heatmap", split.dir.display());
     }
-    let settings = args.model.settings();
+    let settings = args.model.settings()?;
     let engine = Arc::new(
         Engine::start(&settings, &args.model.model, None, Arc::new(Metrics::new())).await?,
     );
@@ -166,7 +166,12 @@ async fn infer_file(engine: &Engine, path: &Path) -> anyhow::Result<RawOutput> {
         .await
         .with_context(|| format!("cannot read {}", path.display()))?;
     engine
-        .infer(bytes.into(), None, Default::default())
+        .infer(
+            bytes.into(),
+            None,
+            Default::default(),
+            engine.lowest_priority(),
+        )
         .await
         .with_context(|| format!("{}", path.display()))
 }

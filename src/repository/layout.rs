@@ -10,6 +10,7 @@ use std::time::SystemTime;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::ModelSettings;
+use crate::engine::priority::QueuePolicy;
 use crate::error::{Result, SeaError};
 
 /// Where the models come from.
@@ -91,13 +92,26 @@ pub struct ModelConfig {
     pub vision_file: Option<String>,
     #[serde(default)]
     pub version_policy: VersionPolicy,
+    /// Per priority level (`"2": {...}`), Triton's `priority_queue_policy`: over the
+    /// server's `--queue-policy` field by field.
+    #[serde(default)]
+    pub priority_queue_policy: BTreeMap<u8, QueuePolicy>,
 }
 
 impl ModelConfig {
-    /// The server's settings with this model's overrides.
-    pub fn apply(&self, defaults: &ModelSettings) -> ModelSettings {
+    /// The server's settings with this model's overrides; a queue policy of a level the
+    /// server lacks is refused.
+    pub fn apply(&self, defaults: &ModelSettings) -> Result<ModelSettings> {
         let mut s = defaults.clone();
         let b = &mut s.engine.batcher;
+        let policies: Vec<_> = self
+            .priority_queue_policy
+            .iter()
+            .map(|(l, p)| (*l, *p))
+            .collect();
+        b.levels
+            .override_policies(&policies)
+            .map_err(|e| SeaError::Bundle(format!("config.json priority_queue_policy: {e}")))?;
         b.max_batch_size = self.max_batch_size.unwrap_or(b.max_batch_size).max(1);
         b.max_queue_size = self.max_queue_size.unwrap_or(b.max_queue_size).max(1);
         if let Some(us) = self.max_queue_delay_us {
@@ -115,7 +129,7 @@ impl ModelConfig {
         if let Some(f) = &self.vision_file {
             s.load.vision_file.clone_from(f);
         }
-        s
+        Ok(s)
     }
 }
 
@@ -269,5 +283,16 @@ mod tests {
         let all: ModelConfig = serde_json::from_str(r#"{"version_policy": {"all": {}}}"#).unwrap();
         assert_eq!(all.version_policy, VersionPolicy::All {});
         assert!(serde_json::from_str::<ModelConfig>(r#"{"max_batch": 4}"#).is_err());
+        let queued: ModelConfig = serde_json::from_str(
+            r#"{"priority_queue_policy": {"2": {"max_queue_size": 8, "when_full": "wait"}}}"#,
+        )
+        .unwrap();
+        assert_eq!(queued.priority_queue_policy[&2].max_queue_size, Some(8));
+        assert!(
+            serde_json::from_str::<ModelConfig>(
+                r#"{"priority_queue_policy": {"2": {"when_full": "later"}}}"#
+            )
+            .is_err()
+        );
     }
 }

@@ -534,7 +534,7 @@ impl Repository {
                 dir.versions.len()
             )));
         }
-        let settings = dir.config.apply(&self.settings.model);
+        let settings = dir.config.apply(&self.settings.model)?;
         let mut refused = Vec::new();
         for v in &wanted {
             let (path, stamp) = &dir.versions[v];

@@ -15,7 +15,7 @@ use tower::{Layer, Service};
 use tracing::Instrument as _;
 
 use super::listener::{Conn, ConnInfo};
-use crate::api::auth::Scope;
+use crate::api::auth::{PriorityCeiling, Scope};
 use crate::api::edge::grpc::{scope_of, status_of};
 use crate::api::edge::held::{self, HeldBody};
 use crate::api::fair::StreamClient;
@@ -196,6 +196,9 @@ where
             if scope != Scope::Predict {
                 return inner.call(req).await;
             }
+            if let Some(c) = caller.and_then(|c| c.priority) {
+                req.extensions_mut().insert(PriorityCeiling(c));
+            }
             if stream {
                 // A stream holds one slot for its life; its frames count one by one against
                 // the rate (`predict_stream`).
@@ -303,6 +306,7 @@ where
             image.width = tracing::field::Empty,
             image.height = tracing::field::Empty,
             top_k = tracing::field::Empty,
+            priority = tracing::field::Empty,
         );
         traces::continue_trace(&span, headers);
         let client = req

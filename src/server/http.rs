@@ -16,7 +16,7 @@ use axum::{Json, Router};
 use tower_http::cors::{AllowOrigin, Any, CorsLayer};
 use tracing::Instrument as _;
 
-use crate::api::auth::{ClientCertificate, Scope};
+use crate::api::auth::{ClientCertificate, PriorityCeiling, Scope};
 use crate::api::edge::held;
 use crate::api::edge::http::DEADLINE_HEADER;
 use crate::api::native::openapi;
@@ -153,6 +153,7 @@ async fn observe(State(state): State<Arc<AppState>>, req: Request, next: Next) -
         image.width = tracing::field::Empty,
         image.height = tracing::field::Empty,
         top_k = tracing::field::Empty,
+        priority = tracing::field::Empty,
         bytes_in,
         bytes_out = tracing::field::Empty,
     );
@@ -202,10 +203,11 @@ async fn close_when_draining(State(state): State<Arc<AppState>>, mut resp: Respo
 }
 
 /// The key (or certificate) for the route group's scope, then, on the `predict` routes, the
-/// caller's fair share: its slot is held until the handler has answered.
+/// caller's fair share (its slot is held until the handler has answered) and its key's
+/// priority ceiling (a request extension).
 async fn require_key(
     State((state, scope)): State<(Arc<AppState>, Scope)>,
-    req: Request,
+    mut req: Request,
     next: Next,
 ) -> Response {
     let auth = req
@@ -222,11 +224,19 @@ async fn require_key(
         .keys
         .check(auth, certificate, scope)
         .and_then(|caller| match scope {
-            Scope::Predict => state.admit(AppState::client(caller.as_ref(), peer).as_ref()),
-            _ => Ok(None),
+            Scope::Predict => {
+                let slot = state.admit(AppState::client(caller.as_ref(), peer).as_ref())?;
+                Ok((slot, caller.and_then(|c| c.priority)))
+            }
+            _ => Ok((None, None)),
         });
     match admitted {
-        Ok(_slot) => next.run(req).await,
+        Ok((_slot, ceiling)) => {
+            if let Some(c) = ceiling {
+                req.extensions_mut().insert(PriorityCeiling(c));
+            }
+            next.run(req).await
+        }
         // Each surface answers in its own error shape.
         Err(e) if req.uri().path().starts_with("/v2/") => oip::rest::OipError(e).into_response(),
         Err(e) => e.into_response(),

@@ -50,7 +50,7 @@ impl Server {
         let state = Arc::new(AppState::new(
             metrics.clone(),
             args.edge()?,
-            args.repository(),
+            args.repository()?,
         ));
         let tls = match (&args.tls_cert, &args.tls_key) {
             (Some(cert), Some(key)) => Some(tls::load(cert, key, args.client_auth().as_ref())?),

@@ -39,6 +39,13 @@ pub struct Metrics {
     /// `sea_rejected_total{reason}`: overloaded, over_budget, deadline, cancelled, stale,
     /// superseded.
     rejected: IntCounterVec,
+    /// `sea_priority_queue_depth{priority}`: images waiting now, by priority level.
+    level_depth: IntGaugeVec,
+    /// `sea_priority_queue_duration_seconds{priority}`: enqueue → batch start, by level.
+    level_queue_seconds: HistogramVec,
+    /// `sea_priority_rejected_total{priority,reason}`: requests of a level not computed, by
+    /// reason (those of `sea_rejected_total`).
+    level_rejected: IntCounterVec,
     /// `sea_text_cache_total{result}`: text embeddings looked up in the cache (hit, miss).
     text_cache: IntCounterVec,
     /// `sea_text_encoded_total`: texts run through the text encoder.
@@ -90,6 +97,9 @@ const REJECT_REASONS: [&str; 6] = [
     "stale",
     "superseded",
 ];
+/// The priority levels' labels (at most `engine::priority::MAX_LEVELS`).
+const LEVELS: [&str; 8] = ["1", "2", "3", "4", "5", "6", "7", "8"];
+const LEVEL: &[&str] = &["model", "version", "priority"];
 const FAILURE_KINDS: [&str; 2] = ["error", "panic"];
 const CACHE_RESULTS: [&str; 2] = ["hit", "miss"];
 const REBUILD_RESULTS: [&str; 2] = ["ok", "failed"];
@@ -154,6 +164,20 @@ impl Metrics {
             "Requests not computed, by reason",
             &["model", "version", "reason"],
         );
+        let level_rejected = counter(
+            "sea_priority_rejected_total",
+            "Requests not computed, by priority level and reason",
+            &["model", "version", "priority", "reason"],
+        );
+        let level_queue_seconds = HistogramVec::new(
+            HistogramOpts::new(
+                "sea_priority_queue_duration_seconds",
+                "Time from enqueue to batch start, by priority level",
+            )
+            .buckets(LATENCY_BUCKETS.to_vec()),
+            LEVEL,
+        )
+        .expect("valid histogram");
         let text_cache = counter(
             "sea_text_cache_total",
             "Text embedding cache lookups, by result (hit, miss)",
@@ -226,6 +250,13 @@ impl Metrics {
                 MODEL,
             ),
             rejected,
+            level_depth: gauge(
+                "sea_priority_queue_depth",
+                "Images waiting in the batcher queue, by priority level",
+                LEVEL,
+            ),
+            level_queue_seconds,
+            level_rejected,
             text_cache,
             inference_failures,
             text_encoded: counter(
@@ -263,6 +294,9 @@ impl Metrics {
             Box::new(m.postprocess_seconds.clone()),
             Box::new(m.batch_size.clone()),
             Box::new(m.queue_depth.clone()),
+            Box::new(m.level_depth.clone()),
+            Box::new(m.level_queue_seconds.clone()),
+            Box::new(m.level_rejected.clone()),
             Box::new(m.rejected.clone()),
             Box::new(m.text_cache.clone()),
             Box::new(m.inference_failures.clone()),
@@ -330,6 +364,9 @@ impl Metrics {
             instance_rebuilds: self.instance_rebuilds.clone(),
             text_encode_seconds: self.text_encode_seconds.with_label_values(&l),
             rejected: self.rejected.clone(),
+            level_depth: self.level_depth.clone(),
+            level_queue_seconds: self.level_queue_seconds.clone(),
+            level_rejected: self.level_rejected.clone(),
             text_cache: self.text_cache.clone(),
             inference_failures: self.inference_failures.clone(),
         }
@@ -355,6 +392,19 @@ impl Metrics {
         let _ = self.queue_depth.remove_label_values(&l);
         let _ = self.instances_up.remove_label_values(&l);
         let _ = self.text_encoded.remove_label_values(&l);
+        for level in LEVELS {
+            let _ = self
+                .level_depth
+                .remove_label_values(&[model, version, level]);
+            let _ = self
+                .level_queue_seconds
+                .remove_label_values(&[model, version, level]);
+            for r in REJECT_REASONS {
+                let _ = self
+                    .level_rejected
+                    .remove_label_values(&[model, version, level, r]);
+            }
+        }
         for (vec, extras) in [
             (&self.rejected, &REJECT_REASONS[..]),
             (&self.inference_failures, &FAILURE_KINDS[..]),
@@ -400,6 +450,9 @@ pub struct ModelMetrics {
     pub instances_up: IntGauge,
     instance_rebuilds: IntCounterVec,
     rejected: IntCounterVec,
+    level_depth: IntGaugeVec,
+    level_queue_seconds: HistogramVec,
+    level_rejected: IntCounterVec,
     text_cache: IntCounterVec,
     inference_failures: IntCounterVec,
 }
@@ -412,6 +465,37 @@ impl ModelMetrics {
     /// `sea_rejected_total{reason}` of this model version.
     pub fn rejected(&self, reason: &str) -> IntCounter {
         self.child(&self.rejected, reason)
+    }
+
+    /// `sea_priority_queue_depth` of one level (`level`: its number) of this model version.
+    pub fn level_depth(&self, level: &str) -> IntGauge {
+        let [model, version] = &self.labels;
+        self.level_depth.with_label_values(&[model, version, level])
+    }
+
+    /// `sea_priority_queue_duration_seconds` of one level of this model version.
+    pub fn level_queue_seconds(&self, level: &str) -> Histogram {
+        let [model, version] = &self.labels;
+        self.level_queue_seconds
+            .with_label_values(&[model, version, level])
+    }
+
+    /// `sea_priority_rejected_total{reason}` of one level of this model version.
+    pub fn level_rejected(&self, level: &str, reason: &str) -> IntCounter {
+        let [model, version] = &self.labels;
+        self.level_rejected
+            .with_label_values(&[model, version, level, reason])
+    }
+
+    /// The per-level series of levels `1..=count`, created now (so scrapers see them).
+    pub fn create_levels(&self, count: usize) {
+        for level in &LEVELS[..count.min(LEVELS.len())] {
+            self.level_depth(level);
+            self.level_queue_seconds(level);
+            for r in REJECT_REASONS {
+                self.level_rejected(level, r);
+            }
+        }
     }
 
     /// `sea_text_cache_total{result}` of this model version.

@@ -345,7 +345,10 @@ async fn unavailable_is_retried_after_the_servers_wait_within_the_deadline() {
     // The whole memory budget held: a request waits for it, then is refused UNAVAILABLE with
     // retry-after 1 s. Released after that refusal, the client's retry is computed.
     let budget = server.state.models.memory_budget();
-    let held = budget.reserve(budget.total(), None).await.unwrap();
+    let held = budget
+        .reserve(budget.total(), None, sea_serve::engine::Priority::TOP)
+        .await
+        .unwrap();
     let call = tokio::spawn({
         let c = c.clone();
         async move {
@@ -362,7 +365,10 @@ async fn unavailable_is_retried_after_the_servers_wait_within_the_deadline() {
     assert_eq!(answer.intentions.len(), 1);
 
     // No retries: the refusal itself, with the server's code and wait.
-    let held = budget.reserve(budget.total(), None).await.unwrap();
+    let held = budget
+        .reserve(budget.total(), None, sea_serve::engine::Priority::TOP)
+        .await
+        .unwrap();
     let once = Client::builder(url(&server))
         .retries(0)
         .connect()

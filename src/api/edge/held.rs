@@ -116,7 +116,10 @@ mod tests {
     #[tokio::test]
     async fn the_reservation_is_held_until_the_last_frame_is_taken() {
         let budget = Arc::new(MemoryBudget::new(1 << 20));
-        let reservation = budget.reserve(512 << 10, None).await.unwrap();
+        let reservation = budget
+            .reserve(512 << 10, None, crate::engine::priority::Priority::TOP)
+            .await
+            .unwrap();
         let answer = vec![7u8; 3 * FRAME + 10];
         let resp = hold(with_reservation(reservation, answer.clone()));
         let mut body = resp.into_body();
@@ -136,7 +139,10 @@ mod tests {
     #[tokio::test]
     async fn a_body_dropped_unsent_releases_it() {
         let budget = Arc::new(MemoryBudget::new(1 << 20));
-        let reservation = budget.reserve(100 << 10, None).await.unwrap();
+        let reservation = budget
+            .reserve(100 << 10, None, crate::engine::priority::Priority::TOP)
+            .await
+            .unwrap();
         let mut resp = Response::new(Full::new(Bytes::from(vec![1u8; 2 * FRAME])));
         resp.extensions_mut().insert(reservation);
         let mut body = hold(resp).into_body();

@@ -10,13 +10,14 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use futures::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::api::auth::PriorityCeiling;
 use crate::api::edge::f32_le_bytes;
 use crate::api::edge::grpc::{client_budget, code_label, status_of};
 use crate::api::fair::StreamClient;
 use crate::api::state::AppState;
 use crate::engine::stream::{Arrival, Frame, Stream, Work};
 use crate::engine::{
-    Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, Intent, PredictOptions, Prediction,
+    Ask, Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, Intent, PredictOptions, Prediction,
     QueryAnswer, Ranking, deadline_for,
 };
 use crate::error::SeaError;
@@ -86,6 +87,7 @@ pub fn request_options(r: &pb::PredictRequest) -> Result<PredictOptions, SeaErro
             .map(intent)
             .transpose()?
             .unwrap_or_default(),
+        priority: Ask::level(Some(u64::from(r.priority)))?,
     })
 }
 
@@ -144,9 +146,11 @@ fn image_input(image: Vec<u8>, raw: Option<pb::RawImage>) -> Result<ImageInput, 
 }
 
 /// The work of one message: its model's engine, its image and its options.
-fn work(state: &AppState, r: pb::PredictRequest) -> Result<Work, SeaError> {
+/// A message's work, its priority capped at the caller's `ceiling`.
+fn work(state: &AppState, r: pb::PredictRequest, ceiling: Option<u8>) -> Result<Work, SeaError> {
     let engine = state.engine(&r.model_name, &r.model_version)?;
-    let options = request_options(&r)?;
+    let mut options = request_options(&r)?;
+    options.priority = options.priority.capped(ceiling);
     Ok(Work {
         engine,
         image: image_input(r.image, r.raw)?,
@@ -164,14 +168,14 @@ fn freshness_fields(r: &pb::PredictRequest) -> (Option<SystemTime>, Option<Durat
 }
 
 /// A stream's message as the engine's frame (tagged with its id and capture time).
-fn frame(state: &AppState, r: pb::PredictRequest) -> Frame<(u64, u64)> {
+fn frame(state: &AppState, r: pb::PredictRequest, ceiling: Option<u8>) -> Frame<(u64, u64)> {
     let (captured, max_age) = freshness_fields(&r);
     Frame {
         tag: (r.frame_id, r.capture_time_us),
         latest_only: r.latest_only,
         max_age,
         captured,
-        work: work(state, r),
+        work: work(state, r, ceiling),
     }
 }
 
@@ -296,11 +300,14 @@ impl Affordance for AffordanceService {
     ) -> Result<Response<pb::PredictResponse>, Status> {
         let budget = client_budget(request.metadata());
         let arrival = Arrival::of_call();
+        let ceiling = request.extensions().get::<PriorityCeiling>().map(|c| c.0);
         let r = request.into_inner();
         let (frame_id, capture_time_us) = (r.frame_id, r.capture_time_us);
         let (captured, max_age) = freshness_fields(&r);
-        let work = work(&self.state, r).map_err(status_of)?;
-        let deadline = work.engine.deadline(budget, arrival.at);
+        let work = work(&self.state, r, ceiling).map_err(status_of)?;
+        let deadline = work
+            .engine
+            .deadline(budget, arrival.at, work.options.priority);
         let (p, reservation) = work
             .predict(deadline, arrival.freshness(captured, max_age))
             .await
@@ -333,9 +340,10 @@ impl Affordance for AffordanceService {
         let state = self.state.clone();
         // Its slot (fair share) lives as long as this closure: the stream's life.
         let client = request.extensions().get::<StreamClient>().cloned();
+        let ceiling = request.extensions().get::<PriorityCeiling>().map(|c| c.0);
         let frames = request.into_inner().map(move |message| {
             message.map(|r| {
-                let mut f = frame(&state, r);
+                let mut f = frame(&state, r, ceiling);
                 if let (Some(c), Ok(_)) = (&client, &f.work)
                     && let Err(e) = state.fair.admit_frame(&c.client, c.limits)
                 {

@@ -21,6 +21,7 @@ use super::types::{
     AffordanceForm, AffordanceJson, AffordanceOptions, AffordanceResponse, parse_json_body,
     parse_pairs,
 };
+use crate::api::auth::PriorityCeiling;
 use crate::api::edge::held::with_reservation;
 use crate::api::edge::http::{ErrorBody, client_budget, content_type, read_body};
 use crate::api::state::{AppState, EdgeConfig};
@@ -147,6 +148,7 @@ pub async fn list_models(State(state): State<Arc<AppState>>) -> Json<ModelList> 
         ("height" = Option<u32>, Query, description = "Raw frame height"),
         ("row_stride" = Option<u32>, Query, description = "Raw frame bytes per row (default: packed)"),
         ("deadline_ms" = Option<u64>, Query, description = "Give up after this many milliseconds (504)"),
+        ("priority" = Option<u32>, Query, description = "Priority level, 1 (highest) to --priority-levels; a key's ceiling lowers it"),
         ("x-sea-deadline-ms" = Option<u64>, Header, description = "The time budget in milliseconds; wins over deadline_ms"),
     ),
     request_body(description = "The image: encoded bytes (or a raw frame with pixel_format, width, height), multipart field `image`, or JSON with base64", content(
@@ -226,15 +228,19 @@ pub async fn version_affordance(
 
 async fn predict(state: &AppState, model: &ModelPath, req: Request) -> Result<Response, SeaError> {
     let engine = state.engine(&model.name, &model.version)?;
+    let ceiling = req.extensions().get::<PriorityCeiling>().map(|c| c.0);
     let (image, options) = parse_request(&state.edge, req).await?;
+    let mut engine_options = options.to_engine()?;
+    engine_options.priority = engine_options.priority.capped(ceiling);
     let deadline = engine.deadline(
         options.deadline_ms.map(Duration::from_millis),
         crate::telemetry::request::arrived(),
+        engine_options.priority,
     );
     let (prediction, reservation) = engine
         .predict(PredictRequest {
             image,
-            options: options.to_engine()?,
+            options: engine_options,
             deadline,
             freshness: Default::default(),
         })

@@ -11,7 +11,7 @@ use utoipa::ToSchema;
 use crate::api::edge::f32_le_bytes;
 use crate::api::edge::http::at;
 use crate::engine::{
-    Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, Intent, PairPrediction, PredictOptions,
+    Ask, Heatmap, HeatmapData, HeatmapFormat, HeatmapScope, Intent, PairPrediction, PredictOptions,
     Prediction, QueryAnswer, Timing,
 };
 use crate::error::SeaError;
@@ -66,6 +66,11 @@ pub struct AffordanceOptions {
     /// Give up after this many milliseconds (504).
     #[serde(default, deserialize_with = "loose")]
     pub deadline_ms: Option<u64>,
+    /// Priority level, 1 (highest) to --priority-levels (default --default-priority); a
+    /// key's ceiling lowers it.
+    #[serde(default, deserialize_with = "loose")]
+    #[schema(value_type = Option<u32>)]
+    pub priority: Option<u64>,
     /// Heatmap size: `image` (default), `model`, `grid`, `WxH` or `max_side=N`.
     #[serde(default)]
     pub heatmap_size: Option<String>,
@@ -154,7 +159,7 @@ pub fn parse_options(
     })?;
     match unknown.first() {
         Some(key) => Err(SeaError::BadOptions(format!(
-            "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, heatmap_size, deadline_ms, action, object, text, ranking, and for raw frames pixel_format, width, height, row_stride)"
+            "unknown option {key:?} (known: top_k, threshold, heatmap, heatmaps, heatmap_size, deadline_ms, priority, action, object, text, ranking, and for raw frames pixel_format, width, height, row_stride)"
         ))),
         None => Ok(options),
     }
@@ -215,6 +220,7 @@ impl AffordanceOptions {
             heatmap: later.heatmap.or(self.heatmap),
             heatmaps: later.heatmaps.or(self.heatmaps),
             deadline_ms: later.deadline_ms.or(self.deadline_ms),
+            priority: later.priority.or(self.priority),
             heatmap_size: later.heatmap_size.or(self.heatmap_size),
             pixel_format: later.pixel_format.or(self.pixel_format),
             width: later.width.or(self.width),
@@ -284,6 +290,7 @@ impl AffordanceOptions {
                 text: self.text.clone(),
                 ranking: self.ranking.as_deref().unwrap_or("joint").parse()?,
             },
+            priority: Ask::level(self.priority)?,
         })
     }
 }

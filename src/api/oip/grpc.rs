@@ -10,6 +10,7 @@ use bytes::Bytes;
 use tonic::{Request, Response, Status};
 
 use super::Param;
+use crate::api::auth::PriorityCeiling;
 use crate::api::edge::grpc::{client_budget, status_of};
 use crate::api::state::AppState;
 use crate::engine::budget::Reservation;
@@ -98,6 +99,7 @@ impl InferenceService {
         request: Request<pb::ModelInferRequest>,
     ) -> Result<(pb::ModelInferResponse, Reservation), SeaError> {
         let budget = client_budget(request.metadata());
+        let ceiling = request.extensions().get::<PriorityCeiling>().map(|c| c.0);
         let mut r = request.into_inner();
         let engine = self.state.engine(&r.model_name, &r.model_version)?;
         if r.raw_input_contents.len() > 1 {
@@ -109,12 +111,15 @@ impl InferenceService {
         let params = super::options(r.parameters.iter().map(|(k, v)| (k.as_str(), param(v))))?;
         let names: Vec<String> = r.outputs.iter().map(|o| o.name.clone()).collect();
         let wanted = super::wanted_outputs(&names, &params.options)?;
+        let mut options = params.options;
+        options.priority = options.priority.capped(ceiling);
         let deadline = engine.deadline(
             budget.or(params.timeout),
             crate::telemetry::request::arrived(),
+            options.priority,
         );
         let (outputs, reservation) =
-            super::infer(&engine, images, params.options, deadline, &wanted).await?;
+            super::infer(&engine, images, options, deadline, &wanted).await?;
         let m = engine.info();
         let mut resp = pb::ModelInferResponse {
             model_name: m.name.clone(),

@@ -25,7 +25,7 @@ use bytes::Bytes;
 
 use crate::engine::budget::Reservation;
 use crate::engine::{
-    Engine, HeatmapData, HeatmapFormat, HeatmapScope, HeatmapSize, ModelInfo, PredictOptions,
+    Ask, Engine, HeatmapData, HeatmapFormat, HeatmapScope, HeatmapSize, ModelInfo, PredictOptions,
     PredictRequest,
 };
 use crate::error::{Result, SeaError};
@@ -190,8 +190,9 @@ pub struct RequestParams {
 }
 
 /// Engine options from request parameters: `top_k`, `threshold`, `heatmap_size`, the
-/// intent (`action`, `object`, `text`, `ranking`) and `timeout` (µs); other names (Triton's
-/// `binary_data_output`, `priority`, ...) are left to the protocol layer.
+/// intent (`action`, `object`, `text`, `ranking`), `priority` (Triton's: 1 is the highest,
+/// 0 the default) and `timeout` (µs); other names (Triton's `binary_data_output`, ...) are
+/// left to the protocol layer.
 pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result<RequestParams> {
     let mut o = PredictOptions {
         heatmap: HeatmapFormat::Raw,
@@ -238,6 +239,14 @@ pub fn options<'a>(params: impl IntoIterator<Item = (&'a str, Param)>) -> Result
                     "text" => i.text = Some(text),
                     _ => i.ranking = text.parse()?,
                 }
+            }
+            "priority" => {
+                let level = match &value {
+                    Param::Int(i) => u64::try_from(*i).map_err(|_| bad("a level"))?,
+                    Param::Str(s) => s.parse().map_err(|_| bad("a level"))?,
+                    _ => return Err(bad("a level")),
+                };
+                o.priority = Ask::level(Some(level))?;
             }
             "timeout" => {
                 let us = match &value {
@@ -550,9 +559,12 @@ mod tests {
         .unwrap();
         assert_eq!(p.options.top_k, Some(3));
         assert_eq!(p.options.threshold, Some(0.25));
+        assert_eq!(p.options.priority.level, Some(1));
         assert_eq!(p.timeout, Some(Duration::from_millis(250)));
         assert!(options([("timeout", Param::Int(-5))]).is_err());
         assert!(options([("top_k", Param::Int(-1))]).is_err());
+        assert!(options([("priority", Param::Int(-1))]).is_err());
+        assert!(options([("priority", Param::Bool(true))]).is_err());
         assert!(options([("threshold", Param::Bool(true))]).is_err());
     }
 }

@@ -19,6 +19,7 @@ use serde::de::DeserializeOwned;
 use serde_json::{Map, Value, json};
 
 use super::{Data, Output, Param};
+use crate::api::auth::PriorityCeiling;
 use crate::api::edge::held::with_reservation;
 use crate::api::edge::http::{client_budget, read_body, status_of};
 use crate::api::native::{SERVER_NAME, SERVER_VERSION};
@@ -485,6 +486,7 @@ async fn run_infer(
     let engine = state.engine(name, version)?;
     let (parts, body) = req.into_parts();
     let header_budget = client_budget(&parts.headers)?;
+    let ceiling = parts.extensions.get::<PriorityCeiling>().map(|c| c.0);
     let body = read_body(&state.edge, Body::new(body)).await?;
     let Infer {
         request,
@@ -505,12 +507,14 @@ async fn run_infer(
             .and_then(|o| o.parameters.get("binary_data").and_then(Value::as_bool))
             .unwrap_or(all_binary)
     };
+    let mut options = params.options;
+    options.priority = options.priority.capped(ceiling);
     let deadline = engine.deadline(
         header_budget.or(params.timeout),
         crate::telemetry::request::arrived(),
+        options.priority,
     );
-    let (outputs, reservation) =
-        super::infer(&engine, images, params.options, deadline, &wanted).await?;
+    let (outputs, reservation) = super::infer(&engine, images, options, deadline, &wanted).await?;
     let m = engine.info();
     let mut tail = Vec::new();
     let outputs: Vec<Value> = outputs

@@ -243,6 +243,7 @@ fn options(settings: &Ros2Settings) -> PredictOptions {
         heatmaps: HeatmapScope::Top1,
         heatmap_size: settings.heatmap_size,
         intent: Default::default(),
+        priority: settings.priority,
     }
 }
 

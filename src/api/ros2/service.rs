@@ -244,8 +244,9 @@ async fn predict(
             text: given(request.text),
             ..Intent::default()
         },
+        priority: settings.priority,
     };
-    let deadline = engine.deadline(None, arrival.at);
+    let deadline = engine.deadline(None, arrival.at, settings.priority);
     let work = Work {
         engine,
         image,

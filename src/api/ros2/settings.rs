@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use clap::{Args, ValueEnum};
 
-use crate::engine::HeatmapSize;
+use crate::engine::{Ask, HeatmapSize};
 use crate::error::SeaError;
 
 /// `serve`'s ROS 2 flags.
@@ -66,6 +66,10 @@ pub struct Ros2Args {
     /// STALE, not computed (0: no limit).
     #[arg(long, env = "SEA_ROS_MAX_AGE_MS", default_value_t = 0)]
     pub ros_max_age_ms: u64,
+    /// The priority level of camera frames and queries (0: --default-priority); ROS 2 has
+    /// no keys, so nothing caps it.
+    #[arg(long, env = "SEA_ROS_PRIORITY", default_value_t = 0)]
+    pub ros_priority: u8,
 }
 
 /// How the heatmap image is published.
@@ -159,6 +163,8 @@ pub struct Ros2Settings {
     pub heatmap: HeatmapImage,
     pub heatmap_size: HeatmapSize,
     pub max_age: Option<Duration>,
+    /// The level every frame and query asks.
+    pub priority: Ask,
     /// Frames of one camera computed at once (`--stream-max-inflight`).
     pub max_inflight: usize,
     /// Largest message Zenoh reassembles (`--grpc-max-message-bytes`: one limit for frames).
@@ -204,6 +210,7 @@ impl Ros2Args {
             heatmap: self.ros_heatmap,
             heatmap_size: self.ros_heatmap_size.parse()?,
             max_age: (self.ros_max_age_ms > 0).then(|| Duration::from_millis(self.ros_max_age_ms)),
+            priority: Ask::level(Some(u64::from(self.ros_priority)))?,
             max_inflight: max_inflight.max(1),
             max_message_bytes,
         }))
