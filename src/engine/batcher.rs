@@ -351,12 +351,25 @@ impl<R: Runner> Batcher<R> {
     }
 
     /// Closes the queue and waits until every queued job is answered.
-    pub fn shutdown(self) {
-        self.queue.lock().closed = true;
-        self.queue.queued.notify_all();
-        for w in self.workers {
+    pub fn shutdown(mut self) {
+        self.close();
+        for w in std::mem::take(&mut self.workers) {
             let _ = w.join();
         }
+    }
+
+    /// Closes the queue: the instance threads answer what is queued, then exit (and drop
+    /// their sessions).
+    fn close(&self) {
+        self.queue.lock().closed = true;
+        self.queue.queued.notify_all();
+    }
+}
+
+impl<R: Runner> Drop for Batcher<R> {
+    /// Dropping the handle closes the queue without waiting for the threads.
+    fn drop(&mut self) {
+        self.close();
     }
 }
 

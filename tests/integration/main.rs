@@ -24,6 +24,7 @@ mod memory_budget;
 mod observability;
 mod oip;
 mod openapi;
+mod priority;
 mod raw_frames;
 mod readme;
 mod reload;
