@@ -226,6 +226,14 @@ async fn intent_queries_and_model_metadata() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::UnknownLabel, "{e}");
+    // Priority levels: two by default.
+    let low = c.predict(img(), Options::new().priority(2)).await.unwrap();
+    assert!(!low.intentions.is_empty());
+    let e = c
+        .predict(img(), Options::new().priority(3))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidOptions, "{e}");
     // A grid-size map: its pixels' centres in image pixels (half-pixel centres).
     let grid = c
         .predict(img(), Options::new().heatmap_size("grid"))

@@ -198,6 +198,11 @@ def test_errors(sea, server, client):
     with pytest.raises(sea.SeaError) as e:
         client.predict(b"not an image")
     assert e.value.code == "undecodable_image"
+    # Priority levels: the server has two; a third is refused, the second answers.
+    assert client.predict(JPEG, priority=2, top_k=1).intentions
+    with pytest.raises(sea.SeaError) as e:
+        client.predict(JPEG, priority=3)
+    assert (e.value.code, e.value.status) == ("invalid_options", "INVALID_ARGUMENT") and "priority 3" in e.value.message
     for key in ("wrong", None):
         with pytest.raises(sea.SeaError) as e:
             sea.Client(server.grpc, api_key=key, timeout=TIMEOUT)
@@ -246,6 +251,10 @@ def test_http_client(sea, server, client):
         with pytest.raises(sea.SeaError) as e:
             h.predict(b"not an image")
         assert (e.value.code, e.value.status) == ("undecodable_image", 400)
+        assert h.predict(JPEG, priority=2, top_k=1).intentions
+        with pytest.raises(sea.SeaError) as e:
+            h.predict(JPEG, priority=3)
+        assert (e.value.code, e.value.status) == ("invalid_options", 422)
     with pytest.raises(sea.SeaError) as e:
         sea.HttpClient(f"http://{server.http}", api_key="wrong", timeout=TIMEOUT)
     assert (e.value.code, e.value.status) == ("unauthorized", 401)

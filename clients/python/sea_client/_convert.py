@@ -93,6 +93,7 @@ class Options:
     ranking: str = "joint"
     model: str | None = None
     version: str | None = None
+    priority: int | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "heatmap", _choice("heatmap", self.heatmap, _HEATMAP_PB))
@@ -100,6 +101,8 @@ class Options:
         object.__setattr__(self, "ranking", _choice("ranking", self.ranking, _RANKING_PB))
         if self.top_k is not None and self.top_k < 0:
             raise ValueError(f"top_k={self.top_k}: must be >= 0")
+        if self.priority is not None and not 0 <= self.priority <= 255:
+            raise ValueError(f"priority={self.priority}: a level, 1 (highest) to the server's levels")
 
     @classmethod
     def of(cls, options: Mapping[str, Any]) -> Options:
@@ -134,6 +137,8 @@ class Options:
             f["model_name"] = self.model
         if self.version:
             f["model_version"] = self.version
+        if self.priority:
+            f["priority"] = self.priority
         return f
 
     @cached_property
@@ -155,6 +160,8 @@ class Options:
                 p[name] = getattr(self, name)
         if self.ranking != "joint":
             p["ranking"] = self.ranking
+        if self.priority:
+            p["priority"] = str(self.priority)
         return p
 
 

@@ -47,12 +47,14 @@ class Client:
                 top_k: int | None = None, threshold: float | None = None, heatmap: str | None = None,
                 heatmaps: str | None = None, heatmap_size: str | None = None, action: str | None = None,
                 object: str | None = None, text: str | None = None, ranking: str | None = None,
-                model: str | None = None, version: str | None = None) -> Answer:
+                model: str | None = None, version: str | None = None,
+                priority: int | None = None) -> Answer:
         """Ranked intentions and heatmaps for one image (encoded bytes, a path, a PIL image, a
         numpy uint8 array — `pixel_format="bgr8"` for OpenCV frames — or a RawImage)."""
         opts = conv.Options.of(dict(
             top_k=top_k, threshold=threshold, heatmap=heatmap, heatmaps=heatmaps, heatmap_size=heatmap_size,
-            action=action, object=object, text=text, ranking=ranking, model=model, version=version))
+            action=action, object=object, text=text, ranking=ranking, model=model, version=version,
+            priority=priority))
         request = conv.predict_request(image, opts, pixel_format=pixel_format)
         return conv.answer_from_pb(self._unary(self._stub.Predict, request, timeout))
 

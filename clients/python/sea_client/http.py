@@ -37,11 +37,13 @@ class HttpClient:
                 top_k: int | None = None, threshold: float | None = None, heatmap: str | None = None,
                 heatmaps: str | None = None, heatmap_size: str | None = None, action: str | None = None,
                 object: str | None = None, text: str | None = None, ranking: str | None = None,
-                model: str | None = None, version: str | None = None) -> Answer:
+                model: str | None = None, version: str | None = None,
+                priority: int | None = None) -> Answer:
         """As Client.predict (raw frames go as application/octet-stream with their layout)."""
         opts = conv.Options.of(dict(
             top_k=top_k, threshold=threshold, heatmap=heatmap, heatmaps=heatmaps, heatmap_size=heatmap_size,
-            action=action, object=object, text=text, ranking=ranking, model=model, version=version))
+            action=action, object=object, text=text, ranking=ranking, model=model, version=version,
+            priority=priority))
         body, frame_params = conv.http_body(image, pixel_format)
         params = {**opts.http_params, **frame_params}
         answer = self._call("POST", conv.http_predict_path(opts), timeout, params=params, content=body,

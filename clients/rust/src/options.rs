@@ -62,6 +62,9 @@ pub struct Options {
     pub version: Option<String>,
     /// Deadline of the call, retries included; unset: the client's.
     pub timeout: Option<Duration>,
+    /// Priority level, 1 (highest) to the server's `--priority-levels`; unset: the server's
+    /// default (a key's ceiling may lower it).
+    pub priority: Option<u32>,
 }
 
 impl Options {
@@ -129,6 +132,11 @@ impl Options {
         self
     }
 
+    pub fn priority(mut self, level: u32) -> Options {
+        self.priority = Some(level);
+        self
+    }
+
     /// The request these options describe, without an image.
     pub(crate) fn request(&self) -> pb::PredictRequest {
         let intent = (self.action.is_some()
@@ -161,6 +169,7 @@ impl Options {
             intent,
             model_name: self.model.clone().unwrap_or_default(),
             model_version: self.version.clone().unwrap_or_default(),
+            priority: self.priority.unwrap_or(0),
             ..Default::default()
         }
     }
