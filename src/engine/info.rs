@@ -56,6 +56,9 @@ pub struct Serving {
     pub max_queue_delay_us: u64,
     pub max_queue_size: usize,
     pub instances: usize,
+    /// Priority levels (1 is the highest) and the level of requests that ask none.
+    pub priority_levels: u8,
+    pub default_priority: u8,
 }
 
 impl ModelInfo {

@@ -114,6 +114,8 @@ impl Engine {
             max_queue_delay_us: cfg.batcher.max_queue_delay.as_micros() as u64,
             max_queue_size: cfg.batcher.max_queue_size,
             instances: sessions.len(),
+            priority_levels: cfg.batcher.levels.count(),
+            default_priority: cfg.batcher.levels.default_level(),
         };
         if let Some(id) = id {
             info.name.clone_from(&id.name);

@@ -226,6 +226,11 @@ impl Levels {
         self.count
     }
 
+    /// The level of requests that ask none.
+    pub fn default_level(&self) -> u8 {
+        self.default
+    }
+
     /// Every level, highest first.
     pub fn all(&self) -> impl Iterator<Item = Priority> + use<> {
         (1..=self.count).map(Priority)

@@ -172,6 +172,7 @@ def test_http_repository_and_config(repository_server):
     assert config["input"] == [{"name": "image", "data_type": "TYPE_STRING", "dims": [1]}]
     assert {"name": "heatmap", "data_type": "TYPE_FP32", "dims": [128, 128]} in config["output"]
     assert config["dynamic_batching"]["max_queue_delay_microseconds"] == 0
+    assert (config["dynamic_batching"]["priority_levels"], config["dynamic_batching"]["default_priority_level"]) == (2, 1)
     assert c.infer("beta", one_image(thttp)).as_numpy("captions").shape == (1, 5)
     c.unload_model("beta")
     assert not c.is_model_ready("beta") and c.is_model_ready("alpha")
@@ -191,6 +192,8 @@ def test_grpc_repository_and_config(repository_server):
     assert config.name == "beta" and config.max_batch_size == 8
     assert [(i.name, list(i.dims)) for i in config.input] == [("image", [1])]
     assert config.instance_group[0].count == 1
+    # Triton's own model_config.proto reads our priority fields.
+    assert (config.dynamic_batching.priority_levels, config.dynamic_batching.default_priority_level) == (2, 1)
     assert c.infer("beta", one_image(tgrpc)).as_numpy("scores").shape == (1, 5)
     c.unload_model("beta")
     assert not c.is_model_ready("beta")

@@ -88,6 +88,9 @@ pub struct ServingJson {
     pub max_queue_delay_us: u64,
     pub max_queue_size: usize,
     pub instances: usize,
+    /// Priority levels, 1 (highest) to this; a request asking none gets `default_priority`.
+    pub priority_levels: u8,
+    pub default_priority: u8,
 }
 
 impl From<&ModelInfo> for ModelJson {
@@ -145,6 +148,8 @@ impl From<&ModelInfo> for ModelJson {
                 max_queue_delay_us: m.serving.max_queue_delay_us,
                 max_queue_size: m.serving.max_queue_size,
                 instances: m.serving.instances,
+                priority_levels: m.serving.priority_levels,
+                default_priority: m.serving.default_priority,
             },
         }
     }

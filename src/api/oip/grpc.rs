@@ -337,6 +337,8 @@ fn config(c: super::ModelConfigView) -> pb::ModelConfig {
         dynamic_batching: Some(pb::ModelDynamicBatching {
             preferred_batch_size: vec![c.max_batch_size as i32],
             max_queue_delay_microseconds: c.max_queue_delay_us,
+            priority_levels: c.priority_levels.into(),
+            default_priority_level: c.default_priority.into(),
         }),
     }
 }

@@ -124,6 +124,8 @@ pub struct ModelConfigView {
     pub inputs: Vec<ConfigTensor>,
     pub outputs: Vec<ConfigTensor>,
     pub max_queue_delay_us: u64,
+    pub priority_levels: u8,
+    pub default_priority: u8,
     pub instances: usize,
     /// `KIND_CPU` or `KIND_GPU`.
     pub kind: &'static str,
@@ -162,6 +164,8 @@ pub fn model_config(info: &ModelInfo, version_policy: VersionPolicy) -> ModelCon
         inputs: per_row(inputs()),
         outputs: per_row(outputs(info)),
         max_queue_delay_us: info.serving.max_queue_delay_us,
+        priority_levels: info.serving.priority_levels,
+        default_priority: info.serving.default_priority,
         instances: info.serving.instances,
         kind: if info.device.starts_with("cpu") {
             "KIND_CPU"

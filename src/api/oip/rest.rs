@@ -121,6 +121,8 @@ fn config(state: &AppState, name: &str, version: &str) -> Result<Json<Value>, Oi
         "dynamic_batching": {
             "preferred_batch_size": [c.max_batch_size],
             "max_queue_delay_microseconds": c.max_queue_delay_us,
+            "priority_levels": c.priority_levels,
+            "default_priority_level": c.default_priority,
         },
         "instance_group": [{"name": c.name, "kind": c.kind, "count": c.instances}],
     })))
