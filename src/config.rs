@@ -23,6 +23,7 @@ use crate::engine::{EngineConfig, HeatmapFormat, HeatmapScope, Levels, ModelSett
 use crate::imaging::ImageLimits;
 use crate::model::LoadOptions;
 use crate::model::runtime::{ConvSearch, DeviceChoice, GpuOptions, RuntimeOptions};
+use crate::record::RecordSettings;
 use crate::repository::{ModelControl, RepositorySettings, Source};
 use crate::telemetry::request::AccessLog;
 use crate::telemetry::traces::{OtlpProtocol, TraceSettings};
@@ -46,6 +47,9 @@ pub enum Command {
     Eval(EvalArgs),
     /// Print the OpenAPI 3 document of the native HTTP API (docs/openapi.json).
     Openapi,
+    /// Run a recording (`serve --record`) through a model and report what changed; exits
+    /// non-zero when something did.
+    Replay(ReplayArgs),
 }
 
 /// Settings of the model runtime, shared by every command.
@@ -264,6 +268,28 @@ pub struct ServeArgs {
     /// Largest request body in bytes (HTTP).
     #[arg(long, env = "SEA_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,
+    /// Record every prediction (input as received, options, answer with its top-1 heatmap,
+    /// who asked and how) into rotating MCAP files in this folder: it stores camera images
+    /// (docs/fleet.md). Off by default.
+    #[arg(long, env = "SEA_RECORD")]
+    pub record: Option<PathBuf>,
+    /// Fraction of predictions recorded, evenly spread, in (0, 1].
+    #[arg(long, env = "SEA_RECORD_SAMPLE", default_value_t = 1.0)]
+    pub record_sample: f64,
+    /// A recording file is finished and a new one started past this many bytes.
+    #[arg(long, env = "SEA_RECORD_FILE_BYTES", default_value_t = 256 << 20)]
+    pub record_file_bytes: u64,
+    /// ... or past this many seconds.
+    #[arg(long, env = "SEA_RECORD_FILE_SECONDS", default_value_t = 3600)]
+    pub record_file_seconds: u64,
+    /// The most the folder's recordings may take; the oldest files are deleted beyond it
+    /// (0: no cap).
+    #[arg(long, env = "SEA_RECORD_MAX_BYTES", default_value_t = 8 << 30)]
+    pub record_max_bytes: u64,
+    /// Memory for records waiting to be written, MiB; beyond it records are dropped and
+    /// counted, never waited for.
+    #[arg(long, env = "SEA_RECORD_QUEUE_MB", default_value_t = 64)]
+    pub record_queue_mb: u64,
     /// Deadline applied to requests that bring none, in milliseconds (0: none).
     #[arg(long, env = "SEA_DEFAULT_DEADLINE_MS", default_value_t = 0)]
     pub default_deadline_ms: u64,
@@ -350,6 +376,24 @@ impl Split {
             Split::Unseen => "Unseen",
         }
     }
+}
+
+/// `sea-serve replay`.
+#[derive(Debug, Clone, Args)]
+pub struct ReplayArgs {
+    /// The bundle is `--model`; the model flags apply as for `serve` (`--vision-file
+    /// vision_int8` replays against the int8 network).
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// MCAP files `serve --record` wrote.
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// Largest change of a recorded intention's score that is not reported.
+    #[arg(long, default_value_t = 0.001)]
+    pub tolerance: f64,
+    /// Smallest IoU of the top-1 heatmaps (their pixels of at least 0.5) not reported.
+    #[arg(long, default_value_t = 0.9)]
+    pub min_iou: f64,
 }
 
 /// `sea-serve eval`.
@@ -447,6 +491,7 @@ impl ModelArgs {
                     &levels,
                 )),
                 instances_changed: Default::default(),
+                recorder: None,
             },
         })
     }
@@ -476,6 +521,18 @@ impl ServeArgs {
         s.engine.default_deadline =
             (self.default_deadline_ms > 0).then(|| Duration::from_millis(self.default_deadline_ms));
         Ok(s)
+    }
+
+    /// The recorder's settings, with `--record`.
+    pub fn record(&self) -> Option<RecordSettings> {
+        Some(RecordSettings {
+            dir: self.record.clone()?,
+            sample: self.record_sample,
+            file_bytes: self.record_file_bytes.max(1 << 20),
+            file_age: Duration::from_secs(self.record_file_seconds.max(1)),
+            max_bytes: self.record_max_bytes,
+            queue_bytes: self.record_queue_mb.max(1) << 20,
+        })
     }
 
     /// The served models: the repository folder, or the lone bundle of `--model`.

@@ -10,7 +10,8 @@
 //!               ├─ imaging      decode, EXIF, resize, normalise (blocking pool)
 //!               ├─ engine::batcher  bounded queue → batches → model instances (own threads)
 //!               │     └─> model (Runner: sessions, outputs, text, runtime = ONNX Runtime + device)
-//!               └─ postprocess  pair scores, top-k, cosine maps, heatmaps, PNG
+//!               ├─ postprocess  pair scores, top-k, cosine maps, heatmaps, PNG
+//!               └─ engine::record → record (`--record`: MCAP files; read by `replay`)
 //! ```
 
 pub mod alloc;
@@ -24,6 +25,8 @@ pub mod model;
 pub mod overlay;
 pub mod postprocess;
 pub mod predict_cli;
+pub mod record;
+pub mod replay;
 pub mod repository;
 pub mod server;
 pub mod telemetry;

@@ -25,6 +25,7 @@ fn main() -> std::process::ExitCode {
             Command::Serve(args) => sea_serve::server::run(*args).await,
             Command::Predict(args) => sea_serve::predict_cli::run(args).await,
             Command::Eval(args) => sea_serve::eval::run(args).await,
+            Command::Replay(args) => sea_serve::replay::run(args).await,
             Command::Openapi => {
                 print!("{}", sea_serve::api::native::openapi::document_json());
                 Ok(())

@@ -32,6 +32,9 @@ pub struct ReloadRequest {
 pub struct ProbeStatus {
     /// `alive`, `ready` or `not_ready`.
     pub status: String,
+    /// With `--record`, while records cannot be written: why (serving goes on).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recorder: Option<String>,
 }
 
 /// Liveness: the process answers.
@@ -40,6 +43,7 @@ pub struct ProbeStatus {
 pub async fn healthz() -> Json<ProbeStatus> {
     Json(ProbeStatus {
         status: "alive".into(),
+        recorder: None,
     })
 }
 
@@ -56,6 +60,11 @@ pub async fn readyz(State(state): State<Arc<AppState>>) -> Response {
     };
     let body = ProbeStatus {
         status: status.into(),
+        recorder: state
+            .models
+            .recorder()
+            .and_then(|r| r.health().err())
+            .map(|why| format!("failing: {why}")),
     };
     (code, Json(body)).into_response()
 }

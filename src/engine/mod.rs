@@ -19,6 +19,7 @@ mod info;
 pub mod intent;
 mod pipeline;
 pub mod priority;
+pub mod record;
 pub mod stream;
 mod texts;
 mod types;

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 
 use tokio::sync::oneshot;
 use tracing::Instrument as _;
@@ -15,6 +15,7 @@ use super::budget::{self, MemoryBudget, Reservation};
 use super::info::{ModelInfo, Serving};
 use super::intent;
 use super::priority::{Ask, Priority};
+use super::record::{self, Record, Recorder};
 use super::texts::{self, TextQueries};
 use super::types::{
     HeatmapSize, ModelId, PredictOptions, PredictRequest, Prediction, RawOutput, Timing,
@@ -53,12 +54,13 @@ pub struct ModelSettings {
     pub shared: Shared,
 }
 
-/// What the engines of one server share: the memory budget, and a signal that an
-/// instance went down or came back (readiness is recomputed on it).
+/// What the engines of one server share: the memory budget, a signal that an instance
+/// went down or came back (readiness is recomputed on it), and the recorder (`--record`).
 #[derive(Debug, Clone, Default)]
 pub struct Shared {
     pub budget: Arc<MemoryBudget>,
     pub instances_changed: Arc<tokio::sync::Notify>,
+    pub recorder: Option<Arc<dyn Recorder>>,
 }
 
 /// A loaded model with its batcher.
@@ -71,6 +73,7 @@ pub struct Engine {
     metrics: ModelMetrics,
     cfg: EngineConfig,
     budget: Arc<MemoryBudget>,
+    recorder: Option<Arc<dyn Recorder>>,
 }
 
 fn ms(d: Duration) -> f64 {
@@ -141,6 +144,7 @@ impl Engine {
             metrics,
             cfg,
             budget: shared.budget,
+            recorder: shared.recorder,
         })
     }
 
@@ -245,8 +249,40 @@ impl Engine {
 
     /// Answers one image, with the memory its answer holds: the edges keep the reservation
     /// until the answer is sent (`api::edge::held`), a stream until its answer message is
-    /// built.
+    /// built. A request the recorder samples is offered to it, answered or not.
     pub async fn predict(&self, req: PredictRequest) -> Result<(Prediction, Reservation)> {
+        let Some(recorder) = self.recorder.as_ref().filter(|r| r.sample()) else {
+            return self.answer(req).await;
+        };
+        let (image, options) = (req.image.clone(), req.options.clone());
+        let (received, started) = (SystemTime::now(), Instant::now());
+        let result = self.answer(req).await;
+        let origin = telemetry::request::current_origin();
+        let (request_id, transport, client) = match origin {
+            Some((id, transport, client)) => (Some(id), Some(transport), client),
+            None => (None, None, None),
+        };
+        let levels = &self.cfg.batcher.levels;
+        recorder.offer(Record {
+            request_id,
+            transport,
+            client,
+            priority: levels.resolve(options.priority).map_or(0, Priority::level),
+            model_name: self.info.name.clone(),
+            model_version: self.info.version.clone(),
+            received,
+            duration: started.elapsed(),
+            image,
+            options,
+            result: match &result {
+                Ok((p, _)) => Ok(record::trimmed(p)),
+                Err(e) => Err(e.clone()),
+            },
+        });
+        result
+    }
+
+    async fn answer(&self, req: PredictRequest) -> Result<(Prediction, Reservation)> {
         let (k, threshold, intent, priority) = self.resolve(&req.options)?;
         let span = tracing::Span::current();
         span.record("top_k", k);

@@ -148,6 +148,9 @@ impl Stream {
     {
         let latest = Arc::new(AtomicU64::new(0));
         let mut seq = 0u64;
+        // The transport's request scope (its id, transport, caller), for every frame: the
+        // frames are computed as the answers are polled, outside the call's own future.
+        let scope = crate::telemetry::request::current();
         frames
             .map(move |frame| {
                 seq += 1;
@@ -158,12 +161,13 @@ impl Stream {
                     latest.fetch_max(seq, Ordering::SeqCst);
                 }
                 let superseded = (latest.clone(), seq);
+                let scope = scope.clone();
                 async move {
                     let f = frame?;
                     let mut freshness = arrival.freshness(f.captured, f.max_age);
                     freshness.superseded = Some(superseded);
                     let (result, reservation) = match f.work {
-                        Ok(work) => match self.answer(work, arrival, freshness).await {
+                        Ok(work) => match self.answer(work, arrival, freshness, scope).await {
                             Ok((p, held)) => (Ok(p), held),
                             Err(e) => (Err(e), Reservation::default()),
                         },
@@ -186,6 +190,7 @@ impl Stream {
         work: Work,
         arrival: Arrival,
         freshness: Freshness,
+        scope: Option<Arc<crate::telemetry::request::RequestScope>>,
     ) -> Result<(Prediction, Reservation)> {
         let own = work
             .engine
@@ -194,7 +199,10 @@ impl Stream {
             (Some(a), Some(b)) => Some(a.min(b)),
             (a, b) => a.or(b),
         };
-        work.predict(deadline, freshness).await
+        match scope {
+            Some(scope) => scope.run(work.predict(deadline, freshness)).await,
+            None => work.predict(deadline, freshness).await,
+        }
     }
 }
 

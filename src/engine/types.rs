@@ -80,6 +80,19 @@ impl std::str::FromStr for HeatmapSize {
     }
 }
 
+impl std::fmt::Display for HeatmapSize {
+    /// The text `FromStr` reads.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            HeatmapSize::Image => f.write_str("image"),
+            HeatmapSize::Model => f.write_str("model"),
+            HeatmapSize::Grid => f.write_str("grid"),
+            HeatmapSize::Exact(w, h) => write!(f, "{w}x{h}"),
+            HeatmapSize::MaxSide(n) => write!(f, "max_side={n}"),
+        }
+    }
+}
+
 impl HeatmapSize {
     /// (width, height) for an image of `image` size on `spec`'s model; sizes that follow
     /// the image keep its aspect within `max_pixels` (`--max-heatmap-pixels`).
@@ -274,6 +287,9 @@ mod tests {
         );
         for bad in ["0x4", "x", "4x", "max_side=", "max_side=-1", "huge"] {
             assert!(bad.parse::<HeatmapSize>().is_err(), "{bad}");
+        }
+        for text in ["image", "model", "grid", "64x48", "max_side=320"] {
+            assert_eq!(text.parse::<HeatmapSize>().unwrap().to_string(), text);
         }
     }
 }

@@ -32,6 +32,19 @@ impl PixelFormat {
         }
     }
 
+    /// The name `FromStr` reads (ROS 2's encoding names).
+    pub fn name(self) -> &'static str {
+        match self {
+            PixelFormat::Rgb8 => "rgb8",
+            PixelFormat::Bgr8 => "bgr8",
+            PixelFormat::Rgba8 => "rgba8",
+            PixelFormat::Bgra8 => "bgra8",
+            PixelFormat::Mono8 => "mono8",
+            PixelFormat::Uyvy => "yuv422",
+            PixelFormat::Yuyv => "yuv422_yuy2",
+        }
+    }
+
     fn is_yuv(self) -> bool {
         matches!(self, PixelFormat::Uyvy | PixelFormat::Yuyv)
     }

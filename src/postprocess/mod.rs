@@ -5,6 +5,9 @@
 
 mod png;
 
+/// An 8-bit grayscale PNG of `height` rows (`--record`'s heatmaps of raw or u8 maps).
+pub use png::gray as gray_png;
+
 use num_traits::Float;
 
 /// `v / |v|` (zero vector stays zero).

@@ -126,6 +126,11 @@ impl Repository {
         &self.settings.model.shared.budget
     }
 
+    /// The recorder the engines offer their predictions to (`--record`).
+    pub fn recorder(&self) -> Option<&Arc<dyn crate::engine::record::Recorder>> {
+        self.settings.model.shared.recorder.as_ref()
+    }
+
     /// Signalled when an instance of any served model goes down or comes back.
     pub fn instances_changed(&self) -> Arc<tokio::sync::Notify> {
         self.settings.model.shared.instances_changed.clone()

@@ -292,7 +292,15 @@ where
         let started = Instant::now();
         let layer = self.layer.clone();
         let headers = req.headers();
-        let scope = RequestScope::new(headers.get(REQUEST_ID_HEADER).map(|v| v.as_bytes()));
+        let transport = if req.uri().path().starts_with("/inference.") {
+            "oip-grpc"
+        } else {
+            "grpc"
+        };
+        let scope = RequestScope::new(
+            transport,
+            headers.get(REQUEST_ID_HEADER).map(|v| v.as_bytes()),
+        );
         let span = tracing::info_span!(
             "request",
             otel.name = %req.uri().path().trim_start_matches('/'),

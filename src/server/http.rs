@@ -136,7 +136,15 @@ async fn observe(State(state): State<Arc<AppState>>, req: Request, next: Next) -
         .map(|p| p.as_str().to_owned())
         .unwrap_or_default();
     let headers = req.headers();
-    let scope = RequestScope::new(headers.get(REQUEST_ID_HEADER).map(|v| v.as_bytes()));
+    let transport = if req.uri().path().starts_with("/v2/") {
+        "oip-http"
+    } else {
+        "http"
+    };
+    let scope = RequestScope::new(
+        transport,
+        headers.get(REQUEST_ID_HEADER).map(|v| v.as_bytes()),
+    );
     let bytes_in = headers
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok()?.parse::<u64>().ok());

@@ -20,6 +20,8 @@ use tokio_util::sync::CancellationToken;
 
 use crate::api::state::AppState;
 use crate::config::{LogFormat, ServeArgs};
+use crate::engine::record::Recorder;
+use crate::record::McapRecorder;
 use crate::repository::ModelControl;
 use crate::telemetry::Metrics;
 use grpc::GrpcConfig;
@@ -38,6 +40,7 @@ pub struct Server {
     transports: Vec<Transport>,
     health: Arc<HealthMirror>,
     loader: JoinHandle<anyhow::Result<()>>,
+    recorder: Option<Arc<McapRecorder>>,
 }
 
 impl Server {
@@ -47,11 +50,13 @@ impl Server {
         let listeners = 2 + u64::from(args.admin_addr.is_some());
         open_files_limit(listeners * args.max_connections as u64 + 256);
         let metrics = Arc::new(Metrics::new());
-        let state = Arc::new(AppState::new(
-            metrics.clone(),
-            args.edge()?,
-            args.repository()?,
-        ));
+        let recorder = args
+            .record()
+            .map(|s| McapRecorder::start(s, metrics.clone()))
+            .transpose()?;
+        let mut models = args.repository()?;
+        models.model.shared.recorder = recorder.clone().map(|r| r as Arc<dyn Recorder>);
+        let state = Arc::new(AppState::new(metrics.clone(), args.edge()?, models));
         let tls = match (&args.tls_cert, &args.tls_key) {
             (Some(cert), Some(key)) => Some(tls::load(cert, key, args.client_auth().as_ref())?),
             _ => None,
@@ -144,6 +149,7 @@ impl Server {
             transports,
             health: mirror,
             loader,
+            recorder,
         })
     }
 
@@ -176,6 +182,10 @@ impl Server {
             if let Ok(engine) = Arc::try_unwrap(engine) {
                 tokio::task::spawn_blocking(move || engine.shutdown()).await?;
             }
+        }
+        // Every answer is given: the recording's last file is finished (readable, indexed).
+        if let Some(r) = self.recorder {
+            tokio::task::spawn_blocking(move || r.finish()).await?;
         }
         match finished {
             Ok(transports) => transports,

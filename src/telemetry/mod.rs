@@ -80,6 +80,14 @@ pub struct Metrics {
     /// `sea_client_in_flight{client}`: a named client's prediction requests being answered,
     /// under `--client-max-in-flight` (named clients only).
     pub client_in_flight: IntGaugeVec,
+    /// `sea_records_total{result}`: predictions offered to the recorder (`--record`), by
+    /// result: `written`, `dropped` (its queue was full), `failed` (a write failed).
+    pub records: IntCounterVec,
+    /// `sea_record_bytes_total`: bytes of MCAP messages written.
+    pub record_bytes: IntCounter,
+    /// `sea_recorder_healthy`: 1 while records are written (or no recorder), 0 after a
+    /// failed write until the next one succeeds.
+    pub recorder_healthy: IntGauge,
 }
 
 const LATENCY_BUCKETS: [f64; 16] = [
@@ -219,7 +227,23 @@ impl Metrics {
             "A named client's requests being answered (fair share)",
             &["client"],
         );
+        let records = counter(
+            "sea_records_total",
+            "Predictions offered to the recorder, by result (written, dropped, failed)",
+            &["result"],
+        );
         let m = Metrics {
+            records,
+            record_bytes: IntCounter::new(
+                "sea_record_bytes_total",
+                "Bytes of MCAP messages written",
+            )
+            .expect("valid counter"),
+            recorder_healthy: IntGauge::new(
+                "sea_recorder_healthy",
+                "1 while the recorder writes (or there is none), 0 after a failed write",
+            )
+            .expect("valid gauge"),
             client_rejections,
             client_in_flight,
             requests,
@@ -313,6 +337,9 @@ impl Metrics {
             Box::new(m.client_rejections.clone()),
             Box::new(m.client_in_flight.clone()),
             Box::new(traces::SPANS_DROPPED.clone()),
+            Box::new(m.records.clone()),
+            Box::new(m.record_bytes.clone()),
+            Box::new(m.recorder_healthy.clone()),
         ];
         for c in collectors {
             m.registry.register(c).expect("unique metric names");
@@ -322,6 +349,10 @@ impl Metrics {
             m.request_seconds.with_label_values(&[route]);
         }
         m.stream_frames.with_label_values(&["grpc", "OK"]);
+        for result in ["written", "dropped", "failed"] {
+            m.records.with_label_values(&[result]);
+        }
+        m.recorder_healthy.set(1);
         for listener in ["http", "grpc"] {
             m.connections.with_label_values(&[listener]);
             m.connections_rejected.with_label_values(&[listener]);

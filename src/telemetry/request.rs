@@ -34,6 +34,8 @@ pub struct Served {
 #[derive(Debug)]
 pub struct RequestScope {
     pub id: String,
+    /// The transport it came on (`http`, `oip-http`, `grpc`, `oip-grpc`, `ros2`).
+    pub transport: &'static str,
     /// When the transport's layer first saw the request: a client's time budget runs from
     /// here (not from when its handler got to it).
     pub arrived: Instant,
@@ -45,13 +47,14 @@ pub struct RequestScope {
 impl RequestScope {
     /// A scope with the client's id when it is acceptable (1..=128 characters of
     /// `A-Z a-z 0-9 - _ . : / + =`), else a generated one (a UUID v4).
-    pub fn new(client_id: Option<&[u8]>) -> Arc<RequestScope> {
+    pub fn new(transport: &'static str, client_id: Option<&[u8]>) -> Arc<RequestScope> {
         let id = client_id
             .filter(|v| acceptable(v))
             .and_then(|v| std::str::from_utf8(v).ok())
             .map_or_else(|| uuid::Uuid::new_v4().to_string(), str::to_string);
         Arc::new(RequestScope {
             id,
+            transport,
             arrived: Instant::now(),
             served: Mutex::new(Served::default()),
             caller: std::sync::OnceLock::new(),
@@ -75,9 +78,22 @@ fn acceptable(v: &[u8]) -> bool {
             .all(|b| b.is_ascii_alphanumeric() || b"-_.:/+=".contains(b))
 }
 
+/// The current request's scope (inside a transport's).
+pub fn current() -> Option<Arc<RequestScope>> {
+    CURRENT.try_with(Arc::clone).ok()
+}
+
 /// The current request's id (inside a transport's scope).
 pub fn current_id() -> Option<String> {
     CURRENT.try_with(|s| s.id.clone()).ok()
+}
+
+/// Where the current request comes from: its id, transport and caller (a recorder's
+/// facts; none outside a request).
+pub fn current_origin() -> Option<(String, &'static str, Option<Arc<str>>)> {
+    CURRENT
+        .try_with(|s| (s.id.clone(), s.transport, s.caller.get().cloned()))
+        .ok()
 }
 
 /// When the current request arrived (now, outside a request).
@@ -184,14 +200,17 @@ mod tests {
     #[test]
     fn client_ids_are_kept_when_acceptable_and_replaced_otherwise() {
         assert_eq!(
-            RequestScope::new(Some(b"abc-123_x.y:z")).id,
+            RequestScope::new("http", Some(b"abc-123_x.y:z")).id,
             "abc-123_x.y:z"
         );
         let long = [b'a'; MAX_REQUEST_ID_LEN + 1];
         for bad in [&long[..], b"", b"has space", b"semi;colon", "é".as_bytes()] {
-            let id = RequestScope::new(Some(bad)).id.clone();
+            let id = RequestScope::new("http", Some(bad)).id.clone();
             assert_eq!(id.len(), 36, "{bad:?} gave {id}");
         }
-        assert_ne!(RequestScope::new(None).id, RequestScope::new(None).id);
+        assert_ne!(
+            RequestScope::new("http", None).id,
+            RequestScope::new("http", None).id
+        );
     }
 }

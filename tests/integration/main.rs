@@ -27,6 +27,7 @@ mod openapi;
 mod priority;
 mod raw_frames;
 mod readme;
+mod record;
 mod reload;
 mod repository;
 mod repository_memory;

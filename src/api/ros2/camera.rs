@@ -25,6 +25,7 @@ use crate::api::edge::grpc::code_label;
 use crate::api::state::AppState;
 use crate::engine::stream::{Frame, Stream, Work};
 use crate::engine::{HeatmapData, HeatmapFormat, HeatmapScope, PredictOptions};
+use crate::telemetry::request::RequestScope;
 
 /// The label of this transport in `sea_stream_frames_total`.
 pub const TRANSPORT: &str = "ros2";
@@ -179,6 +180,9 @@ impl Camera {
             deadline: None,
             max_inflight: settings.max_inflight,
         };
+        // One scope for the camera's stream, as a gRPC stream's frames share their call's.
+        let scope = RequestScope::new(TRANSPORT, None);
+        scope.run(async {
         let answers = stream.answers(frames);
         futures::pin_mut!(answers);
         while let Some(Ok(a)) = answers.next().await {
@@ -196,6 +200,8 @@ impl Camera {
             }
             // `a.reservation` is released here, with the messages sent.
         }
+        })
+        .await;
         Ok(())
     }
 }

@@ -110,7 +110,7 @@ impl Service {
             async move {
                 // A request like any other transport's: a scope, a span, and its end
                 // counted by route and status (`ros2:Query`) and access-logged.
-                let scope = RequestScope::new(None);
+                let scope = RequestScope::new("ros2", None);
                 let span = tracing::info_span!("ros2.query", request_id = %scope.id);
                 let answer = scope
                     .clone()
