@@ -1,8 +1,9 @@
 """A camera on gRPC: one PredictStream that sends the same JPEG as frames at a fixed rate
 (30 fps by default), as a robot's camera does, and measures each frame's latency from
 leaving the client to its answer (p50 / p99 ms, after 10 warm-up frames).
-With --raw the frames are the photograph's RGB pixels (`raw`, RGB8) instead of its JPEG bytes.
-    python bench/stream.py ADDR IMAGE [--frames 150] [--fps 30] [--heatmap-size grid] [--raw] [--label L]"""
+With --raw the frames are the photograph's RGB pixels (`raw`, RGB8) instead of its JPEG bytes;
+--priority asks a level for every frame. Frames answered with an error count as `errors`.
+    python bench/stream.py ADDR IMAGE [--frames 150] [--fps 30] [--heatmap-size grid] [--raw] [--priority N] [--label L]"""
 
 import argparse
 import statistics
@@ -27,6 +28,7 @@ def main() -> None:
     p.add_argument("--label", default="")
     p.add_argument("--header", action="store_true")
     p.add_argument("--raw", action="store_true")
+    p.add_argument("--priority", type=int, default=0)
     a = p.parse_args()
     pb, rpc = load_stubs()
     stub = rpc.AffordanceStub(grpc.insecure_channel(a.addr))
@@ -48,7 +50,8 @@ def main() -> None:
             time.sleep(max(0.0, start + i / a.fps - time.perf_counter()))
             with lock:
                 sent[i] = time.perf_counter()
-            yield pb.PredictRequest(image=data, raw=raw, frame_id=i, heatmap_size=a.heatmap_size)
+            yield pb.PredictRequest(image=data, raw=raw, frame_id=i, heatmap_size=a.heatmap_size,
+                                    priority=a.priority)
 
     latencies, errors = [], 0
     for r in stub.PredictStream(frames(), timeout=a.frames / a.fps + 60):

@@ -3,8 +3,8 @@
 //! - `ceiling`: ONNX Runtime alone (no server) on a bundle's vision model plus the heatmap
 //!   postprocessing of the top pair, at several batch sizes;
 //! - `load`: a closed-loop load generator (N concurrent clients, each sending the next
-//!   request when the last is answered) against an HTTP or gRPC endpoint, with the server's
-//!   CPU time and peak RSS read from /proc;
+//!   request when the last is answered) against an HTTP, gRPC or OIP REST endpoint (OIP's
+//!   binary-data form), with the server's CPU time and peak RSS read from /proc;
 //! - `open`: an open-loop generator at a fixed rate (overload, soak, shutdown; `open_loop`).
 //!
 //! Both print CSV rows on stdout. Loopback targets only.
@@ -97,6 +97,9 @@ struct LoadArgs {
     /// pixel_format, width and height go in the URL's query).
     #[arg(long, default_value = "image/jpeg")]
     content_type: String,
+    /// Priority level of gRPC and OIP requests (0: none asked; HTTP: `priority=` in the URL).
+    #[arg(long, default_value_t = 0)]
+    priority: u32,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -195,7 +198,10 @@ fn proc_stats(pid: u32) -> Option<(f64, u64)> {
 enum Target {
     /// Client, URL, the body's content type.
     Http(reqwest::Client, String, String),
-    Grpc(pb::affordance_client::AffordanceClient<tonic::transport::Channel>),
+    /// Client, the priority asked.
+    Grpc(pb::affordance_client::AffordanceClient<tonic::transport::Channel>, u32),
+    /// OIP REST (`.../v2/models/NAME/infer`) in the binary-data form: client, URL, priority.
+    Oip(reqwest::Client, String, u32),
 }
 
 impl Target {
@@ -213,13 +219,38 @@ impl Target {
                     Err(_) => false,
                 }
             }
-            Target::Grpc(c) => c
+            Target::Grpc(c, priority) => c
                 .predict(pb::PredictRequest {
                     image: image.as_ref().clone(),
+                    priority: *priority,
                     ..Default::default()
                 })
                 .await
                 .is_ok(),
+            Target::Oip(c, url, priority) => {
+                let params = match priority {
+                    0 => String::new(),
+                    p => format!(r#","parameters":{{"priority":{p}}}"#),
+                };
+                let head = format!(
+                    r#"{{"inputs":[{{"name":"image","shape":[1],"datatype":"BYTES","parameters":{{"binary_data_size":{}}}}}]{params}}}"#,
+                    image.len() + 4
+                );
+                let mut body = head.clone().into_bytes();
+                body.extend_from_slice(&(image.len() as u32).to_le_bytes());
+                body.extend_from_slice(image);
+                match c
+                    .post(url.as_str())
+                    .header("inference-header-content-length", head.len())
+                    .header("content-type", "application/octet-stream")
+                    .body(body)
+                    .send()
+                    .await
+                {
+                    Ok(r) => r.status().is_success() && r.bytes().await.is_ok(),
+                    Err(_) => false,
+                }
+            }
         }
     }
 }
@@ -232,7 +263,7 @@ fn loopback_only(url: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-async fn target(protocol: &str, url: &str, ctype: &str) -> anyhow::Result<Target> {
+async fn target(protocol: &str, url: &str, ctype: &str, priority: u32) -> anyhow::Result<Target> {
     loopback_only(url)?;
     Ok(match protocol {
         "http" => Target::Http(
@@ -246,6 +277,14 @@ async fn target(protocol: &str, url: &str, ctype: &str) -> anyhow::Result<Target
             pb::affordance_client::AffordanceClient::connect(url.to_string())
                 .await?
                 .max_decoding_message_size(64 << 20),
+            priority,
+        ),
+        "oip" => Target::Oip(
+            reqwest::Client::builder()
+                .pool_max_idle_per_host(64)
+                .build()?,
+            url.to_string(),
+            priority,
         ),
         other => bail!("unknown protocol {other}"),
     })
@@ -262,6 +301,7 @@ async fn load(args: LoadArgs) -> anyhow::Result<()> {
         label,
         model_label,
         content_type,
+        priority,
     } = args;
     let img = Arc::new(std::fs::read(&image).with_context(|| image.display().to_string())?);
     println!(
@@ -272,7 +312,7 @@ async fn load(args: LoadArgs) -> anyhow::Result<()> {
         let measuring = Arc::new(AtomicBool::new(false));
         let mut tasks = Vec::new();
         for _ in 0..n {
-            let mut t = target(&protocol, &url, &content_type).await?;
+            let mut t = target(&protocol, &url, &content_type, priority).await?;
             let (img, stop, measuring) = (img.clone(), stop.clone(), measuring.clone());
             tasks.push(tokio::spawn(async move {
                 let (mut lat, mut errors) = (Vec::new(), 0usize);
