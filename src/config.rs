@@ -226,8 +226,13 @@ pub struct ServeArgs {
     #[arg(long, env = "SEA_CLIENT_MAX_IN_FLIGHT")]
     pub client_max_in_flight: Option<usize>,
     /// Also require a key (scope `metrics`) on /metrics (probes /healthz and /readyz always
-    /// stay open).
-    #[arg(long, env = "SEA_PROTECT_METRICS", default_value_t = false)]
+    /// stay open); `--metrics-auth` is the same flag.
+    #[arg(
+        long,
+        alias = "metrics-auth",
+        env = "SEA_PROTECT_METRICS",
+        default_value_t = false
+    )]
     pub protect_metrics: bool,
     /// Serve the web page at `/` and the API docs (Swagger UI) at `/docs`.
     #[arg(long, env = "SEA_UI", default_value_t = true, action = clap::ArgAction::Set)]

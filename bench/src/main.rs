@@ -199,7 +199,10 @@ enum Target {
     /// Client, URL, the body's content type.
     Http(reqwest::Client, String, String),
     /// Client, the priority asked.
-    Grpc(pb::affordance_client::AffordanceClient<tonic::transport::Channel>, u32),
+    Grpc(
+        pb::affordance_client::AffordanceClient<tonic::transport::Channel>,
+        u32,
+    ),
     /// OIP REST (`.../v2/models/NAME/infer`) in the binary-data form: client, URL, priority.
     Oip(reqwest::Client, String, u32),
 }

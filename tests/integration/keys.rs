@@ -300,7 +300,12 @@ async fn client_certificates_are_verified_name_the_caller_and_carry_scopes() {
                      {"name": "ops", "key": "ops-secret", "scopes": ["models"]}]}"#,
     )
     .unwrap();
-    let server = pki.serve(&["--api-keys-file", keys.to_str().unwrap()]);
+    let server = pki.serve(&[
+        "--api-keys-file",
+        keys.to_str().unwrap(),
+        "--admin-addr",
+        "127.0.0.1:0",
+    ]);
     let https = format!("https://localhost:{}", server.http);
     let predict = |c: &reqwest::Client| {
         c.post(format!("{https}/v1/affordance?heatmap=none"))
@@ -310,7 +315,11 @@ async fn client_certificates_are_verified_name_the_caller_and_carry_scopes() {
     };
     let arm = https_client(&pki, Some("arm"));
     assert_eq!(predict(&arm).await.unwrap().status(), 200);
-    let index = format!("{https}/v2/repository/index");
+    // Model control lives on the admin listener (mutual TLS there too).
+    let index = format!(
+        "https://localhost:{}/v2/repository/index",
+        server.admin.unwrap()
+    );
     let r = arm.post(&index).send().await.unwrap();
     assert_eq!(r.status(), 403, "the certificate's entry lacks `models`");
     let r = arm
@@ -328,6 +337,21 @@ async fn client_certificates_are_verified_name_the_caller_and_carry_scopes() {
     for who in [None, Some("stranger"), Some("expired")] {
         let r = predict(&https_client(&pki, who)).await;
         assert!(r.is_err(), "{who:?}: {r:?}");
+    }
+    // The admin listener's reload on the same terms; without a certificate, no handshake.
+    let admin = format!("https://localhost:{}/admin/reload", server.admin.unwrap());
+    let r = arm
+        .post(&admin)
+        .header("authorization", OPS)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "{:?}", r.text().await);
+    let r = arm.post(&admin).send().await.unwrap();
+    assert_eq!(r.status(), 403, "the certificate's entry lacks `models`");
+    for who in [None, Some("stranger")] {
+        let r = https_client(&pki, who).post(&admin).send().await;
+        assert!(r.is_err(), "admin, {who:?}: {r:?}");
     }
     server.wait_log(0, "the certificate's caller in the access log", |v| {
         v["fields"]["caller"] == "arm" && v["fields"]["route"] == "/v1/affordance"
