@@ -81,14 +81,24 @@ pub async fn run(args: ReplayArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Reads one MCAP file's records, in order.
+/// Reads one MCAP file's records, in order. A file cut short (a server killed while
+/// recording) gives the records before the cut, with a warning.
 fn entries(path: &Path) -> anyhow::Result<BTreeMap<u32, Entry>> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut entries: BTreeMap<u32, Entry> = BTreeMap::new();
     let stream = mcap::MessageStream::new(&bytes)
         .with_context(|| format!("{}: not an MCAP file", path.display()))?;
     for message in stream {
-        let m = message.with_context(|| format!("{}: a broken record", path.display()))?;
+        let m = match message {
+            Ok(m) => m,
+            Err(e) => {
+                eprintln!(
+                    "{}: read up to a damaged or cut-off part ({e}); the records before it are replayed",
+                    path.display()
+                );
+                break;
+            }
+        };
         let e = entries.entry(m.sequence).or_default();
         match m.channel.topic.as_str() {
             format::REQUEST_TOPIC => {
@@ -107,7 +117,12 @@ async fn replay_file(engine: &Engine, path: &Path, args: &ReplayArgs) -> anyhow:
     let mut summary = Summary::default();
     for (sequence, e) in entries(path)? {
         let (Some(request), Some((topic, data))) = (e.request, e.input) else {
-            anyhow::bail!("{}: record {sequence} is incomplete", path.display());
+            eprintln!(
+                "{}#{sequence}: incomplete (a write failed), skipped",
+                path.display()
+            );
+            summary.skipped += 1;
+            continue;
         };
         let recorded_code = request.error.as_ref().map(|e| e.code.as_str());
         if recorded_code.is_some_and(|c| TRANSIENT.contains(&c)) {
@@ -117,6 +132,12 @@ async fn replay_file(engine: &Engine, path: &Path, args: &ReplayArgs) -> anyhow:
         summary.replayed += 1;
         let image = format::input_of(&topic, &data, &request.input)?;
         let mut options = request.options.to_engine()?;
+        // The same number of intentions as answered (the recorded server's default, when the
+        // request asked none), at the level it ran at.
+        if let Some(a) = &request.answer {
+            options.top_k = options.top_k.or(Some(a.predictions.len()));
+        }
+        options.priority.level = request.options.priority;
         if e.heatmap.is_some() {
             options.heatmap = HeatmapFormat::U8; // the recorded PNG's levels, to compare
         }

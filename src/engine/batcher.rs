@@ -26,6 +26,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 
+use super::budget::take;
 use super::priority::{Levels, Priority, WhenFull};
 use crate::error::{Result, SeaError};
 use crate::model::Runner;
@@ -161,12 +162,12 @@ impl<O> Queue<O> {
     }
 }
 
-/// The queue's places: every request takes one of `all`; a request below level 1 also one
-/// of `lower`, smaller by level 1's reserved share; a level with its own bound one of its
-/// own.
+/// The queue's places: a shared pool every level takes from and level 1's reserved pool
+/// (disjoint, so a request below level 1, waiting or holding, never takes what is held for
+/// level 1), and a level's own bound where its policy sets one.
 struct Places {
-    all: Arc<Semaphore>,
-    lower: Arc<Semaphore>,
+    shared: Arc<Semaphore>,
+    reserved: Arc<Semaphore>,
     per_level: Vec<Option<Arc<Semaphore>>>,
 }
 
@@ -175,8 +176,8 @@ impl Places {
         let size = cfg.max_queue_size.max(1);
         let reserved = cfg.levels.reserved_of(size as u64) as usize;
         Places {
-            all: Arc::new(Semaphore::new(size)),
-            lower: Arc::new(Semaphore::new(size - reserved)),
+            shared: Arc::new(Semaphore::new(size - reserved)),
+            reserved: Arc::new(Semaphore::new(reserved)),
             per_level: cfg
                 .levels
                 .all()
@@ -186,16 +187,6 @@ impl Places {
                 })
                 .collect(),
         }
-    }
-
-    /// The pools a request of level `p` takes a place in, narrowest first.
-    fn of(&self, p: Priority) -> Vec<Arc<Semaphore>> {
-        let mut pools: Vec<_> = self.per_level[p.index()].iter().cloned().collect();
-        if p != Priority::TOP {
-            pools.push(self.lower.clone());
-        }
-        pools.push(self.all.clone());
-        pools
     }
 }
 
@@ -232,6 +223,12 @@ impl<R: Runner> Batcher<R> {
         metrics.instances_up.set(runners.len() as i64);
         let mut workers = Vec::with_capacity(runners.len());
         let (running, started) = std::sync::mpsc::channel();
+        // A thread that started waits on the queue until it closes: close it on failure.
+        let closing = |e: SeaError| {
+            queue.lock().closed = true;
+            queue.queued.notify_all();
+            e
+        };
         for (i, runner) in runners.into_iter().enumerate() {
             let worker = Worker {
                 index: i,
@@ -248,14 +245,16 @@ impl<R: Runner> Batcher<R> {
                     let _ = running.send(());
                     worker.run()
                 })
-                .map_err(|e| SeaError::Internal(format!("cannot start a model thread: {e}")))?;
+                .map_err(|e| SeaError::Internal(format!("cannot start a model thread: {e}")))
+                .map_err(closing)?;
             workers.push(thread);
         }
         drop(running);
         for _ in &workers {
             started
                 .recv()
-                .map_err(|_| SeaError::Internal("a model thread ended as it started".into()))?;
+                .map_err(|_| SeaError::Internal("a model thread ended as it started".into()))
+                .map_err(closing)?;
         }
         Ok(Batcher {
             queue,
@@ -298,28 +297,32 @@ impl<R: Runner> Batcher<R> {
                 why.as_deref().unwrap_or("unknown")
             )));
         }
-        let mut permits = Vec::with_capacity(3);
         let wait = self.levels.policy(p).when_full.unwrap_or_default() == WhenFull::Wait;
         let started = Instant::now();
-        let until = deadline.unwrap_or(started + FULL_WAIT);
-        for pool in self.places.of(p) {
-            let permit = match pool.clone().try_acquire_owned() {
-                Ok(permit) => permit,
-                Err(_) if !wait => return Err(self.overloaded()),
-                Err(_) => match tokio::time::timeout_at(until.into(), pool.acquire_owned()).await {
-                    Ok(Ok(permit)) => permit,
-                    Ok(Err(closed)) => return Err(SeaError::internal(closed)),
-                    Err(_) if deadline.is_some() => {
-                        self.metrics.rejected("deadline").inc();
-                        return Err(SeaError::DeadlineExceeded {
-                            waited_ms: started.elapsed().as_millis() as u64,
-                        });
-                    }
-                    Err(_) => return Err(self.overloaded()),
-                },
-            };
-            permits.push(permit);
+        let until = wait.then(|| deadline.unwrap_or(started + FULL_WAIT));
+        let full = || match deadline {
+            Some(_) if wait => {
+                self.metrics.rejected("deadline").inc();
+                SeaError::DeadlineExceeded {
+                    waited_ms: started.elapsed().as_millis() as u64,
+                }
+            }
+            _ => self.overloaded(),
+        };
+        let mut permits = Vec::with_capacity(2);
+        if let Some(own) = self
+            .places
+            .per_level
+            .get(p.index())
+            .and_then(Option::as_ref)
+        {
+            permits.push(take(&[own], 1, until).await.ok_or_else(full)?);
         }
+        let mut pools = vec![&self.places.shared];
+        if p == Priority::TOP {
+            pools.push(&self.places.reserved);
+        }
+        permits.push(take(&pools, 1, until).await.ok_or_else(full)?);
         Ok(Slot { _permits: permits })
     }
 
@@ -388,7 +391,19 @@ impl<R: Runner> Worker<R> {
         let mut buffer = Vec::new();
         while let Some(batch) = self.next_batch() {
             if self.execute(batch, &mut buffer).is_err() && !self.rebuild() {
-                return; // out of service; the other instances take the queue
+                // Out of service; the other instances take the queue. The last one closes
+                // it and answers what is queued, so no request waits for a model forever.
+                if self.instances.out_of_service.load(Ordering::SeqCst) >= self.instances.total {
+                    let mut lanes = self.queue.lock();
+                    lanes.closed = true;
+                    while let Some(job) = lanes.pop() {
+                        let _ = job.reply.send(Err(SeaError::NotReady(
+                            "every instance of this model is out of service".into(),
+                        )));
+                    }
+                    self.metrics.queue_depth.set(0);
+                }
+                return;
             }
         }
     }

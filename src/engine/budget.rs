@@ -28,14 +28,51 @@ pub const MEMORY_WAIT: Duration = Duration::from_secs(2);
 /// Accounting unit (semaphore permits are counted in KiB).
 const UNIT: u64 = 1024;
 
-/// The server's memory budget for request data.
+/// The server's memory budget for request data: a shared part every level takes from, and
+/// level 1's reserved part (empty with one level), disjoint, so no request below level 1 —
+/// waiting or holding — can take what is held for level 1.
 #[derive(Debug)]
 pub struct MemoryBudget {
     total: u64,
+    shared: Pool,
+    reserved: Pool,
+}
+
+#[derive(Debug)]
+struct Pool {
+    units: u64,
     free: Arc<Semaphore>,
-    /// What levels below 1 may hold together: the budget less level 1's reserved share.
-    lower: Arc<Semaphore>,
-    lower_total: u64,
+}
+
+impl Pool {
+    fn new(units: u64) -> Pool {
+        Pool {
+            units,
+            free: Arc::new(Semaphore::new(units as usize)),
+        }
+    }
+}
+
+/// Takes `n` permits from the first of `pools` that has them now, else (with `until`)
+/// waits on all of them and takes the first that can give them; `None` when none could.
+pub(super) async fn take(
+    pools: &[&Arc<Semaphore>],
+    n: u32,
+    until: Option<Instant>,
+) -> Option<OwnedSemaphorePermit> {
+    for pool in pools {
+        if let Ok(permit) = Arc::clone(pool).try_acquire_many_owned(n) {
+            return Some(permit);
+        }
+    }
+    let until = until?;
+    let waits = pools
+        .iter()
+        .map(|pool| Box::pin(Arc::clone(pool).acquire_many_owned(n)));
+    match tokio::time::timeout_at(until.into(), futures::future::select_all(waits)).await {
+        Ok((Ok(permit), _, _)) => Some(permit),
+        _ => None,
+    }
 }
 
 /// Bytes held by one request or more until their answer is dropped (clones share them).
@@ -71,9 +108,8 @@ impl MemoryBudget {
         let reserved = levels.reserved_of(units);
         MemoryBudget {
             total: units * UNIT,
-            free: Arc::new(Semaphore::new(units as usize)),
-            lower: Arc::new(Semaphore::new((units - reserved) as usize)),
-            lower_total: (units - reserved) * UNIT,
+            shared: Pool::new(units - reserved),
+            reserved: Pool::new(reserved),
         }
     }
 
@@ -84,55 +120,72 @@ impl MemoryBudget {
 
     /// Reserves `bytes` for a request of level `priority`, waiting (in arrival order) until
     /// they fit, at most [`MEMORY_WAIT`] and not past `deadline`; refuses with `TooLarge`
-    /// when they exceed the whole budget and `OverBudget` when the wait ends first. Below
-    /// level 1 they must also fit in the budget less level 1's share.
+    /// when they exceed what one request of its level can hold (below level 1 the shared
+    /// part, level 1 the whole budget) and `OverBudget` when the wait ends first. Level 1
+    /// takes from whichever part has room, and a request larger than the shared part from
+    /// both (the shared part first).
     pub async fn reserve(
         &self,
         bytes: u64,
         deadline: Option<Instant>,
         priority: Priority,
     ) -> Result<Reservation> {
-        if bytes > self.total {
+        let top = priority == Priority::TOP;
+        let largest = if top {
+            self.total
+        } else {
+            self.shared.units * UNIT
+        };
+        if bytes > largest {
+            let whole = if largest == self.total {
+                String::new()
+            } else {
+                " (priority levels below 1 share the budget less --priority-reserved-percent)"
+                    .to_string()
+            };
             return Err(SeaError::TooLarge(format!(
                 "this request needs about {} MiB of memory (its decoded image and heatmaps), \
-                 more than the server's whole budget of {} MiB (--memory-budget-mb): send a \
-                 smaller image, fewer heatmaps or a smaller heatmap_size",
+                 more than the {} MiB one request may hold of the server's budget of {} MiB \
+                 (--memory-budget-mb){whole}: send a smaller image, fewer heatmaps or a smaller \
+                 heatmap_size",
                 bytes >> 20,
+                largest >> 20,
                 self.total >> 20
             )));
         }
-        if priority != Priority::TOP && bytes > self.lower_total {
-            return Err(SeaError::TooLarge(format!(
-                "this request needs about {} MiB of memory, more than the {} MiB that priority \
-                 levels below 1 may use (--priority-reserved-percent holds the rest for level \
-                 1): send a smaller image, or ask a higher priority",
-                bytes >> 20,
-                self.lower_total >> 20
-            )));
-        }
-        let units = bytes.div_ceil(UNIT).max(1) as u32;
+        let units = u32::try_from(bytes.div_ceil(UNIT).max(1)).unwrap_or(u32::MAX);
         let until = deadline.map_or(Instant::now() + MEMORY_WAIT, |d| {
             d.min(Instant::now() + MEMORY_WAIT)
         });
-        let mut pools = vec![&self.free];
-        if priority != Priority::TOP {
-            pools.insert(0, &self.lower);
-        }
-        let mut held = Vec::with_capacity(2);
-        for pool in pools {
-            let acquire = pool.clone().acquire_many_owned(units);
-            match tokio::time::timeout_at(until.into(), acquire).await {
-                Ok(Ok(permit)) => held.push(Arc::new(permit)),
-                Ok(Err(closed)) => return Err(SeaError::internal(closed)),
-                Err(_) => return Err(SeaError::OverBudget { retry_after_s: 1 }),
+        let over = || SeaError::OverBudget { retry_after_s: 1 };
+        let n = u64::from(units);
+        if top && n > self.shared.units {
+            // Larger than the shared part: all of it, and the rest from level 1's own.
+            let from_shared = self.shared.units as u32;
+            let mut held = Vec::with_capacity(2);
+            for (pool, k) in [
+                (&self.shared.free, from_shared),
+                (&self.reserved.free, units - from_shared),
+            ] {
+                let permit = take(&[pool], k, Some(until)).await.ok_or_else(over)?;
+                held.push(Arc::new(permit));
             }
+            return Ok(Reservation { held });
         }
-        Ok(Reservation { held })
+        let mut pools = vec![&self.shared.free];
+        if top && n <= self.reserved.units {
+            pools.push(&self.reserved.free);
+        }
+        let permit = take(&pools, units, Some(until)).await.ok_or_else(over)?;
+        Ok(Reservation {
+            held: vec![Arc::new(permit)],
+        })
     }
 
     /// Bytes held by requests now.
     pub fn in_use(&self) -> u64 {
-        self.total - self.free.available_permits() as u64 * UNIT
+        let free = self.shared.free.available_permits() + self.reserved.free.available_permits();
+        self.total - free as u64 * UNIT
     }
 }
 
@@ -239,12 +292,17 @@ mod tests {
         let b = MemoryBudget::with_levels(8 << 20, &levels);
         let two = Priority::TOP.lower_by(1);
         let _bulk = b.reserve(6 << 20, None, two).await.unwrap();
-        let soon = Some(Instant::now() + Duration::from_millis(50));
-        assert!(matches!(
-            b.reserve(1 << 20, soon, two).await,
-            Err(SeaError::OverBudget { .. })
-        ));
-        let _robot = b.reserve(2 << 20, None, Priority::TOP).await.unwrap();
+        // A level-2 request waiting for room does not take level 1's share meanwhile.
+        let soon = Some(Instant::now() + Duration::from_millis(200));
+        let waiting = b.reserve(1 << 20, soon, two);
+        let robot = async {
+            tokio::task::yield_now().await;
+            b.reserve(2 << 20, Some(Instant::now()), Priority::TOP)
+                .await
+        };
+        let (waited, robot) = tokio::join!(waiting, robot);
+        assert!(matches!(waited, Err(SeaError::OverBudget { .. })));
+        let _robot = robot.unwrap();
         assert!(matches!(
             b.reserve(7 << 20, None, two).await,
             Err(SeaError::TooLarge(_))

@@ -88,9 +88,14 @@ fn margin(budget: Duration) -> Duration {
     (budget / 10).min(Duration::from_millis(25))
 }
 
+/// The longest time budget honoured: a client's larger one (`deadline_ms` is a u64) means
+/// "no hurry", not an `Instant` overflow.
+const LONGEST_BUDGET: Duration = Duration::from_secs(7 * 24 * 3600);
+
 /// The deadline of a time budget starting at `from`, less the margin (see
 /// [`Engine::deadline`]).
 pub fn deadline_for(budget: Duration, from: Instant) -> Instant {
+    let budget = budget.min(LONGEST_BUDGET);
     from + budget - margin(budget)
 }
 
@@ -201,9 +206,12 @@ impl Engine {
     }
 
     /// Images a bulk client (`sea-serve eval`) should keep in flight: two full batches per
-    /// instance, within the queue.
+    /// instance, within the queue places below level 1.
     pub fn inflight_capacity(&self) -> usize {
-        (2 * self.cfg.batcher.max_batch_size * self.instances).min(self.cfg.batcher.max_queue_size)
+        let b = &self.cfg.batcher;
+        // `eval` runs at the lowest level, which has the places level 1 does not hold.
+        let places = b.max_queue_size - b.levels.reserved_of(b.max_queue_size as u64) as usize;
+        (2 * b.max_batch_size * self.instances).min(places).max(1)
     }
 
     /// Whether at least one instance takes batches (one whose rebuild after a failed batch

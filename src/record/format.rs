@@ -172,7 +172,7 @@ pub fn messages(r: &Record) -> Result<Messages, SeaError> {
         ),
         ImageInput::Raw(raw) => {
             let step = match raw.row_stride {
-                0 => raw.width * raw.format.bytes_per_pixel(),
+                0 => raw.width.saturating_mul(raw.format.bytes_per_pixel()),
                 s => s,
             };
             (
@@ -339,7 +339,7 @@ fn options_record(o: &PredictOptions) -> OptionsRecord {
 }
 
 impl OptionsRecord {
-    /// The engine's options again (replay); the priority is left out.
+    /// The engine's options again (replay; it sets the priority).
     pub fn to_engine(&self) -> Result<PredictOptions, SeaError> {
         Ok(PredictOptions {
             top_k: self.top_k,

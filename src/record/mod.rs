@@ -19,6 +19,7 @@ use std::sync::{Arc, Mutex, mpsc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use crate::engine::HeatmapData;
 use crate::engine::record::{Record, Recorder};
 use crate::telemetry::Metrics;
 use format::Messages;
@@ -102,7 +103,7 @@ impl McapRecorder {
         if let Some(orders) = orders {
             let (done, finished) = mpsc::channel();
             if orders.send(Order::Finish(done)).is_ok() {
-                let _ = finished.recv_timeout(Duration::from_secs(30));
+                let _ = finished.recv();
             }
         }
         let writer = self.writer.lock().unwrap_or_else(|p| p.into_inner()).take();
@@ -130,7 +131,19 @@ impl Recorder for McapRecorder {
     }
 
     fn offer(&self, record: Record) {
-        let bytes = record.image.carried_bytes() as u64 + 4096;
+        let heatmap = match &record.result {
+            Ok(p) => p
+                .predictions
+                .first()
+                .and_then(|i| i.heatmap.as_ref())
+                .map_or(0, |h| match &h.data {
+                    HeatmapData::Raw(v) => 4 * v.len(),
+                    HeatmapData::U8(v) | HeatmapData::Png(v) => v.len(),
+                }),
+            Err(_) => 0,
+        };
+        // What the record holds while it waits: its input, its top-1 heatmap, the rest.
+        let bytes = (record.image.carried_bytes() + heatmap) as u64 + 4096;
         let queued = self.queued.fetch_add(bytes, Ordering::SeqCst);
         let orders = self.orders.lock().unwrap_or_else(|p| p.into_inner());
         let sent = match orders.as_ref() {
@@ -186,9 +199,13 @@ impl Writer {
             match order {
                 Order::Write(record, bytes) => {
                     self.queued.fetch_sub(bytes, Ordering::SeqCst);
-                    let written = format::messages(&record)
-                        .map_err(|e| e.to_string())
-                        .and_then(|m| self.write(&record, &m));
+                    // A panic fails this record, not the recorder.
+                    let written = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        format::messages(&record)
+                            .map_err(|e| e.to_string())
+                            .and_then(|m| self.write(&record, &m))
+                    }))
+                    .unwrap_or_else(|_| Err("encoding the record panicked".into()));
                     self.outcome(written);
                 }
                 Order::Finish(done) => {

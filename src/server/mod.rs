@@ -109,6 +109,11 @@ impl Server {
             .ros2
             .settings(args.stream_max_inflight, args.grpc_max_message_bytes)?
         {
+            // Refused now, not frame by frame later.
+            args.model
+                .levels()?
+                .resolve(ros2.priority)
+                .context("--ros-priority")?;
             transports.push(ros2_transport(ros2, &state, &stop).await?);
         }
         let mirror = Arc::new(HealthMirror {

@@ -145,3 +145,29 @@ async fn client_deadlines_reach_the_engine_on_oip() {
     assert_eq!(e.code(), Code::DeadlineExceeded, "grpc-timeout on OIP: {e}");
     common::stop(server).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_huge_client_deadline_means_no_hurry_not_a_crash() {
+    let (server, base) = common::start(&[]).await;
+    let c = common::http();
+    let huge = u64::MAX.to_string();
+    let r = c
+        .post(format!(
+            "{base}/v1/affordance?heatmap=none&deadline_ms={huge}"
+        ))
+        .header("content-type", "image/jpeg")
+        .header("x-sea-deadline-ms", &huge)
+        .body(common::golden_image())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let mut g = AffordanceClient::new(common::channel(server.grpc_addr).await);
+    let mut req = tonic::Request::new(pb::PredictRequest {
+        image: common::golden_image(),
+        ..Default::default()
+    });
+    req.set_timeout(Duration::from_secs(u64::from(u32::MAX)));
+    assert!(g.predict(req).await.is_ok());
+    common::stop(server).await;
+}
