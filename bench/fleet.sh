@@ -5,8 +5,17 @@
 # the server can do), sea-tiny, perf build, default options otherwise. One server per case,
 # in this order each round, so every case is measured beside the others:
 #   alone        the stream, no flood (the baseline its p99 is held to)
-#   levels       stream at level 1 + flood at level 2 (two levels, the default)
+#   levels       stream at level 1 + flood at level 2 (two levels, the default: level 2's
+#                decodes and maps at nice 10)
+#   levels-nice0 the same with --lower-priority-nice 0 (every level's CPU work at the
+#                process's priority)
 #   one-level    the same with --priority-levels 1 (everything shares one queue)
+#   bulk-b1      levels, level 2 in batches of one (--queue-policy 2:max_batch_size=1)
+#   bulk-b2      levels, level 2 in batches of at most two
+#   bulk-b1-nice19  bulk-b1 with --lower-priority-nice 19
+#   bulk-b1-nice0   bulk-b1 with --lower-priority-nice 0
+#   *-nospin     alone, levels, levels-nice0 and bulk-b1-nice19 with --ort-spinning false
+#   flood-only, flood-only-nice0  the flood alone, no stream (what levels cost a bulk job)
 #   levels-b1    levels, batches of one and level 2 holding one queue place, waiting
 #                (--max-batch-size 1 --queue-policy 2:max_queue_size=1,when_full=wait)
 #   alone+rec    the stream alone with --record (sample 1.0)
@@ -14,12 +23,14 @@
 # Each row: the stream's p50/p99 and errors (frames refused), and the flood's throughput.
 #   bench/fleet.sh [OUT_DIR]
 #   SEA_BENCH_ROUNDS=2 SEA_BENCH_FRAMES=300 SEA_BENCH_FLOOD=8 bench/fleet.sh
+#   SEA_BENCH_CASES="alone levels bulk-b1" bench/fleet.sh   (only these cases)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-docs/benchmarks}
 ROUNDS=${SEA_BENCH_ROUNDS:-2}
 FRAMES=${SEA_BENCH_FRAMES:-300}
 FLOOD=${SEA_BENCH_FLOOD:-8}
+CASES=${SEA_BENCH_CASES:-}
 ./scripts/setup-ort.sh
 ./scripts/setup-test-venv.sh
 PY=$PWD/.venv-test/bin/python
@@ -37,6 +48,7 @@ seconds=$(( FRAMES / 30 + 4 ))
 run_case() { # round case flood(none|LEVEL, 0: asks none) server-flags...
   local round=$1 name=$2 flood=$3
   shift 3
+  [[ -z $CASES || " $CASES " == *" $name "* ]] || return 0
   rm -rf "${REC:?}"/*
   SEA_LOG_FORMAT=json $BIN/sea-serve serve --model models/sea-tiny --http-addr 127.0.0.1:0 --grpc-addr 127.0.0.1:0 \
     "$@" 2> "$LOG" &
@@ -51,8 +63,10 @@ run_case() { # round case flood(none|LEVEL, 0: asks none) server-flags...
     fpid=$!
     sleep 1.5
   fi
-  local s
-  s=$($PY bench/stream.py "$grpc" "$CAMERA" --frames "$FRAMES" --fps 30 --priority 1 --label "$name" | tail -1)
+  local s="$name,,,,,,"
+  if [[ $name != flood-only* ]]; then
+    s=$($PY bench/stream.py "$grpc" "$CAMERA" --frames "$FRAMES" --fps 30 --priority 1 --label "$name" | tail -1)
+  fi
   [[ -n $fpid ]] && wait $fpid
   local rps="" ferr=""
   if [[ -s $FLOOD_OUT ]]; then
@@ -71,7 +85,18 @@ run_case() { # round case flood(none|LEVEL, 0: asks none) server-flags...
 for round in $(seq "$ROUNDS"); do
   run_case "$round" alone none
   run_case "$round" levels 2
+  run_case "$round" levels-nice0 2 --lower-priority-nice 0
   run_case "$round" one-level 0 --priority-levels 1
+  run_case "$round" bulk-b1 2 --queue-policy 2:max_batch_size=1
+  run_case "$round" bulk-b2 2 --queue-policy 2:max_batch_size=2
+  run_case "$round" bulk-b1-nice19 2 --queue-policy 2:max_batch_size=1 --lower-priority-nice 19
+  run_case "$round" bulk-b1-nice0 2 --queue-policy 2:max_batch_size=1 --lower-priority-nice 0
+  run_case "$round" flood-only 2
+  run_case "$round" flood-only-nice0 2 --lower-priority-nice 0
+  run_case "$round" alone-nospin none --ort-spinning false
+  run_case "$round" levels-nospin 2 --ort-spinning false
+  run_case "$round" levels-nice0-nospin 2 --ort-spinning false --lower-priority-nice 0
+  run_case "$round" bulk-b1-nice19-nospin 2 --ort-spinning false --queue-policy 2:max_batch_size=1 --lower-priority-nice 19
   run_case "$round" levels-b1 2 --max-batch-size 1 --queue-policy 2:max_queue_size=1,when_full=wait
   run_case "$round" alone+rec none --record "$REC"
   run_case "$round" levels+rec 2 --record "$REC"
@@ -82,14 +107,15 @@ rows = list(csv.DictReader(open(sys.argv[1])))
 by = collections.defaultdict(list)
 for r in rows:
     by[r["case"]].append(r)
-base = st.median(float(r["stream_p99_ms"]) for r in by["alone"])
+def med(rs, k):
+    v = [float(r[k]) for r in rs if r[k] not in ("", None)]
+    return st.median(v) if v else float("nan")
+base = med(by["alone"], "stream_p99_ms")
 print("| case | stream p50 ms | stream p99 ms | p99 / alone | stream errors | flood images/s | records written / dropped |")
 print("|---|---|---|---|---|---|---|")
 for case, rs in by.items():
-    med = lambda k: st.median(float(r[k]) for r in rs if r[k] not in ("", None))
-    p99 = med("stream_p99_ms")
-    flood = med("flood_rps") if any(r["flood_rps"] for r in rs) else float("nan")
+    p99 = med(rs, "stream_p99_ms")
     recs = " / ".join(str(sum(int(float(r[k] or 0)) for r in rs)) for k in ("records_written", "records_dropped"))
-    print(f"| {case} | {med('stream_p50_ms'):.1f} | {p99:.1f} | {p99 / base:.2f} | "
-          f"{sum(int(r['stream_errors']) for r in rs)} | {flood:.1f} | {recs} |")
+    print(f"| {case} | {med(rs, 'stream_p50_ms'):.1f} | {p99:.1f} | {p99 / base:.2f} | "
+          f"{sum(int(r['stream_errors'] or 0) for r in rs)} | {med(rs, 'flood_rps'):.1f} | {recs} |")
 PYEOF

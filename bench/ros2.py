@@ -2,7 +2,9 @@
 picks) publishes one photograph at a fixed rate (30 fps by default) as a `sensor_msgs/Image`
 (rgb8) or a `CompressedImage` (its JPEG bytes), each stamped with the time it leaves, and
 measures camera stamp → `sea_msgs/Affordances` received (p50 / p99 ms after 10 warm-up frames),
-and frames without an OK answer (dropped unread, superseded, or errors).
+and frames without an OK answer (dropped unread, superseded, or errors). It also subscribes to
+the heatmap topic, whatever its type (`Image`, or `CompressedImage` on `.../compressed`), and
+receives every map's bytes, as a robot that shows them does.
     python bench/ros2.py IMAGE --raw|--compressed --serve "sea-serve serve ..." [--frames 150]
 The peer starts first; `--serve` is started with `--zenoh-connect` pointing at it, and its
 pid is printed on stderr for CPU accounting."""
@@ -10,6 +12,7 @@ pid is printed on stderr for CPU accounting."""
 import argparse
 import shlex
 import statistics
+import struct
 import subprocess
 import sys
 import threading
@@ -72,7 +75,16 @@ def run(a, session, ts, t, topic, server) -> None:
             received[m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec] = (
                 time.time(), m.outcome, m.queue_ms + m.preprocess_ms + m.inference_ms, m.postprocess_ms)
 
+    maps = [0, 0]  # heatmaps received, their bytes
+
+    def on_heatmap(sample):
+        n = len(sample.payload.to_bytes())
+        with lock:
+            maps[0] += 1
+            maps[1] += n
+
     sub = session.declare_subscriber(f"0/camera/image_raw/affordances/{AFFORDANCES}", on_answer)
+    heat = session.declare_subscriber("0/camera/image_raw/affordances/heatmap/**", on_heatmap)
     pub = session.declare_publisher(f"0/{topic}/{COMPRESSED if a.compressed else IMAGE}")
     deadline = time.monotonic() + 120
     while not pub.matching_status.matching:  # sea-serve's subscription has reached the peer
@@ -115,28 +127,38 @@ def run(a, session, ts, t, topic, server) -> None:
     kind = "ros2-compressed" if a.compressed else "ros2-rgb8"
     print(f"{a.label},{a.image.stem},{kind},{a.fps:g},{a.frames},{lost},{statistics.median(latencies):.2f},"
           f"{p99:.2f},{cpu * 1000 / a.frames:.2f},{engine_ms:.2f},{post_ms:.2f}")
-    del sub
+    print(f"{a.label}: {maps[0]} heatmaps received, {maps[1] / max(maps[0], 1) / 1e3:.0f} KB each", file=sys.stderr)
+    del sub, heat
 
 
-_pixels = {}
+_payloads: dict = {}
 
 
 def send(a, ts, t, pub, stamp_ns: int) -> None:
+    """Publishes the photograph stamped `stamp_ns`. The message is serialized once and only its
+    stamp (the header's first 8 bytes, after the 4-byte encapsulation header) is rewritten per
+    frame: a camera driver's serialization is not the server's cost, and rosbags' pure-Python
+    serializer would add milliseconds that a C++ driver does not."""
+    key = (a.image, a.compressed)
+    if key not in _payloads:
+        _payloads[key] = bytearray(serialize(a, ts, t, 0))
+    buf = _payloads[key]
+    struct.pack_into("<iI", buf, 4, stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+    pub.put(bytes(buf))
+
+
+def serialize(a, ts, t, stamp_ns: int) -> bytes:
     header = t["std_msgs/msg/Header"](
         stamp=t["builtin_interfaces/msg/Time"](sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000),
         frame_id="camera")
     if a.compressed:
         msg = t["sensor_msgs/msg/CompressedImage"](header=header, format="jpeg",
                                                    data=np.frombuffer(a.image.read_bytes(), dtype=np.uint8))
-        payload = ts.serialize_cdr(msg, "sensor_msgs/msg/CompressedImage")
-    else:
-        if a.image not in _pixels:
-            _pixels[a.image] = np.asarray(PILImage.open(a.image).convert("RGB"))
-        px = _pixels[a.image]
-        msg = t["sensor_msgs/msg/Image"](header=header, height=px.shape[0], width=px.shape[1], encoding="rgb8",
-                                         is_bigendian=0, step=px.shape[1] * 3, data=px.reshape(-1))
-        payload = ts.serialize_cdr(msg, "sensor_msgs/msg/Image")
-    pub.put(bytes(payload))
+        return bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/CompressedImage"))
+    px = np.asarray(PILImage.open(a.image).convert("RGB"))
+    msg = t["sensor_msgs/msg/Image"](header=header, height=px.shape[0], width=px.shape[1], encoding="rgb8",
+                                     is_bigendian=0, step=px.shape[1] * 3, data=px.reshape(-1))
+    return bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/Image"))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,9 @@
 # p50 / p99 ms from the frame leaving the camera to its answer, frames without an OK answer,
 # server CPU per frame (gRPC: over the whole stream, its 10 warm-up frames included) and
 # (ROS 2) the mean engine (queue + preprocess + inference) and postprocess times it reports.
-# One more ROS 2 row per photograph with --ros-heatmap off: what the heatmap image costs. CSV to OUT (docs/benchmarks/ros2.csv); table to stdout.
+# Two more ROS 2 rows per photograph: --ros-heatmap off (what the heatmap image costs) and
+# --ros-heatmap png (the heatmap as image_transport's compressed PNG, the bytes gRPC sends).
+# CSV to OUT (docs/benchmarks/ros2.csv); table to stdout.
 #   bench/ros2.sh [OUT]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,6 +33,7 @@ for run in 1 2; do
     photo=$PHOTOS/$name.jpg
     $PY bench/ros2.py "$photo" "$ros" --serve "$SERVE" --label "run $run" >> "$OUT"
     $PY bench/ros2.py "$photo" "$ros" --serve "$SERVE --ros-heatmap off" --label "run $run heatmap off" >> "$OUT"
+    $PY bench/ros2.py "$photo" "$ros" --serve "$SERVE --ros-heatmap png" --label "run $run heatmap png" >> "$OUT"
     SEA_LOG_FORMAT=json $SERVE 2> "$LOG" &
     pid=$!
     sea_ready $pid "$LOG"

@@ -18,6 +18,7 @@ use crate::api::ros2::settings::Ros2Args;
 use crate::api::state::EdgeConfig;
 use crate::engine::batcher::BatcherConfig;
 use crate::engine::budget::{MemoryBudget, request_bytes};
+use crate::engine::cpu::{self, CpuWork};
 use crate::engine::priority::QueuePolicy;
 use crate::engine::{EngineConfig, HeatmapFormat, HeatmapScope, Levels, ModelSettings, Shared};
 use crate::imaging::ImageLimits;
@@ -144,10 +145,17 @@ pub struct ModelArgs {
     #[arg(long, env = "SEA_PRIORITY_RESERVED_PERCENT", default_value_t = 25)]
     pub priority_reserved_percent: u8,
     /// A level's queue policy, `LEVEL:key=value,...` with keys `max_queue_size`,
-    /// `default_deadline_ms` and `when_full=reject|wait`; repeat for more levels (a model's
-    /// config.json `priority_queue_policy` overrides it).
+    /// `default_deadline_ms`, `when_full=reject|wait` and `max_batch_size` (the largest batch
+    /// its images join); repeat for more levels (a model's config.json
+    /// `priority_queue_policy` overrides it).
     #[arg(long = "queue-policy", env = "SEA_QUEUE_POLICY", value_delimiter = ';', value_parser = QueuePolicy::parse_flag)]
     pub queue_policies: Vec<(u8, QueuePolicy)>,
+    /// How much lower the OS priority (Linux nice) of the threads that decode and render
+    /// for levels below 1 is, 1 to 19, so a bulk job's CPU work yields the cores to level
+    /// 1's; 0: every level's at the process's priority.
+    #[arg(long, env = "SEA_LOWER_PRIORITY_NICE", default_value_t = cpu::DEFAULT_LOWER_NICE,
+          value_parser = clap::value_parser!(u8).range(0..=19))]
+    pub lower_priority_nice: u8,
 }
 
 /// Log output format.
@@ -495,6 +503,7 @@ impl ModelArgs {
                     self.memory_budget_bytes(),
                     &levels,
                 )),
+                cpu: Arc::new(CpuWork::new(self.lower_priority_nice)),
                 instances_changed: Default::default(),
                 recorder: None,
             },

@@ -1,6 +1,7 @@
 //! Operators' routes: liveness and readiness probes, Prometheus metrics, and the hot
 //! reload of the bundle.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use axum::Json;
@@ -35,6 +36,11 @@ pub struct ProbeStatus {
     /// With `--record`, while records cannot be written: why (serving goes on).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub recorder: Option<String>,
+    /// Each transport's link to its network, for transports that have one (`ros2`: the
+    /// Zenoh routers and peers): `up: ...` or `down: ...`. Readiness waits for a link only
+    /// when told to (`--ros-require-link`).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub links: BTreeMap<String, String>,
 }
 
 /// Liveness: the process answers.
@@ -44,14 +50,15 @@ pub async fn healthz() -> Json<ProbeStatus> {
     Json(ProbeStatus {
         status: "alive".into(),
         recorder: None,
+        links: BTreeMap::new(),
     })
 }
 
-/// Readiness: 200 only when every required model is loaded and warm and the server is not
-/// draining.
+/// Readiness: 200 only when every required model is loaded and warm, every required
+/// transport link is up, and the server is not draining.
 #[utoipa::path(get, path = "/readyz", tag = "probes", responses(
     (status = 200, description = "Ready", body = ProbeStatus),
-    (status = 503, description = "Loading or draining", body = ProbeStatus)))]
+    (status = 503, description = "Loading, draining, or a required transport link down", body = ProbeStatus)))]
 pub async fn readyz(State(state): State<Arc<AppState>>) -> Response {
     let (code, status) = if state.is_ready() {
         (StatusCode::OK, "ready")
@@ -65,6 +72,14 @@ pub async fn readyz(State(state): State<Arc<AppState>>) -> Response {
             .recorder()
             .and_then(|r| r.health().err())
             .map(|why| format!("failing: {why}")),
+        links: state
+            .links()
+            .into_iter()
+            .map(|(transport, l)| {
+                let state = if l.up { "up" } else { "down" };
+                (transport.to_string(), format!("{state}: {}", l.detail))
+            })
+            .collect(),
     };
     (code, Json(body)).into_response()
 }

@@ -1,9 +1,10 @@
 //! What every edge shares: the served models (the repository), the draining flag and the
 //! metrics.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use super::auth::{Caller, KeyRing};
@@ -38,6 +39,17 @@ pub struct EdgeConfig {
     pub admin_separate: bool,
 }
 
+/// A transport's link to the network it serves (the ROS 2 transport's Zenoh routers and
+/// peers), as `/readyz` reports it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Link {
+    pub up: bool,
+    /// What is connected, or what is not.
+    pub detail: String,
+    /// Whether readiness waits for it (`--ros-require-link`).
+    pub required: bool,
+}
+
 /// Shared server state.
 pub struct AppState {
     /// The served models.
@@ -52,6 +64,8 @@ pub struct AppState {
     pub fair: FairShare,
     /// Readiness, for those who follow it (gRPC health).
     ready: tokio::sync::watch::Sender<bool>,
+    /// Each transport's link, for those that have one.
+    links: Mutex<BTreeMap<&'static str, Link>>,
 }
 
 impl AppState {
@@ -65,7 +79,24 @@ impl AppState {
             metrics,
             edge,
             ready: tokio::sync::watch::Sender::new(false),
+            links: Mutex::new(BTreeMap::new()),
         }
+    }
+
+    /// Records `transport`'s link as it is now (readiness follows a required one).
+    pub fn set_link(&self, transport: &'static str, link: Link) {
+        let changed = {
+            let mut links = self.links.lock().unwrap_or_else(|p| p.into_inner());
+            links.insert(transport, link.clone()) != Some(link)
+        };
+        if changed {
+            self.changed();
+        }
+    }
+
+    /// Every transport's link, by transport.
+    pub fn links(&self) -> BTreeMap<&'static str, Link> {
+        self.links.lock().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
     /// Who a prediction counts against: its caller's name, else its address — an IPv6
@@ -183,11 +214,12 @@ impl AppState {
         self.draining.load(Ordering::SeqCst)
     }
 
-    /// The start-up models are warm, every required model has a ready version, and the
-    /// server is not draining.
+    /// The start-up models are warm, every required model has a ready version, every
+    /// required transport link is up, and the server is not draining.
     pub fn is_ready(&self) -> bool {
         !self.draining.load(Ordering::SeqCst)
             && self.started.load(Ordering::SeqCst)
             && self.models.is_ready()
+            && self.links().values().all(|l| l.up || !l.required)
     }
 }

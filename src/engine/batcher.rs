@@ -133,6 +133,8 @@ const REBUILD_WAITS: [Duration; 3] = [
 /// The queue's lanes, one per level (highest first).
 struct Lanes<O> {
     lanes: Vec<VecDeque<Job<O>>>,
+    /// Each level's largest batch ([`Levels::max_batch`]).
+    caps: Vec<usize>,
     closed: bool,
 }
 
@@ -144,6 +146,15 @@ impl<O> Lanes<O> {
     /// The oldest job of the highest non-empty lane.
     fn pop(&mut self) -> Option<Job<O>> {
         self.lanes.iter_mut().find_map(VecDeque::pop_front)
+    }
+
+    /// The oldest job of the highest non-empty lane whose level may join a batch of `len`.
+    fn pop_joining(&mut self, len: usize) -> Option<Job<O>> {
+        self.lanes
+            .iter_mut()
+            .zip(&self.caps)
+            .filter(|(_, cap)| len < **cap)
+            .find_map(|(lane, _)| lane.pop_front())
     }
 }
 
@@ -209,6 +220,11 @@ impl<R: Runner> Batcher<R> {
         let queue = Arc::new(Queue {
             lanes: Mutex::new(Lanes {
                 lanes: cfg.levels.all().map(|_| VecDeque::new()).collect(),
+                caps: cfg
+                    .levels
+                    .all()
+                    .map(|p| cfg.levels.max_batch(p, cfg.max_batch_size))
+                    .collect(),
                 closed: false,
             }),
             queued: Condvar::new(),
@@ -459,14 +475,16 @@ impl<R: Runner> Worker<R> {
     }
 
     /// Blocks for a first job, then gathers until the batch is full or its delay is over,
-    /// each job from the highest non-empty lane. `None` when the queue is closed and empty.
+    /// each job from the highest non-empty lane whose level may still join (a level's
+    /// `max_batch_size`); the batch closes early when only such jobs wait. `None` when the
+    /// queue is closed and empty.
     fn next_batch(&self) -> Option<Vec<Job<R::Output>>> {
         let _forming = self.queue.forming.lock().unwrap_or_else(|p| p.into_inner());
         let mut lanes = self.queue.lock();
         let mut batch = Vec::with_capacity(self.cfg.max_batch_size);
         let mut close_at: Option<Instant> = None;
         while batch.len() < self.cfg.max_batch_size {
-            if let Some(mut job) = lanes.pop() {
+            if let Some(mut job) = lanes.pop_joining(batch.len()) {
                 job.slot = None; // out of the queue: its place is free
                 self.metrics
                     .level_depth(job.priority.label())
@@ -476,6 +494,9 @@ impl<R: Runner> Worker<R> {
                     batch.push(job);
                 }
                 continue;
+            }
+            if !batch.is_empty() && lanes.len() > 0 {
+                break; // what waits is for the next batch
             }
             match close_at {
                 None if lanes.closed => return None,
@@ -773,11 +794,12 @@ mod tests {
         b.shutdown();
     }
 
-    /// Records each batch's values; the first batch blocks until the gate opens.
+    /// Records each batch's values and size; the first batch blocks until the gate opens.
     struct Gated {
         started: std::sync::mpsc::Sender<()>,
         gate: Arc<(Mutex<bool>, Condvar)>,
         seen: Arc<Mutex<Vec<f32>>>,
+        sizes: Arc<Mutex<Vec<usize>>>,
     }
 
     impl Runner for Gated {
@@ -795,6 +817,7 @@ mod tests {
                 open = changed.wait(open).unwrap();
             }
             self.seen.lock().unwrap().extend_from_slice(input);
+            self.sizes.lock().unwrap().push(input.len());
             Ok(input.to_vec())
         }
     }
@@ -804,21 +827,24 @@ mod tests {
         _first: oneshot::Receiver<Result<Inference<f32>>>,
         gate: Arc<(Mutex<bool>, Condvar)>,
         seen: Arc<Mutex<Vec<f32>>>,
+        sizes: Arc<Mutex<Vec<usize>>>,
     }
 
     impl Held {
-        /// A one-at-a-time batcher whose only instance is busy with a first job (0.0).
-        async fn start(levels: Levels, max_queue_size: usize) -> Held {
+        /// A batcher whose only instance is busy with a first job (0.0).
+        async fn start(levels: Levels, max_queue_size: usize, max_batch_size: usize) -> Held {
             let (started, busy) = std::sync::mpsc::channel();
             let gate = Arc::new((Mutex::new(false), Condvar::new()));
             let seen = Arc::new(Mutex::new(Vec::new()));
+            let sizes = Arc::new(Mutex::new(Vec::new()));
             let runner = Gated {
                 started,
                 gate: gate.clone(),
                 seen: seen.clone(),
+                sizes: sizes.clone(),
             };
             let cfg = BatcherConfig {
-                max_batch_size: 1,
+                max_batch_size,
                 max_queue_delay: Duration::ZERO,
                 max_queue_size,
                 levels,
@@ -831,6 +857,7 @@ mod tests {
                 _first: first,
                 gate,
                 seen,
+                sizes,
             }
         }
 
@@ -843,7 +870,7 @@ mod tests {
     #[tokio::test]
     async fn batches_take_the_highest_level_first_and_lower_levels_still_progress() {
         let levels = Levels::new(3, 1, 25, &[]).unwrap();
-        let h = Held::start(levels, 16).await;
+        let h = Held::start(levels, 16, 1).await;
         let (one, two, three) = (
             Priority::TOP,
             Priority::TOP.lower_by(1),
@@ -869,9 +896,40 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn an_image_joins_only_batches_within_its_level_max_batch_size() {
+        let small = QueuePolicy::parse_flag("2:max_batch_size=2").unwrap().1;
+        let levels = Levels::new(2, 1, 25, &[(2, small)]).unwrap();
+        let h = Held::start(levels, 16, 4).await;
+        let two = Priority::TOP.lower_by(1);
+        let mut answers = Vec::new();
+        for (value, p) in [
+            (20.0, two),
+            (10.0, Priority::TOP),
+            (21.0, two),
+            (11.0, Priority::TOP),
+            (22.0, two),
+            (12.0, Priority::TOP),
+        ] {
+            answers.push(submit_at(&h.batcher, value, p).await);
+        }
+        h.open();
+        for rx in answers {
+            rx.await.unwrap().unwrap();
+        }
+        // Level 1's three fill a batch that level 2 (batches of at most 2) does not join;
+        // level 2 then goes two at a time.
+        assert_eq!(
+            *h.seen.lock().unwrap(),
+            [0.0, 10.0, 11.0, 12.0, 20.0, 21.0, 22.0]
+        );
+        assert_eq!(*h.sizes.lock().unwrap(), [1, 3, 2, 1]);
+        h.batcher.shutdown();
+    }
+
+    #[tokio::test]
     async fn a_flood_below_level_one_leaves_its_reserved_places() {
         let levels = Levels::new(2, 1, 25, &[]).unwrap();
-        let h = Held::start(levels, 4).await;
+        let h = Held::start(levels, 4, 1).await;
         let two = Priority::TOP.lower_by(1);
         // 4 places, 1 of them level 1's: level 2 gets 3.
         let mut flood = Vec::new();
@@ -898,7 +956,7 @@ mod tests {
             .unwrap()
             .1;
         let levels = Levels::new(2, 1, 25, &[(2, wait)]).unwrap();
-        let h = Held::start(levels, 8).await;
+        let h = Held::start(levels, 8, 1).await;
         let two = Priority::TOP.lower_by(1);
         let first = h.batcher.reserve(two, None).await.unwrap();
         let soon = Instant::now() + Duration::from_millis(50);

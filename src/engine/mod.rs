@@ -1,8 +1,9 @@
 //! The engine: the one place that knows the order of work for a request
 //! ([`pipeline`]: option and intent checks → memory reservation (`budget`) → admission →
-//! preprocess (blocking pool) → enqueue (`batcher`), beside it a text query's embedding
-//! (`texts`) → await → ranking under the intent (`intent`) → postprocess (`answer`, blocking
-//! pool, its maps on rayon's pool)) and the rules every transport shares: option limits,
+//! preprocess (off the async workers, at its level's OS priority: `cpu`) → enqueue
+//! (`batcher`), beside it a text query's embedding (`texts`) → await → ranking under the
+//! intent (`intent`) → postprocess (`answer`, as preprocess, its maps in parallel on
+//! rayon)) and the rules every transport shares: option limits,
 //! intents, deadlines, priority levels ([`priority`]), streams of frames and their freshness ([`stream`]) and the model's
 //! metadata ([`ModelInfo`]).
 //! Every edge and `sea-serve predict` call [`Engine::predict`] (a stream's frames go through
@@ -15,6 +16,7 @@
 mod answer;
 pub mod batcher;
 pub mod budget;
+pub mod cpu;
 mod info;
 pub mod intent;
 mod pipeline;

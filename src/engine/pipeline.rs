@@ -12,6 +12,7 @@ use super::answer;
 use super::batcher::BatcherConfig;
 use super::batcher::{Batcher, Freshness, Job};
 use super::budget::{self, MemoryBudget, Reservation};
+use super::cpu::CpuWork;
 use super::info::{ModelInfo, Serving};
 use super::intent;
 use super::priority::{Ask, Priority};
@@ -54,11 +55,13 @@ pub struct ModelSettings {
     pub shared: Shared,
 }
 
-/// What the engines of one server share: the memory budget, a signal that an instance
-/// went down or came back (readiness is recomputed on it), and the recorder (`--record`).
+/// What the engines of one server share: the memory budget, where CPU work runs by level,
+/// a signal that an instance went down or came back (readiness is recomputed on it), and
+/// the recorder (`--record`).
 #[derive(Debug, Clone, Default)]
 pub struct Shared {
     pub budget: Arc<MemoryBudget>,
+    pub cpu: Arc<CpuWork>,
     pub instances_changed: Arc<tokio::sync::Notify>,
     pub recorder: Option<Arc<dyn Recorder>>,
 }
@@ -73,6 +76,7 @@ pub struct Engine {
     metrics: ModelMetrics,
     cfg: EngineConfig,
     budget: Arc<MemoryBudget>,
+    cpu: Arc<CpuWork>,
     recorder: Option<Arc<dyn Recorder>>,
 }
 
@@ -149,6 +153,7 @@ impl Engine {
             metrics,
             cfg,
             budget: shared.budget,
+            cpu: shared.cpu,
             recorder: shared.recorder,
         })
     }
@@ -341,12 +346,13 @@ impl Engine {
         let spec = self.spec.clone();
         let (options, max_heatmap) = (req.options, self.cfg.max_heatmap_pixels);
         let t1 = Instant::now();
-        let answered = tokio::task::spawn_blocking(move || {
-            answer::answer(&spec, &ranked, threshold, &options, max_heatmap)
-        })
-        .instrument(tracing::info_span!("postprocess"))
-        .await
-        .map_err(SeaError::internal)?;
+        let answered = self
+            .cpu
+            .run(priority, move || {
+                answer::answer(&spec, &ranked, threshold, &options, max_heatmap)
+            })
+            .instrument(tracing::info_span!("postprocess"))
+            .await?;
         let post = t1.elapsed();
         self.metrics.postprocess_seconds.observe(post.as_secs_f64());
         let prediction = Prediction {
@@ -485,12 +491,13 @@ impl Engine {
         let spec = self.spec.clone();
         let limits = self.cfg.limits;
         let t0 = Instant::now();
-        let pre = tokio::task::spawn_blocking(move || {
-            imaging::preprocess_input(&image, limits, &spec.manifest.preprocess)
-        })
-        .instrument(tracing::info_span!("preprocess"))
-        .await
-        .map_err(SeaError::internal)??;
+        let pre = self
+            .cpu
+            .run(priority, move || {
+                imaging::preprocess_input(&image, limits, &spec.manifest.preprocess)
+            })
+            .instrument(tracing::info_span!("preprocess"))
+            .await??;
         let preprocess = t0.elapsed();
         self.metrics
             .preprocess_seconds

@@ -2,9 +2,10 @@
 //! `priority` option, gRPC's `priority` field, OIP's `priority` parameter); its key may cap
 //! it (a keys-file entry's `priority`: the highest level the key may use). Each level has
 //! its queue policy — how many of its images may wait, its default deadline, and whether a
-//! full queue refuses at once or waits up to the deadline. A share of the queue slots and
-//! of the memory budget is held for level 1, and the batcher fills each batch from the
-//! highest non-empty level first.
+//! full queue refuses at once or waits up to the deadline, and the largest batch its images
+//! join. A share of the queue slots and of the memory budget is held for level 1, the
+//! batcher fills each batch from the highest non-empty level first, and lower levels' CPU
+//! work runs at a lower OS priority ([`super::cpu`]).
 
 use std::time::Duration;
 
@@ -93,11 +94,15 @@ pub struct QueuePolicy {
     pub default_deadline_ms: Option<u64>,
     /// What a full level does (default: reject).
     pub when_full: Option<WhenFull>,
+    /// Largest batch an image of this level joins (within the model's `max_batch_size`; not
+    /// Triton's): a small one for bulk levels bounds how long a batch that is computing
+    /// makes a higher level's image wait.
+    pub max_batch_size: Option<usize>,
 }
 
 impl QueuePolicy {
     /// `--queue-policy LEVEL:key=value,...` (keys: `max_queue_size`, `default_deadline_ms`,
-    /// `when_full=reject|wait`).
+    /// `when_full=reject|wait`, `max_batch_size`).
     pub fn parse_flag(s: &str) -> std::result::Result<(u8, QueuePolicy), String> {
         let (level, rest) = s
             .split_once(':')
@@ -119,6 +124,7 @@ impl QueuePolicy {
             match k.trim() {
                 "max_queue_size" => p.max_queue_size = Some(number()? as usize),
                 "default_deadline_ms" => p.default_deadline_ms = Some(number()?),
+                "max_batch_size" => p.max_batch_size = Some(number()? as usize),
                 "when_full" => {
                     p.when_full = Some(
                         <WhenFull as clap::ValueEnum>::from_str(v.trim(), false)
@@ -127,7 +133,7 @@ impl QueuePolicy {
                 }
                 other => {
                     return Err(format!(
-                        "{s:?}: unknown key {other:?} (max_queue_size, default_deadline_ms, when_full)"
+                        "{s:?}: unknown key {other:?} (max_queue_size, default_deadline_ms, when_full, max_batch_size)"
                     ));
                 }
             }
@@ -141,6 +147,7 @@ impl QueuePolicy {
             max_queue_size: self.max_queue_size.or(base.max_queue_size),
             default_deadline_ms: self.default_deadline_ms.or(base.default_deadline_ms),
             when_full: self.when_full.or(base.when_full),
+            max_batch_size: self.max_batch_size.or(base.max_batch_size),
         }
     }
 }
@@ -212,8 +219,13 @@ impl Levels {
                     self.count
                 ));
             }
-            if p.max_queue_size == Some(0) {
-                return Err(format!("queue policy of level {level}: max_queue_size 0"));
+            for (key, value) in [
+                ("max_queue_size", p.max_queue_size),
+                ("max_batch_size", p.max_batch_size),
+            ] {
+                if value == Some(0) {
+                    return Err(format!("queue policy of level {level}: {key} 0"));
+                }
             }
             let i = usize::from(level - 1);
             self.policies[i] = p.or(self.policies[i]);
@@ -258,6 +270,14 @@ impl Levels {
     /// The level's policy.
     pub fn policy(&self, p: Priority) -> QueuePolicy {
         self.policies[p.index()]
+    }
+
+    /// The largest batch an image of level `p` joins, of batches of at most `model_max`.
+    pub fn max_batch(&self, p: Priority, model_max: usize) -> usize {
+        let model_max = model_max.max(1);
+        self.policy(p)
+            .max_batch_size
+            .map_or(model_max, |n| n.clamp(1, model_max))
     }
 
     /// The level's default deadline, if its policy sets one (0: none, over the server's).
@@ -316,15 +336,24 @@ mod tests {
             Some(Some(Duration::from_millis(500)))
         );
         assert_eq!(l.default_deadline(Priority(1)), None);
+        let (_, small) = QueuePolicy::parse_flag("2:max_batch_size=2").unwrap();
+        l.override_policies(&[(2, small)]).unwrap();
+        assert_eq!(l.max_batch(Priority(2), 8), 2);
+        assert_eq!(l.max_batch(Priority(2), 1), 1);
+        assert_eq!(l.max_batch(Priority(1), 8), 8);
+        assert_eq!(l.policy(Priority(2)).max_queue_size, Some(8));
         for bad in [
             "2",
             "x:max_queue_size=1",
             "2:size=1",
             "2:when_full=later",
             "2:max_queue_size=-1",
+            "2:max_batch_size=x",
         ] {
             assert!(QueuePolicy::parse_flag(bad).is_err(), "{bad}");
         }
+        let (_, zero) = QueuePolicy::parse_flag("2:max_batch_size=0").unwrap();
+        assert!(Levels::new(2, 1, 25, &[(2, zero)]).is_err());
         assert!(Levels::new(2, 1, 25, &[(3, QueuePolicy::default())]).is_err());
         assert!(Levels::new(9, 1, 25, &[]).is_err());
         assert!(Levels::new(2, 3, 25, &[]).is_err());

@@ -1,7 +1,9 @@
 //! Priority levels end to end: a level-2 flood (HTTP and OIP) never takes level 1's
 //! reserved places (gRPC requests at level 1, one at a time, are all admitted); a key's
 //! ceiling lowers what its requests ask; a level's policy can wait instead of refusing, and
-//! give a default deadline; a level that does not exist is refused on every transport.
+//! give a default deadline; a level that does not exist is refused on every transport; a
+//! lower level's decodes and maps run on threads at a lower OS priority while level 1 is
+//! active, and its images join only batches within its `max_batch_size`.
 
 use base64::Engine as _;
 use serde_json::json;
@@ -267,4 +269,86 @@ async fn a_levels_default_deadline_applies_and_unknown_levels_are_refused_everyw
     let e = o.model_infer(request).await.unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
     common::stop(server).await;
+}
+
+/// The nice value of each thread of process `pid` whose name starts with `prefix`.
+#[cfg(target_os = "linux")]
+fn nice_of_threads(pid: u32, prefix: &str) -> Vec<i64> {
+    std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .filter_map(|t| {
+            let dir = t.ok()?.path();
+            let name = std::fs::read_to_string(dir.join("comm")).ok()?;
+            name.starts_with(prefix).then(|| thread_nice(&dir))
+        })
+        .collect()
+}
+
+/// Field 19 of `/proc/.../stat` (the 17th after the command's closing parenthesis).
+#[cfg(target_os = "linux")]
+fn thread_nice(dir: &std::path::Path) -> i64 {
+    let stat = std::fs::read_to_string(dir.join("stat")).unwrap();
+    let after = &stat[stat.rfind(')').unwrap() + 1..];
+    after.split_whitespace().nth(16).unwrap().parse().unwrap()
+}
+
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lower_levels_work_runs_at_a_lower_os_priority_in_batches_within_its_bound() {
+    let server = common::Spawned::serve(&[
+        "--lower-priority-nice",
+        "7",
+        "--max-batch-size",
+        "8",
+        "--max-queue-delay-us",
+        "50000",
+        "--queue-policy",
+        "2:max_batch_size=1",
+    ]);
+    server.wait_ready();
+    let (base, pid) = (server.base(), server.child.id());
+    let own = thread_nice(std::path::Path::new(&format!("/proc/{pid}")));
+    let c = common::http();
+    let img = common::golden_image();
+    // Level 2 alone: its work runs at the process's priority.
+    let r = affordance(&c, &base, "&priority=2", &img)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(
+        nice_of_threads(pid, "sea-lower-").is_empty(),
+        "no lower-level threads while level 1 is idle"
+    );
+    // Beside level 1 (active for 2 s after its request), at a lower one.
+    let r = affordance(&c, &base, "&priority=1", &img)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let burst = (0..6).map(|_| {
+        let (c, img, base) = (c.clone(), img.clone(), base.clone());
+        async move {
+            let r = affordance(&c, &base, "&priority=2", &img)
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 200);
+            r.json::<serde_json::Value>().await.unwrap()["batch_size"]
+                .as_u64()
+                .unwrap()
+        }
+    });
+    let sizes = futures::future::join_all(burst).await;
+    assert!(
+        sizes.iter().all(|&n| n == 1),
+        "level 2's batches: {sizes:?}"
+    );
+    // Its decodes and maps ran on the lower levels' threads, 7 below the process.
+    let lower = nice_of_threads(pid, "sea-lower-");
+    assert!(!lower.is_empty(), "no sea-lower- thread");
+    assert!(
+        lower.iter().all(|&n| n == (own + 7).min(19)),
+        "nice of the lower levels' threads {lower:?}, of the process {own}"
+    );
 }

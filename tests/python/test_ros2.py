@@ -11,9 +11,11 @@ serving, and SIGTERM draining the transport."""
 import base64
 import io
 import json
+import re
 import signal
 import threading
 import time
+import urllib.error
 import urllib.request
 
 import numpy as np
@@ -90,6 +92,12 @@ def affordances(payload: bytes):
     return TS.deserialize_cdr(payload, "sea_msgs/msg/Affordances")
 
 
+def listening_ports() -> set[int]:
+    """This process's TCP ports listening on 127.0.0.1."""
+    return {c.laddr.port for c in psutil.Process().net_connections(kind="tcp")
+            if c.status == psutil.CONN_LISTEN and c.laddr.ip == "127.0.0.1"}
+
+
 class Robot:
     """The robot's side: a Zenoh peer listening on a loopback port the OS picks."""
 
@@ -99,10 +107,10 @@ class Robot:
         conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
+        before = listening_ports()
         self.session = zenoh.open(conf)
-        ports = {c.laddr.port for c in psutil.Process().net_connections(kind="tcp")
-                 if c.status == psutil.CONN_LISTEN and c.laddr.ip == "127.0.0.1"}
-        assert len(ports) == 1, f"expected the Zenoh peer's one listening port, found {ports}"
+        ports = listening_ports() - before
+        assert len(ports) == 1, f"expected the Zenoh peer's one new listening port, found {ports}"
         self.endpoint = f"tcp/127.0.0.1:{ports.pop()}"
         self.answers = []  # (Affordances, attachment bytes)
         self.heatmaps = []
@@ -224,6 +232,60 @@ def test_frames_are_answered_as_http_answers_the_same_pixels_with_the_header_cop
     # mono8 carries the very pixels of the HTTP answer's PNG heatmap.
     http_map = PILImage.open(io.BytesIO(base64.b64decode(http["predictions"][0]["heatmap"]["data"])))
     assert np.array_equal(np.asarray(h.data, dtype=np.uint8).reshape(h.height, h.width), np.asarray(http_map))
+
+
+def readyz(server) -> tuple[int, dict]:
+    try:
+        r = urllib.request.urlopen(f"http://{server.http}/readyz", timeout=TIMEOUT)
+        return r.status, json.load(r)
+    except urllib.error.HTTPError as e:
+        return e.code, json.load(e)
+
+
+def test_readyz_reports_the_zenoh_link_and_waits_for_it_when_required(ros_server, sea_serve_binary):
+    # Linked, not required: reported, ready.
+    code, body = readyz(ros_server)
+    assert code == 200 and re.fullmatch(r"up: 0 Zenoh router\(s\), [1-9]\d* peer\(s\)", body["links"]["ros2"]), body
+    peer = Robot()
+    with Server(sea_serve_binary, "--ros2", "--zenoh-connect", peer.endpoint, "--ros-node-name", "sea_serve_link",
+                "--ros-input", "/camera_link/image_raw", "--ros-query-service", "", "--ros-require-link") as server:
+        # Ready once linked (Server waited for it); the peer leaves, readiness follows.
+        assert readyz(server)[1]["links"]["ros2"].startswith("up: ")
+        peer.session.close()
+        wait_for(lambda: readyz(server)[0] == 503, "not ready once the only peer has gone")
+        code, body = readyz(server)
+        assert body["status"] == "not_ready"
+        assert body["links"]["ros2"] == f"down: no Zenoh router or peer connected (connect: [{peer.endpoint}], listen: [])"
+
+
+def test_a_png_heatmap_goes_out_as_image_transport_compressed_with_the_bytes_http_sends(sea_serve_binary, robot):
+    topic = "/camera_png/image_raw"
+    got = []
+
+    def on_heatmap(sample):
+        got.append(TS.deserialize_cdr(bytes(sample.payload.to_bytes()), "sensor_msgs/msg/CompressedImage"))
+
+    sub = robot.session.declare_subscriber(
+        key(topic + "/affordances/heatmap/compressed", "sensor_msgs/msg/CompressedImage", COMPRESSED_HASH),
+        on_heatmap)
+    try:
+        with Server(sea_serve_binary, "--ros2", "--zenoh-connect", robot.endpoint, "--ros-node-name", "sea_serve_png",
+                    "--ros-input", topic, "--ros-query-service", "", "--ros-heatmap", "png") as server:
+            raw = robot.publisher(topic, "sensor_msgs/msg/Image", IMAGE_HASH)
+            wait_for(lambda: raw.matching_status.matching, "the png server's camera subscription matching")
+            pixels = np.asarray(PILImage.open(PHOTO).convert("RGB"))
+            robot.put(raw, rgb8(pixels, header(1_765_000_001, 7)))
+            wait_for(lambda: len(got) >= 1, "the compressed heatmap")
+            png = io.BytesIO()
+            PILImage.fromarray(pixels).save(png, format="PNG")
+            http = http_answer(server, png.getvalue(), "image/png")
+            h = got[0]
+            assert h.format == "mono8; png compressed "
+            assert (h.header.stamp.sec, h.header.stamp.nanosec) == (1_765_000_001, 7)
+            assert bytes(h.data) == base64.b64decode(http["predictions"][0]["heatmap"]["data"])
+            raw.undeclare()
+    finally:
+        sub.undeclare()
 
 
 def test_yuv422_frames_in_both_byte_orders_are_answered_as_http_answers_the_same_frame(ros_server, robot):

@@ -1,7 +1,8 @@
 //! One camera: its images (a subscription with sensor-data QoS) become the engine's frames,
 //! `latest_only` and aged from their header stamp, and every frame's answer is published with
 //! that header: `sea_msgs/Affordances`, and the top intention's heatmap as a
-//! `sensor_msgs/Image`. Translation only: the stream's rules are `engine::stream`'s.
+//! `sensor_msgs/Image` or, with `--ros-heatmap png`, a PNG `CompressedImage` on
+//! `<heatmap>/compressed`. Translation only: the stream's rules are `engine::stream`'s.
 //!
 //! A frame waits in a one-slot inbox while the camera's frames in flight compute (keep last 1:
 //! the subscription's QoS); a newer one replaces it, counted as dropped. Nothing else queues.
@@ -19,7 +20,7 @@ use zenoh::qos::CongestionControl;
 use super::msgs::{self, CompressedImage, Header, Image};
 use super::node::{Node, Publisher};
 use super::settings::{CameraKind, HeatmapImage, Input, Ros2Settings};
-use super::translate;
+use super::translate::{self, HeatmapMessage};
 use super::wire::{EntityKind, Qos, hash};
 use crate::api::edge::grpc::code_label;
 use crate::api::state::AppState;
@@ -135,7 +136,16 @@ impl Camera {
                 .await?,
             heatmap: match settings.heatmap {
                 HeatmapImage::Off => None,
-                _ => Some(
+                HeatmapImage::Png => Some(
+                    node.publisher(
+                        &format!("{}/compressed", input.heatmap),
+                        "sensor_msgs/msg/CompressedImage",
+                        hash::COMPRESSED_IMAGE,
+                        CongestionControl::Drop,
+                    )
+                    .await?,
+                ),
+                HeatmapImage::Mono8 | HeatmapImage::Float32 => Some(
                     node.publisher(
                         &input.heatmap,
                         "sensor_msgs/msg/Image",
@@ -227,10 +237,11 @@ impl Outputs {
         };
         let message = translate::affordances(header.clone(), (&model.0, &model.1), result);
         self.affordances.put(&message).await?;
-        if let (Some(publisher), Some((width, height, data))) = (&self.heatmap, heat)
-            && let Some(image) = translate::heatmap_image(header, width, height, data)
-        {
-            publisher.put(&image).await?;
+        if let (Some(publisher), Some((width, height, data))) = (&self.heatmap, heat) {
+            match translate::heatmap_message(header, width, height, data) {
+                HeatmapMessage::Image(image) => publisher.put(&image).await?,
+                HeatmapMessage::Compressed(png) => publisher.put(&png).await?,
+            }
         }
         Ok(())
     }
@@ -244,6 +255,7 @@ fn options(settings: &Ros2Settings) -> PredictOptions {
         heatmap: match settings.heatmap {
             HeatmapImage::Mono8 => HeatmapFormat::U8,
             HeatmapImage::Float32 => HeatmapFormat::Raw,
+            HeatmapImage::Png => HeatmapFormat::Png,
             HeatmapImage::Off => HeatmapFormat::None,
         },
         heatmaps: HeatmapScope::Top1,

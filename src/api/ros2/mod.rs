@@ -28,12 +28,16 @@ pub use transport::start;
 #[cfg(feature = "ros2")]
 mod transport {
     use std::sync::Arc;
+    use std::time::Duration;
 
     use tokio_util::sync::CancellationToken;
 
     use super::settings::Ros2Settings;
     use super::{camera, node, service};
-    use crate::api::state::AppState;
+    use crate::api::state::{AppState, Link};
+
+    /// How often the Zenoh link is looked at for `/readyz`.
+    const LINK_POLL: Duration = Duration::from_millis(500);
 
     /// Joins the ROS graph (the session open, every entity declared) and returns the
     /// transport, which answers until `stop`, finishes what it has read, leaves the graph
@@ -45,7 +49,13 @@ mod transport {
     ) -> anyhow::Result<impl Future<Output = anyhow::Result<()>> + Send + 'static> {
         let settings = Arc::new(settings);
         let node = node::open(&settings).await?;
-        let mut parts = Vec::new();
+        report_link(&node, &settings, &state).await;
+        let mut parts = vec![tokio::spawn(watch_link(
+            node.clone(),
+            settings.clone(),
+            state.clone(),
+            stop.clone(),
+        ))];
         for input in &settings.inputs {
             let camera =
                 camera::Camera::declare(&node, input.clone(), settings.clone(), state.clone())
@@ -68,5 +78,44 @@ mod transport {
             node.close().await?;
             first
         })
+    }
+
+    /// Records the node's Zenoh link as it is now (readiness follows it when required).
+    async fn report_link(node: &node::Node, settings: &Ros2Settings, state: &AppState) {
+        let (routers, peers) = node.links().await;
+        let up = routers + peers > 0;
+        let detail = if up {
+            format!("{routers} Zenoh router(s), {peers} peer(s)")
+        } else {
+            format!(
+                "no Zenoh router or peer connected (connect: [{}], listen: [{}])",
+                settings.connect.join(", "),
+                settings.listen.join(", ")
+            )
+        };
+        let required = settings.require_link;
+        state.set_link(
+            camera::TRANSPORT,
+            Link {
+                up,
+                detail,
+                required,
+            },
+        );
+    }
+
+    /// Keeps the link's record current until `stop`.
+    async fn watch_link(
+        node: Arc<node::Node>,
+        settings: Arc<Ros2Settings>,
+        state: Arc<AppState>,
+        stop: CancellationToken,
+    ) -> anyhow::Result<()> {
+        loop {
+            tokio::select! {
+                _ = stop.cancelled() => return Ok(()),
+                _ = tokio::time::sleep(LINK_POLL) => report_link(&node, &settings, &state).await,
+            }
+        }
     }
 }

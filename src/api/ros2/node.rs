@@ -71,6 +71,15 @@ pub async fn open(settings: &Ros2Settings) -> anyhow::Result<Arc<Node>> {
 }
 
 impl Node {
+    /// How many Zenoh routers and peers the session is connected to now.
+    pub async fn links(&self) -> (usize, usize) {
+        let info = self.session.info();
+        (
+            info.routers_zid().await.count(),
+            info.peers_zid().await.count(),
+        )
+    }
+
     /// The node's name in the graph, for log lines.
     pub fn name(&self) -> String {
         format!(

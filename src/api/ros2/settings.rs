@@ -56,7 +56,8 @@ pub struct Ros2Args {
     /// The heatmap threshold β (unset: the model's own).
     #[arg(long, env = "SEA_ROS_THRESHOLD")]
     pub ros_threshold: Option<f32>,
-    /// The top intention's heatmap as a `sensor_msgs/Image`: `mono8`, `32FC1` or `off`.
+    /// The top intention's heatmap: a `sensor_msgs/Image` (`mono8`, `32FC1`), a PNG as
+    /// image_transport's `compressed` transport sends it (`png`), or `off`.
     #[arg(long, env = "SEA_ROS_HEATMAP", value_enum, default_value_t = HeatmapImage::Mono8)]
     pub ros_heatmap: HeatmapImage,
     /// The heatmap's size: `image`, `model`, `grid`, `WxH` or `max_side=N`.
@@ -70,6 +71,10 @@ pub struct Ros2Args {
     /// no keys, so nothing caps it.
     #[arg(long, env = "SEA_ROS_PRIORITY", default_value_t = 0)]
     pub ros_priority: u8,
+    /// Readiness (/readyz, gRPC health) also waits for a Zenoh router or peer to be
+    /// connected (without it, /readyz only reports the link).
+    #[arg(long, env = "SEA_ROS_REQUIRE_LINK")]
+    pub ros_require_link: bool,
 }
 
 /// How the heatmap image is published.
@@ -80,6 +85,9 @@ pub enum HeatmapImage {
     /// The values themselves, 32-bit float.
     #[value(name = "32FC1")]
     Float32,
+    /// The `mono8` image as a PNG `sensor_msgs/CompressedImage` on `<heatmap>/compressed`
+    /// (image_transport's `compressed` transport): the bytes an HTTP or gRPC answer carries.
+    Png,
     /// No heatmap image (and none computed).
     Off,
 }
@@ -169,6 +177,8 @@ pub struct Ros2Settings {
     pub max_inflight: usize,
     /// Largest message Zenoh reassembles (`--grpc-max-message-bytes`: one limit for frames).
     pub max_message_bytes: usize,
+    /// Whether readiness waits for a router or peer.
+    pub require_link: bool,
 }
 
 impl Ros2Args {
@@ -213,6 +223,7 @@ impl Ros2Args {
             priority: Ask::level(Some(u64::from(self.ros_priority)))?,
             max_inflight: max_inflight.max(1),
             max_message_bytes,
+            require_link: self.ros_require_link,
         }))
     }
 }

@@ -128,16 +128,39 @@ pub fn affordances(
     }
 }
 
-/// A heatmap as a `sensor_msgs/Image` under the frame's header: 8-bit levels as `mono8`,
-/// values in [0, 1] as `32FC1` (little endian); `None` for a PNG, which no ROS 2 output asks
-/// for.
-pub fn heatmap_image(header: Header, width: u32, height: u32, data: HeatmapData) -> Option<Image> {
+/// The top heatmap as published under the frame's header.
+#[derive(Debug, Clone, PartialEq)]
+pub enum HeatmapMessage {
+    /// A `sensor_msgs/Image`: 8-bit levels as `mono8`, values in [0, 1] as `32FC1` (little
+    /// endian).
+    Image(Image),
+    /// image_transport's `compressed` form of the `mono8` image: a PNG, `format` as
+    /// compressed_image_transport writes it.
+    Compressed(CompressedImage),
+}
+
+/// `format` of a PNG-compressed `mono8` image, as compressed_image_transport writes it.
+pub const PNG_MONO8_FORMAT: &str = "mono8; png compressed ";
+
+/// A frame's top heatmap as its topic's message.
+pub fn heatmap_message(
+    header: Header,
+    width: u32,
+    height: u32,
+    data: HeatmapData,
+) -> HeatmapMessage {
     let (encoding, step, data) = match data {
         HeatmapData::U8(levels) => ("mono8", width, levels),
         HeatmapData::Raw(values) => ("32FC1", width * 4, f32_le_bytes(&values)),
-        HeatmapData::Png(_) => return None,
+        HeatmapData::Png(png) => {
+            return HeatmapMessage::Compressed(CompressedImage {
+                header,
+                format: PNG_MONO8_FORMAT.into(),
+                data: png,
+            });
+        }
     };
-    Some(Image {
+    HeatmapMessage::Image(Image {
         header,
         height,
         width,
@@ -209,6 +232,43 @@ mod tests {
         for bad in ["theora", "16UC1; compressedDepth png", ""] {
             assert!(compressed_input(compressed(bad)).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn heatmaps_are_images_of_their_encoding_or_a_compressed_png_under_the_frame_header() {
+        let header = Header {
+            frame_id: "camera".into(),
+            ..Header::default()
+        };
+        let HeatmapMessage::Image(mono) = heatmap_message(
+            header.clone(),
+            3,
+            2,
+            HeatmapData::U8(vec![0, 1, 2, 3, 4, 5]),
+        ) else {
+            panic!("not an image");
+        };
+        assert_eq!(
+            (mono.encoding.as_str(), mono.step, mono.data.len()),
+            ("mono8", 3, 6)
+        );
+        let HeatmapMessage::Image(float) =
+            heatmap_message(header.clone(), 3, 2, HeatmapData::Raw(vec![0.5; 6]))
+        else {
+            panic!("not an image");
+        };
+        assert_eq!((float.encoding.as_str(), float.step), ("32FC1", 12));
+        assert_eq!(float.data[..4], 0.5f32.to_le_bytes());
+        let png = vec![0x89, b'P', b'N', b'G'];
+        let HeatmapMessage::Compressed(c) =
+            heatmap_message(header.clone(), 3, 2, HeatmapData::Png(png.clone()))
+        else {
+            panic!("not compressed");
+        };
+        assert_eq!(
+            (c.format.as_str(), c.data, c.header),
+            (PNG_MONO8_FORMAT, png, header)
+        );
     }
 
     #[test]
