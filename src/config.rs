@@ -151,8 +151,9 @@ pub struct ModelArgs {
     #[arg(long = "queue-policy", env = "SEA_QUEUE_POLICY", value_delimiter = ';', value_parser = QueuePolicy::parse_flag)]
     pub queue_policies: Vec<(u8, QueuePolicy)>,
     /// How much lower the OS priority (Linux nice) of the threads that decode and render
-    /// for levels below 1 is, 1 to 19, so a bulk job's CPU work yields the cores to level
-    /// 1's; 0: every level's at the process's priority.
+    /// for levels below 1 is while level 1 is active (a level-1 request within 2 s), 1 to
+    /// 19, so a bulk job's CPU work yields the cores to level 1's; 0: every level's at the
+    /// process's priority.
     #[arg(long, env = "SEA_LOWER_PRIORITY_NICE", default_value_t = cpu::DEFAULT_LOWER_NICE,
           value_parser = clap::value_parser!(u8).range(0..=19))]
     pub lower_priority_nice: u8,

@@ -7,7 +7,7 @@
 //! server (listeners, router, gRPC services, middleware: auth, metrics)
 //!   └─> api (native HTTP + gRPC, OIP v2, admin; api::edge maps errors once per transport)
 //!         └─> engine (admission, deadline, preprocess → queue → postprocess; ModelInfo)
-//!               ├─ imaging      decode, EXIF, resize, normalise (blocking pool)
+//!               ├─ imaging      decode, EXIF, resize, normalise (engine::cpu, off the async workers)
 //!               ├─ engine::batcher  bounded queue → batches → model instances (own threads)
 //!               │     └─> model (Runner: sessions, outputs, text, runtime = ONNX Runtime + device)
 //!               ├─ postprocess  pair scores, top-k, cosine maps, heatmaps, PNG

@@ -1,4 +1,4 @@
-//! Postprocessing of one image's raw outputs (runs on the blocking pool): captions and
+//! Postprocessing of one image's raw outputs (runs off the async workers, `super::cpu`): captions and
 //! heatmaps of the ranked candidates, and the text query's answer.
 
 use super::intent::{self, Candidate};

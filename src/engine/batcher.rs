@@ -483,7 +483,9 @@ impl<R: Runner> Worker<R> {
         let mut lanes = self.queue.lock();
         let mut batch = Vec::with_capacity(self.cfg.max_batch_size);
         let mut close_at: Option<Instant> = None;
-        while batch.len() < self.cfg.max_batch_size {
+        // The smallest cap of the levels in the batch: none of its images is in a larger one.
+        let mut limit = self.cfg.max_batch_size;
+        while batch.len() < limit {
             if let Some(mut job) = lanes.pop_joining(batch.len()) {
                 job.slot = None; // out of the queue: its place is free
                 self.metrics
@@ -491,6 +493,7 @@ impl<R: Runner> Worker<R> {
                     .set(lanes.lanes[job.priority.index()].len() as i64);
                 if let Some(job) = self.admit(job) {
                     close_at.get_or_insert(job.enqueued + self.cfg.max_queue_delay);
+                    limit = limit.min(lanes.caps[job.priority.index()]);
                     batch.push(job);
                 }
                 continue;
@@ -923,6 +926,31 @@ mod tests {
             [0.0, 10.0, 11.0, 12.0, 20.0, 21.0, 22.0]
         );
         assert_eq!(*h.sizes.lock().unwrap(), [1, 3, 2, 1]);
+        h.batcher.shutdown();
+    }
+
+    #[tokio::test]
+    async fn a_batch_grows_no_larger_than_the_smallest_cap_of_the_levels_in_it() {
+        let small = QueuePolicy::parse_flag("2:max_batch_size=2").unwrap().1;
+        let levels = Levels::new(3, 1, 25, &[(2, small)]).unwrap();
+        let h = Held::start(levels, 16, 4).await;
+        let (two, three) = (Priority::TOP.lower_by(1), Priority::TOP.lower_by(2));
+        let mut answers = Vec::new();
+        for (value, p) in [
+            (10.0, Priority::TOP),
+            (20.0, two),
+            (30.0, three),
+            (31.0, three),
+            (32.0, three),
+        ] {
+            answers.push(submit_at(&h.batcher, value, p).await);
+        }
+        h.open();
+        for rx in answers {
+            rx.await.unwrap().unwrap();
+        }
+        // Level 3 (the model's 4) may not join a batch holding level 2's image (at most 2).
+        assert_eq!(*h.sizes.lock().unwrap(), [1, 2, 3]);
         h.batcher.shutdown();
     }
 

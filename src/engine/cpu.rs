@@ -34,9 +34,9 @@ pub struct CpuWork {
     /// as level 1 does.
     lower_nice: u8,
     /// The lower levels' threads, one per core, started at the first request below level
-    /// 1 that level 1 is active beside. Work that fans out inside them (a large map's
-    /// strips) stays on them.
-    lower: OnceLock<rayon::ThreadPool>,
+    /// 1 that level 1 is active beside (`None`: they could not be started). Work that fans
+    /// out inside them (a large map's strips) stays on them.
+    lower: OnceLock<Option<rayon::ThreadPool>>,
     /// When level 1 last had work, ms after `epoch` (0: never).
     top_seen_ms: AtomicU64,
     epoch: Instant,
@@ -79,14 +79,20 @@ impl CpuWork {
         if priority == Priority::TOP {
             self.top_seen_ms.store(self.now_ms(), Ordering::Relaxed);
         }
-        if priority == Priority::TOP || self.lower_nice == 0 || !self.top_active() {
+        let lower = (priority != Priority::TOP && self.lower_nice > 0 && self.top_active())
+            .then(|| self.lower_pool())
+            .flatten();
+        let Some(pool) = lower else {
             return tokio::task::spawn_blocking(work)
                 .await
                 .map_err(SeaError::internal);
-        }
+        };
         let (tx, rx) = oneshot::channel();
-        self.lower_pool().spawn(move || {
-            let _ = tx.send(catch_unwind(AssertUnwindSafe(work)));
+        pool.spawn(move || {
+            // A request that has gone (cancelled, past its deadline) costs nothing more.
+            if !tx.is_closed() {
+                let _ = tx.send(catch_unwind(AssertUnwindSafe(work)));
+            }
         });
         match rx.await {
             Ok(Ok(out)) => Ok(out),
@@ -100,15 +106,24 @@ impl CpuWork {
         }
     }
 
-    fn lower_pool(&self) -> &rayon::ThreadPool {
+    /// The pool, started on first use; `None` if its threads cannot be started (logged
+    /// once; lower levels then run as level 1 does).
+    fn lower_pool(&self) -> Option<&rayon::ThreadPool> {
         let nice = i32::from(self.lower_nice);
-        self.lower.get_or_init(|| {
-            rayon::ThreadPoolBuilder::new()
-                .thread_name(|i| format!("sea-lower-{i}"))
-                .start_handler(move |_| lower_this_thread(nice))
-                .build()
-                .expect("the lower levels' thread pool starts")
-        })
+        self.lower
+            .get_or_init(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .thread_name(|i| format!("sea-lower-{i}"))
+                    .start_handler(move |_| lower_this_thread(nice))
+                    // Work is contained in `run`; anything else is logged, never an abort.
+                    .panic_handler(|_| tracing::error!("a lower level's thread caught a panic"))
+                    .build()
+                    .inspect_err(|e| {
+                        tracing::error!(error = %e, "cannot start the lower levels' threads; their work runs at the process's priority")
+                    })
+                    .ok()
+            })
+            .as_ref()
     }
 }
 
@@ -145,9 +160,8 @@ mod tests {
     /// The calling thread's nice value (Linux).
     #[cfg(target_os = "linux")]
     fn nice_of_this_thread() -> i32 {
-        // SAFETY: as above; errno is cleared first because -1 is a valid answer.
+        // SAFETY: as above (the nice values here are never -1, so no errno check).
         unsafe {
-            *libc::__errno_location() = 0;
             let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
             libc::getpriority(libc::PRIO_PROCESS, tid)
         }

@@ -5,7 +5,7 @@
 //! full queue refuses at once or waits up to the deadline, and the largest batch its images
 //! join. A share of the queue slots and of the memory budget is held for level 1, the
 //! batcher fills each batch from the highest non-empty level first, and lower levels' CPU
-//! work runs at a lower OS priority ([`super::cpu`]).
+//! work runs at a lower OS priority while level 1 is active ([`super::cpu`]).
 
 use std::time::Duration;
 

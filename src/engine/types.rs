@@ -16,7 +16,7 @@ use crate::model::outputs::ImageOutput;
 /// Which form heatmaps come back in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum HeatmapFormat {
-    /// An 8-bit grayscale PNG (encoded on the blocking pool).
+    /// An 8-bit grayscale PNG (encoded with the rest of postprocessing, off the async workers).
     #[default]
     Png,
     /// The raw float values, row-major (the wire's `raw` / `RAW_F32`).

@@ -320,15 +320,16 @@ async fn a_lower_levels_work_runs_at_a_lower_os_priority_in_batches_within_its_b
         nice_of_threads(pid, "sea-lower-").is_empty(),
         "no lower-level threads while level 1 is idle"
     );
-    // Beside level 1 (active for 2 s after its request), at a lower one.
-    let r = affordance(&c, &base, "&priority=1", &img)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 200);
+    // Beside level 1 (active for 2 s after its work), at a lower one: each level-2
+    // request of the burst follows a level-1 one of its own.
     let burst = (0..6).map(|_| {
         let (c, img, base) = (c.clone(), img.clone(), base.clone());
         async move {
+            let r = affordance(&c, &base, "&priority=1", &img)
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 200);
             let r = affordance(&c, &base, "&priority=2", &img)
                 .send()
                 .await

@@ -243,19 +243,24 @@ def readyz(server) -> tuple[int, dict]:
 
 
 def test_readyz_reports_the_zenoh_link_and_waits_for_it_when_required(ros_server, sea_serve_binary):
-    # Linked, not required: reported, ready.
-    code, body = readyz(ros_server)
-    assert code == 200 and re.fullmatch(r"up: 0 Zenoh router\(s\), [1-9]\d* peer\(s\)", body["links"]["ros2"]), body
+    # Linked, not required: reported (within a poll of 0.5 s), ready.
+    up = re.compile(r"up: 0 Zenoh router\(s\), [1-9]\d* peer\(s\)")
+    wait_for(lambda: up.fullmatch(readyz(ros_server)[1]["links"]["ros2"]), "the link reported up")
+    assert readyz(ros_server)[0] == 200
     peer = Robot()
-    with Server(sea_serve_binary, "--ros2", "--zenoh-connect", peer.endpoint, "--ros-node-name", "sea_serve_link",
-                "--ros-input", "/camera_link/image_raw", "--ros-query-service", "", "--ros-require-link") as server:
-        # Ready once linked (Server waited for it); the peer leaves, readiness follows.
-        assert readyz(server)[1]["links"]["ros2"].startswith("up: ")
+    try:
+        with Server(sea_serve_binary, "--ros2", "--zenoh-connect", peer.endpoint, "--ros-node-name", "sea_serve_link",
+                    "--ros-input", "/camera_link/image_raw", "--ros-query-service", "", "--ros-require-link") as server:
+            # Ready once linked (Server waited for it); the peer leaves, readiness follows.
+            assert up.fullmatch(readyz(server)[1]["links"]["ros2"])
+            peer.session.close()
+            wait_for(lambda: readyz(server)[0] == 503, "not ready once the only peer has gone")
+            code, body = readyz(server)
+            assert body["status"] == "not_ready"
+            assert body["links"]["ros2"] == (
+                f"down: no Zenoh router or peer connected (connect: [{peer.endpoint}], listen: [])")
+    finally:
         peer.session.close()
-        wait_for(lambda: readyz(server)[0] == 503, "not ready once the only peer has gone")
-        code, body = readyz(server)
-        assert body["status"] == "not_ready"
-        assert body["links"]["ros2"] == f"down: no Zenoh router or peer connected (connect: [{peer.endpoint}], listen: [])"
 
 
 def test_a_png_heatmap_goes_out_as_image_transport_compressed_with_the_bytes_http_sends(sea_serve_binary, robot):

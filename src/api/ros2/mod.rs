@@ -50,12 +50,7 @@ mod transport {
         let settings = Arc::new(settings);
         let node = node::open(&settings).await?;
         report_link(&node, &settings, &state).await;
-        let mut parts = vec![tokio::spawn(watch_link(
-            node.clone(),
-            settings.clone(),
-            state.clone(),
-            stop.clone(),
-        ))];
+        let mut parts = Vec::new();
         for input in &settings.inputs {
             let camera =
                 camera::Camera::declare(&node, input.clone(), settings.clone(), state.clone())
@@ -66,6 +61,13 @@ mod transport {
             let service = service::Service::declare(&node, settings.clone(), state.clone()).await?;
             parts.push(tokio::spawn(service.serve(stop.clone())));
         }
+        // Last: a declaration that fails above leaves no task holding the node.
+        parts.push(tokio::spawn(watch_link(
+            node.clone(),
+            settings.clone(),
+            state.clone(),
+            stop.clone(),
+        )));
         tracing::info!(node = %node.name(), zid = %node.session.zid(), connect = ?settings.connect, listen = ?settings.listen, "ROS 2 node on Zenoh");
         Ok(async move {
             let mut first = Ok(());
@@ -80,18 +82,19 @@ mod transport {
         })
     }
 
-    /// Records the node's Zenoh link as it is now (readiness follows it when required).
+    /// Records the node's Zenoh link as it is now (readiness follows it when required); a
+    /// session that cannot say within [`LINK_POLL`] counts as down.
     async fn report_link(node: &node::Node, settings: &Ros2Settings, state: &AppState) {
-        let (routers, peers) = node.links().await;
-        let up = routers + peers > 0;
-        let detail = if up {
-            format!("{routers} Zenoh router(s), {peers} peer(s)")
-        } else {
-            format!(
+        let links = tokio::time::timeout(LINK_POLL, node.links()).await;
+        let up = matches!(links, Ok((routers, peers)) if routers + peers > 0);
+        let detail = match links {
+            Ok((routers, peers)) if up => format!("{routers} Zenoh router(s), {peers} peer(s)"),
+            Ok(_) => format!(
                 "no Zenoh router or peer connected (connect: [{}], listen: [{}])",
                 settings.connect.join(", "),
                 settings.listen.join(", ")
-            )
+            ),
+            Err(_) => "the Zenoh session did not say what it is connected to".into(),
         };
         let required = settings.require_link;
         state.set_link(
