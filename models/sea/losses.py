@@ -103,6 +103,22 @@ def part_score(centroids: torch.Tensor, ego_desc: torch.Tensor, saliency: torch.
     return (inter / hard.sum(-1).clamp_min(1) + sal.sum(-1) / union.clamp_min(1)) / 2
 
 
+def evidence_score(centroids: torch.Tensor, points: torch.Tensor, valid: torch.Tensor, cam: torch.Tensor,
+                   ego_desc: torch.Tensor) -> torch.Tensor:
+    """Each cluster's share of the pair's exocentric evidence, batched: the mean CAM of its
+    member points ([B,k,C], [B,M,C], [B,M] bool, [B,M], [B,N,C] → [B,k]), except the cluster
+    the egocentric image lacks most (the lowest best cosine to any of its patches: the hand,
+    which no egocentric image shows), which scores -1. The cluster kept is then the one the
+    pair's CAM finds most telling beside the hand — the touched part — rather than the one
+    that covers most of the object (`part_score`)."""
+    k = centroids.shape[1]
+    dist = ((points[:, :, None] - centroids[:, None]) ** 2).sum(-1)  # [B,M,k]
+    member = F.one_hot(dist.argmin(-1), k).to(cam) * valid[..., None]
+    mean_cam = (member * cam[..., None]).sum(1) / member.sum(1).clamp_min(1)
+    presence = (F.normalize(centroids, dim=-1) @ F.normalize(ego_desc, dim=-1).transpose(1, 2)).amax(-1)
+    return mean_cam.masked_fill(F.one_hot(presence.argmin(-1), k).bool(), -1.0)
+
+
 def pooled(heat: torch.Tensor, desc: torch.Tensor) -> torch.Tensor:
     """The heatmap-weighted mean of descriptors: Σ h·f / Σ h, [B,N] x [B,N,C] → [B,C]."""
     return (heat.unsqueeze(-1) * desc).sum(1) / (heat.sum(1, keepdim=True) + 1e-6)
@@ -121,3 +137,22 @@ def concentration(heat: torch.Tensor, grid: int) -> torch.Tensor:
     w = heat / (heat.sum(1, keepdim=True) + 1e-6)
     centre = w @ pos  # [B,2]
     return (w * ((pos[None] - centre[:, None]) ** 2).sum(-1)).sum(1).mean()
+
+
+def pair_contrast(maps: torch.Tensor, desc: torch.Tensor, bank: torch.Tensor, groups: torch.Tensor,
+                  temperature: float) -> torch.Tensor:
+    """Tells an object's actions apart on its egocentric image: the map of each of the object's
+    pairs q ([B,N,P] min-max maps, [B,N,C] descriptors) pools descriptors that should be
+    nearer q's running part prototype (`bank` [P,C], zero rows unseen) than any other of the
+    object's pairs' (`groups` [B,P] bool): cross-entropy over the object's seen pairs of the
+    cosines / `temperature`, for every image and each of its object's seen pairs."""
+    seen = bank.norm(dim=-1) > 0  # [P]
+    mask = groups & seen[None]  # [B,P]: the object's pairs with a prototype
+    e = torch.einsum("bnp,bnc->bpc", maps, desc) / (maps.sum(1)[..., None] + 1e-6)  # [B,P,C]
+    logits = F.normalize(e, dim=-1) @ F.normalize(bank, dim=-1).T / temperature  # [B,P(map),P(proto)]
+    logits = logits.masked_fill(~mask[:, None, :], float("-inf"))
+    rows = mask & (mask.sum(-1, keepdim=True) >= 2)  # [B,P]: maps with a rival to tell apart from
+    if not rows.any():
+        return torch.zeros(())
+    b, q = rows.nonzero(as_tuple=True)
+    return F.cross_entropy(logits[b, q], q)

@@ -57,6 +57,19 @@ class Prepared:
         self.object_pairs = torch.tensor([[o == po for _, po in self.pairs] for o in self.objects])
         caps = [s.captions or [caption(s.action, s.obj)] for s in ego]
         self.caption_ids = [torch.tensor(tokenizer.encode(tok, c)) for c in caps]
+        self.bank: torch.Tensor | None = None  # [P,C] each pair's running part prototype
+        self.bank_seen = torch.zeros(len(self.pairs), dtype=torch.bool)
+
+    @torch.no_grad()
+    def prototype_bank(self, protos: torch.Tensor, pairs: torch.Tensor, momentum: float = 0.9) -> torch.Tensor:
+        """Folds this step's prototypes into each pair's running mean and returns the bank
+        ([P,C]; rows of pairs never seen are zero)."""
+        if self.bank is None:
+            self.bank = torch.zeros(len(self.pairs), protos.shape[1])
+        for proto, p in zip(F.normalize(protos, dim=-1), pairs.tolist()):
+            self.bank[p] = F.normalize(momentum * self.bank[p] + (1 - momentum) * proto, dim=0) if self.bank_seen[p] else proto
+            self.bank_seen[p] = True
+        return self.bank.clone()
 
 
 def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=print,
@@ -189,7 +202,8 @@ def locate_losses(model, prep, cfg, idx, ego, flip, pair, exo_idx, gen, epoch) -
       patch embedding's outputs (local), under stop-gradient: only the map can move;
     - `concentration`: the egocentric CAM's spatial variance;
     - `action`/`object`: the SEF heads, as in the paper (the captions).
-    No mask or point label is read."""
+    Ablation switches, off by default (models/README.md): `loss.selection: evidence`,
+    `loss.weights.pair_contrast`, `loss.weights.exo_action`. No mask or point label is read."""
     L = cfg.loss
     k = cfg.train.exo_per_ego
     n = len(idx)
@@ -204,6 +218,7 @@ def locate_losses(model, prep, cfg, idx, ego, flip, pair, exo_idx, gen, epoch) -
     h_ego = minmax(maps_ego[torch.arange(n), :, pair])  # the served map of the caption, before β
     loss_exo_cam = loss_proto = torch.zeros(())
     stats = {}
+    extra = {name: torch.zeros(()) for name in ("pair_contrast", "exo_action") if getattr(cfg.loss.weights, name, 0) > 0}
     if exo_idx is not None:
         v_exo = model.view(_exo_views(prep, cfg, exo_idx))
         per_ego = lambda x: x.view(n, k, *x.shape[1:])  # noqa: E731
@@ -213,7 +228,12 @@ def locate_losses(model, prep, cfg, idx, ego, flip, pair, exo_idx, gen, epoch) -
         loss_o = 0.5 * (loss_o + F.cross_entropy(jo, prep.ego_object[idx]))
         maps_exo = losses.cam(v_exo.patches, text_pairs)
         pair_k = pair.repeat_interleave(k)
-        loss_exo_cam = F.cross_entropy(losses.cam_logits(maps_exo, L.cam_scale, L.cam_top), pair_k)
+        exo_logits = losses.cam_logits(maps_exo, L.cam_scale, L.cam_top)
+        loss_exo_cam = F.cross_entropy(exo_logits, pair_k)
+        if getattr(cfg.loss.weights, "exo_action", 0) > 0:
+            # Among the object's own pairs only: what tells its actions apart (where the hand is).
+            own = prep.object_pairs[prep.ego_object[idx]].repeat_interleave(k, 0)  # [B*k,P]
+            extra["exo_action"] = F.cross_entropy(exo_logits.masked_fill(~own, float("-inf")), pair_k)
         if epoch >= L.prototype_after_epochs:
             # Descriptors: the patch embedding's outputs (`stem`, local reach) or the DINO
             # branch's last tokens (`tokens`, which mix the whole image; the ablation).
@@ -234,8 +254,19 @@ def locate_losses(model, prep, cfg, idx, ego, flip, pair, exo_idx, gen, epoch) -
             if rows:
                 e = losses.pooled(h_ego[rows], desc_ego[rows])
                 loss_proto = losses.prototype_hinge(e, protos, L.prototype_margin)
+                if getattr(cfg.loss.weights, "pair_contrast", 0) > 0:
+                    bank = prep.prototype_bank(protos, pair[rows])
+                    extra["pair_contrast"] = losses.pair_contrast(
+                        minmax_maps(maps_ego), desc_ego, bank, prep.object_pairs[prep.ego_object[idx]],
+                        getattr(L, "pair_temperature", 0.1))
     return dict(action=loss_a, object=loss_o, exo_cam=loss_exo_cam, ego_cam=loss_ego_cam, cos=loss_proto,
-                concentration=losses.concentration(h_ego, model.grid)), stats
+                concentration=losses.concentration(h_ego, model.grid), **extra), stats
+
+
+def minmax_maps(maps: torch.Tensor) -> torch.Tensor:
+    """Each pair's map min-max normalised over the patches: [B,N,P] → [B,N,P]."""
+    lo, hi = maps.amin(1, keepdim=True), maps.amax(1, keepdim=True)
+    return (maps - lo) / (hi - lo + 1e-6)
 
 
 @torch.no_grad()
@@ -251,7 +282,10 @@ def part_prototypes(cfg, maps_exo, pair_k, desc_exo, desc_ego, saliency):
     valid = c > L.cam_threshold
     enough = valid.sum(1) >= L.clusters
     cent = losses.kmeans(d, valid, c.argmax(1), L.clusters)
-    score = losses.part_score(cent, desc_ego, saliency)  # [B,clusters]
+    if getattr(L, "selection", "saliency") == "evidence":
+        score = losses.evidence_score(cent, d, valid, c, desc_ego)
+    else:  # LOCATE's: the cluster whose egocentric similarity map best matches the saliency
+        score = losses.part_score(cent, desc_ego, saliency)  # [B,clusters]
     best = score.max(1)
     rows = (enough & (best.values >= L.part_threshold)).nonzero().flatten()
     return cent[rows, best.indices[rows]], rows.tolist(), best.values
