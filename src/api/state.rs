@@ -87,9 +87,10 @@ impl AppState {
     pub fn set_link(&self, transport: &'static str, link: Link) {
         let changed = {
             let mut links = self.links.lock().unwrap_or_else(|p| p.into_inner());
-            links.insert(transport, link.clone()) != Some(link)
+            links.insert(transport, link.clone()).as_ref() != Some(&link)
         };
         if changed {
+            tracing::info!(transport, up = link.up, required = link.required, detail = %link.detail, "link changed");
             self.changed();
         }
     }

@@ -138,7 +138,17 @@ impl Server {
                 .iter()
                 .map(|m| format!("{} {}", m.name, m.version))
                 .collect();
-            tracing::info!(models = ?names, required = ?st.models.required(), "models warm, ready");
+            let waiting: Vec<_> = st
+                .links()
+                .into_iter()
+                .filter(|(_, l)| l.required && !l.up)
+                .map(|(transport, _)| transport)
+                .collect();
+            if waiting.is_empty() {
+                tracing::info!(models = ?names, required = ?st.models.required(), "models warm, ready");
+            } else {
+                tracing::info!(models = ?names, links = ?waiting, "models warm; not ready until the required links are up");
+            }
             if st.models.control() == ModelControl::Poll {
                 tokio::spawn(poll_repository(st, poll));
             }

@@ -259,6 +259,11 @@ def test_readyz_reports_the_zenoh_link_and_waits_for_it_when_required(ros_server
             assert body["status"] == "not_ready"
             assert body["links"]["ros2"] == (
                 f"down: no Zenoh router or peer connected (connect: [{peer.endpoint}], listen: [])")
+            # The log says so too: each change of the link, once.
+            changes = [json.loads(line)["fields"] for line in server.log().splitlines()
+                       if '"link changed"' in line]
+            assert [(c["up"], c["required"]) for c in changes][-1] == (False, True), changes
+            assert any(c["up"] for c in changes), changes
     finally:
         peer.session.close()
 
