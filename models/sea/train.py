@@ -82,6 +82,7 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
     cfg.raw["text"]["vocab_size"] = cfg.text.vocab_size
     prep = Prepared(split, cfg, tok, limit_per_pair)
     model = SEA(cfg, len(prep.actions), len(prep.objects))
+    frozen = load_pretrained_backbones(model, cfg)
     params = [p for p in model.parameters() if p.requires_grad]
     t = cfg.train
     # The paper: SGD, lr 1e-3, weight decay 5e-4, batch 16, 20 epochs (`base`). Momentum, a
@@ -109,6 +110,8 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
     step = 0
     for epoch in range(t.epochs):
         model.train()
+        for m in frozen:
+            m.eval()  # frozen encoders keep their batch-norm statistics too
         order = torch.randperm(n, generator=gen)
         for b in range(steps_per_epoch):
             if step == total:
@@ -146,6 +149,26 @@ def train(cfg, data: Path, out: Path, limit_per_pair: int | None = None, log=pri
                 "train_seconds": time.time() - start}, out / "checkpoint.pt")
     (out / "train_log.json").write_text(json.dumps(history))
     return {"history": history, "seconds": time.time() - start}
+
+
+def load_pretrained_backbones(model: SEA, cfg) -> list[torch.nn.Module]:
+    """Loads `pretrained.backbones` (`sea.pretrain`'s encoders) into `model`, if set, and with
+    `train.freeze_pretrained` freezes them; returns the frozen modules."""
+    path = getattr(cfg.pretrained, "backbones", "")
+    if not path:
+        return []
+    from .pretrain import backbone_prefixes
+
+    state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
+    result = model.load_state_dict(state, strict=False)
+    assert not result.unexpected_keys, result.unexpected_keys
+    assert not [k for k in result.missing_keys if k.startswith(backbone_prefixes())], "incomplete backbones file"
+    if not getattr(cfg.train, "freeze_pretrained", False):
+        return []
+    for name, p in model.named_parameters():
+        if name.startswith(backbone_prefixes()):
+            p.requires_grad_(False)
+    return [model.dino, model.clip.visual]
 
 
 def _exo_views(prep, cfg, exo_idx):

@@ -28,3 +28,28 @@ def test_pair_contrast_is_low_when_each_map_pools_its_own_pairs_prototype():
     assert low < 0.01 < 5 < high
     # An object with one seen pair has nothing to tell apart.
     assert losses.pair_contrast(own, desc, bank, torch.tensor([[True, False, True]]), 0.1) == 0
+
+
+def test_pretraining_reads_images_only_and_frozen_encoders_stay_as_pretrained(small_data, tmp_path, monkeypatch):
+    from PIL import Image
+
+    from sea.config import load_config
+    from sea.pretrain import backbone_prefixes, pretrain
+    from sea.train import train
+
+    opened = []
+    real_open = Image.open
+    monkeypatch.setattr(Image, "open", lambda fp, *a, **k: opened.append(str(fp)) or real_open(fp, *a, **k))
+    r = pretrain(load_config("tiny", {"train.batch_size": 16}), small_data, tmp_path / "mim", epochs=2, log=lambda s: None)
+    assert opened and all("/trainset/egocentric/" in p or "/trainset/exocentric/" in p for p in opened), opened[:3]
+    first, last = r["history"][0], r["history"][-1]
+    assert last["dino"] < first["dino"] and last["clip"] < first["clip"], (first, last)
+    saved = torch.load(tmp_path / "mim" / "backbones.pt", weights_only=False)["state_dict"]
+    assert saved and all(k.startswith(backbone_prefixes()) for k in saved)
+    cfg = load_config("tiny", {"train.batch_size": 16, "pretrained.backbones": str(tmp_path / "mim" / "backbones.pt"),
+                               "train.freeze_pretrained": True})
+    train(cfg, small_data, tmp_path / "weak", log=lambda s: None, max_steps=2)
+    trained = torch.load(tmp_path / "weak" / "checkpoint.pt", weights_only=False)["state_dict"]
+    assert all(torch.equal(trained[k], v) for k, v in saved.items()), [k for k, v in saved.items() if not torch.equal(trained[k], v)][:3]
+    # Everything else did train.
+    assert not torch.equal(trained["to_clip.weight"], torch.zeros_like(trained["to_clip.weight"]))
