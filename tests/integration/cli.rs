@@ -244,11 +244,11 @@ fn sighup_reloads_the_bundle_from_disk() {
     let path = bundle.join("manifest.json");
     let mut m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    m["version"] = "0.3.0".into();
+    m["version"] = "0.0.1-reloaded".into();
     std::fs::write(&path, serde_json::to_string(&m).unwrap()).unwrap();
     let done = reload(&server);
     assert_eq!(done["fields"]["message"], "SIGHUP: reloaded", "{done}");
-    assert_eq!(model_version(&server), "0.3.0");
+    assert_eq!(model_version(&server), "0.0.1-reloaded");
     terminate(server);
     let _ = std::fs::remove_dir_all(&bundle);
 }
