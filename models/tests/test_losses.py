@@ -46,6 +46,10 @@ def test_pretraining_reads_images_only_and_frozen_encoders_stay_as_pretrained(sm
     assert last["dino"] < first["dino"] and last["clip"] < first["clip"], (first, last)
     saved = torch.load(tmp_path / "mim" / "backbones.pt", weights_only=False)["state_dict"]
     assert saved and all(k.startswith(backbone_prefixes()) for k in saved)
+    # Deterministic: a second run writes the same weights (make model's bundle is rebuilt bit for bit).
+    pretrain(load_config("tiny", {"train.batch_size": 16}), small_data, tmp_path / "again", epochs=2, log=lambda s: None)
+    again = torch.load(tmp_path / "again" / "backbones.pt", weights_only=False)["state_dict"]
+    assert all(torch.equal(again[k], v) for k, v in saved.items())
     cfg = load_config("tiny", {"train.batch_size": 16, "pretrained.backbones": str(tmp_path / "mim" / "backbones.pt"),
                                "train.freeze_pretrained": True})
     train(cfg, small_data, tmp_path / "weak", log=lambda s: None, max_steps=2)
