@@ -57,18 +57,17 @@ class Prepared:
         self.object_pairs = torch.tensor([[o == po for _, po in self.pairs] for o in self.objects])
         caps = [s.captions or [caption(s.action, s.obj)] for s in ego]
         self.caption_ids = [torch.tensor(tokenizer.encode(tok, c)) for c in caps]
-        self.bank: torch.Tensor | None = None  # [P,C] each pair's running part prototype
-        self.bank_seen = torch.zeros(len(self.pairs), dtype=torch.bool)
+        self.bank: torch.Tensor | None = None  # [P,C] each pair's running part prototype (zero: unseen)
 
     @torch.no_grad()
     def prototype_bank(self, protos: torch.Tensor, pairs: torch.Tensor, momentum: float = 0.9) -> torch.Tensor:
         """Folds this step's prototypes into each pair's running mean and returns the bank
-        ([P,C]; rows of pairs never seen are zero)."""
+        ([P,C]; rows of pairs never seen are zero, every other row unit length)."""
         if self.bank is None:
             self.bank = torch.zeros(len(self.pairs), protos.shape[1])
         for proto, p in zip(F.normalize(protos, dim=-1), pairs.tolist()):
-            self.bank[p] = F.normalize(momentum * self.bank[p] + (1 - momentum) * proto, dim=0) if self.bank_seen[p] else proto
-            self.bank_seen[p] = True
+            seen = bool(self.bank[p].any())
+            self.bank[p] = F.normalize(momentum * self.bank[p] + (1 - momentum) * proto, dim=0) if seen else proto
         return self.bank.clone()
 
 
