@@ -221,6 +221,16 @@ impl AppState {
         !self.draining.load(Ordering::SeqCst)
             && self.started.load(Ordering::SeqCst)
             && self.models.is_ready()
-            && self.links().values().all(|l| l.up || !l.required)
+            && self.links_waiting().is_empty()
+    }
+
+    /// The transports whose required link is down (readiness waits for them).
+    pub fn links_waiting(&self) -> Vec<&'static str> {
+        let links = self.links.lock().unwrap_or_else(|p| p.into_inner());
+        links
+            .iter()
+            .filter(|(_, l)| l.required && !l.up)
+            .map(|(transport, _)| *transport)
+            .collect()
     }
 }

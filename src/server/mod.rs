@@ -138,12 +138,7 @@ impl Server {
                 .iter()
                 .map(|m| format!("{} {}", m.name, m.version))
                 .collect();
-            let waiting: Vec<_> = st
-                .links()
-                .into_iter()
-                .filter(|(_, l)| l.required && !l.up)
-                .map(|(transport, _)| transport)
-                .collect();
+            let waiting = st.links_waiting();
             if waiting.is_empty() {
                 tracing::info!(models = ?names, required = ?st.models.required(), "models warm, ready");
             } else {

@@ -63,7 +63,8 @@ pub struct Metrics {
     instance_rebuilds: IntCounterVec,
     /// `sea_model_info{name,version,device}` = 1 for each model version being served.
     model_info: IntGaugeVec,
-    /// `sea_ready`: 1 when every required model is warm and the server is not draining.
+    /// `sea_ready`: 1 when every required model is warm, every required link is up and the
+    /// server is not draining.
     pub ready: IntGauge,
     /// `sea_memory_budget_bytes`: the budget for request data (`--memory-budget-mb`).
     pub memory_budget: IntGauge,
