@@ -143,6 +143,13 @@ impl Server {
                 tracing::info!(models = ?names, required = ?st.models.required(), "models warm, ready");
             } else {
                 tracing::info!(models = ?names, links = ?waiting, "models warm; not ready until the required links are up");
+                // The line start-up waits for, once the links are up (never, if they never are).
+                let mut ready = st.watch_ready();
+                tokio::spawn(async move {
+                    if ready.wait_for(|ready| *ready).await.is_ok() {
+                        tracing::info!(models = ?names, links = ?waiting, "models warm, ready");
+                    }
+                });
             }
             if st.models.control() == ModelControl::Poll {
                 tokio::spawn(poll_repository(st, poll));

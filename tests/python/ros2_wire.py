@@ -2,7 +2,9 @@
 it with rosbags (a pure-Python CDR serializer with ROS 2 Jazzy's standard message types):
 the RIHS01 type hashes of the messages sea-serve reads and writes and of its Query service
 (`service_hash`), and the CDR bytes of sample messages, including ros/sea_msgs's own types
-registered from their .msg and .srv files.
+registered from their .msg and .srv files and the four vision_msgs types sea-serve writes
+(not in rosbags' Jazzy store: registered from their fields in vision_msgs 4.1.1, Jazzy's
+release, below).
 
 `python tests/python/ros2_wire.py` rewrites tests/fixtures/ros2/wire.json; the test
 `test_ros2_wire.py` checks the committed file equals what this computes, and the Rust unit
@@ -27,12 +29,23 @@ STANDARD = [
     "sensor_msgs/msg/RegionOfInterest",
 ]
 OURS = ["sea_msgs/msg/Intention", "sea_msgs/msg/Affordances"]
+# vision_msgs 4.1.1 (ros-perception/vision_msgs, Jazzy): the fields of the messages
+# `--ros-classification` publishes (a type hash covers names and types only, not comments).
+VISION = {
+    "vision_msgs/msg/ObjectHypothesis": "string class_id\nfloat64 score\n",
+    "vision_msgs/msg/Classification": "std_msgs/Header header\nObjectHypothesis[] results\n",
+    "vision_msgs/msg/VisionClass": "uint16 class_id\nstring class_name\n",
+    "vision_msgs/msg/LabelInfo": "std_msgs/Header header\nvision_msgs/VisionClass[] class_map\nfloat32 threshold\n",
+}
 
 
 def typestore():
-    """Jazzy's types plus sea_msgs from its files (a service as its _Request/_Response)."""
+    """Jazzy's types plus sea_msgs from its files (a service as its _Request/_Response) and
+    vision_msgs's four."""
     ts = get_typestore(Stores.ROS2_JAZZY)
     types = {}
+    for name, fields in VISION.items():
+        types.update(get_types_from_msg(fields, name))
     for path in sorted((MSGS / "msg").glob("*.msg")):
         types.update(get_types_from_msg(path.read_text(), f"sea_msgs/msg/{path.stem}"))
     request, response = (MSGS / "srv" / "Query.srv").read_text().split("\n---\n")
@@ -155,7 +168,21 @@ def samples(ts):
         top_k=3,
         threshold=-1.0,
     )
+    hypothesis = t["vision_msgs/msg/ObjectHypothesis"]
+    classification = t["vision_msgs/msg/Classification"](
+        header=header,
+        results=[hypothesis(class_id="7", score=0.75), hypothesis(class_id="12", score=0.125)],
+    )
+    vision_class = t["vision_msgs/msg/VisionClass"]
+    label_info = t["vision_msgs/msg/LabelInfo"](
+        header=Header(stamp=Time(sec=1_765_000_000, nanosec=5), frame_id=""),
+        class_map=[vision_class(class_id=0, class_name="beat drum"),
+                   vision_class(class_id=1, class_name="cut_with knife")],
+        threshold=0.0,
+    )
     return {
+        "vision_msgs/msg/Classification": classification,
+        "vision_msgs/msg/LabelInfo": label_info,
         "sensor_msgs/msg/Image": image,
         "sensor_msgs/msg/CompressedImage": compressed,
         "sea_msgs/msg/Affordances": affordances,
@@ -166,7 +193,7 @@ def samples(ts):
 
 def compute():
     ts = typestore()
-    hashes = {name: ts.hash_rihs01(name) for name in STANDARD + OURS}
+    hashes = {name: ts.hash_rihs01(name) for name in STANDARD + OURS + list(VISION)}
     request, response = (MSGS / "srv" / "Query.srv").read_text().split("\n---\n")
     hashes["sea_msgs/srv/Query"] = service_hash("sea_msgs/srv/Query", request, response)
     messages = {

@@ -40,9 +40,11 @@ def sea_serve_binary() -> Path:
 class Server:
     """`sea-serve serve` on 127.0.0.1 port 0 (HTTP and gRPC): `http`, `grpc` (and `admin`
     with --admin-addr) are the "host:port" it reports in its JSON log. A thread keeps the last
-    lines of its output (the pipe never fills); they go into the report of a failing test."""
+    lines of its output (the pipe never fills); they go into the report of a failing test.
+    The constructor returns once /readyz answers 200 (`ready=False`: once it answers at all)."""
 
-    def __init__(self, binary: Path, *extra: str, bundle: Path | None = BUNDLE, timeout: float = 120):
+    def __init__(self, binary: Path, *extra: str, bundle: Path | None = BUNDLE, timeout: float = 120,
+                 ready: bool = True):
         model = ["--model", str(bundle)] if bundle else []
         self.proc = subprocess.Popen(
             [str(binary), "serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0",
@@ -55,7 +57,7 @@ class Server:
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         _servers.append(self)
-        self._wait_ready(timeout)
+        self._wait_ready(timeout, 200 if ready else None)
 
     def _read(self) -> None:
         for line in self.proc.stdout:
@@ -67,10 +69,16 @@ class Server:
                     self.admin = admin and admin.group()
                     self.grpc, self.http = fields["grpc_addr"], fields["http_addr"]
 
-    def _wait_ready(self, timeout: float) -> None:
-        """Until /readyz answers 200; fails at once, with the log, when the process exits."""
+    def _wait_ready(self, timeout: float, want: int | None) -> None:
+        """Until /readyz answers `want` (None: anything); fails at once, with the log, when the
+        process exits."""
         deadline = time.monotonic() + timeout
-        while not (self.http and status(f"http://{self.http}/readyz", timeout=2) == 200):
+
+        def answered() -> bool:
+            got = self.http and status(f"http://{self.http}/readyz", timeout=2)
+            return bool(got) and (want is None or got == want)
+
+        while not answered():
             if self.proc.poll() is not None:
                 self.fail(f"exited with status {self.proc.returncode} before it was ready")
             if time.monotonic() > deadline:

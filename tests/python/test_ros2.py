@@ -5,8 +5,9 @@ sea-serve connects to it. Checked: the graph's liveliness tokens as rmw_zenoh's 
 document spells them, answers to rgb8 and compressed frames equal to the HTTP answers for the
 same pixels with the frame's header copied, a 30 fps camera for 10 s (every answer carries
 its frame's stamp, in order; frames beyond what computes are dropped or superseded and
-counted), the query service, bad messages refused with an error outcome while the node keeps
-serving, and SIGTERM draining the transport."""
+counted), the query service, answers as vision_msgs with the vocabulary latched beside them,
+bad messages refused with an error outcome while the node keeps serving, readiness that waits
+for the Zenoh link, and SIGTERM draining the transport."""
 
 import base64
 import io
@@ -22,6 +23,7 @@ import numpy as np
 import psutil
 import pytest
 import zenoh
+import zenoh.ext
 from conftest import REPO, TIMEOUT, metric, status, wait_for
 from PIL import Image as PILImage
 from ros2_wire import typestore
@@ -31,6 +33,8 @@ IMAGE_HASH = "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb95825
 COMPRESSED_HASH = "RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a"
 AFFORDANCES_HASH = "RIHS01_df29165bb210ea325f0edd26c06a48fe296471c4057b9cf06d349cbd7cd86f55"
 QUERY_HASH = "RIHS01_ece20bceb09481e3850ce89d87d1b346745516bf69ecd13d174c12c6a527681f"
+CLASSIFICATION_HASH = "RIHS01_f74db28d0eaef3afb78f48bf2161cd709a1383a0309d3454383b25be11345143"
+LABEL_INFO_HASH = "RIHS01_3d37df4015cdf660cc851c51897f2acd957e1ca6205ba0a99aebffb9406b0783"
 PHOTO = REPO / "models" / "sea-tiny" / "golden" / "case0.jpg"
 OK, STALE, SUPERSEDED, ERROR = 0, 1, 2, 3
 
@@ -296,6 +300,92 @@ def test_a_png_heatmap_goes_out_as_image_transport_compressed_with_the_bytes_htt
             raw.undeclare()
     finally:
         sub.undeclare()
+
+
+def test_answers_go_out_as_vision_msgs_beside_a_latched_label_info_of_the_model(sea_serve_binary, robot):
+    topic = "/camera_vision/image_raw"
+    out = topic + "/affordances"
+    answers, classes, labels = [], [], []
+
+    def collect(into, ros_type):
+        return lambda sample: into.append(TS.deserialize_cdr(bytes(sample.payload.to_bytes()), ros_type))
+
+    subs = [
+        robot.session.declare_subscriber(key(out, "sea_msgs/msg/Affordances", AFFORDANCES_HASH),
+                                         collect(answers, "sea_msgs/msg/Affordances")),
+        robot.session.declare_subscriber(key(out + "/classification", "vision_msgs/msg/Classification",
+                                             CLASSIFICATION_HASH), collect(classes, "vision_msgs/msg/Classification")),
+    ]
+    try:
+        with Server(sea_serve_binary, "--ros2", "--zenoh-connect", robot.endpoint, "--ros-node-name", "sea_serve_vision",
+                    "--ros-input", topic, "--ros-query-service", "", "--ros-top-k", "5",
+                    "--ros-classification") as server:
+            wanted = {
+                f"%camera_vision%image_raw%affordances%classification/vision_msgs::msg::dds_::Classification_/"
+                f"{CLASSIFICATION_HASH}/::,10:,:,:,,",
+                # Latched, as rclcpp::QoS(1).transient_local() announces it.
+                f"%camera_vision%image_raw%affordances%label_info/vision_msgs::msg::dds_::LabelInfo_/"
+                f"{LABEL_INFO_HASH}/:1:,1:,:,:,,",
+            }
+            wait_for(lambda: wanted <= {t.split("/sea_serve_vision/", 1)[1] for t in robot.tokens()
+                                        if "/sea_serve_vision/" in t}, "the vision_msgs publishers in the graph")
+            raw = robot.publisher(topic, "sensor_msgs/msg/Image", IMAGE_HASH)
+            wait_for(lambda: raw.matching_status.matching, "the vision server's camera subscription matching")
+            pixels = np.asarray(PILImage.open(PHOTO).convert("RGB"))
+            robot.put(raw, rgb8(pixels, header(1_765_000_002, 9)))
+            wait_for(lambda: answers and classes, "the answer and its classification")
+            [answer], [c] = answers, classes
+            assert (c.header.stamp.sec, c.header.stamp.nanosec, c.header.frame_id) == (1_765_000_002, 9, "camera_optical")
+            # A subscriber that joins now, after the labels went out, still gets them (transient
+            # local: zenoh-ext's history from the publisher's cache, as rmw_zenoh's subscribers ask).
+            late = zenoh.ext.declare_advanced_subscriber(
+                robot.session, key(out + "/label_info", "vision_msgs/msg/LabelInfo", LABEL_INFO_HASH),
+                collect(labels, "vision_msgs/msg/LabelInfo"),
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
+            wait_for(lambda: labels, "the latched labels for a late subscriber")
+            model = json.load(urllib.request.urlopen(f"http://{server.http}/v1/models/sea-tiny", timeout=TIMEOUT))
+            names = [f"{p['action']} {p['object']}" for p in model["pairs"]]
+            assert [(v.class_id, v.class_name) for v in labels[0].class_map] == list(enumerate(names))
+            assert len(labels) == 1
+            # One hypothesis per intention of a listed pair, in rank order, with its score.
+            got = [(names[int(h.class_id)], h.score) for h in c.results]
+            want = [(f"{i.action} {i.object}", i.score) for i in answer.intentions if i.known_pair]
+            assert got == want and len(got) >= 1
+            late.undeclare()
+            raw.undeclare()
+    finally:
+        for sub in subs:
+            sub.undeclare()
+
+
+def zenoh_port(server) -> int:
+    """The one TCP port `server` listens on besides its HTTP and gRPC ones."""
+    ours = {int(server.http.rsplit(":", 1)[1]), int(server.grpc.rsplit(":", 1)[1])}
+    ports = {c.laddr.port for c in psutil.Process(server.proc.pid).net_connections(kind="tcp")
+             if c.status == psutil.CONN_LISTEN} - ours
+    assert len(ports) == 1, f"expected one Zenoh listening port, found {ports}"
+    return ports.pop()
+
+
+def test_readiness_held_for_the_link_is_logged_when_the_link_comes_up(sea_serve_binary):
+    # No router to connect to: sea-serve listens, and a peer connects to it once it is warm.
+    with Server(sea_serve_binary, "--ros2", "--zenoh-connect", "", "--zenoh-listen", "tcp/127.0.0.1:0",
+                "--ros-node-name", "sea_serve_late", "--ros-input", "/camera_late/image_raw",
+                "--ros-query-service", "", "--ros-require-link", ready=False) as server:
+        wait_for(lambda: "not ready until the required links are up" in server.log(), "the warm models, held back")
+        assert readyz(server)[0] == 503 and "models warm, ready" not in server.log()
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{zenoh_port(server)}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        peer = zenoh.open(conf)
+        try:
+            wait_for(lambda: readyz(server)[0] == 200, "ready once a peer is linked")
+            wait_for(lambda: "models warm, ready" in server.log(), "the start-up line, once the link is up")
+            [line] = [json.loads(line) for line in server.log().splitlines() if '"models warm, ready"' in line]
+            assert line["fields"]["links"] == '["ros2"]'
+        finally:
+            peer.close()
 
 
 def test_yuv422_frames_in_both_byte_orders_are_answered_as_http_answers_the_same_frame(ros_server, robot):

@@ -24,6 +24,11 @@ def test_the_standard_type_hashes_are_jazzys():
     assert hashes["std_msgs/msg/Header"] == (
         "RIHS01_f49fb3ae2cf070f793645ff749683ac6b06203e41c891e17701b1cb597ce6a01"
     )
+    # vision_msgs is not in rosbags' store: registered from its 4.1.1 fields, it hashes as
+    # published lists of Jazzy's hashes give it.
+    assert hashes["vision_msgs/msg/Classification"] == (
+        "RIHS01_f74db28d0eaef3afb78f48bf2161cd709a1383a0309d3454383b25be11345143"
+    )
 
 
 def test_the_query_service_parses_and_answers_with_affordances():

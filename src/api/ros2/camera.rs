@@ -2,7 +2,9 @@
 //! `latest_only` and aged from their header stamp, and every frame's answer is published with
 //! that header: `sea_msgs/Affordances`, and the top intention's heatmap as a
 //! `sensor_msgs/Image` or, with `--ros-heatmap png`, a PNG `CompressedImage` on
-//! `<heatmap>/compressed`. Translation only: the stream's rules are `engine::stream`'s.
+//! `<heatmap>/compressed`; with `--ros-classification`, a `vision_msgs/Classification` on
+//! `<output>/classification` beside a latched `LabelInfo` of the model on
+//! `<output>/label_info`. Translation only: the stream's rules are `engine::stream`'s.
 //!
 //! A frame waits in a one-slot inbox while the camera's frames in flight compute (keep last 1:
 //! the subscription's QoS); a newer one replaces it, counted as dropped. Nothing else queues.
@@ -17,15 +19,15 @@ use tokio_util::sync::CancellationToken;
 use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
 
-use super::msgs::{self, CompressedImage, Header, Image};
-use super::node::{Node, Publisher};
+use super::msgs::{self, Affordances, CompressedImage, Header, Image, Time, outcome};
+use super::node::{Node, Publisher, now_ns};
 use super::settings::{CameraKind, HeatmapImage, Input, Ros2Settings};
-use super::translate::{self, HeatmapMessage};
+use super::translate::{self, HeatmapMessage, Labels};
 use super::wire::{EntityKind, Qos, hash};
 use crate::api::edge::grpc::code_label;
 use crate::api::state::AppState;
 use crate::engine::stream::{Frame, Stream, Work};
-use crate::engine::{HeatmapData, HeatmapFormat, HeatmapScope, PredictOptions};
+use crate::engine::{HeatmapData, HeatmapFormat, HeatmapScope, ModelInfo, PredictOptions};
 use crate::telemetry::request::RequestScope;
 
 /// The label of this transport in `sea_stream_frames_total`.
@@ -72,6 +74,22 @@ impl Inbox {
 struct Outputs {
     affordances: Publisher,
     heatmap: Option<Publisher>,
+    vision: Option<VisionOutputs>,
+}
+
+/// `--ros-classification`'s two topics, and the labels last published on the latched one.
+struct VisionOutputs {
+    classification: Publisher,
+    label_info: Publisher,
+    labels: Mutex<Option<Arc<Labels>>>,
+}
+
+/// What a frame's answer is published with: its header, and the model answering it (its
+/// name and version; its metadata, when it is loaded).
+struct Tag {
+    header: Header,
+    model: (String, String),
+    info: Option<Arc<ModelInfo>>,
 }
 
 /// A camera, subscribed and with its publishers declared.
@@ -155,6 +173,27 @@ impl Camera {
                     .await?,
                 ),
             },
+            vision: match settings.classification {
+                false => None,
+                true => Some(VisionOutputs {
+                    classification: node
+                        .publisher(
+                            &format!("{}/classification", input.output),
+                            "vision_msgs/msg/Classification",
+                            hash::CLASSIFICATION,
+                            CongestionControl::Block,
+                        )
+                        .await?,
+                    label_info: node
+                        .latched_publisher(
+                            &format!("{}/label_info", input.output),
+                            "vision_msgs/msg/LabelInfo",
+                            hash::LABEL_INFO,
+                        )
+                        .await?,
+                    labels: Mutex::new(None),
+                }),
+            },
         };
         tracing::info!(topic = %input.topic, output = %input.output, model = %input.model, "ROS 2 camera subscribed");
         Ok(Camera {
@@ -178,6 +217,7 @@ impl Camera {
             outputs,
             _subscriber,
         } = self;
+        let stop_labels = stop.clone();
         let frames = futures::stream::unfold(inbox, move |inbox| {
             let stop = stop.clone();
             async move {
@@ -192,26 +232,28 @@ impl Camera {
         };
         // One scope for the camera's stream, as a gRPC stream's frames share their call's.
         let scope = RequestScope::new(TRANSPORT, None);
-        scope.run(async {
-        let answers = stream.answers(frames);
-        futures::pin_mut!(answers);
-        while let Some(Ok(a)) = answers.next().await {
-            state
-                .metrics
-                .stream_frames
-                .with_label_values(&[TRANSPORT, &code_label(&a.result)])
-                .inc();
-            let (header, model) = a.tag;
-            if let Err(e) = &a.result {
-                tracing::debug!(topic = %input.topic, error = %e, "ROS 2 frame answered with an error");
+        let answer = scope.run(async {
+            let answers = stream.answers(frames);
+            futures::pin_mut!(answers);
+            while let Some(Ok(a)) = answers.next().await {
+                state
+                    .metrics
+                    .stream_frames
+                    .with_label_values(&[TRANSPORT, &code_label(&a.result)])
+                    .inc();
+                if let Err(e) = &a.result {
+                    tracing::debug!(topic = %input.topic, error = %e, "ROS 2 frame answered with an error");
+                }
+                if let Err(e) = outputs.publish(a.tag, a.result).await {
+                    tracing::warn!(topic = %input.output, error = %e, "ROS 2 answer not published");
+                }
+                // `a.reservation` is released here, with the messages sent.
             }
-            if let Err(e) = outputs.publish(header, &model, a.result).await {
-                tracing::warn!(topic = %input.output, error = %e, "ROS 2 answer not published");
-            }
-            // `a.reservation` is released here, with the messages sent.
-        }
-        })
-        .await;
+        });
+        futures::join!(
+            answer,
+            outputs.announce_labels(&state, &input.model, &stop_labels)
+        );
         Ok(())
     }
 }
@@ -219,10 +261,14 @@ impl Camera {
 impl Outputs {
     async fn publish(
         &self,
-        header: Header,
-        model: &(String, String),
+        tag: Tag,
         result: crate::error::Result<crate::engine::Prediction>,
     ) -> anyhow::Result<()> {
+        let Tag {
+            header,
+            model,
+            info,
+        } = tag;
         let mut result = result;
         let heat = match &mut result {
             Ok(p) => p
@@ -237,6 +283,9 @@ impl Outputs {
         };
         let message = translate::affordances(header.clone(), (&model.0, &model.1), result);
         self.affordances.put(&message).await?;
+        if let (Some(vision), Some(info), outcome::OK) = (&self.vision, &info, message.outcome) {
+            vision.publish(&message, info).await?;
+        }
         if let (Some(publisher), Some((width, height, data))) = (&self.heatmap, heat) {
             match translate::heatmap_message(header, width, height, data) {
                 HeatmapMessage::Image(image) => publisher.put(&image).await?,
@@ -244,6 +293,62 @@ impl Outputs {
             }
         }
         Ok(())
+    }
+
+    /// Publishes the labels of the camera's model as soon as it is loaded, so that tools
+    /// that subscribe before the first frame have them (a later version's labels go out with
+    /// its first answer); returns at once without `--ros-classification`.
+    async fn announce_labels(&self, state: &AppState, model: &str, stop: &CancellationToken) {
+        let Some(vision) = &self.vision else { return };
+        let mut changes = state.watch_ready();
+        loop {
+            if let Ok(engine) = state.engine(model, "") {
+                if let Err(e) = vision.labels_for(engine.info()).await {
+                    tracing::warn!(topic = %vision.label_info.topic, error = %e, "ROS 2 labels not published");
+                }
+                return;
+            }
+            tokio::select! {
+                _ = stop.cancelled() => return,
+                changed = changes.changed() => if changed.is_err() { return },
+            }
+        }
+    }
+}
+
+impl VisionOutputs {
+    /// An answer as a classification, after the labels of its model if they are new.
+    async fn publish(&self, answer: &Affordances, info: &ModelInfo) -> anyhow::Result<()> {
+        let labels = self.labels_for(info).await?;
+        self.classification
+            .put(&labels.classification(answer))
+            .await
+    }
+
+    /// The labels of `info`, published (latched) first if they are not the last published.
+    async fn labels_for(&self, info: &ModelInfo) -> anyhow::Result<Arc<Labels>> {
+        let fresh = {
+            let mut last = self.labels.lock().expect("labels");
+            match &*last {
+                Some(labels) if labels.are_of(info) => return Ok(labels.clone()),
+                _ => {
+                    let labels = Arc::new(Labels::of(info, time_now()));
+                    *last = Some(labels.clone());
+                    labels
+                }
+            }
+        };
+        self.label_info.put(&fresh.info).await?;
+        Ok(fresh)
+    }
+}
+
+/// The time now as a ROS stamp.
+fn time_now() -> Time {
+    let ns = now_ns();
+    Time {
+        sec: (ns / 1_000_000_000) as i32,
+        nanosec: (ns % 1_000_000_000) as u32,
     }
 }
 
@@ -280,12 +385,7 @@ pub fn captured(header: &Header) -> Option<SystemTime> {
 
 /// One received payload as the engine's frame, tagged with its header and the model that
 /// answers it (a payload that does not decode is answered with why, under an empty header).
-fn frame(
-    state: &AppState,
-    settings: &Ros2Settings,
-    input: &Input,
-    payload: &ZBytes,
-) -> Frame<(Header, (String, String))> {
+fn frame(state: &AppState, settings: &Ros2Settings, input: &Input, payload: &ZBytes) -> Frame<Tag> {
     let bytes = payload.to_bytes();
     let decoded = match input.kind {
         CameraKind::Raw => msgs::decode::<Image>(&bytes, &input.topic)
@@ -301,9 +401,12 @@ fn frame(
         tracing::warn!(topic = %input.topic, error = %e, "ROS 2 frame refused");
     }
     let engine = state.engine(&input.model, "");
-    let model = match &engine {
-        Ok(e) => (e.info().name.clone(), e.info().version.clone()),
-        Err(_) => (input.model.clone(), String::new()),
+    let (model, info) = match &engine {
+        Ok(e) => (
+            (e.info().name.clone(), e.info().version.clone()),
+            Some(e.info().clone()),
+        ),
+        Err(_) => ((input.model.clone(), String::new()), None),
     };
     let work = image.and_then(|image| {
         Ok(Work {
@@ -314,7 +417,11 @@ fn frame(
     });
     Frame {
         captured: captured(&header),
-        tag: (header, model),
+        tag: Tag {
+            header,
+            model,
+            info,
+        },
         work,
         latest_only: true,
         max_age: settings.max_age,

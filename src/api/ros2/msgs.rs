@@ -1,5 +1,6 @@
 //! The ROS 2 messages sea-serve reads (`sensor_msgs/msg/Image`, `CompressedImage`) and writes
-//! (`sea_msgs/msg/Affordances` with its `Intention`s, defined in `ros/sea_msgs`), as serde
+//! (`sea_msgs/msg/Affordances` with its `Intention`s, defined in `ros/sea_msgs`; with
+//! `--ros-classification`, `vision_msgs/msg/Classification` and `LabelInfo`), as serde
 //! types whose field order is the CDR order, and their encoding: CDR little endian after the
 //! 4-byte encapsulation header, as rmw_zenoh publishes it (`cdr-encoding` writes and reads
 //! the body; the header is ours). Decoding never allocates more than the payload holds.
@@ -103,6 +104,35 @@ pub struct Affordances {
     pub preprocess_ms: f64,
     pub inference_ms: f64,
     pub postprocess_ms: f64,
+}
+
+/// `vision_msgs/msg/ObjectHypothesis`: a class (by the id `LabelInfo` maps) and its score.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ObjectHypothesis {
+    pub class_id: String,
+    pub score: f64,
+}
+
+/// `vision_msgs/msg/Classification`: an image's classes, best first.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Classification {
+    pub header: Header,
+    pub results: Vec<ObjectHypothesis>,
+}
+
+/// `vision_msgs/msg/VisionClass`: one entry of a `LabelInfo`'s map.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct VisionClass {
+    pub class_id: u16,
+    pub class_name: String,
+}
+
+/// `vision_msgs/msg/LabelInfo`: the class names behind a pipeline's ids (latched).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct LabelInfo {
+    pub header: Header,
+    pub class_map: Vec<VisionClass>,
+    pub threshold: f32,
 }
 
 /// `sea_msgs/srv/Query`'s request: `image` or `compressed_image` (the other left empty),
@@ -254,6 +284,52 @@ mod tests {
         let bytes = fixture("sea_msgs/srv/Query_Response");
         assert_eq!(encode(&response).unwrap(), bytes);
         assert_eq!(decode::<QueryResponse>(&bytes, "query").unwrap(), response);
+    }
+
+    #[test]
+    fn vision_msgs_encode_and_decode_as_rosbags_does() {
+        let classification = Classification {
+            header: header(),
+            results: vec![
+                ObjectHypothesis {
+                    class_id: "7".into(),
+                    score: 0.75,
+                },
+                ObjectHypothesis {
+                    class_id: "12".into(),
+                    score: 0.125,
+                },
+            ],
+        };
+        let bytes = fixture("vision_msgs/msg/Classification");
+        assert_eq!(encode(&classification).unwrap(), bytes);
+        assert_eq!(
+            decode::<Classification>(&bytes, "classification").unwrap(),
+            classification
+        );
+        let labels = LabelInfo {
+            header: Header {
+                stamp: Time {
+                    sec: 1_765_000_000,
+                    nanosec: 5,
+                },
+                frame_id: String::new(),
+            },
+            class_map: vec![
+                VisionClass {
+                    class_id: 0,
+                    class_name: "beat drum".into(),
+                },
+                VisionClass {
+                    class_id: 1,
+                    class_name: "cut_with knife".into(),
+                },
+            ],
+            threshold: 0.0,
+        };
+        let bytes = fixture("vision_msgs/msg/LabelInfo");
+        assert_eq!(encode(&labels).unwrap(), bytes);
+        assert_eq!(decode::<LabelInfo>(&bytes, "labels").unwrap(), labels);
     }
 
     #[test]

@@ -1,18 +1,19 @@
 //! sea-serve as one ROS 2 node on a Zenoh session: the session (peer mode, multicast
 //! scouting off, rmw_zenoh's router as the default endpoint), the node's liveliness tokens in
 //! the ROS graph, and publishers that frame every sample as rmw_zenoh does (CDR payload,
-//! 33-byte attachment). The transport's parts — cameras (`camera`) and the query service
+//! 33-byte attachment; a latched one through zenoh-ext's cache, as rmw_zenoh's are). The transport's parts — cameras (`camera`) and the query service
 //! (`service`) — declare their entities here.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
-use std::time::{SystemTime, UNIX_EPOCH};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, anyhow};
 use serde::Serialize;
 use zenoh::Session;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::qos::CongestionControl;
+use zenoh_ext::{AdvancedPublisherBuilderExt as _, CacheConfig, MissDetectionConfig};
 
 use super::msgs;
 use super::settings::Ros2Settings;
@@ -36,6 +37,8 @@ pub async fn open(settings: &Ros2Settings) -> anyhow::Result<Arc<Node>> {
         ("connect/endpoints", list(&settings.connect)),
         ("listen/endpoints", list(&settings.listen)),
         ("scouting/multicast/enabled", "false".into()),
+        // rmw_zenoh's setting too: the caches of latched publishers order samples by time.
+        ("timestamping/enabled", "true".into()),
         (
             "transport/link/rx/max_message_size",
             settings.max_message_bytes.to_string(),
@@ -150,12 +153,32 @@ impl Node {
             .congestion_control(congestion)
             .await
             .map_err(|e| anyhow!("publisher on {}: {e}", declared.key))?;
-        Ok(Publisher {
-            inner,
-            gid: declared.gid,
-            sequence: AtomicI64::new(0),
-            topic: topic.to_string(),
-        })
+        Ok(Publisher::new(Sender::Plain(inner), declared.gid, topic))
+    }
+
+    /// A latched publisher of `ros_type` messages on `topic` ([`Qos::LATCHED`]): its last
+    /// message waits in a cache for subscribers that join later, declared as rmw_zenoh
+    /// declares reliable transient-local publishers (zenoh-ext's publisher detection, a cache
+    /// of the depth, sample-miss detection with a sporadic heartbeat).
+    pub async fn latched_publisher(
+        &self,
+        topic: &str,
+        ros_type: &str,
+        hash: &str,
+    ) -> anyhow::Result<Publisher> {
+        let declared = self
+            .entity(EntityKind::Publisher, topic, ros_type, hash, Qos::LATCHED)
+            .await?;
+        let inner = self
+            .session
+            .declare_publisher(declared.key.clone())
+            .congestion_control(CongestionControl::Block)
+            .cache(CacheConfig::default().max_samples(1))
+            .sample_miss_detection(MissDetectionConfig::default().sporadic_heartbeat(HEARTBEAT))
+            .publisher_detection()
+            .await
+            .map_err(|e| anyhow!("latched publisher on {}: {e}", declared.key))?;
+        Ok(Publisher::new(Sender::Latched(inner), declared.gid, topic))
     }
 
     /// Leaves the graph and closes the session.
@@ -177,15 +200,34 @@ pub struct Declared {
     pub gid: [u8; 16],
 }
 
+/// rmw_zenoh's heartbeat period for reliable latched publishers
+/// (`SAMPLE_MISS_DETECTION_HEARTBEAT_PERIOD`).
+const HEARTBEAT: Duration = Duration::from_millis(500);
+
 /// A publisher framing samples as rmw_zenoh does.
 pub struct Publisher {
-    inner: zenoh::pubsub::Publisher<'static>,
+    sender: Sender,
     gid: [u8; 16],
     sequence: AtomicI64,
     pub topic: String,
 }
 
+/// What puts a publisher's samples on the wire.
+enum Sender {
+    Plain(zenoh::pubsub::Publisher<'static>),
+    Latched(zenoh_ext::AdvancedPublisher<'static>),
+}
+
 impl Publisher {
+    fn new(sender: Sender, gid: [u8; 16], topic: &str) -> Publisher {
+        Publisher {
+            sender,
+            gid,
+            sequence: AtomicI64::new(0),
+            topic: topic.to_string(),
+        }
+    }
+
     /// Publishes `message` (CDR) with the next sequence number and the time now.
     pub async fn put<T: Serialize>(&self, message: &T) -> anyhow::Result<()> {
         let payload = msgs::encode(message)?;
@@ -193,12 +235,14 @@ impl Publisher {
             sequence_number: self.sequence.fetch_add(1, Ordering::Relaxed) + 1,
             source_timestamp_ns: now_ns(),
             source_gid: self.gid,
+        }
+        .encode()
+        .to_vec();
+        let sent = match &self.sender {
+            Sender::Plain(p) => p.put(payload).attachment(attachment).await,
+            Sender::Latched(p) => p.put(payload).attachment(attachment).await,
         };
-        self.inner
-            .put(payload)
-            .attachment(attachment.encode().to_vec())
-            .await
-            .map_err(|e| anyhow!("publishing on {}: {e}", self.topic))
+        sent.map_err(|e| anyhow!("publishing on {}: {e}", self.topic))
     }
 }
 

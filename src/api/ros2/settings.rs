@@ -17,7 +17,8 @@ pub struct Ros2Args {
     /// serve the query service (needs a build with the `ros2` feature, the default).
     #[arg(long = "ros2", env = "SEA_ROS2", default_value_t = false, action = clap::ArgAction::Set, num_args = 0..=1, default_missing_value = "true")]
     pub enabled: bool,
-    /// Zenoh endpoints to connect to (comma-separated): rmw_zenoh's router by default.
+    /// Zenoh endpoints to connect to (comma-separated; empty: none): rmw_zenoh's router by
+    /// default.
     #[arg(
         long,
         env = "SEA_ZENOH_CONNECT",
@@ -60,6 +61,12 @@ pub struct Ros2Args {
     /// image_transport's `compressed` transport sends it (`png`), or `off`.
     #[arg(long, env = "SEA_ROS_HEATMAP", value_enum, default_value_t = HeatmapImage::Mono8)]
     pub ros_heatmap: HeatmapImage,
+    /// Also publish each answer as a `vision_msgs/msg/Classification` on
+    /// `<output>/classification` (one hypothesis per intention, its class id the pair's index
+    /// in the model's vocabulary), with the vocabulary as a transient-local
+    /// `vision_msgs/msg/LabelInfo` on `<output>/label_info`: for generic vision tools.
+    #[arg(long, env = "SEA_ROS_CLASSIFICATION")]
+    pub ros_classification: bool,
     /// The heatmap's size: `image`, `model`, `grid`, `WxH` or `max_side=N`.
     #[arg(long, env = "SEA_ROS_HEATMAP_SIZE", default_value = "image")]
     pub ros_heatmap_size: String,
@@ -150,6 +157,15 @@ impl std::str::FromStr for Input {
     }
 }
 
+/// The endpoints a list flag names (an empty value names none).
+fn endpoints(list: &[String]) -> Vec<String> {
+    list.iter()
+        .map(|e| e.trim())
+        .filter(|e| !e.is_empty())
+        .map(str::to_string)
+        .collect()
+}
+
 /// A topic name with one leading `/` and no trailing one.
 fn absolute(topic: &str) -> String {
     format!("/{}", topic.trim().trim_matches('/'))
@@ -169,6 +185,8 @@ pub struct Ros2Settings {
     pub top_k: Option<usize>,
     pub threshold: Option<f32>,
     pub heatmap: HeatmapImage,
+    /// Whether answers also go out as `vision_msgs` (with the vocabulary beside them).
+    pub classification: bool,
     pub heatmap_size: HeatmapSize,
     pub max_age: Option<Duration>,
     /// The level every frame and query asks.
@@ -208,8 +226,8 @@ impl Ros2Args {
             s => absolute(s),
         };
         Ok(Some(Ros2Settings {
-            connect: self.zenoh_connect.clone(),
-            listen: self.zenoh_listen.clone(),
+            connect: endpoints(&self.zenoh_connect),
+            listen: endpoints(&self.zenoh_listen),
             domain: self.ros_domain,
             node_name: name.to_string(),
             namespace: absolute(&self.ros_namespace),
@@ -218,6 +236,7 @@ impl Ros2Args {
             top_k: (self.ros_top_k > 0).then_some(self.ros_top_k),
             threshold: self.ros_threshold,
             heatmap: self.ros_heatmap,
+            classification: self.ros_classification,
             heatmap_size: self.ros_heatmap_size.parse()?,
             max_age: (self.ros_max_age_ms > 0).then(|| Duration::from_millis(self.ros_max_age_ms)),
             priority: Ask::level(Some(u64::from(self.ros_priority)))?,

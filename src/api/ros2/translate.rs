@@ -1,12 +1,18 @@
 //! ROS 2 messages ↔ the engine's values: camera images in (`sensor_msgs/msg/Image` onto the
 //! raw-frame path, `step` as the row stride; `CompressedImage` onto the encoded path) and
 //! answers out (`sea_msgs/msg/Affordances`, the input's header copied, every error an
-//! outcome with sea-serve's error code).
+//! outcome with sea-serve's error code; for generic tools, the same answer as a
+//! `vision_msgs/msg/Classification` whose class ids a `LabelInfo` of the model names).
+
+use std::collections::HashMap;
 
 use super::msgs::outcome;
-use super::msgs::{Affordances, CompressedImage, Header, Image, Intention, RegionOfInterest};
+use super::msgs::{
+    Affordances, Classification, CompressedImage, Header, Image, Intention, LabelInfo,
+    ObjectHypothesis, RegionOfInterest, Time, VisionClass,
+};
 use crate::api::edge::f32_le_bytes;
-use crate::engine::{HeatmapData, Prediction};
+use crate::engine::{HeatmapData, ModelInfo, PairInfo, Prediction};
 use crate::error::SeaError;
 use crate::imaging::{ImageInput, PIXEL_FORMATS, PixelFormat, RawImage};
 
@@ -125,6 +131,84 @@ pub fn affordances(
         preprocess_ms: p.timing.preprocess,
         inference_ms: p.timing.inference,
         postprocess_ms: p.timing.postprocess,
+    }
+}
+
+/// A model's vocabulary as vision_msgs classes: a class id is the pair's index in the model's
+/// pair list (the order `GET /v1/models/{name}` lists them in), its name `"<action> <object>"`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Labels {
+    /// The model's name and version.
+    pub model: (String, String),
+    ids: HashMap<(String, String), u16>,
+    /// The map, as published (latched) beside the classifications.
+    pub info: LabelInfo,
+}
+
+/// vision_msgs's "unlabelled" id (uint16's largest): no pair gets it.
+const UNLABELLED: usize = u16::MAX as usize;
+
+impl Labels {
+    /// The labels of `model`, stamped `stamp`.
+    pub fn of(model: &ModelInfo, stamp: Time) -> Labels {
+        Labels::new((&model.name, &model.version), &model.pairs, stamp)
+    }
+
+    /// The labels of the model `(name, version)` whose pairs are `pairs`.
+    pub fn new(model: (&str, &str), pairs: &[PairInfo], stamp: Time) -> Labels {
+        let class_map: Vec<VisionClass> = pairs
+            .iter()
+            .take(UNLABELLED)
+            .enumerate()
+            .map(|(id, p)| VisionClass {
+                class_id: id as u16,
+                class_name: format!("{} {}", p.action, p.object),
+            })
+            .collect();
+        let ids = pairs
+            .iter()
+            .zip(&class_map)
+            .map(|(p, c)| ((p.action.clone(), p.object.clone()), c.class_id))
+            .collect();
+        Labels {
+            model: (model.0.to_string(), model.1.to_string()),
+            ids,
+            info: LabelInfo {
+                header: Header {
+                    stamp,
+                    frame_id: String::new(),
+                },
+                class_map,
+                // Intentions are ranked, not thresholded (top_k decides how many).
+                threshold: 0.0,
+            },
+        }
+    }
+
+    /// Whether these are `model`'s labels.
+    pub fn are_of(&self, model: &ModelInfo) -> bool {
+        self.model.0 == model.name && self.model.1 == model.version
+    }
+
+    /// An answer as a classification under its header: one hypothesis per intention whose
+    /// pair the model lists (a pair composed from the heads alone has no class id), in rank
+    /// order, scored by the intention's score.
+    pub fn classification(&self, answer: &Affordances) -> Classification {
+        let results = answer
+            .intentions
+            .iter()
+            .filter_map(|i| {
+                let id = self.ids.get(&(i.action.clone(), i.object.clone()))?;
+                Some(ObjectHypothesis {
+                    class_id: id.to_string(),
+                    score: i.score,
+                })
+            })
+            .collect();
+        Classification {
+            header: answer.header.clone(),
+            results,
+        }
     }
 }
 
@@ -342,5 +426,61 @@ mod tests {
             assert!(a.intentions.is_empty());
             assert_eq!(a.model_name, "sea-tiny");
         }
+    }
+
+    #[test]
+    fn classifications_name_known_pairs_by_their_index_in_the_models_labels() {
+        let pair = |action: &str, object: &str| PairInfo {
+            action: action.into(),
+            object: object.into(),
+            caption: format!("I will {action} the {object}"),
+        };
+        let pairs = [
+            pair("beat", "drum"),
+            pair("cut_with", "knife"),
+            pair("hold", "knife"),
+        ];
+        let stamp = Time { sec: 5, nanosec: 6 };
+        let labels = Labels::new(("sea-tiny", "0.4.0"), &pairs, stamp);
+        let names: Vec<_> = labels
+            .info
+            .class_map
+            .iter()
+            .map(|c| (c.class_id, c.class_name.as_str()))
+            .collect();
+        assert_eq!(
+            names,
+            [(0, "beat drum"), (1, "cut_with knife"), (2, "hold knife")]
+        );
+        assert_eq!(
+            (labels.info.header.stamp, labels.info.threshold),
+            (stamp, 0.0)
+        );
+        let intention = |action: &str, object: &str, score: f64| Intention {
+            action: action.into(),
+            object: object.into(),
+            score,
+            ..Intention::default()
+        };
+        let answer = Affordances {
+            header: Header {
+                stamp,
+                frame_id: "camera".into(),
+            },
+            intentions: vec![
+                intention("hold", "knife", 0.5),
+                intention("beat", "knife", 0.25), // composed from the heads: no class
+                intention("cut_with", "knife", 0.125),
+            ],
+            ..Affordances::default()
+        };
+        let c = labels.classification(&answer);
+        assert_eq!(c.header, answer.header);
+        let got: Vec<_> = c
+            .results
+            .iter()
+            .map(|h| (h.class_id.as_str(), h.score))
+            .collect();
+        assert_eq!(got, [("2", 0.5), ("1", 0.125)]);
     }
 }

@@ -17,6 +17,11 @@ pub mod hash {
         "RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a";
     pub const AFFORDANCES: &str =
         "RIHS01_df29165bb210ea325f0edd26c06a48fe296471c4057b9cf06d349cbd7cd86f55";
+    /// vision_msgs 4.1.1 (Jazzy), from its field definitions.
+    pub const CLASSIFICATION: &str =
+        "RIHS01_f74db28d0eaef3afb78f48bf2161cd709a1383a0309d3454383b25be11345143";
+    pub const LABEL_INFO: &str =
+        "RIHS01_3d37df4015cdf660cc851c51897f2acd957e1ca6205ba0a99aebffb9406b0783";
     /// `sea_msgs/srv/Query` (a service's hash covers its request, response and event types).
     pub const QUERY: &str =
         "RIHS01_ece20bceb09481e3850ce89d87d1b346745516bf69ecd13d174c12c6a527681f";
@@ -189,6 +194,14 @@ impl Qos {
         history: History::KeepLast(10),
     };
 
+    /// Latched (`rclcpp::QoS(1).transient_local()`): reliable, transient local, keep last 1;
+    /// a subscriber that joins later still gets the last message.
+    pub const LATCHED: Qos = Qos {
+        reliability: Reliability::Reliable,
+        durability: Durability::TransientLocal,
+        history: History::KeepLast(1),
+    };
+
     /// rmw_zenoh's QoS string, `REL:DUR:HIST,DEPTH:DL_S,DL_NS:LS_S,LS_NS:LIV,LEASE_S,LEASE_NS`,
     /// every field equal to rmw_zenoh's default left empty.
     pub fn key(&self) -> String {
@@ -309,12 +322,7 @@ mod tests {
         assert!(namespaced.token().ends_with("/NN/%/%robot1/talker"));
         assert_eq!(Qos::SENSOR_DATA.key(), "2::,5:,:,:,,");
         assert_eq!(Qos::SENSOR_LAST_1.key(), "2::,1:,:,:,,");
-        let latched = Qos {
-            durability: Durability::TransientLocal,
-            history: History::KeepLast(1),
-            ..Qos::DEFAULT
-        };
-        assert_eq!(latched.key(), ":1:,1:,:,:,,");
+        assert_eq!(Qos::LATCHED.key(), ":1:,1:,:,:,,");
         for bad in ["", "/", "a//b"] {
             assert!(topic_key(0, bad, "std_msgs/msg/String", STRING).is_err());
         }
@@ -337,6 +345,8 @@ mod tests {
         assert_eq!(h["sensor_msgs/msg/CompressedImage"], hash::COMPRESSED_IMAGE);
         assert_eq!(h["sea_msgs/msg/Affordances"], hash::AFFORDANCES);
         assert_eq!(h["sea_msgs/srv/Query"], hash::QUERY);
+        assert_eq!(h["vision_msgs/msg/Classification"], hash::CLASSIFICATION);
+        assert_eq!(h["vision_msgs/msg/LabelInfo"], hash::LABEL_INFO);
     }
 
     #[test]
