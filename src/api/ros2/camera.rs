@@ -283,14 +283,15 @@ impl Outputs {
         };
         let message = translate::affordances(header.clone(), (&model.0, &model.1), result);
         self.affordances.put(&message).await?;
-        if let (Some(vision), Some(info), outcome::OK) = (&self.vision, &info, message.outcome) {
-            vision.publish(&message, info).await?;
-        }
         if let (Some(publisher), Some((width, height, data))) = (&self.heatmap, heat) {
             match translate::heatmap_message(header, width, height, data) {
                 HeatmapMessage::Image(image) => publisher.put(&image).await?,
                 HeatmapMessage::Compressed(png) => publisher.put(&png).await?,
             }
+        }
+        // Last: the generic tools' copy never holds back what a robot reads.
+        if let (Some(vision), Some(info), outcome::OK) = (&self.vision, &info, message.outcome) {
+            vision.publish(&message, info).await?;
         }
         Ok(())
     }
