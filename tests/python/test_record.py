@@ -158,7 +158,9 @@ def test_a_mixed_workload_is_recorded_read_back_and_replayed(sea_serve_binary, s
                           capture_output=True, text=True, timeout=300)
     assert same.returncode == 0, same.stdout + same.stderr
     assert "replayed 7, skipped 0" in same.stdout and "differ 0" in same.stdout, same.stdout
+    # The int8 network moves every score, though not always past the default tolerance
+    # (0.001, which some bundles' int8 files stay within on these requests): ask for 1e-6.
     int8 = subprocess.run([str(sea_serve_binary), "replay", "--model", str(BUNDLE), "--vision-file", "vision_int8",
-                           *files], capture_output=True, text=True, timeout=300)
+                           "--tolerance", "0.000001", *files], capture_output=True, text=True, timeout=300)
     assert int8.returncode == 1, int8.stdout + int8.stderr
     assert "score of" in int8.stdout and "replayed requests differ" in int8.stderr, int8.stdout + int8.stderr
