@@ -1,8 +1,9 @@
 //! sea-serve as one ROS 2 node on a Zenoh session: the session (peer mode, multicast
 //! scouting off, rmw_zenoh's router as the default endpoint), the node's liveliness tokens in
 //! the ROS graph, and publishers that frame every sample as rmw_zenoh does (CDR payload,
-//! 33-byte attachment; a latched one through zenoh-ext's cache, as rmw_zenoh's are). The transport's parts — cameras (`camera`) and the query service
-//! (`service`) — declare their entities here.
+//! 33-byte attachment; a latched one through zenoh-ext's cache, as rmw_zenoh's are). The
+//! transport's parts — cameras (`camera`) and the query service (`service`) — declare their
+//! entities here.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
