@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Reproduces models/sea-tiny (v0.5): synthetic data; per split, masked image modelling of the
+# Reproduces models/sea-tiny (v0.6): synthetic data; per split, masked image modelling of the
 # tiny encoders on the split's training images (sea.pretrain, no labels); then four trainings
 # of the tiny config — the shipped model (weak supervision, LOCATE's recipe, Seen split,
 # fine-tuned from its split's pretrained encoders), its Unseen-split twin (the same on the
-# Unseen split; both 10 epochs, the config's), and the labelled dense-supervision variant
+# Unseen split; both 12 epochs, the config's), and the labelled dense-supervision variant
 # (0.2.0's recipe plus L_map = 1, 5 epochs, from scratch) on both splits for comparison —
 # each evaluated on its split's test set; the shipped bundle (golden outputs, samples, int8
 # and float16 variants, its own and its twin's figures in its provenance) is exported as soon
@@ -53,9 +53,9 @@ finish $shipped sea-tiny
 $PY -m sea.eval --bundle $B/sea-tiny/bundle --data $DATA --split Seen --vision vision.int8.onnx \
   --json $B/sea-tiny/eval-int8.json
 rm -rf sea-tiny
-$PY -m sea.export --checkpoint $B/sea-tiny/checkpoint.pt --out sea-tiny --golden-data $DATA --int8 --fp16 --version 0.5.0 \
-  --metrics "sea-tiny 0.5.0 (this bundle; weak supervision, pretrained by masked image modelling)=$B/sea-tiny/eval.json" \
-            "sea-tiny 0.5.0 (this bundle), int8 vision=$B/sea-tiny/eval-int8.json" \
+$PY -m sea.export --checkpoint $B/sea-tiny/checkpoint.pt --out sea-tiny --golden-data $DATA --int8 --fp16 --version 0.6.0 \
+  --metrics "sea-tiny 0.6.0 (this bundle; weak supervision, pretrained by masked image modelling)=$B/sea-tiny/eval.json" \
+            "sea-tiny 0.6.0 (this bundle), int8 vision=$B/sea-tiny/eval-int8.json" \
             "sea-tiny-unseen (NOT this bundle: same recipe trained on the Unseen train split)=$B/sea-tiny-unseen/eval.json"
 if [[ "${SEA_SKIP_VARIANTS:-0}" != 1 ]]; then
   job sea-tiny-dense-unseen Unseen "${DENSE[@]}"; dense_unseen=$!

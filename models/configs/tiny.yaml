@@ -53,7 +53,7 @@ loss:
   weights: {action: 1.0, object: 1.0, exo_cam: 1.0, ego_cam: 1.0, cos: 3.0, concentration: 1.0, con: 0.2, map: 0.0}
 train:
   split: Seen
-  epochs: 10                   # 0.5.0 (0.3.0, 0.4.0: 5): the object head needs them (models/README.md)
+  epochs: 12                   # 0.6.0 (0.5.0: 10; 0.3.0, 0.4.0: 5): the object head needs them (models/README.md)
   batch_size: 32
   exo_per_ego: 3               # LOCATE's three exocentric images per egocentric one
   optimizer: adamw             # from scratch; the paper's SGD 1e-3 is for frozen pretrained backbones
