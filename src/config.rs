@@ -157,6 +157,12 @@ pub struct ModelArgs {
     #[arg(long, env = "SEA_LOWER_PRIORITY_NICE", default_value_t = cpu::DEFAULT_LOWER_NICE,
           value_parser = clap::value_parser!(u8).range(0..=19))]
     pub lower_priority_nice: u8,
+    /// Whether a level-1 image queued while every instance computes stops a batch that
+    /// holds only lower levels (its images go back to the queue's front and run again; the
+    /// batch that next holds one of them runs to its end), so a robot's frame does not wait
+    /// for a bulk job's batch.
+    #[arg(long, env = "SEA_PREEMPT", default_value_t = true, action = clap::ArgAction::Set)]
+    pub preempt: bool,
 }
 
 /// Log output format.
@@ -491,6 +497,7 @@ impl ModelArgs {
                     max_queue_delay: Duration::from_micros(self.max_queue_delay_us),
                     max_queue_size: self.max_queue_size.max(1),
                     levels,
+                    preempt: self.preempt,
                 },
                 default_top_k: self.default_top_k,
                 max_top_k: self.max_top_k,

@@ -10,6 +10,11 @@
 //! their deadline are answered with `DeadlineExceeded`, and stream frames past their
 //! [`Freshness`] with `Stale` or `Superseded`.
 //!
+//! A level-1 image queued while every instance computes may stop a batch that holds only
+//! lower levels ([`BatcherConfig::preempt`]): the batch's images go back to the front of
+//! their lanes and are computed after the level-1 image's batch; the stopped batch's work
+//! is lost.
+//!
 //! Admission happens before any work: a request takes a queue [`Slot`] before its image is
 //! decoded and gives it back when its job leaves the queue for a batch. So the queue bound
 //! covers images being preprocessed too, and a request shed under overload costs almost
@@ -29,7 +34,7 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 use super::budget::take;
 use super::priority::{Levels, Priority, WhenFull};
 use crate::error::{Result, SeaError};
-use crate::model::Runner;
+use crate::model::{Interrupt, Runner};
 use crate::telemetry::{ModelMetrics, traces};
 
 /// What a request gets back from the batcher: the runner's output for its image, and how
@@ -99,6 +104,9 @@ pub struct Job<O> {
     pub span: tracing::Span,
     /// The request's time in the queue (a child of `span`), closed when its batch starts.
     pub waiting: tracing::Span,
+    /// Its batch was stopped once for level 1 ([`BatcherConfig::preempt`]): the next one
+    /// holding it runs to its end.
+    pub preempted: bool,
 }
 
 /// Batching knobs.
@@ -109,6 +117,11 @@ pub struct BatcherConfig {
     pub max_queue_size: usize,
     /// The priority levels and each one's queue policy.
     pub levels: Levels,
+    /// Stop a batch of lower levels computing when a level-1 image is queued and no
+    /// instance is free; its images go back to the front of their lanes (they do not join
+    /// a batch holding a level-1 image), and the batch that next holds one of them is not
+    /// stopped (so lower levels still progress).
+    pub preempt: bool,
 }
 
 /// Which instances take batches: one that fails a batch is down while it is rebuilt; one
@@ -148,12 +161,14 @@ impl<O> Lanes<O> {
         self.lanes.iter_mut().find_map(VecDeque::pop_front)
     }
 
-    /// The oldest job of the highest non-empty lane whose level may join a batch of `len`.
-    fn pop_joining(&mut self, len: usize) -> Option<Job<O>> {
+    /// The oldest job of the highest non-empty lane whose level may join a batch of `len`
+    /// (`with_top`: holding a level-1 image, which the images it stopped do not join).
+    fn pop_joining(&mut self, len: usize, with_top: bool) -> Option<Job<O>> {
         self.lanes
             .iter_mut()
             .zip(&self.caps)
             .filter(|(_, cap)| len < **cap)
+            .filter(|(lane, _)| !(with_top && lane.front().is_some_and(|j| j.preempted)))
             .find_map(|(lane, _)| lane.pop_front())
     }
 }
@@ -165,11 +180,50 @@ struct Queue<O> {
     queued: Condvar,
     /// Held by the thread forming a batch.
     forming: Mutex<()>,
+    /// Instances forming or waiting to form a batch (not computing).
+    idle: AtomicUsize,
+    /// Each instance's batch in progress.
+    computing: Vec<Arc<Computing>>,
 }
 
 impl<O> Queue<O> {
     fn lock(&self) -> MutexGuard<'_, Lanes<O>> {
         self.lanes.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// What an instance computes now, as far as preemption cares.
+struct Computing {
+    /// Stops the instance's run in progress (`None`: its runner cannot be stopped).
+    interrupt: Option<Arc<dyn Interrupt>>,
+    state: Mutex<RunState>,
+}
+
+#[derive(Default)]
+struct RunState {
+    /// A batch that may be stopped is computing.
+    preemptible: bool,
+    /// It was asked to stop.
+    stopped: bool,
+}
+
+impl Computing {
+    fn lock(&self) -> MutexGuard<'_, RunState> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Stops the batch computing now if it may be stopped; true if it was asked to.
+    fn preempt(&self) -> bool {
+        let mut state = self.lock();
+        let Some(interrupt) = &self.interrupt else {
+            return false;
+        };
+        if !state.preemptible || state.stopped {
+            return false;
+        }
+        state.stopped = true;
+        interrupt.stop();
+        true
     }
 }
 
@@ -211,6 +265,7 @@ pub struct Batcher<R: Runner> {
     workers: Vec<JoinHandle<()>>,
     metrics: ModelMetrics,
     max_queue_delay: Duration,
+    preempt: bool,
 }
 
 impl<R: Runner> Batcher<R> {
@@ -229,6 +284,16 @@ impl<R: Runner> Batcher<R> {
             }),
             queued: Condvar::new(),
             forming: Mutex::new(()),
+            idle: AtomicUsize::new(0),
+            computing: runners
+                .iter()
+                .map(|r| {
+                    Arc::new(Computing {
+                        interrupt: r.interrupt(),
+                        state: Mutex::default(),
+                    })
+                })
+                .collect(),
         });
         metrics.create_levels(usize::from(cfg.levels.count()));
         let instances = Arc::new(Instances {
@@ -248,6 +313,7 @@ impl<R: Runner> Batcher<R> {
         for (i, runner) in runners.into_iter().enumerate() {
             let worker = Worker {
                 index: i,
+                computing: queue.computing[i].clone(),
                 queue: queue.clone(),
                 instances: instances.clone(),
                 metrics: metrics.clone(),
@@ -281,6 +347,7 @@ impl<R: Runner> Batcher<R> {
             workers,
             metrics,
             max_queue_delay: cfg.max_queue_delay,
+            preempt: cfg.preempt,
         })
     }
 
@@ -366,6 +433,11 @@ impl<R: Runner> Batcher<R> {
             .set(lanes.lanes[p.index()].len() as i64);
         drop(lanes);
         self.queue.queued.notify_one();
+        if p == Priority::TOP && self.preempt && self.queue.idle.load(Ordering::SeqCst) == 0 {
+            // Every instance computes: stop one batch of lower levels, if one is computing.
+            // (An instance about to start one sees this job queued: `Worker::execute`.)
+            let _ = self.queue.computing.iter().any(|c| c.preempt());
+        }
         Ok(())
     }
 
@@ -395,6 +467,8 @@ impl<R: Runner> Drop for Batcher<R> {
 struct Worker<R: Runner> {
     /// The model instance this thread drives.
     index: usize,
+    /// Its batch in progress (shared with [`Batcher::submit`], which may stop it).
+    computing: Arc<Computing>,
     queue: Arc<Queue<R::Output>>,
     instances: Arc<Instances>,
     metrics: ModelMetrics,
@@ -405,7 +479,11 @@ struct Worker<R: Runner> {
 impl<R: Runner> Worker<R> {
     fn run(mut self) {
         let mut buffer = Vec::new();
-        while let Some(batch) = self.next_batch() {
+        loop {
+            self.queue.idle.fetch_add(1, Ordering::SeqCst);
+            let next = self.next_batch();
+            self.queue.idle.fetch_sub(1, Ordering::SeqCst);
+            let Some(batch) = next else { return };
             if self.execute(batch, &mut buffer).is_err() && !self.rebuild() {
                 // Out of service; the other instances take the queue. The last one closes
                 // it and answers what is queued, so no request waits for a model forever.
@@ -485,13 +563,15 @@ impl<R: Runner> Worker<R> {
         let mut close_at: Option<Instant> = None;
         // The smallest cap of the levels in the batch: none of its images is in a larger one.
         let mut limit = self.cfg.max_batch_size;
+        let mut with_top = false;
         while batch.len() < limit {
-            if let Some(mut job) = lanes.pop_joining(batch.len()) {
+            if let Some(mut job) = lanes.pop_joining(batch.len(), with_top) {
                 job.slot = None; // out of the queue: its place is free
                 self.metrics
                     .level_depth(job.priority.label())
                     .set(lanes.lanes[job.priority.index()].len() as i64);
                 if let Some(job) = self.admit(job) {
+                    with_top |= job.priority == Priority::TOP;
                     close_at.get_or_insert(job.enqueued + self.cfg.max_queue_delay);
                     limit = limit.min(lanes.caps[job.priority.index()]);
                     batch.push(job);
@@ -553,33 +633,80 @@ impl<R: Runner> Worker<R> {
         Some(job)
     }
 
+    /// Marks the batch about to run as one that may be stopped, or not. A level-1 image
+    /// already queued stops it at once: [`Batcher::submit`] may have looked at this
+    /// instance before it was marked.
+    fn start_computing(&self, preemptible: bool) {
+        let mut state = self.computing.lock();
+        if let Some(interrupt) = &self.computing.interrupt {
+            interrupt.reset();
+        }
+        *state = RunState {
+            preemptible,
+            stopped: false,
+        };
+        drop(state);
+        if preemptible && !self.queue.lock().lanes[Priority::TOP.index()].is_empty() {
+            self.computing.preempt();
+        }
+    }
+
+    /// The batch is over; true when it was asked to stop.
+    fn stop_computing(&self) -> bool {
+        std::mem::take(&mut *self.computing.lock()).stopped
+    }
+
+    /// Puts a stopped batch's images back at the front of their lanes, in their order,
+    /// marked so that their next batch runs to its end.
+    fn requeue(&self, batch: Vec<Job<R::Output>>) {
+        self.metrics.preempted_batches.inc();
+        tracing::debug!(
+            batch = batch.len(),
+            instance = self.index,
+            "batch stopped for level 1"
+        );
+        let mut lanes = self.queue.lock();
+        for mut job in batch.into_iter().rev() {
+            job.preempted = true;
+            job.waiting = tracing::info_span!(parent: &job.span, "queue");
+            let p = job.priority;
+            lanes.lanes[p.index()].push_front(job);
+            self.metrics
+                .level_depth(p.label())
+                .set(lanes.lanes[p.index()].len() as i64);
+        }
+        self.metrics.queue_depth.set(lanes.len() as i64);
+        drop(lanes);
+        self.queue.queued.notify_all();
+    }
+
     /// Runs one batch; a failure, or a panic of the runner (contained here, so the instance
-    /// and its thread go on with the next batch), is [`SeaError::InferenceFailed`] for the
-    /// whole batch.
-    fn run_batch(&mut self, buffer: &[f32], n: usize) -> Result<Vec<R::Output>> {
+    /// and its thread go on with the next batch), is the `sea_inference_failures_total`
+    /// kind and the cause.
+    fn run_batch(
+        &mut self,
+        buffer: &[f32],
+        n: usize,
+    ) -> std::result::Result<Vec<R::Output>, (&'static str, String)> {
         let runner = &mut self.runner;
         let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| runner.run(buffer, n)));
-        let failed = |kind: &str, cause: String| {
-            self.metrics.inference_failures(kind).inc();
-            SeaError::InferenceFailed(cause)
-        };
         match ran {
             Ok(Ok(outputs)) if outputs.len() == n => Ok(outputs),
-            Ok(Ok(outputs)) => Err(failed(
+            Ok(Ok(outputs)) => Err((
                 "error",
                 format!(
                     "the model returned {} outputs for a batch of {n}",
                     outputs.len()
                 ),
             )),
-            Ok(Err(e)) => Err(failed("error", e.to_string())),
+            Ok(Err(e)) => Err(("error", e.to_string())),
             Err(panic) => {
                 let cause = panic
                     .downcast_ref::<&str>()
                     .map(|s| s.to_string())
                     .or_else(|| panic.downcast_ref::<String>().cloned())
                     .unwrap_or_else(|| "unknown cause".into());
-                Err(failed("panic", format!("the model panicked: {cause}")))
+                Err(("panic", format!("the model panicked: {cause}")))
             }
         }
     }
@@ -609,9 +736,18 @@ impl<R: Runner> Worker<R> {
         for job in &batch {
             buffer.extend_from_slice(&job.input);
         }
+        let preemptible = self.cfg.preempt
+            && batch
+                .iter()
+                .all(|j| j.priority != Priority::TOP && !j.preempted);
+        self.start_computing(preemptible);
         let started = Instant::now();
         let result = self.run_batch(buffer, n);
         let compute = started.elapsed();
+        if self.stop_computing() && result.is_err() {
+            self.requeue(batch);
+            return Ok(());
+        }
         span.record("inference_ms", compute.as_secs_f64() * 1e3);
         self.metrics
             .inference_seconds
@@ -637,7 +773,9 @@ impl<R: Runner> Worker<R> {
                 }
                 Ok(())
             }
-            Err(e) => {
+            Err((kind, cause)) => {
+                self.metrics.inference_failures(kind).inc();
+                let e = SeaError::InferenceFailed(cause);
                 tracing::error!(error = %e, batch = n, instance = self.index, "inference failed");
                 for job in batch {
                     let _ = job.reply.send(Err(e.clone()));
@@ -700,6 +838,7 @@ mod tests {
             reply,
             span: tracing::Span::none(),
             waiting: tracing::Span::none(),
+            preempted: false,
         })
         .unwrap();
         rx
@@ -713,6 +852,7 @@ mod tests {
             max_queue_delay: Duration::from_millis(200),
             max_queue_size: 16,
             levels: Levels::default(),
+            preempt: true,
         };
         let b = Batcher::start(vec![Faulty], cfg, metrics.clone()).unwrap();
         for marker in [PANIC, FAIL] {
@@ -773,6 +913,7 @@ mod tests {
             max_queue_delay: Duration::ZERO,
             max_queue_size: 4,
             levels: Levels::default(),
+            preempt: true,
         };
         let b = Batcher::start(vec![Broken], cfg, metrics.clone()).unwrap();
         let rx = submit(&b, 1.0).await;
@@ -851,6 +992,7 @@ mod tests {
                 max_queue_delay: Duration::ZERO,
                 max_queue_size,
                 levels,
+                preempt: true,
             };
             let batcher = Batcher::start(vec![runner], cfg, ModelMetrics::detached()).unwrap();
             let first = submit(&batcher, 0.0).await;
@@ -1008,5 +1150,109 @@ mod tests {
         assert!(got.await.unwrap());
         h.open();
         h.batcher.shutdown();
+    }
+
+    /// Values of 20 and above block until the gate opens or the run is stopped; each run
+    /// is recorded with whether it completed.
+    struct Stoppable {
+        started: std::sync::mpsc::Sender<()>,
+        gate: Arc<Gate>,
+        runs: Arc<Mutex<Vec<(Vec<f32>, bool)>>>,
+    }
+
+    /// (open, stopped)
+    #[derive(Default)]
+    struct Gate(Mutex<(bool, bool)>, Condvar);
+
+    impl Interrupt for Gate {
+        fn stop(&self) {
+            self.0.lock().unwrap().1 = true;
+            self.1.notify_all();
+        }
+
+        fn reset(&self) {
+            self.0.lock().unwrap().1 = false;
+        }
+    }
+
+    impl Runner for Stoppable {
+        type Output = f32;
+
+        fn input_len(&self) -> usize {
+            1
+        }
+
+        fn run(&mut self, input: &[f32], _: usize) -> Result<Vec<f32>> {
+            if input.iter().all(|v| *v >= 20.0) {
+                let _ = self.started.send(());
+                let mut state = self.gate.0.lock().unwrap();
+                while !state.0 && !state.1 {
+                    state = self.gate.1.wait(state).unwrap();
+                }
+                if state.1 {
+                    self.runs.lock().unwrap().push((input.to_vec(), false));
+                    return Err(SeaError::Internal("stopped".into()));
+                }
+            }
+            self.runs.lock().unwrap().push((input.to_vec(), true));
+            Ok(input.to_vec())
+        }
+
+        fn interrupt(&self) -> Option<Arc<dyn Interrupt>> {
+            Some(self.gate.clone())
+        }
+    }
+
+    #[tokio::test]
+    async fn a_level_one_image_stops_a_lower_batch_once_and_the_stopped_images_run_again() {
+        let levels = Levels::new(2, 1, 25, &[]).unwrap();
+        let (started, busy) = std::sync::mpsc::channel();
+        let gate = Arc::new(Gate::default());
+        let runs = Arc::new(Mutex::new(Vec::new()));
+        let runner = Stoppable {
+            started,
+            gate: gate.clone(),
+            runs: runs.clone(),
+        };
+        let cfg = BatcherConfig {
+            max_batch_size: 4,
+            max_queue_delay: Duration::ZERO,
+            max_queue_size: 16,
+            levels,
+            preempt: true,
+        };
+        let metrics = ModelMetrics::detached();
+        let b = Batcher::start(vec![runner], cfg, metrics.clone()).unwrap();
+        let two = Priority::TOP.lower_by(1);
+        let running = || busy.recv_timeout(Duration::from_secs(10)).is_ok();
+        let bulk = submit_at(&b, 20.0, two).await;
+        assert!(
+            running(),
+            "level 2's batch computes, the only instance is busy"
+        );
+        let robot = submit(&b, 10.0).await;
+        // In a batch of its own: the image it stopped does not join it.
+        assert_eq!(robot.await.unwrap().unwrap().output, 10.0);
+        assert!(
+            running(),
+            "the stopped image runs again, after level 1's batch (and may not be stopped twice)"
+        );
+        let second = submit(&b, 11.0).await;
+        gate.0.lock().unwrap().0 = true;
+        gate.1.notify_all();
+        assert_eq!(bulk.await.unwrap().unwrap().output, 20.0);
+        assert_eq!(second.await.unwrap().unwrap().output, 11.0);
+        assert_eq!(
+            *runs.lock().unwrap(),
+            [
+                (vec![20.0], false),
+                (vec![10.0], true),
+                (vec![20.0], true),
+                (vec![11.0], true)
+            ]
+        );
+        assert_eq!(metrics.preempted_batches.get(), 1);
+        assert_eq!(metrics.inference_failures("error").get(), 0);
+        b.shutdown();
     }
 }

@@ -516,6 +516,7 @@ impl Engine {
             span: tracing::Span::current(),
             // Closed by the model thread when the job's batch starts.
             waiting: tracing::info_span!("queue"),
+            preempted: false,
         };
         let enqueued = job.enqueued;
         self.batcher.submit(job)?;

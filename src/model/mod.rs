@@ -14,6 +14,7 @@ pub mod session;
 pub mod text;
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use manifest::Manifest;
 use outputs::OutputSizes;
@@ -37,6 +38,21 @@ pub trait Runner: Send + 'static {
     fn rebuild(&mut self) -> Result<()> {
         Ok(())
     }
+    /// A handle that stops this runner's run in progress from another thread (the
+    /// batcher's preemption); `None`: its runs cannot be stopped. It stays valid across
+    /// [`Runner::rebuild`].
+    fn interrupt(&self) -> Option<Arc<dyn Interrupt>> {
+        None
+    }
+}
+
+/// Stops a [`Runner`]'s run in progress: the run returns an error soon after (ONNX
+/// Runtime checks between operators).
+pub trait Interrupt: Send + Sync {
+    /// Asks the run in progress, or the next one, to stop.
+    fn stop(&self);
+    /// Lets the next run go to its end.
+    fn reset(&self);
 }
 
 /// One valid (action, object) pair with its caption and unit-length text embedding.
@@ -68,7 +84,7 @@ pub struct ModelSpec {
     /// Whether the bundle ships `text.onnx` (free-text queries need it).
     pub has_text_encoder: bool,
     /// The bundle's example images (`manifest.samples`), read at load.
-    pub samples: std::sync::Arc<[samples::Sample]>,
+    pub samples: Arc<[samples::Sample]>,
 }
 
 /// How many sessions to open and with which threads.

@@ -2,14 +2,15 @@
 //! [`VisionSession`] is the [`Runner`] the batcher drives.
 
 use std::path::Path;
+use std::sync::Arc;
 
-use ort::session::Session;
+use ort::session::{RunOptions, Session};
 use ort::value::{TensorElementType, TensorRef, ValueType};
 
-use super::Runner;
 use super::manifest::{Dim, FileSpec};
 use super::outputs::{self, BatchOutput, ImageOutput};
 use super::runtime::Runtime;
+use super::{Interrupt, Runner};
 use crate::error::{Result, SeaError};
 
 /// Opens `dir/spec.path` on `runtime` and checks its inputs/outputs against the manifest's
@@ -89,6 +90,8 @@ type Reopen = Box<dyn FnMut() -> Result<Session> + Send>;
 pub struct VisionSession {
     session: Session,
     reopen: Reopen,
+    /// Every run's options: their terminate flag is the [`Interrupt`].
+    options: Arc<RunOptions>,
     /// Floats per image in the input tensor (3·H·W).
     input_len: usize,
     shape: [usize; 3],
@@ -103,6 +106,7 @@ impl VisionSession {
         Ok(VisionSession {
             session: reopen()?,
             reopen: Box::new(reopen),
+            options: Arc::new(RunOptions::new().map_err(SeaError::internal)?),
             input_len: shape.iter().product(),
             shape,
         })
@@ -115,7 +119,7 @@ impl VisionSession {
             TensorRef::from_array_view(([batch, c, h, w], input)).map_err(SeaError::internal)?;
         let out = self
             .session
-            .run(ort::inputs![outputs::IMAGE => tensor])
+            .run_with_options(ort::inputs![outputs::IMAGE => tensor], &*self.options)
             .map_err(SeaError::internal)?;
         let take = |name: &str| -> Result<Vec<f32>> {
             let (_, data) = out[name]
@@ -147,11 +151,27 @@ impl Runner for VisionSession {
         let mut fresh = VisionSession {
             session: (self.reopen)()?,
             reopen: Box::new(|| Err(SeaError::Internal("not reopened".into()))),
+            options: Arc::new(RunOptions::new().map_err(SeaError::internal)?),
             input_len: self.input_len,
             shape: self.shape,
         };
         fresh.run_batch(&vec![0.0; self.input_len], 1)?;
         self.session = fresh.session;
         Ok(())
+    }
+
+    fn interrupt(&self) -> Option<Arc<dyn Interrupt>> {
+        Some(self.options.clone())
+    }
+}
+
+/// ONNX Runtime's terminate flag (`OrtRunOptions`, checked between operators).
+impl Interrupt for RunOptions {
+    fn stop(&self) {
+        let _ = self.terminate();
+    }
+
+    fn reset(&self) {
+        let _ = self.unterminate();
     }
 }

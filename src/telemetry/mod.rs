@@ -50,6 +50,8 @@ pub struct Metrics {
     text_cache: IntCounterVec,
     /// `sea_text_encoded_total`: texts run through the text encoder.
     text_encoded: IntCounterVec,
+    /// `sea_preempted_batches_total`: batches of lower levels stopped for a level-1 image.
+    preempted_batches: IntCounterVec,
     /// `sea_text_encode_duration_seconds`: one run of the text encoder.
     text_encode_seconds: HistogramVec,
     /// `sea_inference_failures_total{kind}`: batches the model failed on (`error`: ONNX
@@ -284,6 +286,11 @@ impl Metrics {
             level_rejected,
             text_cache,
             inference_failures,
+            preempted_batches: counter(
+                "sea_preempted_batches_total",
+                "Batches of lower priority levels stopped for a level-1 image (their images ran again)",
+                MODEL,
+            ),
             text_encoded: counter(
                 "sea_text_encoded_total",
                 "Texts run through the text encoder",
@@ -326,6 +333,7 @@ impl Metrics {
             Box::new(m.text_cache.clone()),
             Box::new(m.inference_failures.clone()),
             Box::new(m.text_encoded.clone()),
+            Box::new(m.preempted_batches.clone()),
             Box::new(m.text_encode_seconds.clone()),
             Box::new(m.instances_up.clone()),
             Box::new(m.instance_rebuilds.clone()),
@@ -392,6 +400,7 @@ impl Metrics {
             batch_size: self.batch_size.with_label_values(&l),
             queue_depth: self.queue_depth.with_label_values(&l),
             text_encoded: self.text_encoded.with_label_values(&l),
+            preempted_batches: self.preempted_batches.with_label_values(&l),
             instances_up: self.instances_up.with_label_values(&l),
             instance_rebuilds: self.instance_rebuilds.clone(),
             text_encode_seconds: self.text_encode_seconds.with_label_values(&l),
@@ -424,6 +433,7 @@ impl Metrics {
         let _ = self.queue_depth.remove_label_values(&l);
         let _ = self.instances_up.remove_label_values(&l);
         let _ = self.text_encoded.remove_label_values(&l);
+        let _ = self.preempted_batches.remove_label_values(&l);
         for level in LEVELS {
             let _ = self
                 .level_depth
@@ -478,6 +488,7 @@ pub struct ModelMetrics {
     pub batch_size: Histogram,
     pub queue_depth: IntGauge,
     pub text_encoded: IntCounter,
+    pub preempted_batches: IntCounter,
     pub text_encode_seconds: Histogram,
     pub instances_up: IntGauge,
     instance_rebuilds: IntCounterVec,

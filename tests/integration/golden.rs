@@ -1,6 +1,7 @@
 //! Parity with `models/sea-tiny/golden` (outputs of the PyTorch model at export time):
 //! the model path from the golden preprocessed tensors, and the image path through the
-//! server's own decoding and resizing.
+//! server's own decoding and resizing; and a run of the vision session stops when asked
+//! (the batcher's preemption).
 
 use crate::common;
 
@@ -237,4 +238,24 @@ fn image_path_matches_golden() {
         );
         assert_maps_close(&map, &npy(&format!("{name}.heatmap_top1.npy")), beta, 0.05);
     }
+}
+
+#[test]
+fn a_stopped_run_fails_and_the_next_one_runs_to_its_end() {
+    let (_, mut sessions, _) = load();
+    let session = &mut sessions[0];
+    let interrupt = session
+        .interrupt()
+        .expect("an ONNX Runtime run can be stopped");
+    let input = npy("case0.input.npy");
+    interrupt.stop();
+    let stopped = session.run(&input, 1).expect_err("a stopped run fails");
+    assert!(stopped.to_string().contains("terminate"), "{stopped}");
+    interrupt.reset();
+    let out = session
+        .run(&input, 1)
+        .expect("the next run goes to its end");
+    assert_eq!(out.len(), 1);
+    let want = npy("case0.action_logits.npy");
+    assert!(common::max_abs_diff(&out[0].action_logits, &want) <= 1e-4);
 }
