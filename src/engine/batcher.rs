@@ -10,10 +10,11 @@
 //! their deadline are answered with `DeadlineExceeded`, and stream frames past their
 //! [`Freshness`] with `Stale` or `Superseded`.
 //!
-//! A level-1 image queued while every instance computes may stop a batch that holds only
-//! lower levels ([`BatcherConfig::preempt`]): the batch's images go back to the front of
-//! their lanes and are computed after the level-1 image's batch; the stopped batch's work
-//! is lost.
+//! A level-1 image queued while every instance computes (none forms a batch) may stop the
+//! newest batch that holds only lower levels ([`BatcherConfig::preempt`]): its images go
+//! back to the front of their lanes, never share a batch with a level-1 image, and their
+//! next batch is not stopped; the stopped batch's work is lost. Those images hold no queue
+//! place any more, and the bound leaves them out.
 //!
 //! Admission happens before any work: a request takes a queue [`Slot`] before its image is
 //! decoded and gives it back when its job leaves the queue for a batch. So the queue bound
@@ -117,10 +118,9 @@ pub struct BatcherConfig {
     pub max_queue_size: usize,
     /// The priority levels and each one's queue policy.
     pub levels: Levels,
-    /// Stop a batch of lower levels computing when a level-1 image is queued and no
-    /// instance is free; its images go back to the front of their lanes (they do not join
-    /// a batch holding a level-1 image), and the batch that next holds one of them is not
-    /// stopped (so lower levels still progress).
+    /// Stop a batch of lower levels computing when a level-1 image is queued and every
+    /// instance computes (module docs), so lower levels still progress: a batch holding
+    /// an image stopped once runs to its end.
     pub preempt: bool,
 }
 
@@ -136,6 +136,9 @@ struct Instances {
     changed: Mutex<Option<Arc<tokio::sync::Notify>>>,
 }
 
+/// The `sea_inference_failures_total` kind of an error the runner returned.
+const RETURNED_ERROR: &str = "error";
+
 /// Tries of a rebuild after a failed batch, with the wait before each.
 const REBUILD_WAITS: [Duration; 3] = [
     Duration::ZERO,
@@ -148,7 +151,18 @@ struct Lanes<O> {
     lanes: Vec<VecDeque<Job<O>>>,
     /// Each level's largest batch ([`Levels::max_batch`]).
     caps: Vec<usize>,
+    /// Jobs put back by a stopped batch (they hold no place: the queue bound leaves them
+    /// out).
+    requeued: usize,
     closed: bool,
+}
+
+/// What a forming batch holds, as far as who may join it goes: level-1 images and the
+/// images their preemption stopped never share a batch.
+#[derive(Default, Clone, Copy)]
+struct Holds {
+    top: bool,
+    preempted: bool,
 }
 
 impl<O> Lanes<O> {
@@ -156,20 +170,39 @@ impl<O> Lanes<O> {
         self.lanes.iter().map(VecDeque::len).sum()
     }
 
+    /// Jobs that hold a place (the bound `max_queue_size` is on these).
+    fn placed(&self) -> usize {
+        self.len() - self.requeued
+    }
+
     /// The oldest job of the highest non-empty lane.
     fn pop(&mut self) -> Option<Job<O>> {
-        self.lanes.iter_mut().find_map(VecDeque::pop_front)
+        let job = self.lanes.iter_mut().find_map(VecDeque::pop_front)?;
+        Some(self.taken(job))
     }
 
     /// The oldest job of the highest non-empty lane whose level may join a batch of `len`
-    /// (`with_top`: holding a level-1 image, which the images it stopped do not join).
-    fn pop_joining(&mut self, len: usize, with_top: bool) -> Option<Job<O>> {
-        self.lanes
+    /// that holds `holds`.
+    fn pop_joining(&mut self, len: usize, holds: Holds) -> Option<Job<O>> {
+        let job = self
+            .lanes
             .iter_mut()
             .zip(&self.caps)
-            .filter(|(_, cap)| len < **cap)
-            .filter(|(lane, _)| !(with_top && lane.front().is_some_and(|j| j.preempted)))
-            .find_map(|(lane, _)| lane.pop_front())
+            .enumerate()
+            .filter(|(_, (_, cap))| len < **cap)
+            .filter(|(i, (lane, _))| match lane.front() {
+                Some(j) if j.preempted => !holds.top,
+                _ => !(holds.preempted && *i == Priority::TOP.index()),
+            })
+            .find_map(|(_, (lane, _))| lane.pop_front())?;
+        Some(self.taken(job))
+    }
+
+    fn taken(&mut self, job: Job<O>) -> Job<O> {
+        if job.preempted {
+            self.requeued -= 1;
+        }
+        job
     }
 }
 
@@ -182,6 +215,8 @@ struct Queue<O> {
     forming: Mutex<()>,
     /// Instances forming or waiting to form a batch (not computing).
     idle: AtomicUsize,
+    /// Instances whose batch was asked to stop and that have not gone back to the queue.
+    stopping: AtomicUsize,
     /// Each instance's batch in progress.
     computing: Vec<Arc<Computing>>,
 }
@@ -189,6 +224,25 @@ struct Queue<O> {
 impl<O> Queue<O> {
     fn lock(&self) -> MutexGuard<'_, Lanes<O>> {
         self.lanes.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// No instance forms a batch or is about to: a level-1 image queued now would wait
+    /// for a batch computing.
+    fn all_busy(&self) -> bool {
+        self.idle.load(Ordering::SeqCst) + self.stopping.load(Ordering::SeqCst) == 0
+    }
+
+    /// Stops the batch of lower levels that started last (the least work lost), if one
+    /// computing may be stopped.
+    fn preempt_newest(&self) {
+        let newest = self
+            .computing
+            .iter()
+            .filter_map(|c| Some((c.lock().stoppable()?, c)))
+            .max_by_key(|(started, _)| *started);
+        if let Some((_, c)) = newest {
+            c.preempt(&self.stopping);
+        }
     }
 }
 
@@ -201,10 +255,17 @@ struct Computing {
 
 #[derive(Default)]
 struct RunState {
-    /// A batch that may be stopped is computing.
-    preemptible: bool,
+    /// When a batch that may be stopped started computing (`None`: none is computing).
+    preemptible: Option<Instant>,
     /// It was asked to stop.
     stopped: bool,
+}
+
+impl RunState {
+    /// When the batch computing started, if it may be stopped and has not been.
+    fn stoppable(&self) -> Option<Instant> {
+        self.preemptible.filter(|_| !self.stopped)
+    }
 }
 
 impl Computing {
@@ -212,18 +273,17 @@ impl Computing {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Stops the batch computing now if it may be stopped; true if it was asked to.
-    fn preempt(&self) -> bool {
+    /// Stops the batch computing now if it may be stopped (counted in `stopping` until
+    /// its instance goes back to the queue).
+    fn preempt(&self, stopping: &AtomicUsize) {
         let mut state = self.lock();
-        let Some(interrupt) = &self.interrupt else {
-            return false;
-        };
-        if !state.preemptible || state.stopped {
-            return false;
+        if let Some(interrupt) = &self.interrupt
+            && state.stoppable().is_some()
+        {
+            state.stopped = true;
+            stopping.fetch_add(1, Ordering::SeqCst);
+            interrupt.stop();
         }
-        state.stopped = true;
-        interrupt.stop();
-        true
     }
 }
 
@@ -280,11 +340,13 @@ impl<R: Runner> Batcher<R> {
                     .all()
                     .map(|p| cfg.levels.max_batch(p, cfg.max_batch_size))
                     .collect(),
+                requeued: 0,
                 closed: false,
             }),
             queued: Condvar::new(),
             forming: Mutex::new(()),
             idle: AtomicUsize::new(0),
+            stopping: AtomicUsize::new(0),
             computing: runners
                 .iter()
                 .map(|r| {
@@ -314,6 +376,7 @@ impl<R: Runner> Batcher<R> {
             let worker = Worker {
                 index: i,
                 computing: queue.computing[i].clone(),
+                was_stopped: false,
                 queue: queue.clone(),
                 instances: instances.clone(),
                 metrics: metrics.clone(),
@@ -422,7 +485,7 @@ impl<R: Runner> Batcher<R> {
         if lanes.closed {
             return Err(SeaError::NotReady("the model is shutting down".into()));
         }
-        if lanes.len() >= self.max_queue_size || p.index() >= lanes.lanes.len() {
+        if lanes.placed() >= self.max_queue_size || p.index() >= lanes.lanes.len() {
             // Only reachable with a job submitted without a slot.
             return Err(self.overloaded());
         }
@@ -433,10 +496,10 @@ impl<R: Runner> Batcher<R> {
             .set(lanes.lanes[p.index()].len() as i64);
         drop(lanes);
         self.queue.queued.notify_one();
-        if p == Priority::TOP && self.preempt && self.queue.idle.load(Ordering::SeqCst) == 0 {
-            // Every instance computes: stop one batch of lower levels, if one is computing.
-            // (An instance about to start one sees this job queued: `Worker::execute`.)
-            let _ = self.queue.computing.iter().any(|c| c.preempt());
+        if p == Priority::TOP && self.preempt && self.queue.all_busy() {
+            // Stop a batch of lower levels, if one is computing. (An instance about to start
+            // one sees this job queued: `Worker::start_computing`.)
+            self.queue.preempt_newest();
         }
         Ok(())
     }
@@ -469,6 +532,9 @@ struct Worker<R: Runner> {
     index: usize,
     /// Its batch in progress (shared with [`Batcher::submit`], which may stop it).
     computing: Arc<Computing>,
+    /// Its last batch was asked to stop (it counts in `Queue::stopping` until it is back
+    /// at the queue).
+    was_stopped: bool,
     queue: Arc<Queue<R::Output>>,
     instances: Arc<Instances>,
     metrics: ModelMetrics,
@@ -481,6 +547,9 @@ impl<R: Runner> Worker<R> {
         let mut buffer = Vec::new();
         loop {
             self.queue.idle.fetch_add(1, Ordering::SeqCst);
+            if std::mem::take(&mut self.was_stopped) {
+                self.queue.stopping.fetch_sub(1, Ordering::SeqCst);
+            }
             let next = self.next_batch();
             self.queue.idle.fetch_sub(1, Ordering::SeqCst);
             let Some(batch) = next else { return };
@@ -563,15 +632,16 @@ impl<R: Runner> Worker<R> {
         let mut close_at: Option<Instant> = None;
         // The smallest cap of the levels in the batch: none of its images is in a larger one.
         let mut limit = self.cfg.max_batch_size;
-        let mut with_top = false;
+        let mut holds = Holds::default();
         while batch.len() < limit {
-            if let Some(mut job) = lanes.pop_joining(batch.len(), with_top) {
+            if let Some(mut job) = lanes.pop_joining(batch.len(), holds) {
                 job.slot = None; // out of the queue: its place is free
                 self.metrics
                     .level_depth(job.priority.label())
                     .set(lanes.lanes[job.priority.index()].len() as i64);
                 if let Some(job) = self.admit(job) {
-                    with_top |= job.priority == Priority::TOP;
+                    holds.top |= job.priority == Priority::TOP;
+                    holds.preempted |= job.preempted;
                     close_at.get_or_insert(job.enqueued + self.cfg.max_queue_delay);
                     limit = limit.min(lanes.caps[job.priority.index()]);
                     batch.push(job);
@@ -634,26 +704,31 @@ impl<R: Runner> Worker<R> {
     }
 
     /// Marks the batch about to run as one that may be stopped, or not. A level-1 image
-    /// already queued stops it at once: [`Batcher::submit`] may have looked at this
-    /// instance before it was marked.
+    /// already queued that no other instance will take stops it at once: [`Batcher::submit`]
+    /// may have looked at this instance before it was marked.
     fn start_computing(&self, preemptible: bool) {
         let mut state = self.computing.lock();
         if let Some(interrupt) = &self.computing.interrupt {
             interrupt.reset();
         }
         *state = RunState {
-            preemptible,
+            preemptible: preemptible.then(Instant::now),
             stopped: false,
         };
         drop(state);
-        if preemptible && !self.queue.lock().lanes[Priority::TOP.index()].is_empty() {
-            self.computing.preempt();
+        if preemptible
+            && self.queue.all_busy()
+            && !self.queue.lock().lanes[Priority::TOP.index()].is_empty()
+        {
+            self.computing.preempt(&self.queue.stopping);
         }
     }
 
     /// The batch is over; true when it was asked to stop.
-    fn stop_computing(&self) -> bool {
-        std::mem::take(&mut *self.computing.lock()).stopped
+    fn stop_computing(&mut self) -> bool {
+        let stopped = std::mem::take(&mut *self.computing.lock()).stopped;
+        self.was_stopped |= stopped;
+        stopped
     }
 
     /// Puts a stopped batch's images back at the front of their lanes, in their order,
@@ -671,6 +746,7 @@ impl<R: Runner> Worker<R> {
             job.waiting = tracing::info_span!(parent: &job.span, "queue");
             let p = job.priority;
             lanes.lanes[p.index()].push_front(job);
+            lanes.requeued += 1;
             self.metrics
                 .level_depth(p.label())
                 .set(lanes.lanes[p.index()].len() as i64);
@@ -699,7 +775,7 @@ impl<R: Runner> Worker<R> {
                     outputs.len()
                 ),
             )),
-            Ok(Err(e)) => Err(("error", e.to_string())),
+            Ok(Err(e)) => Err((RETURNED_ERROR, e.to_string())),
             Err(panic) => {
                 let cause = panic
                     .downcast_ref::<&str>()
@@ -726,6 +802,7 @@ impl<R: Runner> Worker<R> {
             batch_size = n,
             instance = self.index,
             inference_ms = tracing::field::Empty,
+            preempted = tracing::field::Empty,
         );
         for job in &mut batch {
             traces::link(&span, &job.span);
@@ -744,11 +821,13 @@ impl<R: Runner> Worker<R> {
         let started = Instant::now();
         let result = self.run_batch(buffer, n);
         let compute = started.elapsed();
-        if self.stop_computing() && result.is_err() {
+        span.record("inference_ms", compute.as_secs_f64() * 1e3);
+        // A stopped run returns the runner's error (a panic is a failure all the same).
+        if self.stop_computing() && matches!(result, Err((RETURNED_ERROR, _))) {
+            span.record("preempted", true);
             self.requeue(batch);
             return Ok(());
         }
-        span.record("inference_ms", compute.as_secs_f64() * 1e3);
         self.metrics
             .inference_seconds
             .observe(compute.as_secs_f64());
@@ -1152,12 +1231,15 @@ mod tests {
         h.batcher.shutdown();
     }
 
+    /// Each run's values and whether it completed.
+    type Runs = Arc<Mutex<Vec<(Vec<f32>, bool)>>>;
+
     /// Values of 20 and above block until the gate opens or the run is stopped; each run
-    /// is recorded with whether it completed.
+    /// is recorded.
     struct Stoppable {
         started: std::sync::mpsc::Sender<()>,
         gate: Arc<Gate>,
-        runs: Arc<Mutex<Vec<(Vec<f32>, bool)>>>,
+        runs: Runs,
     }
 
     /// (open, stopped)

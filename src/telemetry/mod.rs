@@ -288,7 +288,7 @@ impl Metrics {
             inference_failures,
             preempted_batches: counter(
                 "sea_preempted_batches_total",
-                "Batches of lower priority levels stopped for a level-1 image (their images ran again)",
+                "Batches of lower priority levels stopped for a level-1 image (their images were queued again)",
                 MODEL,
             ),
             text_encoded: counter(

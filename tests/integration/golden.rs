@@ -1,7 +1,7 @@
 //! Parity with `models/sea-tiny/golden` (outputs of the PyTorch model at export time):
 //! the model path from the golden preprocessed tensors, and the image path through the
-//! server's own decoding and resizing; and a run of the vision session stops when asked
-//! (the batcher's preemption).
+//! server's own decoding and resizing; and a vision session's run asked to stop (the
+//! batcher's preemption) fails, the next one does not.
 
 use crate::common;
 

@@ -116,8 +116,8 @@ async fn a_flood_at_level_two_never_takes_the_places_held_for_level_one() {
     assert_eq!(rejected(1), 0.0);
     assert_eq!(computed(&text, 1), 20.0);
     assert_eq!(computed(&text, 2) as usize, ok);
-    // Level 2's batches that level 1 stopped (`--preempt`, on by default) ran again: none
-    // failed, and each of their images was answered once.
+    // Level 2's batches that level 1 stopped (`--preempt`, on by default) are not failures
+    // (and their images, queued again, are among those computed once each, above).
     let preempted = common::metric(&text, "sea_preempted_batches_total");
     assert_eq!(
         common::metric(&text, "sea_inference_failures_total"),
