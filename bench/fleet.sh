@@ -17,6 +17,7 @@
 #   bulk-b1-nice0   bulk-b1 with --lower-priority-nice 0
 #   bulk-b1-nice19-nopreempt  bulk-b1-nice19 with --preempt false
 #   *-nospin     alone, levels, levels-nice0 and bulk-b1-nice19 with --ort-spinning false
+#                (and levels-nospin-nopreempt: levels-nospin with --preempt false)
 #   flood-only, flood-only-nice0  the flood alone, no stream (what levels cost a bulk job)
 #   levels-b1    levels, batches of one and level 2 holding one queue place, waiting
 #                (--max-batch-size 1 --queue-policy 2:max_queue_size=1,when_full=wait)
@@ -101,6 +102,7 @@ for round in $(seq "$ROUNDS"); do
   run_case "$round" flood-only-nice0 2 --lower-priority-nice 0
   run_case "$round" alone-nospin none --ort-spinning false
   run_case "$round" levels-nospin 2 --ort-spinning false
+  run_case "$round" levels-nospin-nopreempt 2 --ort-spinning false --preempt false
   run_case "$round" levels-nice0-nospin 2 --ort-spinning false --lower-priority-nice 0
   run_case "$round" bulk-b1-nice19-nospin 2 --ort-spinning false --queue-policy 2:max_batch_size=1 --lower-priority-nice 19
   run_case "$round" levels-b1 2 --max-batch-size 1 --queue-policy 2:max_queue_size=1,when_full=wait
