@@ -556,6 +556,9 @@ impl<R: Runner> Worker<R> {
             if self.execute(batch, &mut buffer).is_err() && !self.rebuild() {
                 // Out of service; the other instances take the queue. The last one closes
                 // it and answers what is queued, so no request waits for a model forever.
+                if std::mem::take(&mut self.was_stopped) {
+                    self.queue.stopping.fetch_sub(1, Ordering::SeqCst);
+                }
                 if self.instances.out_of_service.load(Ordering::SeqCst) >= self.instances.total {
                     let mut lanes = self.queue.lock();
                     lanes.closed = true;
