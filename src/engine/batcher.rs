@@ -136,8 +136,22 @@ struct Instances {
     changed: Mutex<Option<Arc<tokio::sync::Notify>>>,
 }
 
-/// The `sea_inference_failures_total` kind of an error the runner returned.
-const RETURNED_ERROR: &str = "error";
+/// How a batch failed, by its `sea_inference_failures_total` kind.
+enum Failure {
+    /// The runner returned an error (what a stopped run returns) or the wrong outputs.
+    Error(String),
+    /// The runner panicked (contained).
+    Panic(String),
+}
+
+impl Failure {
+    fn kind(&self) -> &'static str {
+        match self {
+            Failure::Error(_) => "error",
+            Failure::Panic(_) => "panic",
+        }
+    }
+}
 
 /// Tries of a rebuild after a failed batch, with the wait before each.
 const REBUILD_WAITS: [Duration; 3] = [
@@ -760,32 +774,28 @@ impl<R: Runner> Worker<R> {
     }
 
     /// Runs one batch; a failure, or a panic of the runner (contained here, so the instance
-    /// and its thread go on with the next batch), is the `sea_inference_failures_total`
-    /// kind and the cause.
+    /// and its thread go on with the next batch), is a [`Failure`].
     fn run_batch(
         &mut self,
         buffer: &[f32],
         n: usize,
-    ) -> std::result::Result<Vec<R::Output>, (&'static str, String)> {
+    ) -> std::result::Result<Vec<R::Output>, Failure> {
         let runner = &mut self.runner;
         let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| runner.run(buffer, n)));
         match ran {
             Ok(Ok(outputs)) if outputs.len() == n => Ok(outputs),
-            Ok(Ok(outputs)) => Err((
-                "error",
-                format!(
-                    "the model returned {} outputs for a batch of {n}",
-                    outputs.len()
-                ),
-            )),
-            Ok(Err(e)) => Err((RETURNED_ERROR, e.to_string())),
+            Ok(Ok(outputs)) => Err(Failure::Error(format!(
+                "the model returned {} outputs for a batch of {n}",
+                outputs.len()
+            ))),
+            Ok(Err(e)) => Err(Failure::Error(e.to_string())),
             Err(panic) => {
                 let cause = panic
                     .downcast_ref::<&str>()
                     .map(|s| s.to_string())
                     .or_else(|| panic.downcast_ref::<String>().cloned())
                     .unwrap_or_else(|| "unknown cause".into());
-                Err(("panic", format!("the model panicked: {cause}")))
+                Err(Failure::Panic(format!("the model panicked: {cause}")))
             }
         }
     }
@@ -826,7 +836,7 @@ impl<R: Runner> Worker<R> {
         let compute = started.elapsed();
         span.record("inference_ms", compute.as_secs_f64() * 1e3);
         // A stopped run returns the runner's error (a panic is a failure all the same).
-        if self.stop_computing() && matches!(result, Err((RETURNED_ERROR, _))) {
+        if self.stop_computing() && matches!(result, Err(Failure::Error(_))) {
             span.record("preempted", true);
             self.requeue(batch);
             return Ok(());
@@ -855,8 +865,9 @@ impl<R: Runner> Worker<R> {
                 }
                 Ok(())
             }
-            Err((kind, cause)) => {
-                self.metrics.inference_failures(kind).inc();
+            Err(failure) => {
+                self.metrics.inference_failures(failure.kind()).inc();
+                let (Failure::Error(cause) | Failure::Panic(cause)) = failure;
                 let e = SeaError::InferenceFailed(cause);
                 tracing::error!(error = %e, batch = n, instance = self.index, "inference failed");
                 for job in batch {
