@@ -8,6 +8,9 @@
 #   levels       stream at level 1 + flood at level 2 (two levels, the default: level 2's
 #                decodes and maps at nice 10, level 1's frames stop level 2's batch computing)
 #   levels-nopreempt  the same with --preempt false (a frame waits for that batch)
+#   lower-instance    levels with --lower-priority-instance (level 2 on an instance of its
+#                own whose ONNX Runtime threads run at nice 10; nothing is preempted)
+#   lower-instance-nice19  the same with --lower-priority-nice 19
 #   levels-nice0 the same with --lower-priority-nice 0 (every level's CPU work at the
 #                process's priority)
 #   one-level    the same with --priority-levels 1 (everything shares one queue)
@@ -18,7 +21,8 @@
 #   bulk-b1-nice19-nopreempt  bulk-b1-nice19 with --preempt false
 #   *-nospin     alone, levels, levels-nice0 and bulk-b1-nice19 with --ort-spinning false
 #                (and levels-nospin-nopreempt: levels-nospin with --preempt false)
-#   flood-only, flood-only-nice0  the flood alone, no stream (what levels cost a bulk job)
+#   flood-only, flood-only-nice0, flood-only-lower-instance  the flood alone, no stream
+#                (what levels, or a lower-levels instance, cost a bulk job)
 #   levels-b1    levels, batches of one and level 2 holding one queue place, waiting
 #                (--max-batch-size 1 --queue-policy 2:max_queue_size=1,when_full=wait)
 #   alone+rec    the stream alone with --record (sample 1.0)
@@ -91,6 +95,8 @@ for round in $(seq "$ROUNDS"); do
   run_case "$round" alone none
   run_case "$round" levels 2
   run_case "$round" levels-nopreempt 2 --preempt false
+  run_case "$round" lower-instance 2 --lower-priority-instance true
+  run_case "$round" lower-instance-nice19 2 --lower-priority-instance true --lower-priority-nice 19
   run_case "$round" levels-nice0 2 --lower-priority-nice 0
   run_case "$round" one-level 0 --priority-levels 1
   run_case "$round" bulk-b1 2 --queue-policy 2:max_batch_size=1
@@ -100,6 +106,7 @@ for round in $(seq "$ROUNDS"); do
   run_case "$round" bulk-b1-nice19-nopreempt 2 --queue-policy 2:max_batch_size=1 --lower-priority-nice 19 --preempt false
   run_case "$round" flood-only 2
   run_case "$round" flood-only-nice0 2 --lower-priority-nice 0
+  run_case "$round" flood-only-lower-instance 2 --lower-priority-instance true
   run_case "$round" alone-nospin none --ort-spinning false
   run_case "$round" levels-nospin 2 --ort-spinning false
   run_case "$round" levels-nospin-nopreempt 2 --ort-spinning false --preempt false

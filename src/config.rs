@@ -163,6 +163,13 @@ pub struct ModelArgs {
     /// for a bulk job's batch.
     #[arg(long, env = "SEA_PREEMPT", default_value_t = true, action = clap::ArgAction::Set)]
     pub preempt: bool,
+    /// One more instance of each model with two or more levels, for the levels below 1
+    /// only, whose thread and ONNX Runtime threads run at `--lower-priority-nice`; the other
+    /// instances then take level 1 only (each side takes the other's levels while none of
+    /// its own is up), so a bulk job's inference yields the cores to a robot's frames.
+    /// Costs one more session's memory per model; nothing is preempted then.
+    #[arg(long, env = "SEA_LOWER_PRIORITY_INSTANCE", default_value_t = false, action = clap::ArgAction::Set)]
+    pub lower_priority_instance: bool,
 }
 
 /// Log output format.
@@ -486,6 +493,9 @@ impl ModelArgs {
                 intra_threads: self.resolved_intra_threads(),
                 vision_file: self.vision_file.clone(),
                 warmup_runs: self.warmup_runs.max(1),
+                lower_instance: self
+                    .lower_priority_instance
+                    .then_some(self.lower_priority_nice),
             },
             engine: EngineConfig {
                 limits: ImageLimits {

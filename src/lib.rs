@@ -30,6 +30,7 @@ pub mod replay;
 pub mod repository;
 pub mod server;
 pub mod telemetry;
+pub mod thread_priority;
 pub mod ui;
 
 pub use error::{Result, SeaError};

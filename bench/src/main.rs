@@ -133,6 +133,7 @@ fn ceiling(args: CeilingArgs) -> anyhow::Result<()> {
         intra_threads: threads,
         vision_file,
         warmup_runs: 3,
+        lower_instance: None,
     };
     let model::Loaded {
         spec, mut sessions, ..

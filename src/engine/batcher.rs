@@ -16,6 +16,14 @@
 //! next batch is not stopped; the stopped batch's work is lost. Those images hold no queue
 //! place any more, and the bound leaves them out.
 //!
+//! With a lower-levels instance ([`Batcher::start_with_lower`]) level 1 never waits for a
+//! lower batch: that instance takes only levels below 1, on a thread at a lower OS priority
+//! (its ONNX Runtime threads too, `model::LoadOptions::lower_instance`), and the others take
+//! level 1 only; so while a robot's frame computes, a bulk batch beside it yields the cores
+//! instead of taking turns with it. Each side takes the other's levels only while no
+//! instance of that side is up, so a failed instance never strands a level. Nothing is
+//! preempted then.
+//!
 //! Admission happens before any work: a request takes a queue [`Slot`] before its image is
 //! decoded and gives it back when its job leaves the queue for a batch. So the queue bound
 //! covers images being preprocessed too, and a request shed under overload costs almost
@@ -25,7 +33,7 @@
 //! refused.
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -37,6 +45,7 @@ use super::priority::{Levels, Priority, WhenFull};
 use crate::error::{Result, SeaError};
 use crate::model::{Interrupt, Runner};
 use crate::telemetry::{ModelMetrics, traces};
+use crate::thread_priority;
 
 /// What a request gets back from the batcher: the runner's output for its image, and how
 /// the batch went.
@@ -130,10 +139,41 @@ pub struct BatcherConfig {
 struct Instances {
     total: usize,
     up: AtomicUsize,
+    /// The lower-levels instance is up (false when there is none).
+    lower_up: AtomicBool,
     out_of_service: AtomicUsize,
     down_because: Mutex<Option<String>>,
     /// Signalled when an instance goes down or comes back.
     changed: Mutex<Option<Arc<tokio::sync::Notify>>>,
+}
+
+/// Which levels an instance takes (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    /// Every level, highest first: there is no lower-levels instance.
+    All,
+    /// Level 1; lower levels only while the lower-levels instance is down.
+    Top,
+    /// Levels below 1, on a thread at a lower OS priority; level 1 only while no other
+    /// instance is up.
+    Lower,
+}
+
+/// The levels an instance takes now.
+#[derive(Debug, Clone, Copy)]
+struct Takes {
+    top: bool,
+    lower: bool,
+}
+
+impl Takes {
+    fn lane(self, index: usize) -> bool {
+        if index == Priority::TOP.index() {
+            self.top
+        } else {
+            self.lower
+        }
+    }
 }
 
 /// How a batch failed, by its `sea_inference_failures_total` kind.
@@ -184,6 +224,15 @@ impl<O> Lanes<O> {
         self.lanes.iter().map(VecDeque::len).sum()
     }
 
+    /// Jobs queued in the lanes `takes` takes.
+    fn len_taken(&self, takes: Takes) -> usize {
+        let lanes = self.lanes.iter().enumerate();
+        lanes
+            .filter(|(i, _)| takes.lane(*i))
+            .map(|(_, l)| l.len())
+            .sum()
+    }
+
     /// Jobs that hold a place (the bound `max_queue_size` is on these).
     fn placed(&self) -> usize {
         self.len() - self.requeued
@@ -195,15 +244,15 @@ impl<O> Lanes<O> {
         Some(self.taken(job))
     }
 
-    /// The oldest job of the highest non-empty lane whose level may join a batch of `len`
-    /// that holds `holds`.
-    fn pop_joining(&mut self, len: usize, holds: Holds) -> Option<Job<O>> {
+    /// The oldest job of the highest non-empty lane taken by `takes` whose level may join
+    /// a batch of `len` that holds `holds`.
+    fn pop_joining(&mut self, len: usize, holds: Holds, takes: Takes) -> Option<Job<O>> {
         let job = self
             .lanes
             .iter_mut()
             .zip(&self.caps)
             .enumerate()
-            .filter(|(_, (_, cap))| len < **cap)
+            .filter(|(i, (_, cap))| takes.lane(*i) && len < **cap)
             .filter(|(i, (lane, _))| match lane.front() {
                 Some(j) if j.preempted => !holds.top,
                 _ => !(holds.preempted && *i == Priority::TOP.index()),
@@ -225,8 +274,9 @@ struct Queue<O> {
     lanes: Mutex<Lanes<O>>,
     /// Signalled when a job is queued or the queue closes.
     queued: Condvar,
-    /// Held by the thread forming a batch.
-    forming: Mutex<()>,
+    /// Held by the thread forming a batch: one for the lower-levels instance, one for the
+    /// others (they take different lanes).
+    forming: [Mutex<()>; 2],
     /// Instances forming or waiting to form a batch (not computing).
     idle: AtomicUsize,
     /// Instances whose batch was asked to stop and that have not gone back to the queue.
@@ -346,6 +396,31 @@ impl<R: Runner> Batcher<R> {
     /// Starts one thread per runner (model instance), and returns once each one runs (with
     /// its name set, so a ready server's model threads can be seen and counted).
     pub fn start(runners: Vec<R>, cfg: BatcherConfig, metrics: ModelMetrics) -> Result<Self> {
+        Self::start_with_lower(runners, None, cfg, metrics)
+    }
+
+    /// As [`Batcher::start`], with `lower` = (runner, nice): a lower-levels instance (module
+    /// docs) whose thread adds `nice` to its OS priority first. Its runner should have been
+    /// made on such a thread too, so that threads it started share that priority.
+    pub fn start_with_lower(
+        runners: Vec<R>,
+        lower: Option<(R, u8)>,
+        mut cfg: BatcherConfig,
+        metrics: ModelMetrics,
+    ) -> Result<Self> {
+        // Level 1 never waits for a lower batch then: there is nothing to stop.
+        cfg.preempt &= lower.is_none();
+        let regular = if lower.is_some() {
+            Role::Top
+        } else {
+            Role::All
+        };
+        let has_lower = lower.is_some();
+        let runners: Vec<(R, Role, Option<u8>)> = runners
+            .into_iter()
+            .map(|r| (r, regular, None))
+            .chain(lower.map(|(r, nice)| (r, Role::Lower, Some(nice))))
+            .collect();
         let queue = Arc::new(Queue {
             lanes: Mutex::new(Lanes {
                 lanes: cfg.levels.all().map(|_| VecDeque::new()).collect(),
@@ -358,12 +433,12 @@ impl<R: Runner> Batcher<R> {
                 closed: false,
             }),
             queued: Condvar::new(),
-            forming: Mutex::new(()),
+            forming: Default::default(),
             idle: AtomicUsize::new(0),
             stopping: AtomicUsize::new(0),
             computing: runners
                 .iter()
-                .map(|r| {
+                .map(|(r, ..)| {
                     Arc::new(Computing {
                         interrupt: r.interrupt(),
                         state: Mutex::default(),
@@ -375,6 +450,7 @@ impl<R: Runner> Batcher<R> {
         let instances = Arc::new(Instances {
             total: runners.len(),
             up: AtomicUsize::new(runners.len()),
+            lower_up: AtomicBool::new(has_lower),
             ..Default::default()
         });
         metrics.instances_up.set(runners.len() as i64);
@@ -386,9 +462,10 @@ impl<R: Runner> Batcher<R> {
             queue.queued.notify_all();
             e
         };
-        for (i, runner) in runners.into_iter().enumerate() {
+        for (i, (runner, role, nice)) in runners.into_iter().enumerate() {
             let worker = Worker {
                 index: i,
+                role,
                 computing: queue.computing[i].clone(),
                 was_stopped: false,
                 queue: queue.clone(),
@@ -398,9 +475,16 @@ impl<R: Runner> Batcher<R> {
                 runner,
             };
             let running = running.clone();
+            let name = match role {
+                Role::Lower => "sea-model-lower".to_string(),
+                _ => format!("sea-model-{i}"),
+            };
             let thread = std::thread::Builder::new()
-                .name(format!("sea-model-{i}"))
+                .name(name)
                 .spawn(move || {
+                    if let Some(nice) = nice {
+                        thread_priority::lower_this_thread(nice.into());
+                    }
                     let _ = running.send(());
                     worker.run()
                 })
@@ -509,7 +593,9 @@ impl<R: Runner> Batcher<R> {
             .level_depth(p.label())
             .set(lanes.lanes[p.index()].len() as i64);
         drop(lanes);
-        self.queue.queued.notify_one();
+        // Every waiting instance: a lower-levels instance and the others take different
+        // lanes (and only the one forming a batch on each side waits here).
+        self.queue.queued.notify_all();
         if p == Priority::TOP && self.preempt && self.queue.all_busy() {
             // Stop a batch of lower levels, if one is computing. (An instance about to start
             // one sees this job queued: `Worker::start_computing`.)
@@ -544,6 +630,7 @@ impl<R: Runner> Drop for Batcher<R> {
 struct Worker<R: Runner> {
     /// The model instance this thread drives.
     index: usize,
+    role: Role,
     /// Its batch in progress (shared with [`Batcher::submit`], which may stop it).
     computing: Arc<Computing>,
     /// Its last batch was asked to stop (it counts in `Queue::stopping` until it is back
@@ -627,6 +714,13 @@ impl<R: Runner> Worker<R> {
         } else {
             self.instances.up.fetch_sub(1, Ordering::SeqCst) - 1
         };
+        if self.role == Role::Lower {
+            self.instances.lower_up.store(up, Ordering::SeqCst);
+        }
+        // What the other side takes changed: wake it (under the lock, so that a thread
+        // about to wait has either seen the change or waits already).
+        drop(self.queue.lock());
+        self.queue.queued.notify_all();
         self.metrics.instances_up.set(n as i64);
         let changed = self
             .instances
@@ -638,12 +732,34 @@ impl<R: Runner> Worker<R> {
         }
     }
 
+    /// The levels this instance takes now (module docs).
+    fn takes(&self) -> Takes {
+        let lower_up = self.instances.lower_up.load(Ordering::SeqCst);
+        match self.role {
+            Role::All => Takes {
+                top: true,
+                lower: true,
+            },
+            Role::Top => Takes {
+                top: true,
+                lower: !lower_up,
+            },
+            Role::Lower => Takes {
+                top: self.instances.up.load(Ordering::SeqCst) <= usize::from(lower_up),
+                lower: true,
+            },
+        }
+    }
+
     /// Blocks for a first job, then gathers until the batch is full or its delay is over,
-    /// each job from the highest non-empty lane whose level may still join (a level's
-    /// `max_batch_size`); the batch closes early when only such jobs wait. `None` when the
-    /// queue is closed and empty.
+    /// each job from the highest non-empty lane it takes whose level may still join (a
+    /// level's `max_batch_size`); the batch closes early when only such jobs wait. `None`
+    /// when the queue is closed and holds nothing it takes.
     fn next_batch(&self) -> Option<Vec<Job<R::Output>>> {
-        let _forming = self.queue.forming.lock().unwrap_or_else(|p| p.into_inner());
+        let side = usize::from(self.role == Role::Lower);
+        let _forming = self.queue.forming[side]
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
         let mut lanes = self.queue.lock();
         let mut batch = Vec::with_capacity(self.cfg.max_batch_size);
         let mut close_at: Option<Instant> = None;
@@ -651,7 +767,8 @@ impl<R: Runner> Worker<R> {
         let mut limit = self.cfg.max_batch_size;
         let mut holds = Holds::default();
         while batch.len() < limit {
-            if let Some(mut job) = lanes.pop_joining(batch.len(), holds) {
+            let takes = self.takes();
+            if let Some(mut job) = lanes.pop_joining(batch.len(), holds, takes) {
                 job.slot = None; // out of the queue: its place is free
                 self.metrics
                     .level_depth(job.priority.label())
@@ -665,7 +782,7 @@ impl<R: Runner> Worker<R> {
                 }
                 continue;
             }
-            if !batch.is_empty() && lanes.len() > 0 {
+            if !batch.is_empty() && lanes.len_taken(takes) > 0 {
                 break; // what waits is for the next batch
             }
             match close_at {
@@ -1349,6 +1466,158 @@ mod tests {
         );
         assert_eq!(metrics.preempted_batches.get(), 1);
         assert_eq!(metrics.inference_failures("error").get(), 0);
+        b.shutdown();
+    }
+
+    /// Answers each image with the OS nice value of the thread that ran it; with `gate`,
+    /// waits until it opens (and says it started); with `broken`, fails every run and
+    /// rebuild.
+    /// Says a run started, then waits until the gate opens.
+    type StartGate = (std::sync::mpsc::Sender<()>, Arc<(Mutex<bool>, Condvar)>);
+
+    struct Niceness {
+        gate: Option<StartGate>,
+        broken: bool,
+    }
+
+    impl Runner for Niceness {
+        type Output = f32;
+
+        fn input_len(&self) -> usize {
+            1
+        }
+
+        fn run(&mut self, _: &[f32], batch: usize) -> Result<Vec<f32>> {
+            if self.broken {
+                return Err(SeaError::Internal("broken".into()));
+            }
+            if let Some((started, gate)) = &self.gate {
+                let _ = started.send(());
+                let (open, changed) = &**gate;
+                let mut open = open.lock().unwrap();
+                while !*open {
+                    open = changed.wait(open).unwrap();
+                }
+            }
+            let nice = thread_priority::nice_of_this_thread() as f32;
+            Ok(vec![nice; batch])
+        }
+
+        fn rebuild(&mut self) -> Result<()> {
+            match self.broken {
+                true => Err(SeaError::Bundle("broken for good".into())),
+                false => Ok(()),
+            }
+        }
+    }
+
+    fn two_levels(preempt: bool) -> BatcherConfig {
+        BatcherConfig {
+            max_batch_size: 4,
+            max_queue_delay: Duration::ZERO,
+            max_queue_size: 16,
+            levels: Levels::new(2, 1, 25, &[]).unwrap(),
+            preempt,
+        }
+    }
+
+    fn free() -> Niceness {
+        Niceness {
+            gate: None,
+            broken: false,
+        }
+    }
+
+    #[tokio::test]
+    async fn a_lower_levels_instance_runs_lower_levels_at_its_priority_while_level_one_runs_beside_it()
+     {
+        let own = thread_priority::nice_of_this_thread();
+        let lowered = if cfg!(target_os = "linux") {
+            (own + 6).min(19)
+        } else {
+            own
+        };
+        let (started, busy) = std::sync::mpsc::channel();
+        let gate = Arc::new((Mutex::new(false), Condvar::new()));
+        let lower = Niceness {
+            gate: Some((started, gate.clone())),
+            broken: false,
+        };
+        let metrics = ModelMetrics::detached();
+        let b =
+            Batcher::start_with_lower(vec![free()], Some((lower, 6)), two_levels(true), metrics)
+                .unwrap();
+        assert_eq!(b.instances_up(), 2);
+        let level2 = Priority::TOP.lower_by(1);
+        // A lower batch computing on the lower-levels instance...
+        let bulk = submit_at(&b, 0.0, level2).await;
+        busy.recv_timeout(Duration::from_secs(10))
+            .expect("the lower instance took it");
+        // ...does not hold level 1 up: the other instance answers it, at the process's own
+        // priority, and never stops the lower batch (nothing is preempted then).
+        let frame = tokio::time::timeout(Duration::from_secs(10), submit(&b, 0.0).await)
+            .await
+            .expect("level 1 answered while a lower batch computes")
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            frame.output, own as f32,
+            "level 1 at the process's priority"
+        );
+        // Another lower image waits for the lower instance, though the other one is free.
+        let bulk2 = submit_at(&b, 0.0, level2).await;
+        *gate.0.lock().unwrap() = true;
+        gate.1.notify_all();
+        for bulk in [bulk, bulk2] {
+            let bulk = bulk.await.unwrap().unwrap();
+            assert_eq!(
+                bulk.output, lowered as f32,
+                "lower levels at the instance's priority"
+            );
+        }
+        b.shutdown();
+    }
+
+    #[tokio::test]
+    async fn when_the_lower_levels_instance_is_out_of_service_the_others_take_its_levels() {
+        let own = thread_priority::nice_of_this_thread();
+        let broken = Niceness {
+            gate: None,
+            broken: true,
+        };
+        let metrics = ModelMetrics::detached();
+        let b = Batcher::start_with_lower(
+            vec![free()],
+            Some((broken, 6)),
+            two_levels(true),
+            metrics.clone(),
+        )
+        .unwrap();
+        let level2 = Priority::TOP.lower_by(1);
+        let first = submit_at(&b, 0.0, level2).await.await.unwrap();
+        assert!(
+            matches!(first, Err(SeaError::InferenceFailed(_))),
+            "{first:?}"
+        );
+        // While it is rebuilt, and after it went out of service for good, level 2 is
+        // answered by the other instance.
+        for _ in 0..2 {
+            let next =
+                tokio::time::timeout(Duration::from_secs(10), submit_at(&b, 0.0, level2).await)
+                    .await
+                    .expect("level 2 answered without its instance")
+                    .unwrap()
+                    .unwrap();
+            assert_eq!(next.output, own as f32);
+        }
+        let until = Instant::now() + Duration::from_secs(10);
+        while metrics.instance_rebuilds("failed").get() < 3 {
+            assert!(Instant::now() < until, "never out of service");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let last = submit_at(&b, 0.0, level2).await.await.unwrap().unwrap();
+        assert_eq!(last.output, own as f32);
+        assert_eq!(b.instances_up(), 1);
         b.shutdown();
     }
 }

@@ -18,6 +18,7 @@ use tokio::sync::oneshot;
 
 use super::priority::Priority;
 use crate::error::{Result, SeaError};
+use crate::thread_priority::lower_this_thread;
 
 /// The default `--lower-priority-nice` (0 is the process's priority, 19 the lowest): at
 /// 10 a thread gets about a tenth of a core that a level-1 thread wants too.
@@ -114,7 +115,9 @@ impl CpuWork {
             .get_or_init(|| {
                 rayon::ThreadPoolBuilder::new()
                     .thread_name(|i| format!("sea-lower-{i}"))
-                    .start_handler(move |_| lower_this_thread(nice))
+                    .start_handler(move |_| {
+                        lower_this_thread(nice);
+                    })
                     // Work is contained in `run`; anything else is logged, never an abort.
                     .panic_handler(|_| tracing::error!("a lower level's thread caught a panic"))
                     .build()
@@ -125,24 +128,6 @@ impl CpuWork {
             })
             .as_ref()
     }
-}
-
-/// Adds `nice` to the calling thread's nice value (Linux: nice is per thread).
-fn lower_this_thread(nice: i32) {
-    #[cfg(target_os = "linux")]
-    // SAFETY: gettid, getpriority and setpriority take no pointers; a refusal leaves the
-    // thread as it was.
-    unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        let own = libc::getpriority(libc::PRIO_PROCESS, tid);
-        if libc::setpriority(libc::PRIO_PROCESS, tid, (own + nice).min(19)) != 0 {
-            tracing::warn!(
-                "could not lower a worker thread's priority; lower levels' work runs at the process's"
-            );
-        }
-    }
-    #[cfg(not(target_os = "linux"))]
-    let _ = nice;
 }
 
 fn panic_message(panic: &(dyn std::any::Any + Send)) -> &str {
@@ -156,16 +141,7 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> &str {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The calling thread's nice value (Linux).
-    #[cfg(target_os = "linux")]
-    fn nice_of_this_thread() -> i32 {
-        // SAFETY: as above (the nice values here are never -1, so no errno check).
-        unsafe {
-            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-            libc::getpriority(libc::PRIO_PROCESS, tid)
-        }
-    }
+    use crate::thread_priority::nice_of_this_thread;
 
     #[cfg(target_os = "linux")]
     #[tokio::test]

@@ -72,6 +72,7 @@ pub struct Engine {
     info: Arc<ModelInfo>,
     batcher: Batcher<VisionSession>,
     texts: TextQueries,
+    /// Instances that take the lowest level.
     instances: usize,
     metrics: ModelMetrics,
     cfg: EngineConfig,
@@ -115,17 +116,25 @@ impl Engine {
         id: Option<&ModelId>,
         metrics: &Metrics,
     ) -> Result<Engine> {
+        // A lower-levels instance only where there are lower levels.
+        let opts = LoadOptions {
+            lower_instance: opts
+                .lower_instance
+                .filter(|_| cfg.batcher.levels.count() > 1),
+            ..opts.clone()
+        };
         let model::Loaded {
             spec,
             sessions,
+            lower,
             text,
-        } = model::load(runtime, dir, opts)?;
+        } = model::load(runtime, dir, &opts)?;
         let mut info = ModelInfo::of(&spec);
         info.serving = Serving {
             max_batch_size: cfg.batcher.max_batch_size,
             max_queue_delay_us: cfg.batcher.max_queue_delay.as_micros() as u64,
             max_queue_size: cfg.batcher.max_queue_size,
-            instances: sessions.len(),
+            instances: sessions.len() + usize::from(lower.is_some()),
             priority_levels: cfg.batcher.levels.count(),
             default_priority: cfg.batcher.levels.default_level(),
         };
@@ -141,8 +150,10 @@ impl Engine {
             metrics.clone(),
         )?;
         let info = Arc::new(info);
-        let instances = sessions.len();
-        let batcher = Batcher::start(sessions, cfg.batcher, metrics.clone())?
+        // The instances that take the lowest level (`inflight_capacity`).
+        let instances = if lower.is_some() { 1 } else { sessions.len() };
+        let lower = lower.zip(opts.lower_instance);
+        let batcher = Batcher::start_with_lower(sessions, lower, cfg.batcher, metrics.clone())?
             .on_instances_changed(shared.instances_changed);
         Ok(Engine {
             spec: Arc::new(spec),

@@ -87,6 +87,10 @@ pub struct ModelSpec {
     pub samples: Arc<[samples::Sample]>,
 }
 
+/// The name of the thread that opens the lower-levels session, and so of ONNX Runtime's
+/// threads for it (Linux threads inherit their starter's name as they do its nice value).
+pub const LOWER_ORT_THREADS: &str = "sea-lower-ort";
+
 /// How many sessions to open and with which threads.
 #[derive(Debug, Clone)]
 pub struct LoadOptions {
@@ -96,6 +100,10 @@ pub struct LoadOptions {
     pub vision_file: String,
     /// Warm-up inferences per instance (at least one, which also checks output sizes).
     pub warmup_runs: usize,
+    /// Open one more session, for the levels below 1 (the batcher's lower-levels
+    /// instance), on a thread whose nice value is raised by this much: ONNX Runtime's
+    /// threads inherit it, so that session computes at that OS priority.
+    pub lower_instance: Option<u8>,
 }
 
 /// A validated bundle, ready to serve.
@@ -103,6 +111,8 @@ pub struct Loaded {
     pub spec: ModelSpec,
     /// `instances` warmed-up vision sessions.
     pub sessions: Vec<VisionSession>,
+    /// The lower-levels session ([`LoadOptions::lower_instance`]), warmed up too.
+    pub lower: Option<VisionSession>,
     /// The text encoder for intent queries (`None`: the bundle ships caption embeddings
     /// instead of `text.onnx`).
     pub text: Option<TextEncoder>,
@@ -171,8 +181,7 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
         patches,
         dim: embed_dim,
     };
-    let mut sessions = Vec::with_capacity(opts.instances);
-    for _ in 0..opts.instances.max(1) {
+    let open_one = || {
         let reopen = {
             let (runtime, dir, spec) = (runtime.clone(), dir.to_path_buf(), vision_spec.clone());
             let threads = opts.intra_threads;
@@ -186,8 +195,28 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
         for _ in 1..opts.warmup_runs {
             s.run_batch(&zeros, 1)?;
         }
-        sessions.push(s);
-    }
+        Ok::<_, SeaError>(s)
+    };
+    let sessions = (0..opts.instances.max(1))
+        .map(|_| open_one())
+        .collect::<Result<Vec<_>>>()?;
+    let lower = match opts.lower_instance {
+        None => None,
+        // On a thread of its own, lowered first: the session's threads start from it.
+        Some(nice) => Some(std::thread::scope(|scope| {
+            std::thread::Builder::new()
+                .name(LOWER_ORT_THREADS.into())
+                .spawn_scoped(scope, || {
+                    crate::thread_priority::lower_this_thread(nice.into());
+                    open_one()
+                })
+                .map_err(|e| SeaError::Internal(format!("cannot start a thread: {e}")))?
+                .join()
+                .map_err(|_| {
+                    SeaError::Internal("opening the lower-levels session panicked".into())
+                })?
+        })?),
+    };
     let spec = ModelSpec {
         dir: dir.to_path_buf(),
         manifest,
@@ -204,6 +233,7 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
     Ok(Loaded {
         spec,
         sessions,
+        lower,
         text,
     })
 }

@@ -23,6 +23,7 @@ pub(crate) fn load_error(dir: &Path) -> String {
         intra_threads: 1,
         vision_file: "vision".into(),
         warmup_runs: 1,
+        lower_instance: None,
     };
     let err = model::load(&runtime, dir, &opts)
         .err()

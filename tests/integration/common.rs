@@ -638,3 +638,16 @@ impl Drop for Spawned {
         }
     }
 }
+
+/// The nice values of process `pid`'s threads named `name` (Linux; `self`: this one).
+pub fn nice_of_threads(pid: &str, name: &str) -> Vec<i32> {
+    std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .filter_map(|t| {
+            let stat = std::fs::read_to_string(t.ok()?.path().join("stat")).ok()?;
+            let (comm, rest) = stat.split_once(" (")?.1.rsplit_once(") ")?;
+            // After the name: state, ..., nice is the 17th field.
+            (comm == name).then(|| rest.split(' ').nth(16)?.parse().ok())?
+        })
+        .collect()
+}

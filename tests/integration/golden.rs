@@ -1,7 +1,8 @@
 //! Parity with `models/sea-tiny/golden` (outputs of the PyTorch model at export time):
 //! the model path from the golden preprocessed tensors, and the image path through the
 //! server's own decoding and resizing; and a vision session's run asked to stop (the
-//! batcher's preemption) fails, the next one does not.
+//! batcher's preemption) fails, the next one does not; a lower-levels session computes the
+//! same on ONNX Runtime threads at its lower OS priority.
 
 use crate::common;
 
@@ -47,6 +48,7 @@ fn load_file(vision_file: &str) -> (ModelSpec, Vec<model::session::VisionSession
         intra_threads: 1,
         vision_file: vision_file.into(),
         warmup_runs: 1,
+        lower_instance: None,
     };
     let model::Loaded { spec, sessions, .. } =
         model::load(&runtime, &common::bundle(), &opts).expect("bundle loads");
@@ -258,4 +260,39 @@ fn a_stopped_run_fails_and_the_next_one_runs_to_its_end() {
     assert_eq!(out.len(), 1);
     let want = npy("case0.action_logits.npy");
     assert!(common::max_abs_diff(&out[0].action_logits, &want) <= 1e-4);
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn a_lower_levels_session_computes_the_same_on_onnx_runtime_threads_at_its_lower_priority() {
+    let runtime =
+        Runtime::init(&common::runtime_options()).expect("ONNX Runtime (run scripts/setup-ort.sh)");
+    let opts = LoadOptions {
+        instances: 1,
+        intra_threads: 2,
+        vision_file: "vision".into(),
+        warmup_runs: 1,
+        lower_instance: Some(7),
+    };
+    let model::Loaded {
+        mut sessions,
+        lower,
+        ..
+    } = model::load(&runtime, &common::bundle(), &opts).expect("bundle loads");
+    let mut lower = lower.expect("a lower-levels session");
+    let (a, b) = (
+        run_case(&mut sessions[0], "case0"),
+        run_case(&mut lower, "case0"),
+    );
+    assert!(common::max_abs_diff(&a.action_logits, &b.action_logits) < 1e-6);
+    assert!(common::max_abs_diff(&a.patch_embeds, &b.patch_embeds) < 1e-6);
+    // Its intra-op thread started from the lowered thread that opened it: its name and
+    // its nice value.
+    let own = sea_serve::thread_priority::nice_of_this_thread();
+    let niced = common::nice_of_threads("self", model::LOWER_ORT_THREADS);
+    assert!(!niced.is_empty(), "no {} thread", model::LOWER_ORT_THREADS);
+    assert!(
+        niced.iter().all(|n| *n == (own + 7).min(19)),
+        "{niced:?}, own {own}"
+    );
 }

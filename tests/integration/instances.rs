@@ -1,5 +1,7 @@
-//! `--instances 2` runs two model threads over one queue, and `--vision-file vision_int8`
-//! serves the bundle's int8 network (a spawned server: its model threads are counted).
+//! `--instances 2` runs two model threads over one queue, `--vision-file vision_int8`
+//! serves the bundle's int8 network, and `--lower-priority-instance` adds one for the lower
+//! levels whose ONNX Runtime threads run at a lower OS priority (spawned servers: their
+//! threads are counted).
 
 use crate::common;
 
@@ -15,8 +17,14 @@ fn model_threads(pid: u32) -> usize {
 }
 
 async fn top1(c: &reqwest::Client, base: &str, img: &[u8]) -> (String, f64) {
+    top1_at(c, base, img, 1).await
+}
+
+async fn top1_at(c: &reqwest::Client, base: &str, img: &[u8], priority: u8) -> (String, f64) {
     let r = c
-        .post(format!("{base}/v1/affordance?heatmap=none"))
+        .post(format!(
+            "{base}/v1/affordance?heatmap=none&priority={priority}"
+        ))
         .header("content-type", "image/jpeg")
         .body(img.to_vec())
         .send()
@@ -66,4 +74,52 @@ async fn two_int8_instances_serve_the_same_answers() {
         answers[0].1
     );
     common::stop(fp32).await;
+}
+
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lower_priority_instance_answers_lower_levels_on_threads_at_the_lower_nice() {
+    let server = common::Spawned::serve(&[
+        "--lower-priority-instance",
+        "true",
+        "--lower-priority-nice",
+        "9",
+        "--intra-threads",
+        "2",
+    ]);
+    server.wait_ready();
+    let pid = server.child.id().to_string();
+    assert_eq!(
+        model_threads(server.child.id()),
+        2,
+        "sea-model-0 and sea-model-lower"
+    );
+    let own = common::nice_of_threads(&pid, "sea-model-0");
+    let lowered = common::nice_of_threads(&pid, "sea-model-lower");
+    let ort = common::nice_of_threads(&pid, "sea-lower-ort");
+    assert_eq!(own.len(), 1);
+    let want = (own[0] + 9).min(19);
+    assert_eq!(lowered, [want], "the lower instance's thread");
+    assert!(
+        !ort.is_empty() && ort.iter().all(|n| *n == want),
+        "its ONNX Runtime threads: {ort:?}"
+    );
+    let c = common::http();
+    let base = server.base();
+    let info = common::get_json(&c, format!("{base}/v1/model")).await;
+    assert_eq!(info["serving"]["instances"], 2, "{info}");
+    // Both levels answered, the same.
+    let img = common::golden_image();
+    let top = top1_at(&c, &base, &img, 1).await;
+    let bulk = top1_at(&c, &base, &img, 2).await;
+    assert_eq!(top.0, bulk.0);
+    assert!((top.1 - bulk.1).abs() < 1e-6, "{top:?} {bulk:?}");
+    let text = common::metrics_text(&c, &base).await;
+    assert_eq!(
+        common::metric(
+            &text,
+            "sea_priority_queue_duration_seconds_count{priority=\"2\"}"
+        ),
+        1.0
+    );
 }
