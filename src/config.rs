@@ -153,21 +153,21 @@ pub struct ModelArgs {
     /// How much lower the OS priority (Linux nice) of the threads that decode and render
     /// for levels below 1 is while level 1 is active (a level-1 request within 2 s), 1 to
     /// 19, so a bulk job's CPU work yields the cores to level 1's; 0: every level's at the
-    /// process's priority.
+    /// process's priority. Also the lower-levels instance's (`--lower-priority-instance`).
     #[arg(long, env = "SEA_LOWER_PRIORITY_NICE", default_value_t = cpu::DEFAULT_LOWER_NICE,
           value_parser = clap::value_parser!(u8).range(0..=19))]
     pub lower_priority_nice: u8,
     /// Whether a level-1 image queued while every instance computes stops a batch that
     /// holds only lower levels (its images go back to the queue's front and run again; the
     /// batch that next holds one of them runs to its end), so a robot's frame does not wait
-    /// for a bulk job's batch.
+    /// for a bulk job's batch. With a lower-levels instance, only while it is down.
     #[arg(long, env = "SEA_PREEMPT", default_value_t = true, action = clap::ArgAction::Set)]
     pub preempt: bool,
     /// One more instance of each model with two or more levels, for the levels below 1
     /// only, whose thread and ONNX Runtime threads run at `--lower-priority-nice`; the other
     /// instances then take level 1 only (each side takes the other's levels while none of
     /// its own is up), so a bulk job's inference yields the cores to a robot's frames.
-    /// Costs one more session's memory per model; nothing is preempted then.
+    /// Costs one more session's memory per model; nothing is preempted while it is up.
     #[arg(long, env = "SEA_LOWER_PRIORITY_INSTANCE", default_value_t = false, action = clap::ArgAction::Set)]
     pub lower_priority_instance: bool,
 }

@@ -5,7 +5,8 @@
 //! first, so lower levels progress whenever higher ones leave room.
 //!
 //! Each model instance runs on its own OS thread (never on the async workers). One thread
-//! at a time forms a batch: while one instance computes, another forms the next. Before
+//! at a time forms a batch (one per side with a lower-levels instance, below): while one
+//! instance computes, another forms the next. Before
 //! compute, requests whose caller has gone (reply channel closed) are dropped, requests past
 //! their deadline are answered with `DeadlineExceeded`, and stream frames past their
 //! [`Freshness`] with `Stale` or `Superseded`.
@@ -21,8 +22,9 @@
 //! (its ONNX Runtime threads too, `model::LoadOptions::lower_instance`), and the others take
 //! level 1 only; so while a robot's frame computes, a bulk batch beside it yields the cores
 //! instead of taking turns with it. Each side takes the other's levels only while no
-//! instance of that side is up, so a failed instance never strands a level. Nothing is
-//! preempted then.
+//! instance of that side is up, so a failed instance never strands a level; once the queue
+//! is closed, every instance drains what is left. Only a batch on an instance that would
+//! take level 1 next may be preempted, so while the lower-levels instance is up nothing is.
 //!
 //! Admission happens before any work: a request takes a queue [`Slot`] before its image is
 //! decoded and gives it back when its job leaves the queue for a batch. So the queue bound
@@ -129,7 +131,8 @@ pub struct BatcherConfig {
     pub levels: Levels,
     /// Stop a batch of lower levels computing when a level-1 image is queued and every
     /// instance computes (module docs), so lower levels still progress: a batch holding
-    /// an image stopped once runs to its end.
+    /// an image stopped once runs to its end. Only on instances that would take level 1
+    /// next: with a lower-levels instance up, none.
     pub preempt: bool,
 }
 
@@ -405,11 +408,9 @@ impl<R: Runner> Batcher<R> {
     pub fn start_with_lower(
         runners: Vec<R>,
         lower: Option<(R, u8)>,
-        mut cfg: BatcherConfig,
+        cfg: BatcherConfig,
         metrics: ModelMetrics,
     ) -> Result<Self> {
-        // Level 1 never waits for a lower batch then: there is nothing to stop.
-        cfg.preempt &= lower.is_none();
         let regular = if lower.is_some() {
             Role::Top
         } else {
@@ -767,7 +768,15 @@ impl<R: Runner> Worker<R> {
         let mut limit = self.cfg.max_batch_size;
         let mut holds = Holds::default();
         while batch.len() < limit {
-            let takes = self.takes();
+            // Once closed, every instance drains whatever is queued, so none is left with
+            // no instance to run it (the other side's may have exited or gone down).
+            let takes = match lanes.closed {
+                true => Takes {
+                    top: true,
+                    lower: true,
+                },
+                false => self.takes(),
+            };
             if let Some(mut job) = lanes.pop_joining(batch.len(), holds, takes) {
                 job.slot = None; // out of the queue: its place is free
                 self.metrics
@@ -943,7 +952,10 @@ impl<R: Runner> Worker<R> {
         for job in &batch {
             buffer.extend_from_slice(&job.input);
         }
+        // Only a batch on an instance that would take level 1 next: stopping the lower-levels
+        // instance's batch frees nothing for level 1 while another instance is up.
         let preemptible = self.cfg.preempt
+            && self.takes().top
             && batch
                 .iter()
                 .all(|j| j.priority != Priority::TOP && !j.preempted);
@@ -1469,15 +1481,30 @@ mod tests {
         b.shutdown();
     }
 
+    /// A gate a runner waits at until it opens.
+    type OpenGate = Arc<(Mutex<bool>, Condvar)>;
+
+    /// Says a run started, then waits until the gate opens.
+    type StartGate = (std::sync::mpsc::Sender<()>, OpenGate);
+
     /// Answers each image with the OS nice value of the thread that ran it; with `gate`,
     /// waits until it opens (and says it started); with `broken`, fails every run and
-    /// rebuild.
-    /// Says a run started, then waits until the gate opens.
-    type StartGate = (std::sync::mpsc::Sender<()>, Arc<(Mutex<bool>, Condvar)>);
-
+    /// rebuild. Counts the stops asked of it (and ignores them).
     struct Niceness {
         gate: Option<StartGate>,
         broken: bool,
+        stops: Arc<StopCount>,
+    }
+
+    #[derive(Default)]
+    struct StopCount(AtomicUsize);
+
+    impl Interrupt for StopCount {
+        fn stop(&self) {
+            self.0.fetch_add(1, Ordering::SeqCst);
+        }
+
+        fn reset(&self) {}
     }
 
     impl Runner for Niceness {
@@ -1509,6 +1536,26 @@ mod tests {
                 false => Ok(()),
             }
         }
+
+        fn interrupt(&self) -> Option<Arc<dyn Interrupt>> {
+            Some(self.stops.clone())
+        }
+    }
+
+    /// A gated runner, the channel that says it started and its gate.
+    fn gated() -> (Niceness, std::sync::mpsc::Receiver<()>, OpenGate) {
+        let (started, busy) = std::sync::mpsc::channel();
+        let gate = Arc::new((Mutex::new(false), Condvar::new()));
+        let runner = Niceness {
+            gate: Some((started, gate.clone())),
+            ..free()
+        };
+        (runner, busy, gate)
+    }
+
+    fn open(gate: &(Mutex<bool>, Condvar)) {
+        *gate.0.lock().unwrap() = true;
+        gate.1.notify_all();
     }
 
     fn two_levels(preempt: bool) -> BatcherConfig {
@@ -1525,28 +1572,42 @@ mod tests {
         Niceness {
             gate: None,
             broken: false,
+            stops: Arc::default(),
         }
+    }
+
+    fn broken() -> Niceness {
+        Niceness {
+            broken: true,
+            ..free()
+        }
+    }
+
+    /// The nice value a lower-levels instance lowered by 6 runs at.
+    fn lowered() -> i32 {
+        let own = thread_priority::nice_of_this_thread();
+        if cfg!(target_os = "linux") {
+            (own + 6).min(19)
+        } else {
+            own
+        }
+    }
+
+    /// A free instance and a gated lower-levels one (lowered by 6), two levels.
+    fn beside_a_gated_lower_instance()
+    -> (Batcher<Niceness>, std::sync::mpsc::Receiver<()>, OpenGate) {
+        let (lower, busy, gate) = gated();
+        let metrics = ModelMetrics::detached();
+        let b =
+            Batcher::start_with_lower(vec![free()], Some((lower, 6)), two_levels(true), metrics);
+        (b.unwrap(), busy, gate)
     }
 
     #[tokio::test]
     async fn a_lower_levels_instance_runs_lower_levels_at_its_priority_while_level_one_runs_beside_it()
      {
-        let own = thread_priority::nice_of_this_thread();
-        let lowered = if cfg!(target_os = "linux") {
-            (own + 6).min(19)
-        } else {
-            own
-        };
-        let (started, busy) = std::sync::mpsc::channel();
-        let gate = Arc::new((Mutex::new(false), Condvar::new()));
-        let lower = Niceness {
-            gate: Some((started, gate.clone())),
-            broken: false,
-        };
-        let metrics = ModelMetrics::detached();
-        let b =
-            Batcher::start_with_lower(vec![free()], Some((lower, 6)), two_levels(true), metrics)
-                .unwrap();
+        let own = thread_priority::nice_of_this_thread() as f32;
+        let (b, busy, gate) = beside_a_gated_lower_instance();
         assert_eq!(b.instances_up(), 2);
         let level2 = Priority::TOP.lower_by(1);
         // A lower batch computing on the lower-levels instance...
@@ -1554,41 +1615,116 @@ mod tests {
         busy.recv_timeout(Duration::from_secs(10))
             .expect("the lower instance took it");
         // ...does not hold level 1 up: the other instance answers it, at the process's own
-        // priority, and never stops the lower batch (nothing is preempted then).
+        // priority.
         let frame = tokio::time::timeout(Duration::from_secs(10), submit(&b, 0.0).await)
             .await
             .expect("level 1 answered while a lower batch computes")
             .unwrap()
             .unwrap();
-        assert_eq!(
-            frame.output, own as f32,
-            "level 1 at the process's priority"
-        );
+        assert_eq!(frame.output, own, "level 1 at the process's priority");
         // Another lower image waits for the lower instance, though the other one is free.
         let bulk2 = submit_at(&b, 0.0, level2).await;
-        *gate.0.lock().unwrap() = true;
-        gate.1.notify_all();
+        open(&gate);
         for bulk in [bulk, bulk2] {
             let bulk = bulk.await.unwrap().unwrap();
             assert_eq!(
-                bulk.output, lowered as f32,
+                bulk.output,
+                lowered() as f32,
                 "lower levels at the instance's priority"
             );
         }
+        // With both idle, level 1 still goes to the other instance, every time.
+        for _ in 0..4 {
+            assert_eq!(submit(&b, 0.0).await.await.unwrap().unwrap().output, own);
+        }
+        b.shutdown();
+    }
+
+    #[tokio::test]
+    async fn while_the_lower_levels_instance_is_up_a_level_one_image_stops_nothing() {
+        let (top, top_busy, top_gate) = gated();
+        let (lower, lower_busy, lower_gate) = gated();
+        let lower_stops = lower.stops.clone();
+        let metrics = ModelMetrics::detached();
+        let b = Batcher::start_with_lower(
+            vec![top],
+            Some((lower, 6)),
+            two_levels(true),
+            metrics.clone(),
+        )
+        .unwrap();
+        // Both instances computing: level 1 on one, level 2 on the lower-levels one.
+        let first = submit(&b, 0.0).await;
+        top_busy.recv_timeout(Duration::from_secs(10)).unwrap();
+        let bulk = submit_at(&b, 0.0, Priority::TOP.lower_by(1)).await;
+        lower_busy.recv_timeout(Duration::from_secs(10)).unwrap();
+        // A level-1 image queued now waits for the first, not for the lower batch: stopping
+        // that batch would free nothing for it.
+        let second = submit(&b, 0.0).await;
+        assert_eq!(
+            lower_stops.0.load(Ordering::SeqCst),
+            0,
+            "the lower batch was asked to stop"
+        );
+        open(&top_gate);
+        open(&lower_gate);
+        for rx in [first, bulk, second] {
+            rx.await.unwrap().unwrap();
+        }
+        assert_eq!(metrics.preempted_batches.get(), 0);
+        b.shutdown();
+    }
+
+    #[tokio::test]
+    async fn once_closed_every_instance_drains_what_is_queued() {
+        let own = thread_priority::nice_of_this_thread() as f32;
+        let (b, busy, gate) = beside_a_gated_lower_instance();
+        let level2 = Priority::TOP.lower_by(1);
+        let computing = submit_at(&b, 0.0, level2).await;
+        busy.recv_timeout(Duration::from_secs(10)).unwrap();
+        let queued = submit_at(&b, 0.0, level2).await;
+        // Closed while the lower instance computes: the other one answers the queued image
+        // (the lower one might fail its batch and go out of service next).
+        drop(b);
+        let queued = tokio::time::timeout(Duration::from_secs(10), queued)
+            .await
+            .expect("answered at close")
+            .unwrap()
+            .unwrap();
+        assert_eq!(queued.output, own);
+        open(&gate);
+        computing.await.unwrap().unwrap();
+    }
+
+    #[tokio::test]
+    async fn while_no_other_instance_is_up_the_lower_levels_instance_takes_level_one() {
+        let metrics = ModelMetrics::detached();
+        let b =
+            Batcher::start_with_lower(vec![broken()], Some((free(), 6)), two_levels(true), metrics)
+                .unwrap();
+        let first = submit(&b, 0.0).await.await.unwrap();
+        assert!(
+            matches!(first, Err(SeaError::InferenceFailed(_))),
+            "{first:?}"
+        );
+        // The other instance is rebuilding, then out of service: level 1 runs on the lower
+        // instance, at its priority.
+        let next = tokio::time::timeout(Duration::from_secs(10), submit(&b, 0.0).await)
+            .await
+            .expect("level 1 answered without its instance")
+            .unwrap()
+            .unwrap();
+        assert_eq!(next.output, lowered() as f32);
         b.shutdown();
     }
 
     #[tokio::test]
     async fn when_the_lower_levels_instance_is_out_of_service_the_others_take_its_levels() {
         let own = thread_priority::nice_of_this_thread();
-        let broken = Niceness {
-            gate: None,
-            broken: true,
-        };
         let metrics = ModelMetrics::detached();
         let b = Batcher::start_with_lower(
             vec![free()],
-            Some((broken, 6)),
+            Some((broken(), 6)),
             two_levels(true),
             metrics.clone(),
         )

@@ -208,11 +208,12 @@ fn load_captions(path: &Path) -> anyhow::Result<HashMap<String, CaptionEntry>> {
 mod tests {
     use super::*;
 
-    fn scratch(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("sea-eval-ds-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        std::fs::create_dir_all(&d).unwrap();
-        d
+    /// A fresh folder, removed when dropped.
+    fn scratch(name: &str) -> tempfile::TempDir {
+        tempfile::Builder::new()
+            .prefix(&format!("sea-eval-ds-{name}-"))
+            .tempdir()
+            .unwrap()
     }
 
     fn touch(p: &Path) {
@@ -222,7 +223,8 @@ mod tests {
 
     #[test]
     fn parts_json_is_parsed_by_pair() {
-        let d = scratch("parts");
+        let dir = scratch("parts");
+        let d = dir.path();
         let f = d.join("parts.json");
         std::fs::write(
             &f,
@@ -243,19 +245,19 @@ mod tests {
         )
         .unwrap();
         assert!(format!("{:#}", load_parts(&f).unwrap_err()).contains("action/object"));
-        std::fs::remove_dir_all(&d).unwrap();
     }
 
     #[test]
     fn masks_and_parts_are_attached_where_they_exist() {
-        let d = scratch("masks");
+        let dir = scratch("masks");
+        let d = dir.path();
         let t = d.join("Seen/testset");
         for stem in ["a", "b"] {
             touch(&t.join(format!("egocentric/hold/cup/{stem}.jpg")));
             touch(&t.join(format!("GT/hold/cup/{stem}.png")));
         }
         // no masks folder, no parts.json: nothing attached
-        let split = load(&d, "seen").unwrap();
+        let split = load(d, "seen").unwrap();
         assert!(split.samples.iter().all(|s| s.masks.is_empty()));
         assert!(split.parts.is_empty());
         touch(&t.join("masks/object/hold/cup/a.png"));
@@ -266,7 +268,7 @@ mod tests {
             r#"{"format": "sea-parts/1", "pairs": {"hold/cup": "handle"}}"#,
         )
         .unwrap();
-        let split = load(&d, "seen").unwrap();
+        let split = load(d, "seen").unwrap();
         let kinds = |i: usize| split.samples[i].masks.keys().copied().collect::<Vec<_>>();
         assert_eq!(kinds(0), ["object", "part"]);
         assert_eq!(kinds(1), ["part"]);
@@ -275,6 +277,5 @@ mod tests {
             t.join("masks/part/hold/cup/b.png")
         );
         assert_eq!(split.parts.len(), 1);
-        std::fs::remove_dir_all(&d).unwrap();
     }
 }

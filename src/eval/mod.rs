@@ -463,9 +463,8 @@ mod tests {
                 .is_empty()
         );
         // a mask file: scored like a GT map, as the prediction
-        let dir = std::env::temp_dir().join(format!("sea-eval-mask-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("m.png");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.png");
         image::GrayImage::from_fn(64, 48, |x, _| image::Luma([if x < 32 { 255 } else { 0 }]))
             .save(&path)
             .unwrap();

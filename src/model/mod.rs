@@ -87,8 +87,9 @@ pub struct ModelSpec {
     pub samples: Arc<[samples::Sample]>,
 }
 
-/// The name of the thread that opens the lower-levels session, and so of ONNX Runtime's
-/// threads for it (Linux threads inherit their starter's name as they do its nice value).
+/// The name of the thread that opens (and reopens, after a failed batch) the lower-levels
+/// session, and so of ONNX Runtime's threads for it (Linux threads inherit their starter's
+/// name as they do its nice value).
 pub const LOWER_ORT_THREADS: &str = "sea-lower-ort";
 
 /// How many sessions to open and with which threads.
@@ -116,6 +117,18 @@ pub struct Loaded {
     /// The text encoder for intent queries (`None`: the bundle ships caption embeddings
     /// instead of `text.onnx`).
     pub text: Option<TextEncoder>,
+}
+
+/// Runs `f` on a new thread named `name` (it inherits the caller's nice value), and waits.
+fn on_thread<T: Send>(name: &str, f: impl FnOnce() -> Result<T> + Send) -> Result<T> {
+    std::thread::scope(|scope| {
+        std::thread::Builder::new()
+            .name(name.into())
+            .spawn_scoped(scope, f)
+            .map_err(|e| SeaError::Internal(format!("cannot start a thread: {e}")))?
+            .join()
+            .map_err(|_| SeaError::Internal(format!("the {name} thread panicked")))?
+    })
 }
 
 /// Loads and validates a bundle: the shared spec, `instances` vision sessions warmed up
@@ -181,11 +194,20 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
         patches,
         dim: embed_dim,
     };
-    let open_one = || {
+    // `lower`: the lower-levels session, opened (and reopened by a rebuild) on a thread
+    // named for it, so ONNX Runtime's threads carry the name (and the opener's nice value).
+    let open_one = |lower: bool| {
         let reopen = {
             let (runtime, dir, spec) = (runtime.clone(), dir.to_path_buf(), vision_spec.clone());
             let threads = opts.intra_threads;
-            move || session::open(&runtime, &dir, &spec, threads)
+            move || {
+                let open = || session::open(&runtime, &dir, &spec, threads);
+                if lower {
+                    on_thread(LOWER_ORT_THREADS, open)
+                } else {
+                    open()
+                }
+            }
         };
         let mut s = VisionSession::new(reopen, shape)?;
         let zeros = vec![0.0; s.input_len()];
@@ -198,23 +220,14 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
         Ok::<_, SeaError>(s)
     };
     let sessions = (0..opts.instances.max(1))
-        .map(|_| open_one())
+        .map(|_| open_one(false))
         .collect::<Result<Vec<_>>>()?;
     let lower = match opts.lower_instance {
         None => None,
-        // On a thread of its own, lowered first: the session's threads start from it.
-        Some(nice) => Some(std::thread::scope(|scope| {
-            std::thread::Builder::new()
-                .name(LOWER_ORT_THREADS.into())
-                .spawn_scoped(scope, || {
-                    crate::thread_priority::lower_this_thread(nice.into());
-                    open_one()
-                })
-                .map_err(|e| SeaError::Internal(format!("cannot start a thread: {e}")))?
-                .join()
-                .map_err(|_| {
-                    SeaError::Internal("opening the lower-levels session panicked".into())
-                })?
+        // From a thread lowered first: the session's threads start from it.
+        Some(nice) => Some(on_thread(LOWER_ORT_THREADS, || {
+            crate::thread_priority::lower_this_thread(nice.into());
+            open_one(true)
         })?),
     };
     let spec = ModelSpec {

@@ -39,7 +39,7 @@ fn predict_prints_json_and_writes_the_overlay() {
     assert_eq!(v["predictions"][0]["object"], "drum");
     assert_eq!(v["predictions"][0]["heatmap"]["encoding"], "raw");
 
-    let dir = std::env::temp_dir().join(format!("sea-predict-{}", std::process::id()));
+    let dir = common::scratch("predict");
     let out = Command::new(BIN)
         .current_dir(repo())
         .args(["predict", "--top-k", "3", "--overlay"])

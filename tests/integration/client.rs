@@ -437,7 +437,7 @@ async fn api_keys_tls_and_the_version_check() {
     assert_eq!(a.intentions.len(), 1);
     common::stop(server).await;
 
-    let dir = std::env::temp_dir().join(format!("sea-client-tls-{}", std::process::id()));
+    let dir = common::scratch("client-tls");
     let (cert, key, pem) = crate::edges::certificate(&dir);
     let (server, _) = common::start(&["--tls-cert", &cert, "--tls-key", &key]).await;
     let https = format!("https://localhost:{}", server.grpc_addr.port());

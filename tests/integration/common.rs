@@ -380,11 +380,41 @@ pub async fn metrics_text(c: &reqwest::Client, base: &str) -> String {
         .unwrap()
 }
 
+/// A fresh, empty temporary folder named after `name`, removed when dropped (a failed test
+/// too: its server's stderr is what explains it).
+pub struct Scratch(tempfile::TempDir);
+
+impl std::ops::Deref for Scratch {
+    type Target = std::path::Path;
+
+    fn deref(&self) -> &std::path::Path {
+        self.0.path()
+    }
+}
+
+impl AsRef<std::path::Path> for Scratch {
+    fn as_ref(&self) -> &std::path::Path {
+        self.0.path()
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for Scratch {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.0.path().as_os_str()
+    }
+}
+
+pub fn scratch(name: &str) -> Scratch {
+    let dir = tempfile::Builder::new()
+        .prefix(&format!("sea-{name}-"))
+        .tempdir()
+        .unwrap();
+    Scratch(dir)
+}
+
 /// A copy of the default bundle's files in a fresh temporary folder named after `name`.
-pub fn copy_bundle(name: &str) -> PathBuf {
-    let dst = std::env::temp_dir().join(format!("sea-bundle-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dst);
-    std::fs::create_dir_all(&dst).unwrap();
+pub fn copy_bundle(name: &str) -> Scratch {
+    let dst = scratch(&format!("bundle-{name}"));
     copy_bundle_files(&dst);
     dst
 }
@@ -408,12 +438,9 @@ pub fn copy_bundle_files(dst: &std::path::Path) {
     }
 }
 
-/// An empty model repository folder (removed first if a previous run left it).
-pub fn repository(name: &str) -> PathBuf {
-    let root = std::env::temp_dir().join(format!("sea-repo-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    std::fs::create_dir_all(&root).unwrap();
-    root
+/// An empty model repository folder (removed when dropped).
+pub fn repository(name: &str) -> Scratch {
+    scratch(&format!("repo-{name}"))
 }
 
 /// Copies `models/sea-tiny` into `root/<model>/<version>/`, written beside it and moved in

@@ -133,7 +133,7 @@ pub(crate) fn certificate(dir: &std::path::Path) -> (String, String, String) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tls_on_http_and_grpc() {
-    let dir = std::env::temp_dir().join(format!("sea-tls-{}", std::process::id()));
+    let dir = common::scratch("tls");
     let (cert, key, pem) = certificate(&dir);
     let (server, _) = common::start(&["--tls-cert", &cert, "--tls-key", &key]).await;
     let https = format!("https://localhost:{}", server.http_addr.port());

@@ -6,6 +6,8 @@ use std::process::Command;
 
 use image::{GrayImage, Luma};
 
+use crate::common;
+
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
@@ -70,8 +72,7 @@ fn dataset(root: &Path) -> Vec<(String, String, String)> {
 
 #[test]
 fn eval_reports_metrics_per_image_and_writes_the_worst() {
-    let root = std::env::temp_dir().join(format!("sea-eval-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = common::scratch("eval");
     let expected = dataset(&root);
     let worst = root.join("worst");
     let out = eval(
@@ -187,8 +188,7 @@ fn eval_reports_metrics_per_image_and_writes_the_worst() {
 
 #[test]
 fn eval_names_what_is_missing() {
-    let root = std::env::temp_dir().join(format!("sea-eval-empty-{}", std::process::id()));
-    std::fs::create_dir_all(&root).unwrap();
+    let root = common::scratch("eval-empty");
     let out = eval(&root, &["--split", "unseen"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);

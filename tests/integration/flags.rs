@@ -146,7 +146,7 @@ fn https_client(pem: &str) -> reqwest::Client {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tls_on_oip_rest_oip_grpc_and_the_admin_listener() {
-    let dir = std::env::temp_dir().join(format!("sea-flags-tls-{}", std::process::id()));
+    let dir = common::scratch("flags-tls");
     let (cert, key, pem) = crate::edges::certificate(&dir);
     let server = ready(&[
         "--tls-cert",
@@ -264,7 +264,7 @@ fn exit_of(flags: &[&str]) -> (std::process::ExitStatus, String) {
 
 #[test]
 fn a_bad_certificate_or_key_stops_start_up_with_a_clear_message() {
-    let dir = std::env::temp_dir().join(format!("sea-flags-bad-tls-{}", std::process::id()));
+    let dir = common::scratch("flags-bad-tls");
     let (cert, key, _) = crate::edges::certificate(&dir.join("a"));
     let (_, other_key, _) = crate::edges::certificate(&dir.join("b"));
     let missing = dir.join("missing.pem").display().to_string();

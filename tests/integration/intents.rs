@@ -456,7 +456,7 @@ async fn intents_over_grpc_and_oip_answer_as_http_does() {
 
 /// A copy of `sea-tiny` without `text.onnx`: its caption embeddings shipped as
 /// `text.caption_embeds` instead (what `python -m sea.bundle strip-text` writes).
-fn bundle_without_text_encoder() -> std::path::PathBuf {
+fn bundle_without_text_encoder() -> common::Scratch {
     use sea_serve::model::manifest::Manifest;
     use sea_serve::model::runtime::Runtime;
     use sea_serve::model::text::{TextEncoder, Tokenizer};

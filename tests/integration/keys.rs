@@ -15,11 +15,8 @@ const ROBOT: &str = "Bearer robot-secret";
 const OPS: &str = "Bearer ops-secret";
 
 /// A fresh folder for this test's keys file.
-fn folder(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("sea-keys-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+fn folder(name: &str) -> common::Scratch {
+    common::scratch(&format!("keys-{name}"))
 }
 
 /// The keys file: `robot-1` may predict (its key stored as a SHA-256), `ops` may control
@@ -55,7 +52,8 @@ async fn status(req: reqwest::RequestBuilder, key: &str) -> (u16, String) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn each_scope_is_allowed_and_refused_on_every_transport_and_reread_on_sighup() {
-    let file = folder("scopes").join("keys.json");
+    let dir = folder("scopes");
+    let file = dir.join("keys.json");
     std::fs::write(&file, keys_file(true)).unwrap();
     let server = Spawned::serve(&[
         "--api-keys-file",
@@ -185,7 +183,8 @@ async fn each_scope_is_allowed_and_refused_on_every_transport_and_reread_on_sigh
 
 #[test]
 fn a_broken_keys_file_stops_start_up_with_its_name() {
-    let file = folder("broken").join("keys.json");
+    let dir = folder("broken");
+    let file = dir.join("keys.json");
     std::fs::write(
         &file,
         r#"{"keys": [{"name": "a", "key": "k", "scopes": ["all"]}]}"#,
@@ -417,7 +416,8 @@ async fn optional_client_certificates_let_others_in_and_name_those_who_have_one(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fair_share_holds_each_client_to_its_rate_and_requests_in_flight() {
-    let file = folder("fair").join("keys.json");
+    let dir = folder("fair");
+    let file = dir.join("keys.json");
     std::fs::write(
         &file,
         r#"{"keys": [{"name": "robot-1", "key": "robot-secret", "scopes": ["predict"]},

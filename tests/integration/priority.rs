@@ -129,8 +129,7 @@ async fn a_flood_at_level_two_never_takes_the_places_held_for_level_one() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_keys_ceiling_lowers_what_its_requests_ask() {
-    let dir = std::env::temp_dir().join(format!("sea-priority-keys-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::scratch("priority-keys");
     let file = dir.join("keys.json");
     std::fs::write(
         &file,

@@ -5,11 +5,11 @@
 
 use crate::common;
 
-fn folder(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("sea-record-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let _ = std::fs::remove_file(&dir);
-    dir
+/// A path for the recording folder, not there yet, in a scratch folder (kept alive with it).
+fn folder(name: &str) -> (common::Scratch, std::path::PathBuf) {
+    let scratch = common::scratch(&format!("record-{name}"));
+    let dir = scratch.join("recording");
+    (scratch, dir)
 }
 
 async fn records(c: &reqwest::Client, base: &str, result: &str) -> f64 {
@@ -21,7 +21,7 @@ async fn records(c: &reqwest::Client, base: &str, result: &str) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_record_over_the_queue_is_dropped_and_the_request_answered() {
-    let dir = folder("full");
+    let (_scratch, dir) = folder("full");
     let (server, base) =
         common::start(&["--record", dir.to_str().unwrap(), "--record-queue-mb", "1"]).await;
     let c = common::http();
@@ -47,7 +47,7 @@ async fn a_record_over_the_queue_is_dropped_and_the_request_answered() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_failing_recorder_is_counted_and_shown_while_serving_goes_on() {
-    let dir = folder("gone");
+    let (_scratch, dir) = folder("gone");
     let (server, base) = common::start(&["--record", dir.to_str().unwrap()]).await;
     let c = common::http();
     // The folder becomes a file: the first record's file cannot be created.

@@ -79,7 +79,7 @@ async fn reload_under_load_loses_nothing_and_refuses_broken_bundles() {
     answers_flow(common::shipped_version()).await;
     let r = c
         .post(format!("{base}/admin/reload"))
-        .json(&json!({"model": v2}))
+        .json(&json!({"model": v2.to_str().unwrap()}))
         .send()
         .await
         .unwrap();

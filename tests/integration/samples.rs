@@ -229,7 +229,8 @@ async fn a_bundle_without_samples_lists_none_and_the_key_guards_them() {
 
 #[test]
 fn samples_outside_the_bundle_missing_large_or_not_images_are_refused() {
-    let outside = std::env::temp_dir().join(format!("sea-outside-{}.jpg", std::process::id()));
+    let scratch = common::scratch("outside");
+    let outside = scratch.join("outside.jpg");
     std::fs::write(&outside, common::golden_image()).unwrap();
     type Case = (
         &'static str,
@@ -326,5 +327,4 @@ fn samples_outside_the_bundle_missing_large_or_not_images_are_refused() {
             assert!(err.contains(needle), "{name}: {err:?} lacks {needle:?}");
         }
     }
-    let _ = std::fs::remove_file(outside);
 }
