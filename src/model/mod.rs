@@ -87,9 +87,12 @@ pub struct ModelSpec {
     pub samples: Arc<[samples::Sample]>,
 }
 
-/// The name of the thread that opens (and reopens, after a failed batch) the lower-levels
-/// session, and so of ONNX Runtime's threads for it (Linux threads inherit their starter's
-/// name as they do its nice value).
+/// The name of the thread that opens (and reopens, after a failed batch) a vision session,
+/// and so of ONNX Runtime's threads for it (Linux threads inherit their starter's name as
+/// they do its nice value): what `top -H` shows computing.
+pub const ORT_THREADS: &str = "sea-ort";
+
+/// [`ORT_THREADS`] for the lower-levels session.
 pub const LOWER_ORT_THREADS: &str = "sea-lower-ort";
 
 /// How many sessions to open and with which threads.
@@ -194,20 +197,19 @@ pub fn load(runtime: &Runtime, dir: &Path, opts: &LoadOptions) -> Result<Loaded>
         patches,
         dim: embed_dim,
     };
-    // `lower`: the lower-levels session, opened (and reopened by a rebuild) on a thread
-    // named for it, so ONNX Runtime's threads carry the name (and the opener's nice value).
+    // Each session is opened (and reopened by a rebuild) on a thread named for it, so
+    // ONNX Runtime's threads carry the name (and the opener's nice value); `lower`: the
+    // lower-levels session.
     let open_one = |lower: bool| {
         let reopen = {
             let (runtime, dir, spec) = (runtime.clone(), dir.to_path_buf(), vision_spec.clone());
             let threads = opts.intra_threads;
-            move || {
-                let open = || session::open(&runtime, &dir, &spec, threads);
-                if lower {
-                    on_thread(LOWER_ORT_THREADS, open)
-                } else {
-                    open()
-                }
-            }
+            let name = if lower {
+                LOWER_ORT_THREADS
+            } else {
+                ORT_THREADS
+            };
+            move || on_thread(name, || session::open(&runtime, &dir, &spec, threads))
         };
         let mut s = VisionSession::new(reopen, shape)?;
         let zeros = vec![0.0; s.input_len()];

@@ -96,13 +96,18 @@ async fn a_lower_priority_instance_answers_lower_levels_on_threads_at_the_lower_
     );
     let own = common::nice_of_threads(&pid, "sea-model-0");
     let lowered = common::nice_of_threads(&pid, "sea-model-lower");
-    let ort = common::nice_of_threads(&pid, "sea-lower-ort");
+    let ort = common::nice_of_threads(&pid, "sea-ort");
+    let lower_ort = common::nice_of_threads(&pid, "sea-lower-ort");
     assert_eq!(own.len(), 1);
+    assert_eq!(
+        ort, own,
+        "the other instance's ONNX Runtime thread, at its priority"
+    );
     let want = (own[0] + 9).min(19);
     assert_eq!(lowered, [want], "the lower instance's thread");
     assert!(
-        !ort.is_empty() && ort.iter().all(|n| *n == want),
-        "its ONNX Runtime threads: {ort:?}"
+        !lower_ort.is_empty() && lower_ort.iter().all(|n| *n == want),
+        "its ONNX Runtime threads: {lower_ort:?}"
     );
     let c = common::http();
     let base = server.base();
