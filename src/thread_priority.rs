@@ -2,26 +2,21 @@
 //! threads it starts (ONNX Runtime's pool threads included). Elsewhere threads keep the
 //! process's priority.
 
-/// Adds `by` to the calling thread's nice value (at most 19); false when the OS refused
-/// (logged) or cannot.
-pub fn lower_this_thread(by: i32) -> bool {
+/// Adds `by` to the calling thread's nice value (at most 19); a refusal is logged and
+/// leaves the thread as it was.
+pub fn lower_this_thread(by: i32) {
     #[cfg(target_os = "linux")]
     // SAFETY: gettid, getpriority and setpriority take no pointers; a refusal leaves the
     // thread as it was.
     unsafe {
         let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
         let own = libc::getpriority(libc::PRIO_PROCESS, tid);
-        if libc::setpriority(libc::PRIO_PROCESS, tid, (own + by).min(19)) == 0 {
-            return true;
+        if libc::setpriority(libc::PRIO_PROCESS, tid, (own + by).min(19)) != 0 {
+            tracing::warn!("could not lower a thread's OS priority; it runs at the process's");
         }
-        tracing::warn!("could not lower a thread's OS priority; it runs at the process's");
-        false
     }
     #[cfg(not(target_os = "linux"))]
-    {
-        let _ = by;
-        false
-    }
+    let _ = by;
 }
 
 /// The calling thread's nice value (Linux; 0 elsewhere).

@@ -1558,13 +1558,13 @@ mod tests {
         gate.1.notify_all();
     }
 
-    fn two_levels(preempt: bool) -> BatcherConfig {
+    fn two_levels() -> BatcherConfig {
         BatcherConfig {
             max_batch_size: 4,
             max_queue_delay: Duration::ZERO,
             max_queue_size: 16,
             levels: Levels::new(2, 1, 25, &[]).unwrap(),
-            preempt,
+            preempt: true,
         }
     }
 
@@ -1598,8 +1598,7 @@ mod tests {
     -> (Batcher<Niceness>, std::sync::mpsc::Receiver<()>, OpenGate) {
         let (lower, busy, gate) = gated();
         let metrics = ModelMetrics::detached();
-        let b =
-            Batcher::start_with_lower(vec![free()], Some((lower, 6)), two_levels(true), metrics);
+        let b = Batcher::start_with_lower(vec![free()], Some((lower, 6)), two_levels(), metrics);
         (b.unwrap(), busy, gate)
     }
 
@@ -1646,13 +1645,9 @@ mod tests {
         let (lower, lower_busy, lower_gate) = gated();
         let lower_stops = lower.stops.clone();
         let metrics = ModelMetrics::detached();
-        let b = Batcher::start_with_lower(
-            vec![top],
-            Some((lower, 6)),
-            two_levels(true),
-            metrics.clone(),
-        )
-        .unwrap();
+        let b =
+            Batcher::start_with_lower(vec![top], Some((lower, 6)), two_levels(), metrics.clone())
+                .unwrap();
         // Both instances computing: level 1 on one, level 2 on the lower-levels one.
         let first = submit(&b, 0.0).await;
         top_busy.recv_timeout(Duration::from_secs(10)).unwrap();
@@ -1699,9 +1694,8 @@ mod tests {
     #[tokio::test]
     async fn while_no_other_instance_is_up_the_lower_levels_instance_takes_level_one() {
         let metrics = ModelMetrics::detached();
-        let b =
-            Batcher::start_with_lower(vec![broken()], Some((free(), 6)), two_levels(true), metrics)
-                .unwrap();
+        let b = Batcher::start_with_lower(vec![broken()], Some((free(), 6)), two_levels(), metrics)
+            .unwrap();
         let first = submit(&b, 0.0).await.await.unwrap();
         assert!(
             matches!(first, Err(SeaError::InferenceFailed(_))),
@@ -1725,7 +1719,7 @@ mod tests {
         let b = Batcher::start_with_lower(
             vec![free()],
             Some((broken(), 6)),
-            two_levels(true),
+            two_levels(),
             metrics.clone(),
         )
         .unwrap();

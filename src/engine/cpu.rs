@@ -115,9 +115,7 @@ impl CpuWork {
             .get_or_init(|| {
                 rayon::ThreadPoolBuilder::new()
                     .thread_name(|i| format!("sea-lower-{i}"))
-                    .start_handler(move |_| {
-                        lower_this_thread(nice);
-                    })
+                    .start_handler(move |_| lower_this_thread(nice))
                     // Work is contained in `run`; anything else is logged, never an abort.
                     .panic_handler(|_| tracing::error!("a lower level's thread caught a panic"))
                     .build()

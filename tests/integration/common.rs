@@ -404,6 +404,7 @@ impl AsRef<std::ffi::OsStr> for Scratch {
     }
 }
 
+/// A [`Scratch`] folder `sea-<name>-<random>` in the system's temporary folder.
 pub fn scratch(name: &str) -> Scratch {
     let dir = tempfile::Builder::new()
         .prefix(&format!("sea-{name}-"))
